@@ -88,6 +88,9 @@ CONTACT_EXCLUDES: tuple[tuple[str, str], ...] = (
     ("pelvis", "torso_link"),
     ("left_hip_roll_link", "left_hip_yaw_link"),
     ("right_hip_roll_link", "right_hip_yaw_link"),
+    # the knee linkage brace sits right above the foot capsules
+    ("left_knee_link", "left_ankle_roll_link"),
+    ("right_knee_link", "right_ankle_roll_link"),
 )
 
 FOOT_FRICTION = 0.6
@@ -105,6 +108,9 @@ class G1ModelConfig:
         integrator: MuJoCo integrator name (``implicitfast``, ``euler``, ``rk4``, ``implicit``).
         floor_friction: sliding friction of the floor plane.
         self_collision: whether robot-robot contacts are simulated.
+        visuals: keep Menagerie's visual meshes (rendering). Physics-only models drop them
+            with the primitive collision set: the compiled model shrinks from ~71 MB to
+            well under 1 MB, which matters when every world gets its own randomised copy.
     """
 
     collision: str = "primitive"
@@ -114,6 +120,7 @@ class G1ModelConfig:
     integrator: str = "implicitfast"
     floor_friction: float = 1.0
     self_collision: bool = True
+    visuals: bool = True
 
     def __post_init__(self) -> None:
         if self.collision not in ("primitive", "mesh"):
@@ -172,6 +179,25 @@ def build_g1_spec(config: G1ModelConfig | None = None) -> mujoco.MjSpec:
 
     # --- collision geometry
     _setup_collisions(spec, cfg)
+
+    if not cfg.visuals and cfg.collision == "primitive":
+        for geom in list(spec.geoms):
+            if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+                spec.delete(geom)
+        for mesh in list(spec.meshes):
+            spec.delete(mesh)
+
+    # --- one net-contact-force sensor per robot body (world frame, N); the undesired-contact
+    # penalty reads those of the non-end-effector bodies
+    for name in C.BODY_NAMES:
+        sensor = spec.add_sensor()
+        sensor.name = f"contact_{name}"
+        sensor.type = mujoco.mjtSensor.mjSENS_CONTACT
+        sensor.objtype = mujoco.mjtObj.mjOBJ_BODY
+        sensor.objname = name
+        sensor.intprm[0] = 1 << int(mujoco.mjtConDataField.mjCONDATA_FORCE)
+        sensor.intprm[1] = 3  # reduce: net force
+        sensor.intprm[2] = 1
 
     # --- sensors on the pelvis IMU site
     for sensor_type, sname in (

@@ -1,0 +1,472 @@
+"""G1 whole-body motion tracking as a batched TorchRL ``EnvBase`` (BeyondMimic's task on MuJoCo).
+
+One env instance holds N MuJoCo worlds (batch size ``(num_envs,)``). Per control step
+(50 Hz, 4 physics substeps at 200 Hz):
+
+1. raw actions a (N, 29) -> PD targets q* = q_default + scale·a − encoder_bias, held
+   (with an optional per-episode actuation delay) over the substeps;
+2. physics on a thread pool (``robodreamer.envs.physics.MujocoBatch``);
+3. rewards, terminations and tracking metrics against the reference frame k;
+4. the motion clock advances to k+1 (a clip that ends is resampled, as in mjlab);
+5. observations against frame k+1.
+
+Output keys (see ``robodreamer.keys``): ``"policy"`` (N,154), ``"privileged"`` (N,286),
+``"teacher_obs"`` (N,440, optional), ``"reward"`` (N,1), ``"done"``/``"terminated"``/
+``"truncated"`` (N,1), ``("reward_terms", name)`` and ``("metrics", name)`` (N,1).
+
+A world whose simulation diverges (NaN/inf, exploding velocities, MuJoCo's bad-qacc
+warning) is re-initialised on the spot, its episode is truncated and
+``("metrics", "diverged")`` is 1 for that step; the run never crashes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from robodreamer import keys
+from robodreamer.assets import G1ModelConfig, load_g1_model, soft_joint_limits
+from robodreamer.assets import g1_constants as C
+from robodreamer.envs.mdp import events as ev
+from robodreamer.envs.mdp import observations as obs_terms
+from robodreamer.envs.mdp.metrics import METRIC_NAMES, tracking_metrics
+from robodreamer.envs.mdp.rewards import RewardConfig, compute_rewards, total_reward
+from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
+from robodreamer.envs.mdp.state import RobotState, make_reference
+from robodreamer.envs.mdp.terminations import TerminationConfig, compute_terminations
+from robodreamer.envs.kinematics import TreeKinematics
+from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_dampratio
+from robodreamer.utils.quat import quat_apply_inverse, quat_mul
+
+
+@dataclass
+class G1TrackingConfig:
+    """Everything that defines the tracking task. Defaults run on a 2-core CPU.
+
+    Attributes:
+        num_envs: number of simulated worlds N.
+        seed: seed of every random draw (RSI, noise, randomisation, pushes).
+        decimation: physics substeps per control step (control dt = decimation × timestep).
+        num_threads: physics threads (None = all cores).
+        observation_noise: add the actor's uniform noise (tracking_spec §3) to ``"policy"``;
+            ``"teacher_obs"`` and ``"privileged"`` stay clean.
+        emit_teacher_obs: also output ``"teacher_obs"`` = clean policy obs ++ privileged obs.
+    """
+
+    num_envs: int = 64
+    seed: int = 0
+    device: str = "cpu"
+    decimation: int = 4
+    num_threads: int | None = None
+    model: G1ModelConfig = field(default_factory=G1ModelConfig)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+    terminations: TerminationConfig = field(default_factory=TerminationConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    events: ev.EventsConfig = field(default_factory=ev.EventsConfig)
+    observation_noise: bool = False
+    emit_teacher_obs: bool = True
+
+    def __post_init__(self) -> None:
+        if self.num_envs < 1:
+            raise ValueError(f"G1TrackingConfig.num_envs must be >= 1, got {self.num_envs}")
+        if self.decimation < 1:
+            raise ValueError(f"G1TrackingConfig.decimation must be >= 1, got {self.decimation}")
+        if self.terminations.episode_length_s <= 0:
+            raise ValueError("G1TrackingConfig.terminations.episode_length_s must be > 0")
+
+    @property
+    def step_dt(self) -> float:
+        """Control period (s)."""
+        return self.model.timestep * self.decimation
+
+    @property
+    def max_episode_steps(self) -> int:
+        return int(np.ceil(self.terminations.episode_length_s / self.step_dt - 1e-9))
+
+    @classmethod
+    def evaluation(cls, **overrides) -> "G1TrackingConfig":
+        """Evaluation preset: start at frame 0, no pushes, no reset perturbation."""
+        cfg = cls(**overrides)
+        cfg.sampling = SamplingConfig(mode="start")
+        cfg.events.push.enabled = False
+        cfg.events.reset_noise.enabled = False
+        return cfg
+
+
+#: Uniform actor-noise half-widths per policy-observation term (tracking_spec §3).
+POLICY_NOISE = {"motion_anchor_ori_b": 0.05, "base_ang_vel": 0.2, "joint_pos": 0.01, "joint_vel": 0.5}
+
+
+def policy_noise_scale() -> torch.Tensor:
+    """(154,) half-width of the uniform noise on each policy-observation dim."""
+    parts = [torch.full((dim,), POLICY_NOISE.get(name, 0.0)) for name, dim in obs_terms.POLICY_OBS_TERMS]
+    return torch.cat(parts)
+
+
+def _as_library(motion):
+    if hasattr(motion, "get_frames") and hasattr(motion, "lengths"):
+        return motion  # a MotionLibrary or anything with its interface
+    from robodreamer.motion import MotionClip, MotionLibrary, builtin_clip, load_motion
+
+    if isinstance(motion, MotionLibrary):
+        return motion
+    if isinstance(motion, MotionClip):
+        return MotionLibrary([motion])
+    if isinstance(motion, (str, Path)):
+        from robodreamer.motion import BUILTIN_CLIPS
+
+        if str(motion) in BUILTIN_CLIPS:
+            return MotionLibrary([builtin_clip(str(motion))])
+        path = Path(motion)
+        if path.is_dir():
+            return MotionLibrary(path)
+        return MotionLibrary([load_motion(path)])
+    if isinstance(motion, Sequence):
+        return MotionLibrary(list(motion))
+    raise TypeError(f"motion must be a MotionLibrary, MotionClip, built-in clip name, path or list, got {type(motion).__name__}")
+
+
+class G1TrackingEnv(EnvBase):
+    """Batched Unitree G1 motion-tracking env. See the module docstring for the step order.
+
+    Args:
+        config: :class:`G1TrackingConfig`.
+        motion: a ``MotionLibrary``, a ``MotionClip``, a built-in clip name (see
+            ``robodreamer.motion.BUILTIN_CLIPS``), a motion file or folder, or a list of clips.
+    """
+
+    batch_locked = True
+
+    def __init__(self, config: G1TrackingConfig | None = None, motion="arm_wave"):
+        cfg = config or G1TrackingConfig()
+        self.cfg = cfg
+        N = cfg.num_envs
+        super().__init__(device=cfg.device, batch_size=torch.Size([N]))
+        self.motion = _as_library(motion)
+        self.model = load_g1_model(replace(cfg.model, visuals=False))
+        self.physics = MujocoBatch(self.model, N, cfg.num_threads, cfg.rewards.undesired_contact_threshold)
+        self.kinematics = TreeKinematics(self.model)
+        self._imu_offset = torch.tensor(self.model.site_pos[self.model.site("imu_in_pelvis").id], dtype=torch.float32)
+        self.sampler = AdaptiveStartSampler(cfg.sampling, self.motion.lengths, fps=1.0 / cfg.step_dt)
+        self._rng = torch.Generator().manual_seed(cfg.seed)
+
+        f32 = torch.float32
+        self.default_joint_pos = torch.tensor(C.DEFAULT_JOINT_POS, dtype=f32)
+        self.action_scale = torch.tensor(C.ACTION_SCALE, dtype=f32)
+        self.soft_limits = torch.tensor(soft_joint_limits(self.model), dtype=f32)
+        self.noise_scale = policy_noise_scale()
+
+        # per-env state
+        self.clip_ids = torch.zeros(N, dtype=torch.long)
+        self.frames = torch.zeros(N, dtype=torch.long)
+        self.episode_steps = torch.zeros(N, dtype=torch.long)
+        self.last_action = torch.zeros(N, C.NUM_JOINTS, dtype=f32)
+        self.prev_target = torch.zeros(N, C.NUM_JOINTS, dtype=f32)
+        self.delay = torch.zeros(N, dtype=torch.long)
+        self.push_timer = torch.zeros(N, dtype=torch.long)
+        self.encoder_bias = torch.zeros(N, C.NUM_JOINTS, dtype=f32)
+        self.num_diverged = 0  # total count over the env's lifetime
+        self._robot: RobotState | None = None
+        self._dirty = torch.zeros(N, dtype=torch.bool)  # worlds rewritten since the last state read
+        self._sample_world_params()
+        self._make_specs()
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        N = self.cfg.num_envs
+        B = self.batch_size
+        obs = {
+            keys.POLICY_OBS: Unbounded(shape=(N, obs_terms.POLICY_OBS_DIM), dtype=torch.float32),
+            keys.PRIVILEGED_OBS: Unbounded(shape=(N, obs_terms.PRIVILEGED_OBS_DIM), dtype=torch.float32),
+            keys.METRICS: Composite({name: Unbounded(shape=(N, 1)) for name in (*METRIC_NAMES, "diverged")}, shape=B),
+            keys.REWARD_TERMS: Composite({name: Unbounded(shape=(N, 1)) for name in self.cfg.rewards.weights()}, shape=B),
+        }
+        if self.cfg.emit_teacher_obs:
+            obs[keys.TEACHER_OBS] = Unbounded(
+                shape=(N, obs_terms.POLICY_OBS_DIM + obs_terms.PRIVILEGED_OBS_DIM), dtype=torch.float32
+            )
+        self.observation_spec = Composite(obs, shape=B)
+        # raw actions are not clipped (clip_actions = None in mjlab)
+        self.action_spec = Unbounded(shape=(N, C.NUM_JOINTS), dtype=torch.float32)
+        self.reward_spec = Unbounded(shape=(N, 1), dtype=torch.float32)
+        self.done_spec = Composite(
+            done=Bounded(low=0, high=1, shape=(N, 1), dtype=torch.bool),
+            terminated=Bounded(low=0, high=1, shape=(N, 1), dtype=torch.bool),
+            truncated=Bounded(low=0, high=1, shape=(N, 1), dtype=torch.bool),
+            shape=B,
+        )
+
+    # ------------------------------------------------------------------ randomisation
+    def _sample_world_params(self) -> None:
+        N, g = self.cfg.num_envs, self._rng
+        dr = self.cfg.events.domain_randomization
+        if not dr.enabled:
+            self.physics.set_params(None)
+            self.encoder_bias.zero_()
+            return
+        friction = ev._uniform(dr.foot_friction, (N,), g)
+        restitution = ev._uniform(dr.restitution, (N,), g)
+        com = torch.stack(
+            (ev._uniform(dr.torso_com_x, (N,), g), ev._uniform(dr.torso_com_yz, (N,), g), ev._uniform(dr.torso_com_yz, (N,), g)),
+            dim=-1,
+        )
+        self.encoder_bias = ev._uniform(dr.encoder_bias, (N, C.NUM_JOINTS), g).float()
+        self.physics.set_params(
+            WorldParams(
+                foot_friction=friction.double().numpy(),
+                restitution_dampratio=restitution_to_dampratio(restitution.double().numpy()),
+                torso_com_offset=com.double().numpy(),
+            )
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            return
+        self.cfg.seed = int(seed)
+        self._rng = torch.Generator().manual_seed(int(seed))
+        self._sample_world_params()
+
+    # ------------------------------------------------------------------ state
+    def _read_robot(self, ids: torch.Tensor | None = None) -> RobotState:
+        """Robot state of envs ``ids`` (default all) from the simulator's (qpos, qvel) through
+        batched forward kinematics. Reading all envs clears the edited-state marks."""
+        if ids is None:
+            self._dirty.zero_()
+            qpos = torch.from_numpy(self.physics.qpos).to(torch.float32)
+            qvel = torch.from_numpy(self.physics.qvel).to(torch.float32)
+        else:
+            self._dirty[ids] = False
+            qpos = torch.from_numpy(self.physics.qpos[ids.numpy()]).to(torch.float32)
+            qvel = torch.from_numpy(self.physics.qvel[ids.numpy()]).to(torch.float32)
+        xpos, xquat, lin, ang = self.kinematics.forward(qpos, qvel)
+        w_b = qvel[:, 3:6]
+        # velocimeter on the pelvis IMU site: origin velocity in the pelvis frame + ω × offset
+        v_b = quat_apply_inverse(xquat[:, 0], lin[:, 0]) + torch.cross(w_b, self._imu_offset.expand_as(w_b), dim=-1)
+        return RobotState(
+            joint_pos=qpos[:, 7:],
+            joint_vel=qvel[:, 6:],
+            body_pos_w=xpos,
+            body_quat_w=xquat,
+            body_lin_vel_w=lin,
+            body_ang_vel_w=ang,
+            root_ang_vel_b=w_b,
+            root_lin_vel_b=v_b,
+        )
+
+    def _reference(self, robot: RobotState, ids: torch.Tensor | None = None):
+        ids = slice(None) if ids is None else ids
+        frames = self.motion.get_frames(self.clip_ids[ids], self.frames[ids])
+        return make_reference(frames, robot.anchor_pos_w[ids], robot.anchor_quat_w[ids])
+
+    def _initialise(self, ids: torch.Tensor) -> None:
+        """Reference state initialisation of envs ``ids`` (clip + start frame sampled)."""
+        n = ids.numel()
+        if n == 0:
+            return
+        g = self.cfg.events
+        clips = self.motion.sample_clips(n, self._rng)
+        starts = self.sampler.sample(clips, self._rng)
+        self.clip_ids[ids] = clips
+        self.frames[ids] = starts
+        fr = self.motion.get_frames(clips, starts)
+        root_pos = fr.body_pos_w[:, 0].clone()
+        root_quat = fr.body_quat_w[:, 0].clone()
+        lin = fr.body_lin_vel_w[:, 0].clone()
+        ang = fr.body_ang_vel_w[:, 0].clone()
+        qj = fr.joint_pos.clone()
+        rn = g.reset_noise
+        if rn.enabled:
+            dp, dq = ev.sample_root_pose_noise(rn, n, self._rng)
+            root_pos += dp
+            root_quat = quat_mul(dq, root_quat)
+            dv, dw = ev.sample_root_velocity(rn.lin_vel_xy, rn.lin_vel_z, rn.ang_vel_xy, rn.ang_vel_z, n, self._rng)
+            lin += dv
+            ang += dw
+        if rn.enabled or rn.joint_noise_in_play:
+            qj += ev._uniform((-rn.joint_pos, rn.joint_pos), (n, C.NUM_JOINTS), self._rng)
+            qj = torch.maximum(torch.minimum(qj, self.soft_limits[:, 1]), self.soft_limits[:, 0])
+        qpos = torch.cat((root_pos, root_quat, qj), dim=-1)
+        qvel = torch.cat((lin, quat_apply_inverse(root_quat, ang), fr.joint_vel), dim=-1)
+        self.physics.set_state(ids.numpy(), qpos.double().numpy(), qvel.double().numpy())
+        self._dirty[ids] = True
+        ad = g.action_delay
+        self.delay[ids] = torch.randint(ad.min_substeps, ad.max_substeps + 1, (n,), generator=self._rng)
+        self.prev_target[ids] = qj
+        if g.push.enabled:
+            self.push_timer[ids] = ev.sample_push_interval(g.push, n, self._rng, self.cfg.step_dt)
+
+    # ------------------------------------------------------------------ TorchRL API
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        N = self.cfg.num_envs
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(N)
+        else:
+            mask = torch.ones(N, dtype=torch.bool)
+        ids = mask.nonzero().squeeze(-1)
+        self._initialise(ids)
+        self.episode_steps[ids] = 0
+        self.last_action[ids] = 0.0
+        self.frames[ids] = self._advance(ids)
+        if self._robot is None or ids.numel() == N:
+            self._robot = self._read_robot()
+            out = self._observe(self._robot)
+        else:
+            # only the reset rows are read; TorchRL keeps the other rows of the previous output
+            rows = self._read_robot(ids)
+            self._robot.set_rows(ids, rows)
+            obs = self._observe(rows, ids)
+            out = TensorDict({k: torch.zeros((N,) + v.shape[1:]) for k, v in obs.items()}, batch_size=[N])
+            out[ids] = obs
+        zeros = torch.zeros(N, 1)
+        out.set(keys.METRICS, TensorDict({k: zeros.clone() for k in (*METRIC_NAMES, "diverged")}, batch_size=[N]))
+        out.set(keys.REWARD_TERMS, TensorDict({k: zeros.clone() for k in self.cfg.rewards.weights()}, batch_size=[N]))
+        false = torch.zeros(N, 1, dtype=torch.bool)
+        out.update({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})
+        return out
+
+    def _advance(self, ids: torch.Tensor) -> torch.Tensor:
+        """Next frame index of envs ``ids``; clips that run out are resampled (mjlab wrap)."""
+        nxt = self.frames[ids] + 1
+        ended = nxt >= self.motion.lengths[self.clip_ids[ids]]
+        if ended.any():
+            wrap = ids[ended]
+            self._initialise(wrap)
+            nxt[ended] = self.frames[wrap] + 1
+            # a 1-frame clip cannot advance; clamp so frames stay valid
+            nxt = torch.minimum(nxt, self.motion.lengths[self.clip_ids[ids]] - 1)
+        return nxt
+
+    def _pd_targets(self, action: torch.Tensor) -> np.ndarray:
+        """(N, decimation, 29) PD targets per substep, applying the per-env delay."""
+        target = self.default_joint_pos + self.action_scale * action - self.encoder_bias
+        dec = self.cfg.decimation
+        sub = torch.arange(dec)[None, :]
+        # substep s still uses the previous target while s < delay (delays > decimation hold it for the whole step)
+        use_prev = (sub < self.delay[:, None])[..., None]
+        targets = torch.where(use_prev, self.prev_target[:, None], target[:, None])
+        self.prev_target = target
+        return targets.double().numpy()
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        N = self.cfg.num_envs
+        action = tensordict.get(keys.ACTION).to(torch.float32).reshape(N, C.NUM_JOINTS)
+        bad_action = ~torch.isfinite(action).all(-1)
+        action = torch.where(bad_action[:, None], torch.zeros_like(action), action)
+        self._apply_pushes()  # kicks land on the coming physics step
+        self.physics.step(self._pd_targets(action), self.cfg.decimation)
+
+        diverged = torch.from_numpy(self.physics.diverged.copy()) | bad_action
+        div_ids = diverged.nonzero().squeeze(-1)
+        if div_ids.numel():
+            self.num_diverged += int(div_ids.numel())
+            self._initialise(div_ids)
+        robot = self._read_robot()
+        ref = self._reference(robot)
+
+        contacts = torch.from_numpy(self.physics.contact_count.copy())
+        terms = compute_rewards(self.cfg.rewards, robot, ref, action, self.last_action, self.soft_limits, contacts)
+        reward = total_reward(self.cfg.rewards, terms, self.cfg.step_dt)
+        fails = compute_terminations(self.cfg.terminations, robot, ref)
+        terminated = torch.stack(list(fails.values()), -1).any(-1) & ~diverged
+        metrics = tracking_metrics(robot, ref)
+        metrics["diverged"] = diverged.float()
+        reward = torch.where(diverged, torch.zeros_like(reward), reward)
+
+        self.episode_steps += 1
+        truncated = (self.episode_steps >= self.cfg.max_episode_steps) | diverged
+        truncated &= ~terminated
+
+        # adaptive sampling statistics: failures (not time-outs) at their current frame
+        fail_ids = terminated.nonzero().squeeze(-1)
+        self.sampler.record_failures(self.clip_ids[fail_ids], self.frames[fail_ids])
+        self.sampler.update()
+
+        self.last_action = action
+        all_ids = torch.arange(N)
+        self.frames = self._advance(all_ids)
+        dirty = self._dirty.nonzero().squeeze(-1)
+        if dirty.numel():  # worlds re-initialised by a clip wrap or a divergence
+            robot.set_rows(dirty, self._read_robot(dirty))
+        self._robot = robot
+
+        out = self._observe(robot)
+        out.set(keys.REWARD, reward[:, None])
+        out.set(keys.TERMINATED, terminated[:, None])
+        out.set(keys.TRUNCATED, truncated[:, None])
+        out.set(keys.DONE, (terminated | truncated)[:, None])
+        out.set(keys.METRICS, TensorDict({k: v[:, None] for k, v in metrics.items()}, batch_size=[N]))
+        out.set(keys.REWARD_TERMS, TensorDict({k: v[:, None] for k, v in terms.items()}, batch_size=[N]))
+        return out
+
+    def _apply_pushes(self) -> None:
+        p = self.cfg.events.push
+        if not p.enabled:
+            return
+        self.push_timer -= 1
+        ids = (self.push_timer <= 0).nonzero().squeeze(-1)
+        if ids.numel() == 0:
+            return
+        n = ids.numel()
+        dv, dw = ev.sample_root_velocity(p.lin_vel_xy, p.lin_vel_z, p.ang_vel_xy, p.ang_vel_z, n, self._rng)
+        ids_np = ids.numpy()
+        quat = torch.from_numpy(self.physics.qpos[ids_np, 3:7]).float()
+        self.physics.qvel[ids_np, 0:3] += dv.double().numpy()
+        self.physics.qvel[ids_np, 3:6] += quat_apply_inverse(quat, dw).double().numpy()
+        self.push_timer[ids] = ev.sample_push_interval(p, n, self._rng, self.cfg.step_dt)
+
+    def _observe(self, robot: RobotState, ids: torch.Tensor | None = None) -> TensorDict:
+        """Observations of envs ``ids`` (default all); ``robot`` holds exactly those rows."""
+        sel = slice(None) if ids is None else ids
+        N = robot.joint_pos.shape[0]
+        frames = self.motion.get_frames(self.clip_ids[sel], self.frames[sel])
+        ref = make_reference(frames, robot.anchor_pos_w, robot.anchor_quat_w)
+        last_action = self.last_action[sel]
+        clean = obs_terms.policy_observation(robot, ref, last_action, self.default_joint_pos, self.encoder_bias[sel])
+        priv = obs_terms.privileged_observation(robot, ref, last_action, self.default_joint_pos)
+        policy = clean
+        if self.cfg.observation_noise:
+            u = torch.rand(clean.shape, generator=self._rng) * 2.0 - 1.0
+            policy = clean + u * self.noise_scale
+        out = TensorDict({keys.POLICY_OBS: policy, keys.PRIVILEGED_OBS: priv}, batch_size=[N])
+        if self.cfg.emit_teacher_obs:
+            out.set(keys.TEACHER_OBS, torch.cat((clean, priv), dim=-1))
+        return out
+
+    # ------------------------------------------------------------------ helpers for tests / tools
+    def robot_state(self) -> RobotState:
+        """The robot state read after the last reset/step."""
+        if self._robot is None:
+            raise RuntimeError("call reset() first")
+        return self._robot
+
+    def reference_state(self):
+        """The reference (current frames) relative to the current robot anchor."""
+        return self._reference(self.robot_state())
+
+    def set_robot_to_reference(self, ids: torch.Tensor | None = None) -> None:
+        """Write the reference state of the current frames exactly into the simulator (no noise)."""
+        N = self.cfg.num_envs
+        ids = torch.arange(N) if ids is None else ids
+        fr = self.motion.get_frames(self.clip_ids[ids], self.frames[ids])
+        quat = fr.body_quat_w[:, 0]
+        qpos = torch.cat((fr.body_pos_w[:, 0], quat, fr.joint_pos), dim=-1)
+        qvel = torch.cat((fr.body_lin_vel_w[:, 0], quat_apply_inverse(quat, fr.body_ang_vel_w[:, 0]), fr.joint_vel), dim=-1)
+        self.physics.set_state(ids.numpy(), qpos.double().numpy(), qvel.double().numpy())
+        self._robot = self._read_robot()
+
+    def mark_state_edited(self) -> None:
+        """Call after editing ``env.physics.qpos``/``qvel`` by hand so the cached state is re-read."""
+        self._robot = self._read_robot()
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Stop the physics threads."""
+        if "physics" in self.__dict__:
+            self.physics.close()
+        super().close(raise_if_closed=raise_if_closed)

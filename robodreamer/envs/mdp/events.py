@@ -1,0 +1,105 @@
+"""Events: reference state initialisation (RSI) noise, domain randomisation, pushes, delay.
+
+Ranges follow method.md §1 (the paper's table) and tracking_spec §4.4/4.6. Every sampler
+takes an explicit ``torch.Generator`` so a seed reproduces a rollout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from robodreamer.utils.quat import quat_from_euler_xyz
+
+
+def _uniform(lo_hi: tuple[float, float] | torch.Tensor, shape: tuple[int, ...], g: torch.Generator) -> torch.Tensor:
+    lo, hi = (lo_hi[0], lo_hi[1]) if not isinstance(lo_hi, torch.Tensor) else (lo_hi[..., 0], lo_hi[..., 1])
+    return lo + (hi - lo) * torch.rand(shape, generator=g)
+
+
+@dataclass
+class ResetNoiseConfig:
+    """Perturbation of the reference state written at reset (play/eval: ``enabled=False``)."""
+
+    enabled: bool = True
+    pos_xy: float = 0.05  # m, half-width
+    pos_z: float = 0.01
+    roll_pitch: float = 0.1  # rad
+    yaw: float = 0.2
+    lin_vel_xy: float = 0.5  # m/s
+    lin_vel_z: float = 0.2
+    ang_vel_xy: float = 0.52  # rad/s
+    ang_vel_z: float = 0.78
+    joint_pos: float = 0.1  # rad (kept even when enabled=False is not wanted: see joint_noise_in_play)
+    joint_noise_in_play: bool = False
+
+
+@dataclass
+class DomainRandomizationConfig:
+    """Startup (once per env) randomisation. ``enabled=False`` keeps the nominal model."""
+
+    enabled: bool = True
+    #: MuJoCo has one sliding friction; the paper's static U[0.3, 1.6] / dynamic U[0.3, 1.2]
+    #: become one foot friction drawn from the dynamic range (mjlab's choice).
+    foot_friction: tuple[float, float] = (0.3, 1.2)
+    restitution: tuple[float, float] = (0.0, 0.5)
+    encoder_bias: tuple[float, float] = (-0.01, 0.01)  # rad, "default joint offset"
+    torso_com_x: tuple[float, float] = (-0.025, 0.025)  # m
+    torso_com_yz: tuple[float, float] = (-0.05, 0.05)
+
+
+@dataclass
+class PushConfig:
+    """Root velocity kicks every U(interval) seconds (timer restarts on reset)."""
+
+    enabled: bool = True
+    interval_s: tuple[float, float] = (1.0, 3.0)
+    lin_vel_xy: float = 0.5
+    lin_vel_z: float = 0.2
+    ang_vel_xy: float = 0.52
+    ang_vel_z: float = 0.78
+
+
+@dataclass
+class ActionDelayConfig:
+    """Actuation delay in physics substeps (5 ms each), drawn per episode in [min, max].
+
+    The real G1 sees 18-30 ms, i.e. ``(4, 6)`` substeps. 0 = none (mjlab's default)."""
+
+    min_substeps: int = 0
+    max_substeps: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.min_substeps <= self.max_substeps:
+            raise ValueError(f"ActionDelayConfig needs 0 <= min_substeps <= max_substeps, got {self.min_substeps}, {self.max_substeps}")
+
+
+@dataclass
+class EventsConfig:
+    reset_noise: ResetNoiseConfig = field(default_factory=ResetNoiseConfig)
+    domain_randomization: DomainRandomizationConfig = field(default_factory=DomainRandomizationConfig)
+    push: PushConfig = field(default_factory=PushConfig)
+    action_delay: ActionDelayConfig = field(default_factory=ActionDelayConfig)
+
+
+def sample_root_pose_noise(cfg: ResetNoiseConfig, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Position offsets (n, 3) m and world-frame orientation perturbations (n, 4) wxyz."""
+    dp = torch.stack(
+        (_uniform((-cfg.pos_xy, cfg.pos_xy), (n,), g), _uniform((-cfg.pos_xy, cfg.pos_xy), (n,), g), _uniform((-cfg.pos_z, cfg.pos_z), (n,), g)),
+        dim=-1,
+    )
+    rpy = [_uniform((-a, a), (n,), g) for a in (cfg.roll_pitch, cfg.roll_pitch, cfg.yaw)]
+    return dp, quat_from_euler_xyz(*rpy)
+
+
+def sample_root_velocity(lin_xy: float, lin_z: float, ang_xy: float, ang_z: float, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """World-frame linear (n, 3) and angular (n, 3) velocity perturbations."""
+    lin = torch.stack([_uniform((-a, a), (n,), g) for a in (lin_xy, lin_xy, lin_z)], dim=-1)
+    ang = torch.stack([_uniform((-a, a), (n,), g) for a in (ang_xy, ang_xy, ang_z)], dim=-1)
+    return lin, ang
+
+
+def sample_push_interval(cfg: PushConfig, n: int, g: torch.Generator, step_dt: float) -> torch.Tensor:
+    """Control steps until the next push (n,) long."""
+    return (_uniform(cfg.interval_s, (n,), g) / step_dt).round().long().clamp_min(1)

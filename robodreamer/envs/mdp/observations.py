@@ -1,0 +1,125 @@
+"""Observation terms (tracking_spec §3). One pure function per term; shapes (N, dim).
+
+The two groups:
+
+- :func:`policy_observation` (154): command 58, motion_anchor_ori_b 6, base_ang_vel 3,
+  joint_pos 29 (relative to the default pose, encoder bias included), joint_vel 29,
+  last action 29 — mjlab's ``No-State-Estimation`` actor group.
+- :func:`privileged_observation` (286): command 58, motion_anchor_pos_b 3,
+  motion_anchor_ori_b 6, body_pos 42, body_ori 84, base_lin_vel 3, base_ang_vel 3,
+  joint_pos 29 (unbiased), joint_vel 29, last action 29 — the critic group.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from robodreamer.envs.mdp.state import ReferenceState, RobotState
+from robodreamer.utils.quat import matrix_to_6d, quat_apply_inverse, quat_to_matrix
+
+POLICY_OBS_DIM = 154
+PRIVILEGED_OBS_DIM = 286
+
+#: (name, dim) of the policy observation terms in order; used for noise ranges and masking scopes.
+POLICY_OBS_TERMS: tuple[tuple[str, int], ...] = (
+    ("command_joint_pos", 29),
+    ("command_joint_vel", 29),
+    ("motion_anchor_ori_b", 6),
+    ("base_ang_vel", 3),
+    ("joint_pos", 29),
+    ("joint_vel", 29),
+    ("actions", 29),
+)
+
+
+def command(ref: ReferenceState) -> torch.Tensor:
+    """Reference joint positions (absolute, rad) then velocities (rad/s): (N, 58)."""
+    return torch.cat((ref.joint_pos, ref.joint_vel), dim=-1)
+
+
+def motion_anchor_pos_b(robot: RobotState, ref: ReferenceState) -> torch.Tensor:
+    """Reference anchor position in the robot anchor frame, R_Aᵀ(p̂_A − p_A): (N, 3) m."""
+    return quat_apply_inverse(robot.anchor_quat_w, ref.anchor_pos_w - robot.anchor_pos_w)
+
+
+def motion_anchor_ori_b(robot: RobotState, ref: ReferenceState) -> torch.Tensor:
+    """6D of R_Aᵀ R̂_A (first two columns, row-major): (N, 6)."""
+    R_a = quat_to_matrix(robot.anchor_quat_w)
+    R_ref = quat_to_matrix(ref.anchor_quat_w)
+    return matrix_to_6d(R_a.transpose(-1, -2) @ R_ref)
+
+
+def base_ang_vel(robot: RobotState) -> torch.Tensor:
+    """Pelvis gyro: pelvis-frame angular velocity (N, 3) rad/s."""
+    return robot.root_ang_vel_b
+
+
+def base_lin_vel(robot: RobotState) -> torch.Tensor:
+    """Pelvis IMU velocimeter: site linear velocity in the pelvis frame (N, 3) m/s."""
+    return robot.root_lin_vel_b
+
+
+def joint_pos_rel(robot: RobotState, default_joint_pos: torch.Tensor, encoder_bias: torch.Tensor | None = None) -> torch.Tensor:
+    """(q + b) − q_default (N, 29) rad; b = encoder bias (actor only) or None (critic)."""
+    q = robot.joint_pos if encoder_bias is None else robot.joint_pos + encoder_bias
+    return q - default_joint_pos
+
+
+def joint_vel(robot: RobotState) -> torch.Tensor:
+    return robot.joint_vel
+
+
+def body_pos_b(robot: RobotState) -> torch.Tensor:
+    """Tracked robot bodies in the robot anchor frame, R_Aᵀ(p_i − p_A), flattened: (N, 42)."""
+    rel = robot.tracked("body_pos_w") - robot.anchor_pos_w[:, None]
+    q = robot.anchor_quat_w[:, None].expand(-1, rel.shape[1], -1)
+    return quat_apply_inverse(q, rel).flatten(1)
+
+
+def body_ori_b(robot: RobotState) -> torch.Tensor:
+    """6D of R_Aᵀ R_i per tracked robot body, flattened: (N, 84)."""
+    R_a = quat_to_matrix(robot.anchor_quat_w)[:, None]
+    R_i = quat_to_matrix(robot.tracked("body_quat_w"))
+    return matrix_to_6d(R_a.transpose(-1, -2) @ R_i).flatten(1)
+
+
+def policy_observation(
+    robot: RobotState,
+    ref: ReferenceState,
+    last_action: torch.Tensor,
+    default_joint_pos: torch.Tensor,
+    encoder_bias: torch.Tensor,
+) -> torch.Tensor:
+    """The 154-d actor observation (no state estimation), noise-free."""
+    return torch.cat(
+        (
+            command(ref),
+            motion_anchor_ori_b(robot, ref),
+            base_ang_vel(robot),
+            joint_pos_rel(robot, default_joint_pos, encoder_bias),
+            joint_vel(robot),
+            last_action,
+        ),
+        dim=-1,
+    )
+
+
+def privileged_observation(
+    robot: RobotState, ref: ReferenceState, last_action: torch.Tensor, default_joint_pos: torch.Tensor
+) -> torch.Tensor:
+    """The 286-d critic / teacher observation (never noisy, no encoder bias)."""
+    return torch.cat(
+        (
+            command(ref),
+            motion_anchor_pos_b(robot, ref),
+            motion_anchor_ori_b(robot, ref),
+            body_pos_b(robot),
+            body_ori_b(robot),
+            base_lin_vel(robot),
+            base_ang_vel(robot),
+            joint_pos_rel(robot, default_joint_pos),
+            joint_vel(robot),
+            last_action,
+        ),
+        dim=-1,
+    )

@@ -1,0 +1,51 @@
+"""Termination terms (tracking_spec §4.3). Each returns a bool (N,) tensor."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from robodreamer.assets import g1_constants as C
+from robodreamer.envs.mdp.state import ReferenceState, RobotState
+from robodreamer.utils.quat import projected_gravity
+
+
+@dataclass
+class TerminationConfig:
+    anchor_height_threshold: float = 0.25  # m
+    anchor_gravity_threshold: float = 0.8  # gap of the projected-gravity z component
+    end_effector_height_threshold: float = 0.25  # m
+    episode_length_s: float = 10.0
+    enabled: bool = True
+
+
+def anchor_pos(robot: RobotState, ref: ReferenceState, threshold: float) -> torch.Tensor:
+    """|p̂_A,z − p_A,z| > threshold."""
+    return (ref.anchor_pos_w[:, 2] - robot.anchor_pos_w[:, 2]).abs() > threshold
+
+
+def anchor_ori(robot: RobotState, ref: ReferenceState, threshold: float) -> torch.Tensor:
+    """|(R̂_Aᵀ g)_z − (R_Aᵀ g)_z| > threshold, g = (0, 0, −1)."""
+    gap = projected_gravity(ref.anchor_quat_w)[:, 2] - projected_gravity(robot.anchor_quat_w)[:, 2]
+    return gap.abs() > threshold
+
+
+def end_effector_pos(robot: RobotState, ref: ReferenceState, threshold: float) -> torch.Tensor:
+    """Any foot/hand (re-anchored reference) height off by more than threshold."""
+    idx = list(C.END_EFFECTOR_TRACKED_INDICES)
+    ref_z = ref.aligned_pos_w[:, idx, 2]
+    robot_z = robot.tracked("body_pos_w")[:, idx, 2]
+    return ((ref_z - robot_z).abs() > threshold).any(-1)
+
+
+def compute_terminations(cfg: TerminationConfig, robot: RobotState, ref: ReferenceState) -> dict[str, torch.Tensor]:
+    """Failure terms, name -> bool (N,). All False when ``cfg.enabled`` is False."""
+    terms = {
+        "anchor_pos": anchor_pos(robot, ref, cfg.anchor_height_threshold),
+        "anchor_ori": anchor_ori(robot, ref, cfg.anchor_gravity_threshold),
+        "ee_body_pos": end_effector_pos(robot, ref, cfg.end_effector_height_threshold),
+    }
+    if not cfg.enabled:
+        terms = {k: torch.zeros_like(v) for k, v in terms.items()}
+    return terms

@@ -1,0 +1,166 @@
+"""Batched C-MuJoCo physics for N G1 worlds through ``mujoco.rollout``.
+
+Each control step is one ``Rollout.rollout`` call over all worlds (C++ thread pool, no
+Python per world or per substep): it takes the (N, 1+nq+nv) physics state and the
+(N, decimation, 29) PD targets and returns the state after every substep plus the
+sensor readings. Forward kinematics for observations is done afterwards in torch
+(``robodreamer.envs.kinematics``), so the backend only holds states.
+
+Why not Python threads around ``mj_step``? Measured in ``docs/env_design.md``: ``mj_step``
+releases the GIL, but the per-world Python work (ctrl writes, kinematics calls, copies)
+serialises on it; a threaded loop took ~2x the time of the same rollout call.
+
+Domain randomisation gives every world its own small ``MjModel`` copy (foot friction,
+contact restitution, torso COM offset); physics models carry no visual meshes (<0.1 MB).
+``mujoco.rollout`` does not return the solver warm start, so each call starts cold, like
+a fresh ``MjData``; perf_anchors.md measured this to cost ~0-13 % against one long rollout.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+from dataclasses import dataclass
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+
+from robodreamer.assets import g1_constants as C
+
+#: Robot bodies whose contacts are allowed (end effectors): the undesired-contact term ignores them.
+ALLOWED_CONTACT_BODIES = ("left_ankle_roll_link", "right_ankle_roll_link", "left_wrist_yaw_link", "right_wrist_yaw_link")
+
+#: A world whose |qvel| exceeds this (rad/s or m/s) is declared diverged.
+DIVERGENCE_QVEL_LIMIT = 1.0e3
+
+
+@dataclass
+class WorldParams:
+    """Per-world physical parameters (domain randomisation), arrays with batch dim N."""
+
+    foot_friction: np.ndarray  # (N,) sliding friction of the foot geoms
+    restitution_dampratio: np.ndarray  # (N,) contact solref damping ratio (1 = no bounce)
+    torso_com_offset: np.ndarray  # (N, 3) m, added to torso_link body_ipos
+
+
+def restitution_to_dampratio(e: np.ndarray) -> np.ndarray:
+    """Map a coefficient of restitution e in [0, 1) to a contact damping ratio ζ.
+
+    MuJoCo's soft contact is a mass-spring-damper; its bounce for damping ratio ζ is
+    e = exp(−ζπ / sqrt(1 − ζ²)), so ζ = −ln e / sqrt(π² + ln² e). e = 0 gives ζ = 1 (MuJoCo's
+    default, critically damped).
+    """
+    e = np.clip(np.asarray(e, dtype=np.float64), 1e-6, 0.999)
+    log_e = np.log(e)
+    zeta = -log_e / np.sqrt(math.pi**2 + log_e**2)
+    return np.where(e <= 1e-6, 1.0, zeta)
+
+
+class MujocoBatch:
+    """N MuJoCo G1 worlds.
+
+    Args:
+        model: the compiled G1 scene (``robodreamer.assets.load_g1_model``).
+        num_worlds: N.
+        num_threads: rollout threads (default: ``os.cpu_count()``).
+
+    Attributes:
+        qpos, qvel: (N, nq) / (N, nv) views into the state; editing them edits the worlds.
+        diverged: (N,) bool, set by the last :meth:`step`.
+        contact_count: (N,) number of non-end-effector bodies with a net contact force
+            above the threshold in any substep of the last step.
+    """
+
+    def __init__(self, model: mujoco.MjModel, num_worlds: int, num_threads: int | None = None, contact_threshold: float = 1.0):
+        if num_worlds < 1:
+            raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+        if model.na or model.nmocap:
+            raise ValueError("MujocoBatch expects a model without actuator activations or mocap bodies")
+        self.model = model
+        self.num_worlds = num_worlds
+        self.num_threads = max(1, int(num_threads or os.cpu_count() or 1))
+        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        nstate = mujoco.mj_stateSize(model, self._spec)
+        assert nstate == 1 + model.nq + model.nv, "unexpected physics state layout"
+        self.state = np.zeros((num_worlds, nstate))
+        self.qpos = self.state[:, 1 : 1 + model.nq]
+        self.qvel = self.state[:, 1 + model.nq :]
+        self._datas = [mujoco.MjData(model) for _ in range(self.num_threads)]
+        self._runner = mujoco.rollout.Rollout(nthread=self.num_threads)
+        self._models: list[mujoco.MjModel] = [model] * num_worlds
+        self.contact_threshold = contact_threshold
+
+        self._foot_geoms = np.array(
+            [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name in C.FOOT_BODY_NAMES and model.geom_contype[g]],
+            dtype=int,
+        )
+        self._robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] != 0 and model.geom_contype[g]], dtype=int)
+        self._torso_body = model.body(C.ANCHOR_BODY_NAME).id
+        self._base_ipos = model.body_ipos[self._torso_body].copy()
+        undesired = [n for n in C.BODY_NAMES if n not in ALLOWED_CONTACT_BODIES]
+        self._contact_adr = np.array([model.sensor_adr[model.sensor(f"contact_{n}").id] for n in undesired])
+        self.diverged = np.zeros(num_worlds, dtype=bool)
+        self.contact_count = np.zeros(num_worlds, dtype=np.int64)
+        self.params: WorldParams | None = None
+
+    # ------------------------------------------------------------------ parameters
+    def set_params(self, params: WorldParams | None) -> None:
+        """Give every world its randomised model copy (None: all share the nominal model)."""
+        self.params = params
+        if params is None:
+            self._models = [self.model] * self.num_worlds
+            return
+        models = []
+        for i in range(self.num_worlds):
+            m = copy.copy(self.model)
+            m.geom_friction[self._foot_geoms, 0] = params.foot_friction[i]
+            m.geom_solref[self._robot_geoms, 1] = params.restitution_dampratio[i]
+            m.body_ipos[self._torso_body] = self._base_ipos + params.torso_com_offset[i]
+            models.append(m)
+        self._models = models
+
+    # ------------------------------------------------------------------ state io
+    def set_state(self, ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Overwrite the state of worlds ``ids`` (qpos (k, 36), qvel (k, 35)); time restarts at 0."""
+        self.state[ids, 0] = 0.0
+        self.qpos[ids] = qpos
+        self.qvel[ids] = qvel
+        self.diverged[ids] = False
+
+    def step(self, targets: np.ndarray, nsub: int) -> None:
+        """Advance every world by ``nsub`` physics steps.
+
+        Args:
+            targets: (N, nsub, 29) PD position targets for each substep (rad), or (N, 29)
+                to hold one target for all substeps.
+        """
+        if targets.ndim == 2:
+            targets = np.repeat(targets[:, None], nsub, axis=1)
+        t_expected = self.state[:, 0] + nsub * self.model.opt.timestep
+        out, sens = self._runner.rollout(self._models, self._datas, self.state, np.ascontiguousarray(targets), nstep=nsub)
+        new = out[:, -1]
+        # MuJoCo resets a world whose accelerations blow up (its time jumps back): treat as divergence,
+        # together with non-finite states and exploding velocities
+        finite = np.isfinite(new).all(axis=1)
+        with np.errstate(invalid="ignore"):
+            bad = ~finite | (np.abs(new[:, 1 + self.model.nq :]).max(axis=1) > DIVERGENCE_QVEL_LIMIT)
+        bad |= np.abs(new[:, 0] - t_expected) > 0.5 * self.model.opt.timestep
+        self.diverged = bad
+        self.state[:] = new
+        forces = sens[:, :, self._contact_adr[:, None] + np.arange(3)]  # (N, nsub, bodies, 3)
+        touching = (np.linalg.norm(forces, axis=-1) > self.contact_threshold).any(axis=1)
+        self.contact_count = touching.sum(axis=1)
+
+    def mjdata(self, i: int) -> mujoco.MjData:
+        """A fresh ``MjData`` holding world ``i``'s state with kinematics computed (for tools)."""
+        d = mujoco.MjData(self._models[i])
+        mujoco.mj_setState(self._models[i], d, self.state[i], self._spec)
+        mujoco.mj_forward(self._models[i], d)
+        return d
+
+    def close(self) -> None:
+        if self._runner is not None:
+            self._runner.close()
+            self._runner = None

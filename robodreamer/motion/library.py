@@ -1,0 +1,226 @@
+"""A set of 50 Hz clips as torch tensors, with batched frame lookup: :class:`MotionLibrary`.
+
+All clips are concatenated along the frame axis into one float32 tensor per quantity;
+clip c occupies rows ``starts[c] : starts[c] + lengths[c]``. :meth:`MotionLibrary.get_frames`
+turns (clip, frame) pairs into row indices and does one ``index_select`` per tensor, so
+its cost does not depend on the number of clips and has no Python loop over envs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from robodreamer.motion.clip import CANONICAL_FPS, CLIP_ARRAYS, MotionClip, MotionFormatError
+from robodreamer.motion.io import MOTION_EXTENSIONS, load_motion
+
+
+@dataclass
+class MotionFrames:
+    """Reference frames for a batch of N (clip, frame) pairs (float32 torch tensors).
+
+    Attributes:
+        joint_pos: (N, 29) rad.     joint_vel: (N, 29) rad/s.
+        body_pos_w: (N, 30, 3) m.   body_quat_w: (N, 30, 4) wxyz.
+        body_lin_vel_w: (N, 30, 3) m/s (body origins, world).
+        body_ang_vel_w: (N, 30, 3) rad/s (world).
+    Body 0 is the pelvis (the free-joint root); see the ``root_*`` properties.
+    """
+
+    joint_pos: torch.Tensor
+    joint_vel: torch.Tensor
+    body_pos_w: torch.Tensor
+    body_quat_w: torch.Tensor
+    body_lin_vel_w: torch.Tensor
+    body_ang_vel_w: torch.Tensor
+
+    @property
+    def root_pos_w(self) -> torch.Tensor:
+        """(N, 3) pelvis position, m."""
+        return self.body_pos_w[:, 0]
+
+    @property
+    def root_quat_w(self) -> torch.Tensor:
+        """(N, 4) pelvis orientation, wxyz."""
+        return self.body_quat_w[:, 0]
+
+    @property
+    def root_lin_vel_w(self) -> torch.Tensor:
+        """(N, 3) pelvis linear velocity, world, m/s."""
+        return self.body_lin_vel_w[:, 0]
+
+    @property
+    def root_ang_vel_w(self) -> torch.Tensor:
+        """(N, 3) pelvis angular velocity, world, rad/s (MuJoCo qvel wants it in the body frame)."""
+        return self.body_ang_vel_w[:, 0]
+
+    def as_dict(self) -> dict[str, torch.Tensor]:
+        """The six tensors by name."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+ClipSource = MotionClip | str | Path
+
+
+class MotionLibrary:
+    """Clips for the tracking env.
+
+    Args:
+        clips_or_folder: a folder (every ``*.npz``/``*.csv`` inside, sorted by name), one
+            file, or a sequence whose items are :class:`MotionClip` objects, file paths or
+            built-in clip names (``BUILTIN_CLIPS``; a string that is an existing path wins).
+        weights: per-clip sampling weights (C,), non-negative, not all zero; None = uniform.
+            They are normalised to sum to 1.
+        device: torch device of the stored tensors.
+
+    Attributes:
+        num_clips: C.
+        names: clip names (C,).
+        lengths: (C,) LongTensor, frames per clip.
+        starts: (C,) LongTensor, first row of each clip in the concatenated tensors.
+        weights: (C,) FloatTensor, normalised sampling weights.
+        fps: 50.0 (every clip must be at 50 Hz).
+        clips: the source :class:`MotionClip` objects (numpy, for inspection).
+
+    Raises:
+        MotionFormatError: a clip is malformed or not at 50 Hz, or a folder holds no clips.
+        ValueError: bad weights.
+    """
+
+    def __init__(
+        self,
+        clips_or_folder: ClipSource | Sequence[ClipSource],
+        weights: Sequence[float] | np.ndarray | torch.Tensor | None = None,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        clips = _collect_clips(clips_or_folder)
+        if not clips:
+            raise MotionFormatError(f"MotionLibrary: no motion clips given ({clips_or_folder!r})")
+        for clip in clips:
+            clip.validate()
+            if abs(float(clip.fps) - CANONICAL_FPS) > 1e-9:
+                raise MotionFormatError(
+                    f"motion '{clip.name}': fps is {clip.fps:g}, the library needs {CANONICAL_FPS:g} Hz clips "
+                    "(convert with clip_from_qpos or load_motion, which resample)"
+                )
+        self.device = torch.device(device)
+        self.clips: tuple[MotionClip, ...] = tuple(clips)
+        self.names: tuple[str, ...] = tuple(c.name for c in clips)
+        self.num_clips = len(clips)
+        self.fps = CANONICAL_FPS
+        lengths = np.array([c.num_frames for c in clips], dtype=np.int64)
+        self.lengths = torch.as_tensor(lengths, device=self.device)
+        self.starts = torch.as_tensor(np.concatenate(([0], np.cumsum(lengths)[:-1])), device=self.device)
+        self.total_frames = int(lengths.sum())
+        self.weights = _normalised_weights(weights, self.num_clips).to(self.device)
+        self._data: dict[str, torch.Tensor] = {
+            key: torch.as_tensor(np.concatenate([getattr(c, key) for c in clips], axis=0), device=self.device)
+            for key in CLIP_ARRAYS
+        }
+
+    # ------------------------------------------------------------------ queries
+
+    def __len__(self) -> int:
+        return self.num_clips
+
+    def __repr__(self) -> str:
+        return (
+            f"MotionLibrary({self.num_clips} clips, {self.total_frames} frames at {self.fps:g} Hz, "
+            f"device={self.device}, names={list(self.names)[:5]}{'...' if self.num_clips > 5 else ''})"
+        )
+
+    def clip_index(self, name: str) -> int:
+        """Index of the clip called ``name``."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no clip named {name!r}; clips: {list(self.names)}") from None
+
+    def sample_clips(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Draw n clip indices with replacement according to ``weights``.
+
+        Returns:
+            (n,) LongTensor on the library device.
+        """
+        gen_device = generator.device if generator is not None else self.weights.device
+        w = self.weights.to(gen_device)
+        ids = torch.multinomial(w, int(n), replacement=True, generator=generator)
+        return ids.to(self.device)
+
+    def sample_frames(self, clip_ids: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Uniform frame index in [0, length - 1] of each given clip; (N,) LongTensor."""
+        clip_ids = clip_ids.to(self.device)
+        gen_device = generator.device if generator is not None else self.device
+        u = torch.rand(clip_ids.shape, generator=generator, device=gen_device).to(self.device)
+        lengths = self.lengths[clip_ids]
+        return torch.minimum((u * lengths).long(), lengths - 1)
+
+    def get_frames(self, clip_ids: torch.Tensor, frame_ids: torch.Tensor) -> MotionFrames:
+        """Reference data of frame ``frame_ids[i]`` of clip ``clip_ids[i]`` for every i.
+
+        Args:
+            clip_ids: (N,) integer tensor, values in [0, num_clips).
+            frame_ids: (N,) integer tensor; clamped into [0, length - 1] of its clip.
+
+        Returns:
+            :class:`MotionFrames` of (N, ...) float32 tensors on the library device.
+        """
+        clip_ids = torch.as_tensor(clip_ids, device=self.device).long()
+        frame_ids = torch.as_tensor(frame_ids, device=self.device).long()
+        rows = self.starts[clip_ids] + torch.minimum(frame_ids.clamp_min(0), self.lengths[clip_ids] - 1)
+        return MotionFrames(**{k: v.index_select(0, rows) for k, v in self._data.items()})
+
+    def clip_tensors(self, clip_id: int) -> MotionFrames:
+        """All frames of one clip as views into the stored tensors (T, ...)."""
+        s, n = int(self.starts[clip_id]), int(self.lengths[clip_id])
+        return MotionFrames(**{k: v[s : s + n] for k, v in self._data.items()})
+
+    def to(self, device: str | torch.device) -> "MotionLibrary":
+        """A copy of the library on another device (clips shared)."""
+        return MotionLibrary(list(self.clips), self.weights.cpu(), device)
+
+
+def _collect_clips(src: ClipSource | Sequence[ClipSource]) -> list[MotionClip]:
+    if isinstance(src, MotionClip):
+        return [src]
+    if isinstance(src, (str, Path)):
+        path = Path(src)
+        if path.is_dir():
+            files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in MOTION_EXTENSIONS)
+            if not files:
+                raise MotionFormatError(f"{path}: folder holds no motion files ({', '.join(MOTION_EXTENSIONS)})")
+            return [load_motion(p) for p in files]
+        return [_one_clip(src)]
+    if isinstance(src, Iterable):
+        return [_one_clip(item) for item in src]
+    raise TypeError(f"MotionLibrary: expected clips, paths or a folder, got {type(src).__name__}")
+
+
+def _one_clip(item: ClipSource) -> MotionClip:
+    if isinstance(item, MotionClip):
+        return item
+    if isinstance(item, (str, Path)):
+        path = Path(item)
+        if not path.exists() and isinstance(item, str):
+            from robodreamer.motion.builtin import BUILTIN_CLIPS, builtin_clip
+
+            if item in BUILTIN_CLIPS:
+                return builtin_clip(item)
+        return load_motion(path)
+    raise TypeError(f"MotionLibrary: expected a MotionClip, a path or a built-in name, got {type(item).__name__}")
+
+
+def _normalised_weights(weights, num_clips: int) -> torch.Tensor:
+    if weights is None:
+        return torch.full((num_clips,), 1.0 / num_clips, dtype=torch.float32)
+    w = torch.as_tensor(np.asarray(weights, dtype=np.float64) if not torch.is_tensor(weights) else weights)
+    w = w.detach().to(torch.float64).reshape(-1).cpu()
+    if w.numel() != num_clips:
+        raise ValueError(f"MotionLibrary: {w.numel()} weights for {num_clips} clips")
+    if not torch.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+        raise ValueError(f"MotionLibrary: weights must be finite, >= 0 and not all zero, got {w.tolist()}")
+    return (w / w.sum()).to(torch.float32)

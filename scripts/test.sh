@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Quick start, command 2: set up a venv with the test extras and run the test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/setup_venv.sh "${VENV_DIR:-.venv}" test
+set +e
+python -m pytest -q "$@"
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi
+exit "$rc"

@@ -1,0 +1,210 @@
+"""G1TrackingEnv: values, not just shapes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import check_env_specs
+
+from robodreamer import keys
+from robodreamer.assets import g1_constants as C
+from robodreamer.envs import G1TrackingConfig, G1TrackingEnv, policy_noise_scale
+from robodreamer.envs.mdp import observations as O
+from robodreamer.envs.mdp import rewards as R
+from robodreamer.envs.mdp.metrics import tracking_metrics
+from robodreamer.envs.mdp.terminations import compute_terminations
+from robodreamer.utils.quat import matrix_to_6d, quat_from_euler_xyz, quat_to_matrix
+
+TRACKING_TERMS = ("body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "anchor_pos", "anchor_ori")
+
+
+def make_env(n=4, clip="squat", **kw) -> G1TrackingEnv:
+    return G1TrackingEnv(G1TrackingConfig(num_envs=n, **kw), clip)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env(4)
+    yield e
+    e.close()
+
+
+def test_check_env_specs(env):
+    check_env_specs(env)
+
+
+def test_output_keys_and_shapes(env):
+    td = env.reset()
+    assert td[keys.POLICY_OBS].shape == (4, 154)
+    assert td[keys.PRIVILEGED_OBS].shape == (4, 286)
+    assert td[keys.TEACHER_OBS].shape == (4, 440)
+    td = env.rand_step(td)
+    for name in ("mpkpe", "mpjpe", "vel", "yaw_vel", "diverged"):
+        assert td["next", keys.METRICS, name].shape == (4, 1)
+    assert td["next", keys.REWARD].shape == (4, 1)
+    # teacher_obs = clean policy obs ++ privileged obs (no noise configured here)
+    nxt = td["next"]
+    torch.testing.assert_close(nxt[keys.TEACHER_OBS], torch.cat((nxt[keys.POLICY_OBS], nxt[keys.PRIVILEGED_OBS]), -1))
+
+
+def test_perfect_tracking_gives_unit_rewards_and_zero_errors(env):
+    env.reset()
+    env.set_robot_to_reference()
+    robot, ref = env.robot_state(), env.reference_state()
+    terms = R.compute_rewards(
+        env.cfg.rewards, robot, ref, torch.zeros(4, 29), torch.zeros(4, 29), env.soft_limits, torch.zeros(4, dtype=torch.long)
+    )
+    for name in TRACKING_TERMS:
+        torch.testing.assert_close(terms[name], torch.ones(4), atol=1e-5, rtol=0)
+    assert torch.all(terms["action_rate"] == 0)
+    metrics = tracking_metrics(robot, ref)
+    for name, value in metrics.items():
+        assert torch.all(value.abs() < 1e-4), (name, value)
+    # the anchor orientation observation is the identity's 6D
+    torch.testing.assert_close(O.motion_anchor_ori_b(robot, ref), torch.tensor([[1.0, 0, 0, 1, 0, 0]]).expand(4, 6), atol=1e-5, rtol=0)
+    torch.testing.assert_close(O.motion_anchor_pos_b(robot, ref), torch.zeros(4, 3), atol=1e-5, rtol=0)
+    assert not any(t.any() for t in compute_terminations(env.cfg.terminations, robot, ref).values())
+
+
+def test_total_reward_is_weighted_sum_times_dt():
+    cfg = R.RewardConfig()
+    terms = {name: torch.full((3,), float(i + 1)) for i, name in enumerate(cfg.weights())}
+    expected = sum(w * (i + 1) for i, w in enumerate(cfg.weights().values())) * 0.02
+    torch.testing.assert_close(R.total_reward(cfg, terms, 0.02), torch.full((3,), expected))
+    terms["body_pos"] = torch.tensor([math.nan, 1.0, 1.0])  # non-finite terms count as zero
+    out = R.total_reward(cfg, terms, 0.02)
+    assert torch.isfinite(out).all() and out[0] == pytest.approx(expected - cfg.body_pos_weight * 0.02)
+
+
+def test_env_reward_matches_reported_terms(env):
+    td = env.rand_step(env.reset())
+    nxt = td["next"]
+    terms = {k: nxt[keys.REWARD_TERMS, k].squeeze(-1) for k in env.cfg.rewards.weights()}
+    torch.testing.assert_close(nxt[keys.REWARD].squeeze(-1), R.total_reward(env.cfg.rewards, terms, env.cfg.step_dt))
+
+
+def test_6d_layout_is_first_two_columns_row_major():
+    q = quat_from_euler_xyz(torch.tensor([0.3]), torch.tensor([-0.2]), torch.tensor([1.1]))
+    Rm = quat_to_matrix(q)[0]
+    expected = torch.stack([Rm[0, 0], Rm[0, 1], Rm[1, 0], Rm[1, 1], Rm[2, 0], Rm[2, 1]])
+    torch.testing.assert_close(matrix_to_6d(Rm[None])[0], expected)
+    # and quat_to_matrix agrees with MuJoCo
+    import mujoco
+
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, q[0].double().numpy())
+    np.testing.assert_allclose(Rm.numpy(), mat.reshape(3, 3), atol=1e-6)
+
+
+def test_forced_fall_triggers_anchor_terminations(env):
+    env.reset()
+    env.set_robot_to_reference()
+    robot, ref = env.robot_state(), env.reference_state()
+    # drop the whole robot by 0.4 m: anchor height and end-effector heights fail, orientation does not
+    robot.body_pos_w = robot.body_pos_w - torch.tensor([0.0, 0.0, 0.4])
+    ref = env._reference(robot)
+    fails = compute_terminations(env.cfg.terminations, robot, ref)
+    assert fails["anchor_pos"].all() and fails["ee_body_pos"].all() and not fails["anchor_ori"].any()
+    # lie the robot down in the simulator (pitched 90 deg, pelvis at 0.15 m): every env fails
+    td = env.reset()
+    env.physics.qpos[:, 2] = 0.15
+    env.physics.qpos[:, 3:7] = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]
+    env.mark_state_edited()
+    td = env.step(td.set("action", torch.zeros(4, 29)))
+    assert td["next", keys.TERMINATED].all()
+    assert not td["next", keys.TRUNCATED].any()
+
+
+def test_partial_reset_leaves_other_envs_untouched():
+    env = make_env(4)
+    td = env.reset()
+    for _ in range(3):
+        td = env.step(td.set("action", torch.zeros(4, 29)))["next"]
+    qpos_before = env.physics.qpos.copy()
+    frames_before = env.frames.clone()
+    steps_before = env.episode_steps.clone()
+    reset_mask = torch.tensor([[True], [False], [False], [False]])
+    out = env.reset(td.clone().set("_reset", reset_mask))
+    qpos_after = env.physics.qpos.copy()
+    np.testing.assert_array_equal(qpos_after[1:], qpos_before[1:])
+    assert torch.equal(env.frames[1:], frames_before[1:]) and torch.equal(env.episode_steps[1:], steps_before[1:])
+    assert env.episode_steps[0] == 0
+    torch.testing.assert_close(out[keys.POLICY_OBS][1:], td[keys.POLICY_OBS][1:])
+    assert not torch.equal(out[keys.POLICY_OBS][0], td[keys.POLICY_OBS][0])
+    env.close()
+
+
+def test_divergence_resets_only_that_env_and_is_counted():
+    env = make_env(3)
+    td = env.reset()
+    env.physics.qvel[1] = np.nan
+    td = env.step(td.set("action", torch.zeros(3, 29)))
+    nxt = td["next"]
+    assert nxt[keys.METRICS, "diverged"].squeeze(-1).tolist() == [0.0, 1.0, 0.0]
+    assert nxt[keys.TRUNCATED].squeeze(-1).tolist() == [False, True, False]
+    assert nxt[keys.REWARD][1].item() == 0.0
+    assert torch.isfinite(nxt[keys.POLICY_OBS]).all() and torch.isfinite(nxt[keys.PRIVILEGED_OBS]).all()
+    assert env.num_diverged == 1
+    assert np.isfinite(env.physics.qvel[1]).all()
+    # a NaN action is treated the same way instead of poisoning the simulator
+    td = env.step(nxt.clone().set("action", torch.full((3, 29), math.nan)))
+    assert td["next", keys.METRICS, "diverged"].squeeze(-1).tolist() == [1.0, 1.0, 1.0]
+    assert env.num_diverged == 4
+    env.close()
+
+
+def test_same_seed_same_rollout():
+    outs = []
+    for _ in range(2):
+        env = make_env(3, seed=7)
+        env.set_seed(7)
+        g = torch.Generator().manual_seed(0)
+        td = env.reset()
+        obs = []
+        for _ in range(10):
+            td = env.step(td.set("action", torch.rand(3, 29, generator=g) - 0.5))
+            obs.append(td["next", keys.PRIVILEGED_OBS])
+            td = td["next"]
+        outs.append(torch.stack(obs))
+        env.close()
+    assert torch.equal(outs[0], outs[1])
+
+
+def test_observation_noise_only_on_the_noisy_terms():
+    env = make_env(2, observation_noise=True)
+    td = env.reset()
+    noisy, clean = td[keys.POLICY_OBS], td[keys.TEACHER_OBS][:, :154]
+    diff = (noisy - clean).abs()
+    scale = policy_noise_scale()
+    assert torch.all(diff <= scale + 1e-6)
+    assert torch.all(diff[:, scale == 0] == 0)  # command and last action are never noisy
+    assert torch.all(diff[:, scale > 0].amax(0) > 0)
+    env.close()
+
+
+def test_action_to_pd_target_and_delay():
+    env = make_env(2)
+    env.reset()
+    env.delay[:] = torch.tensor([0, 2])
+    prev = env.prev_target.clone()
+    a = torch.ones(2, 29)
+    targets = torch.from_numpy(env._pd_targets(a)).float()
+    expected = torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32) + torch.tensor(C.ACTION_SCALE, dtype=torch.float32) - env.encoder_bias
+    torch.testing.assert_close(targets[0], expected[0].expand(4, 29))
+    torch.testing.assert_close(targets[1, :2], prev[1].expand(2, 29))  # delayed 2 substeps = 10 ms
+    torch.testing.assert_close(targets[1, 2:], expected[1].expand(2, 29))
+    env.close()
+
+
+def test_bad_config_raises_clear_errors():
+    with pytest.raises(ValueError, match="num_envs"):
+        G1TrackingConfig(num_envs=0)
+    with pytest.raises(ValueError, match="decimation"):
+        G1TrackingConfig(decimation=0)
+    from robodreamer.envs.mdp.events import ActionDelayConfig
+
+    with pytest.raises(ValueError, match="min_substeps"):
+        ActionDelayConfig(min_substeps=3, max_substeps=1)
