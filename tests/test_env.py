@@ -208,3 +208,51 @@ def test_bad_config_raises_clear_errors():
 
     with pytest.raises(ValueError, match="min_substeps"):
         ActionDelayConfig(min_substeps=3, max_substeps=1)
+
+
+def test_adaptive_sampler_moves_starts_towards_failures():
+    from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
+
+    lengths = torch.tensor([500])
+    s = AdaptiveStartSampler(SamplingConfig(mode="adaptive", alpha=1.0), lengths, fps=50.0)
+    assert s.num_bins == [11]
+    torch.testing.assert_close(s.probabilities(0), torch.full((11,), 1 / 11))
+    s.record_failures(torch.zeros(20, dtype=torch.long), torch.full((20,), 260))  # all in bin 5
+    s.update()
+    p = s.probabilities(0)
+    assert p.argmax() == 5 and p[5] > 0.9
+    frames = s.sample(torch.zeros(2000, dtype=torch.long), torch.Generator().manual_seed(0))
+    in_bin = ((frames * 11) // 500 == 5).float().mean()
+    assert in_bin > 0.85 and frames.min() >= 0 and frames.max() <= 499
+    assert torch.all(AdaptiveStartSampler(SamplingConfig(mode="start"), lengths).sample(torch.zeros(5, dtype=torch.long), torch.Generator()) == 0)
+
+
+def test_domain_randomisation_gives_each_world_its_parameters():
+    env = make_env(3)
+    models = env.physics._models
+    foot = env.physics._foot_geoms
+    frictions = [m.geom_friction[foot[0], 0] for m in models]
+    assert len(set(frictions)) == 3 and all(0.3 <= f <= 1.2 for f in frictions)
+    torso = env.model.body("torso_link").id
+    offsets = np.stack([m.body_ipos[torso] - env.model.body_ipos[torso] for m in models])
+    assert np.all(np.abs(offsets[:, 0]) <= 0.025) and np.all(np.abs(offsets[:, 1:]) <= 0.05) and np.abs(offsets).sum() > 0
+    assert torch.all(env.encoder_bias.abs() <= 0.01) and env.encoder_bias.abs().sum() > 0
+    env.close()
+    nominal = make_env(2)
+    nominal.cfg.events.domain_randomization.enabled = False
+    nominal._sample_world_params()
+    assert nominal.physics._models[0] is nominal.model and torch.all(nominal.encoder_bias == 0)
+    nominal.close()
+
+
+def test_push_changes_root_velocity_on_schedule():
+    env = make_env(2)
+    td = env.reset()
+    env.push_timer[:] = torch.tensor([1, 1000])
+    before = env.physics.qvel[:, :3].copy()
+    env._apply_pushes()
+    kick = env.physics.qvel[:, :3] - before
+    assert np.all(np.abs(kick[0, :2]) <= 0.5) and np.abs(kick[0]).sum() > 0 and np.abs(kick[0, 2]) <= 0.2
+    assert np.all(kick[1] == 0)
+    assert 50 <= env.push_timer[0] <= 150  # next push in U(1, 3) s = 50..150 control steps
+    env.close()

@@ -92,12 +92,23 @@ class TreeKinematics:
             Rp = rot[:, par]  # (n, k, 3, 3)
             pp = xpos[:, par]
             pw = ang[:, par]
-            p = pp + (Rp @ bpos)[..., 0]
-            rot[:, ids] = Rp @ local
+            p = pp + _matvec(Rp, bpos)
+            rot[:, ids] = _matmul(Rp, local)
             xpos[:, ids] = p
-            ang[:, ids] = pw + (Rp @ axis_p)[..., 0] * qvel[:, dadr][..., None]
+            ang[:, ids] = pw + _matvec(Rp, axis_p) * qvel[:, dadr][..., None]
             lin[:, ids] = lin[:, par] + torch.cross(pw, p - pp, dim=-1)
         return xpos, matrix_to_quat(rot), lin, ang
+
+
+def _matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Batched 3x3 products as broadcast-multiply-sum: much faster than ``@`` on CPU for
+    many tiny matrices (measured 25 ms -> see docs/env_design.md at N = 256)."""
+    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
+
+
+def _matvec(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """a (..., 3, 3) times v (..., 3, 1) -> (..., 3)."""
+    return (a * v[..., 0][..., None, :]).sum(-1)
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
