@@ -1,0 +1,211 @@
+"""The temporal policy (method.md §3) and its TorchRL wrappers.
+
+``TemporalPolicy.forward(window (..., L, obs_dim), valid (..., L) bool, mask (..., L) bool)
+-> (action_mean (..., L, action_dim), pred_next_obs (..., L, pred_obs_dim))``:
+
+1. ``obs_norm`` (:class:`RunningNorm`) normalises the raw window (before any masking);
+2. masked and invalid observation values are replaced by exact zeros (``torch.where``,
+   so even NaN / inf in hidden slots cannot leak) *before* the token projection;
+3. token projection Linear(obs_dim -> d_model); masked slots become the learnable
+   ``mask_token`` [M]; invalid slots (before the episode start) become zero tokens;
+4. backbone (causal except the MLP baseline), per-position heads: ``action_head``
+   (action means) and ``obs_head`` (Psi, prediction of the next clean policy observation);
+   a state-independent ``log_std`` parameter gives the PPO scale.
+
+``mask_scope="proprio"`` (method.md §4 variant): a masked slot keeps its first
+``command_dims`` observation values (the reference command) visible and hides the rest;
+its token is proj(command part) + [M].
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from robodreamer import keys as K
+from robodreamer.modules.backbones import ROLE_D_MODEL, make_backbone
+from robodreamer.modules.normalization import RunningNorm
+
+__all__ = ["TemporalPolicy", "make_policy_module", "make_ppo_actor", "DEFAULT_IN_KEYS"]
+
+DEFAULT_IN_KEYS = (K.POLICY_WINDOW, K.POLICY_WINDOW_VALID, K.POLICY_WINDOW_MASK)
+
+
+class TemporalPolicy(nn.Module):
+    def __init__(self, obs_dim: int, action_dim: int = 29, backbone: str = "mamba", role: str = "student",
+                 d_model: int | None = None, pred_obs_dim: int = 154, init_log_std: float = math.log(0.5),
+                 window: int = 35, mask_scope: str = "token", command_dims: int = 64,
+                 psi_hidden: Sequence[int] = (), norm_clip: float | None = None,
+                 backbone_kwargs: dict | None = None):
+        super().__init__()
+        if mask_scope not in ("token", "proprio"):
+            raise ValueError("mask_scope must be 'token' or 'proprio'")
+        self.obs_dim, self.action_dim, self.pred_obs_dim = obs_dim, action_dim, pred_obs_dim
+        self.role, self.window, self.mask_scope, self.command_dims = role, window, mask_scope, command_dims
+        self.backbone_name = backbone
+        self.d_model = ROLE_D_MODEL[role] if d_model is None else d_model
+        self.obs_norm = RunningNorm(obs_dim, clip=norm_clip)
+        self.token_proj = nn.Linear(obs_dim, self.d_model)
+        self.mask_token = nn.Parameter(torch.randn(self.d_model) * 0.02)
+        self.backbone = make_backbone(backbone, role=role, d_in=self.d_model, window=window,
+                                      **(backbone_kwargs or {}))
+        F_ = self.backbone.out_dim
+        self.action_head = nn.Linear(F_, action_dim)
+        with torch.no_grad():  # small initial action means (PPO practice)
+            self.action_head.weight.mul_(0.01)
+            self.action_head.bias.zero_()
+        dims = [F_, *psi_hidden]
+        psi: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            psi += [nn.Linear(a, b), nn.ELU()]
+        psi.append(nn.Linear(dims[-1], pred_obs_dim))
+        self.obs_head = psi[0] if len(psi) == 1 else nn.Sequential(*psi)
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+        if mask_scope == "proprio":
+            hide = torch.ones(obs_dim, dtype=torch.bool)
+            hide[:command_dims] = False
+            self.register_buffer("_proprio_cols", hide, persistent=False)
+
+    def heads(self, feats: torch.Tensor):
+        """Per-position heads: feats (..., F) -> (action_mean, pred_next_obs)."""
+        return self.action_head(feats), self.obs_head(feats)
+
+    # ------------------------------------------------------------------ tokens
+    def tokens(self, window: torch.Tensor, valid: torch.Tensor | None = None,
+               mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(..., L, obs_dim) raw window -> (..., L, d_model) backbone input tokens."""
+        zero = window.new_zeros(())
+        if self.mask_scope == "token" and self.obs_norm.clip is None:
+            # Hidden slots are zeroed first (NaN-safe where); their projection is discarded
+            # anyway (-> [M] or zero token), so no value of a hidden slot reaches the output or
+            # any gradient. For big batches the normalisation is folded into the projection:
+            # proj(norm(x)) = x @ (W diag(s))^T + b - W diag(s) mean, s = 1/sqrt(var + eps)
+            # (same values, two passes fewer over the raw window).
+            keep = valid if mask is None else (~mask if valid is None else valid & ~mask)
+            x = window if keep is None else torch.where(keep.unsqueeze(-1), window, zero)
+            n, lin = self.obs_norm, self.token_proj
+            if x.numel() > lin.weight.numel():  # big batch: scale the weight, not the data
+                w = lin.weight * torch.rsqrt(n.var + n.eps).to(lin.weight.dtype)
+                tok = torch.nn.functional.linear(x, w, lin.bias - w @ n.mean.to(w.dtype))
+            else:
+                tok = lin(n(x))
+        else:
+            x = self.obs_norm(window)
+            if valid is not None:
+                x = torch.where(valid.unsqueeze(-1), x, zero)
+            if mask is not None:
+                hide = self._proprio_cols if self.mask_scope == "proprio" else True
+                x = torch.where(mask.unsqueeze(-1) & hide, zero, x)
+            tok = self.token_proj(x)
+        if mask is not None:
+            if self.mask_scope == "token":
+                tok = torch.where(mask.unsqueeze(-1), self.mask_token.to(tok.dtype), tok)
+            else:
+                tok = tok + mask.unsqueeze(-1).to(tok.dtype) * self.mask_token
+        if valid is not None:
+            tok = torch.where(valid.unsqueeze(-1), tok, tok.new_zeros(()))
+        return tok
+
+    def embed(self, obs: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """One token per observation (..., obs_dim) -> (..., d_model), exactly as the window
+        forward builds it ([M] where ``mask`` (...) is True); used by recurrent deployment."""
+        return self.tokens(obs, None, mask)
+
+    def forward(self, window: torch.Tensor, valid: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None):
+        """-> (action_mean (..., L, action_dim), pred_next_obs (..., L, pred_obs_dim))."""
+        feats = self.backbone(self.tokens(window, valid, mask), valid)
+        return self.heads(feats)
+
+    def action_scale(self) -> torch.Tensor:
+        return self.log_std.exp()
+
+    @torch.no_grad()
+    def update_normalizer(self, obs: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Fold raw observations (..., obs_dim) into ``obs_norm`` (training mode, not frozen).
+        Pass each environment step once (e.g. the newest window slot), not whole windows."""
+        self.obs_norm.update(obs, mask)
+
+    # ------------------------------------------------------------------ recurrent (Mamba only)
+    def _require_recurrent(self):
+        if not hasattr(self.backbone, "step"):
+            raise NotImplementedError(f"backbone {self.backbone_name!r} has no recurrent step")
+
+    def init_state(self, batch_size, device=None, dtype=None):
+        """Zero recurrent state (Mamba backbone); equals a window whose earlier slots are invalid."""
+        self._require_recurrent()
+        return self.backbone.init_state(batch_size, device, dtype)
+
+    def encode_with_state(self, window, valid=None, mask=None):
+        """Window forward that also returns the recurrent state after the last slot (Mamba):
+        -> (action_mean, pred_next_obs, state); continue with :meth:`step`."""
+        self._require_recurrent()
+        feats, state = self.backbone.mamba(self.tokens(window, valid, mask), valid=valid, scan=self.backbone.scan,
+                                           return_state=True)
+        return (*self.heads(feats), state)
+
+    def step(self, obs_t: torch.Tensor, state, masked_t: torch.Tensor | None = None):
+        """One new observation (..., obs_dim) (``masked_t`` (...) bool: feed [M] instead)
+        -> (action_mean (..., A), pred_next_obs (..., pred_obs_dim), new_state)."""
+        self._require_recurrent()
+        feat, state = self.backbone.step(self.embed(obs_t, masked_t), state)
+        return (*self.heads(feat), state)
+
+
+class _Deterministic(nn.Module):
+    """(window, valid[, mask]) -> (last action mean, action sequence, pred_next_obs)."""
+
+    def __init__(self, policy: TemporalPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, window, valid, mask=None):
+        seq, pred = self.policy(window, valid, mask)
+        return seq[..., -1, :], seq, pred
+
+
+class _Gaussian(nn.Module):
+    """(window, valid[, mask]) -> (loc, scale, action sequence, pred_next_obs)."""
+
+    def __init__(self, policy: TemporalPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, window, valid, mask=None):
+        seq, pred = self.policy(window, valid, mask)
+        loc = seq[..., -1, :]
+        scale = self.policy.log_std.exp().expand_as(loc)
+        return loc, scale, seq, pred
+
+
+def make_policy_module(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
+                       out_keys: Sequence = (K.ACTION, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS)) -> TensorDictModule:
+    """Deterministic TensorDictModule: in_keys [window, valid(, mask)] -> [ACTION (last-slot
+    mean), ACTION_SEQUENCE, PRED_NEXT_OBS]. Two in_keys (e.g. the teacher's
+    [TEACHER_WINDOW, TEACHER_WINDOW_VALID]) mean no masking."""
+    return TensorDictModule(_Deterministic(policy), in_keys=list(in_keys), out_keys=list(out_keys))
+
+
+def make_ppo_actor(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
+                   action_key=K.ACTION, log_prob_key=K.ACTION_LOG_PROB, spec=None):
+    """ProbabilisticActor with an IndependentNormal over the last slot's action: writes LOC,
+    SCALE, ACTION_SEQUENCE, PRED_NEXT_OBS, ACTION and ACTION_LOG_PROB (summed over action
+    dims: shape = batch shape)."""
+    from torchrl.modules import IndependentNormal, ProbabilisticActor
+
+    module = TensorDictModule(_Gaussian(policy), in_keys=list(in_keys),
+                              out_keys=[K.LOC, K.SCALE, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS])
+    return ProbabilisticActor(
+        module,
+        in_keys=[K.LOC, K.SCALE],
+        out_keys=[action_key],
+        spec=spec,
+        distribution_class=IndependentNormal,
+        distribution_kwargs={"tanh_loc": False},
+        return_log_prob=True,
+        log_prob_key=log_prob_key,
+    )

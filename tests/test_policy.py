@@ -1,0 +1,280 @@
+"""TemporalPolicy, RunningNorm, TorchRL wrappers (deterministic module, PPO actor), critic."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from robodreamer import keys as K
+from robodreamer.modules import RunningNorm, TemporalPolicy, make_critic, make_policy_module, make_ppo_actor
+
+L, OBS = 12, 154
+
+
+def _policy(backbone="mamba", seed=0, **kw):
+    torch.manual_seed(seed)
+    p = TemporalPolicy(OBS, backbone=backbone, role="student", window=L, **kw)
+    p.obs_norm.update(torch.randn(500, OBS) * 2 + 0.5)
+    with torch.no_grad():  # non-trivial heads (the action head starts tiny)
+        p.action_head.weight.normal_(0, 0.1)
+    return p
+
+
+def _batch(*lead, seed=1, masked=3, invalid=2):
+    g = torch.Generator().manual_seed(seed)
+    w = torch.randn(*lead, L, OBS, generator=g)
+    valid = torch.ones(*lead, L, dtype=torch.bool)
+    mask = torch.zeros(*lead, L, dtype=torch.bool)
+    if invalid:
+        valid.view(-1, L)[0, :invalid] = False
+    if masked:
+        mask[..., -masked:] = True
+    return w, valid, mask
+
+
+def _reference_forward(p, window, valid, mask):
+    """Unfused reference: normalise, zero hidden slots, project, [M], reference scan, heads."""
+    x = p.obs_norm(window)
+    keep = valid & ~mask
+    x = torch.where(keep[..., None], x, torch.zeros(()))
+    tok = p.token_proj(x)
+    tok = torch.where(mask[..., None], p.mask_token, tok)
+    tok = torch.where(valid[..., None], tok, torch.zeros(()))
+    bb = p.backbone
+    feats = bb.mamba(tok, valid=valid, scan="reference") if hasattr(bb, "mamba") else bb(tok, valid)
+    return p.action_head(feats), p.obs_head(feats)
+
+
+@pytest.mark.parametrize("backbone", ["mamba", "gru", "transformer", "mlp", "lstm"])
+def test_forward_contract_and_leading_dims(backbone):
+    p = _policy(backbone)
+    for lead in [(5,), (2, 3), (2, 2, 3)]:
+        w, v, m = _batch(*lead)
+        a, o = p(w, v, m)
+        assert a.shape == (*lead, L, 29) and o.shape == (*lead, L, 154)
+        af, of = p(w.reshape(-1, L, OBS), v.reshape(-1, L), m.reshape(-1, L))
+        assert torch.allclose(a.reshape(-1, L, 29), af, atol=1e-5)
+        assert torch.allclose(o.reshape(-1, L, 154), of, atol=1e-5)
+
+
+def test_matches_unfused_reference_train_and_inference():
+    p = _policy()
+    w, v, m = _batch(4)
+    ra, ro = _reference_forward(p, w, v, m)
+    a, o = p(w, v, m)  # autograd path (native Function, folded normalisation)
+    assert torch.allclose(a, ra, atol=1e-5) and torch.allclose(o, ro, atol=1e-4)
+    with torch.inference_mode():  # cached fold + one-call native stack
+        a2, o2 = p(w, v, m)
+    assert torch.allclose(a2, ra, atol=1e-5) and torch.allclose(o2, ro, atol=1e-4)
+
+
+@pytest.mark.parametrize("grad", [True, False])
+def test_masked_values_cannot_leak(grad):
+    p = _policy()
+    w, v, m = _batch(3)
+    a, o = p(w, v, m)
+    w2 = w.clone()
+    w2[m] = float("nan")
+    w2[~v] = float("inf")
+    with torch.set_grad_enabled(grad):
+        a2, o2 = p(w2, v, m)
+    assert torch.equal(a.detach(), a2.detach()) or torch.allclose(a, a2, atol=1e-6)
+    assert torch.allclose(o, o2, atol=1e-6)
+    if grad:
+        (a2.square().sum() + o2.square().sum()).backward()
+        for n, prm in p.named_parameters():
+            assert prm.grad is None or torch.isfinite(prm.grad).all(), n
+
+
+def test_mask_token_and_invalid_tokens():
+    p = _policy()
+    w, v, m = _batch(2)
+    tok = p.tokens(w, v, m)
+    assert torch.equal(tok[m & v], p.mask_token.detach().expand(int((m & v).sum()), -1))
+    assert torch.all(tok[~v] == 0)
+    keep = v & ~m
+    x = p.obs_norm(w)
+    assert torch.allclose(tok[keep], p.token_proj(x[keep]), atol=1e-5)
+    # the [M] embedding learns
+    a, _ = p(w, v, m)
+    a.sum().backward()
+    assert p.mask_token.grad is not None and p.mask_token.grad.abs().sum() > 0
+
+
+def test_mask_scope_proprio_keeps_command_visible():
+    p = _policy(mask_scope="proprio", command_dims=64)
+    w, v, m = _batch(2, invalid=0)
+    a, _ = p(w, v, m)
+    w_cmd, w_pro = w.clone(), w.clone()
+    w_cmd[..., -1, :64] += 1.0  # change the (visible) command of a masked slot
+    w_pro[..., -1, 64:] += 1.0  # change its (hidden) proprioception
+    assert not torch.allclose(p(w_cmd, v, m)[0][..., -1, :], a[..., -1, :], atol=1e-6)
+    assert torch.allclose(p(w_pro, v, m)[0], a, atol=1e-6)
+
+
+def test_policy_causality_and_last_slot():
+    p = _policy()
+    w, v, m = _batch(2, masked=0, invalid=0)
+    a, o = p(w, v, m)
+    w2 = w.clone()
+    w2[:, 7:] += 1.0
+    a2, o2 = p(w2, v, m)
+    assert torch.allclose(a2[:, :7], a[:, :7], atol=1e-6) and not torch.allclose(a2[:, 7], a[:, 7])
+
+
+def test_recurrent_step_matches_windows():
+    p = _policy().eval()
+    T = 8
+    g = torch.Generator().manual_seed(3)
+    obs = torch.randn(2, T, OBS, generator=g)
+    masked = torch.zeros(2, T, dtype=torch.bool)
+    masked[:, 5] = True
+    with torch.inference_mode():
+        st = p.init_state(2)
+        steps = []
+        for t in range(T):
+            a, o, st = p.step(obs[:, t], st, masked[:, t])
+            steps.append(a)
+        # the window ending at t with earlier slots invalid (episode start) gives the same action
+        for t in (0, 4, 5, 7):
+            win = torch.zeros(2, L, OBS)
+            win[:, L - t - 1:] = obs[:, : t + 1]
+            valid = torch.zeros(2, L, dtype=torch.bool)
+            valid[:, L - t - 1:] = True
+            mask = torch.zeros(2, L, dtype=torch.bool)
+            mask[:, L - t - 1:] = masked[:, : t + 1]
+            aw, _ = p(win, valid, mask)
+            assert torch.allclose(aw[:, -1], steps[t], atol=1e-5), t
+        a_seq, _, st_w = p.encode_with_state(obs, torch.ones(2, T, dtype=torch.bool), masked)
+        assert torch.allclose(a_seq[:, -1], steps[-1], atol=1e-5)
+        assert torch.allclose(st_w[1].ssm_state, st[1].ssm_state, atol=1e-5)
+    with pytest.raises(NotImplementedError):
+        _policy("gru").init_state(1)
+
+
+def test_running_norm():
+    n = RunningNorm(3)
+    x1, x2 = torch.randn(100, 3) * 2 + 1, torch.randn(4, 50, 3) - 2
+    n.update(x1)
+    n.update(x2)
+    allx = torch.cat([x1, x2.reshape(-1, 3)]).double()
+    assert torch.allclose(n.mean.double(), allx.mean(0), atol=1e-6)
+    assert torch.allclose(n.var.double(), allx.var(0, unbiased=False), atol=1e-5)
+    assert n.count.item() == 300
+    y = n(x2)
+    assert torch.allclose(y, (x2 - n.mean) / torch.sqrt(n.var + n.eps))
+    before = n.state_dict()
+    assert set(before) == {"mean", "var", "count", "frozen"}
+    n(torch.randn(10, 3) * 50)  # forward never updates
+    n.eval()
+    n.update(torch.randn(10, 3) * 50)  # eval: no-op
+    n.train()
+    n.freeze()
+    n.update(torch.randn(10, 3) * 50)  # frozen: no-op
+    for k, t in n.state_dict().items():
+        assert torch.equal(t, before[k]) or k == "frozen"
+    n2 = RunningNorm(3)
+    n2.load_state_dict(n.state_dict())
+    assert bool(n2.frozen) and torch.equal(n2.mean, n.mean)
+    masked = RunningNorm(2)
+    masked.update(torch.tensor([[1.0, 2.0], [100.0, 100.0]]), mask=torch.tensor([True, False]))
+    assert torch.equal(masked.mean, torch.tensor([1.0, 2.0]))
+
+
+def test_policy_normalizer_in_state_dict_and_applied_first():
+    p = _policy()
+    sd = p.state_dict()
+    assert {"obs_norm.mean", "obs_norm.var", "obs_norm.count", "mask_token", "log_std"} <= set(sd)
+    assert torch.allclose(p.log_std, torch.full((29,), math.log(0.5)))
+    w, v, m = _batch(2, masked=0, invalid=0)
+    a, _ = p(w, v, m)
+    q = _policy(seed=0)
+    q.load_state_dict(sd)
+    # shifting the raw window by the normaliser mean changes nothing if the normaliser moves too
+    with torch.no_grad():
+        q.obs_norm.mean += 3.0
+    assert torch.allclose(q(w + 3.0, v, m)[0], a, atol=1e-4)
+
+
+def test_deterministic_module_keys():
+    p = _policy()
+    mod = make_policy_module(p)
+    w, v, m = _batch(2, 3)
+    td = TensorDict({K.POLICY_WINDOW: w, K.POLICY_WINDOW_VALID: v, K.POLICY_WINDOW_MASK: m}, batch_size=[2, 3])
+    td = mod(td)
+    assert td[K.ACTION].shape == (2, 3, 29) and td[K.ACTION_SEQUENCE].shape == (2, 3, L, 29)
+    assert td[K.PRED_NEXT_OBS].shape == (2, 3, L, 154)
+    assert torch.equal(td[K.ACTION], td[K.ACTION_SEQUENCE][..., -1, :])
+    # teacher-style: two in_keys, no masking
+    t = TemporalPolicy(440, backbone="mamba", role="teacher", window=L)
+    tmod = make_policy_module(t, in_keys=[K.TEACHER_WINDOW, K.TEACHER_WINDOW_VALID])
+    ttd = TensorDict({K.TEACHER_WINDOW: torch.randn(4, L, 440), K.TEACHER_WINDOW_VALID: torch.ones(4, L, dtype=bool)},
+                     batch_size=[4])
+    assert tmod(ttd)[K.ACTION].shape == (4, 29)
+
+
+def test_ppo_actor_log_prob_shape_and_recompute():
+    p = _policy()
+    actor = make_ppo_actor(p)
+    w, v, m = _batch(6)
+    td = TensorDict({K.POLICY_WINDOW: w, K.POLICY_WINDOW_VALID: v, K.POLICY_WINDOW_MASK: m}, batch_size=[6])
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        td = actor(td)
+    for k in (K.LOC, K.SCALE, K.ACTION, K.ACTION_LOG_PROB, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS):
+        assert k in td.keys(), k
+    lp = td[K.ACTION_LOG_PROB]
+    assert lp.shape == (6,)
+    assert not torch.allclose(td[K.ACTION], td[K.LOC])  # sampled
+    assert torch.allclose(td[K.SCALE], torch.full((6, 29), 0.5))
+    # recomputed with gradients (the loss path) on the same data == stored
+    dist = actor.get_dist(td.exclude(K.LOC, K.SCALE))
+    lp2 = dist.log_prob(td[K.ACTION])
+    assert lp2.shape == (6,) and lp2.requires_grad
+    assert torch.allclose(lp2, lp, atol=1e-4)
+    manual = torch.distributions.Normal(td[K.LOC], td[K.SCALE]).log_prob(td[K.ACTION]).sum(-1)
+    assert torch.allclose(lp, manual, atol=1e-4)
+    # [B, T] batches
+    w, v, m = _batch(2, 3)
+    td2 = TensorDict({K.POLICY_WINDOW: w, K.POLICY_WINDOW_VALID: v, K.POLICY_WINDOW_MASK: m}, batch_size=[2, 3])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td2 = actor(td2)
+    assert td2[K.ACTION_LOG_PROB].shape == (2, 3)
+    assert torch.allclose(td2[K.ACTION], td2[K.LOC])
+
+
+def test_critic():
+    torch.manual_seed(0)
+    c = make_critic()
+    net = c.module
+    assert c.in_keys == [K.PRIVILEGED_OBS, K.POLICY_OBS] and c.out_keys == [K.STATE_VALUE]
+    assert sum(isinstance(m, torch.nn.ELU) for m in net.modules()) == 3
+    assert [m.out_features for m in net.net if isinstance(m, torch.nn.Linear)] == [512, 256, 128, 1]
+    priv, pol = torch.randn(2, 3, 286) * 3 + 1, torch.randn(2, 3, 154)
+    net.update_normalizer(priv, pol)
+    td = c(TensorDict({K.PRIVILEGED_OBS: priv, K.POLICY_OBS: pol}, batch_size=[2, 3]))
+    v = td[K.STATE_VALUE]
+    assert v.shape == (2, 3, 1)
+    assert torch.allclose(v, net.net(net.obs_norm(torch.cat([priv, pol], -1))))
+    assert torch.allclose(net.obs_norm.mean, torch.cat([priv, pol], -1).reshape(-1, 440).mean(0), atol=1e-5)
+    c1 = make_critic(policy_dim=0)
+    assert c1.in_keys == [K.PRIVILEGED_OBS]
+    assert c1(TensorDict({K.PRIVILEGED_OBS: torch.randn(5, 286)}, batch_size=[5]))[K.STATE_VALUE].shape == (5, 1)
+
+
+def test_benchmark_quick_smoke(tmp_path):
+    from robodreamer.benchmarks.policy_bench import run
+
+    path = tmp_path / "b.json"
+    recs = run(str(path), quick=True, backbones=("mamba", "gru"), roles=("student",), include_fallback=False,
+               verbose=False)
+    assert path.exists()
+    names = {r["name"] for r in recs}
+    assert {"mamba_student", "mamba_student_step", "gru_student", "gru256_ref"} <= names
+    for r in recs:
+        if r["kind"] in ("model", "step"):
+            for k in ("name", "params", "flops", "latency_b1_ms", "throughput_b256", "fwd_bwd_s"):
+                assert k in r
+            assert r["latency_b1_ms"] > 0 and r["throughput_b256"] > 0 and r["flops"] > 0
+    assert any(r["kind"] == "target" for r in recs)
