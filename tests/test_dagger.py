@@ -1,0 +1,314 @@
+"""DAgger collection: TeacherRelabel, label window, beta schedule, under Collector / MultiSyncCollector.
+
+The env is the real G1TrackingEnv (2 worlds, short episodes so that resets happen), with a
+noisy masked policy window, a clean teacher window and the label window. Student and teacher
+are small stand-ins with the TemporalPolicy contract (module-level, so spawn workers can
+unpickle them).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import TransformedEnv, check_env_specs
+from torchrl.modules import IndependentNormal, ProbabilisticActor
+from torchrl.weight_update import SharedMemWeightSyncScheme
+
+from robodreamer import keys
+from robodreamer.collectors import (
+    TEACHER_ACTION_WINDOW,
+    TEACHER_ACTION_WINDOW_VALID,
+    BetaSchedule,
+    TeacherLabelHistory,
+    TeacherRelabel,
+    make_dagger_policy,
+    make_dagger_transforms,
+)
+from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+from robodreamer.envs.mdp.terminations import TerminationConfig
+from robodreamer.objectives import DistillationLoss, minibatch_update, total_loss
+
+H, A, D_POL, D_TEACH = 6, 29, 154, 440
+STUDENT_IN = [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK]
+TEACHER_IN = [keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID]
+
+
+class TinyTemporal(nn.Module):
+    """Causal stand-in for TemporalPolicy: [M] substitution + GRU + action / observation heads."""
+
+    def __init__(self, obs_dim, act_dim=A, pred_dim=D_POL, hidden=16):
+        super().__init__()
+        self.inp = nn.Linear(obs_dim, hidden)
+        self.mask_token = nn.Parameter(torch.zeros(hidden))
+        self.gru = nn.GRU(hidden, hidden, batch_first=True)
+        self.action_head = nn.Linear(hidden, act_dim)
+        self.obs_head = nn.Linear(hidden, pred_dim)
+
+    def forward(self, window, valid, mask=None):
+        lead, (n, d) = window.shape[:-2], window.shape[-2:]
+        x = window.reshape(-1, n, d)
+        tok = self.inp(x)
+        if mask is not None:
+            m = mask.reshape(-1, n, 1)
+            tok = torch.where(m, self.mask_token.expand_as(tok), self.inp(x * ~m))
+        h, _ = self.gru(tok * valid.reshape(-1, n, 1).to(tok.dtype))
+        return 0.1 * self.action_head(h).reshape(*lead, n, -1), self.obs_head(h).reshape(*lead, n, -1)
+
+
+class LastLocScale(nn.Module):
+    def __init__(self, act_dim=A, init_std=0.1):
+        super().__init__()
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(torch.tensor(init_std).log())))
+
+    def forward(self, seq):
+        loc = seq[..., -1, :]
+        return loc, self.log_std.exp().expand_as(loc)
+
+
+def make_actor(obs_dim, in_keys):
+    backbone = TensorDictModule(TinyTemporal(obs_dim), in_keys=in_keys, out_keys=[keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS])
+    head = TensorDictModule(LastLocScale(), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
+    return ProbabilisticActor(
+        TensorDictSequential(backbone, head), in_keys=[keys.LOC, keys.SCALE],
+        distribution_class=IndependentNormal, return_log_prob=True,
+    )
+
+
+def make_modules(seed=0, real=False):
+    """(student actor, teacher): stand-ins, or the project's TemporalPolicy builders (small Mamba)."""
+    torch.manual_seed(seed)
+    if not real:
+        return make_actor(D_POL, STUDENT_IN), make_actor(D_TEACH, TEACHER_IN)
+    from robodreamer.modules import TemporalPolicy, make_policy_module, make_ppo_actor
+
+    small = dict(d_model=16, window=H, backbone_kwargs={"d_state": 4})
+    student = make_ppo_actor(TemporalPolicy(D_POL, A, backbone="mamba", role="student", **small), in_keys=STUDENT_IN)
+    teacher = make_policy_module(TemporalPolicy(D_TEACH, A, backbone="mamba", role="teacher", **small), in_keys=TEACHER_IN)
+    return student, teacher
+
+
+def make_env(num_envs=2, seed=0):
+    """Module-level factory (picklable for spawned collector workers)."""
+    cfg = G1TrackingConfig(
+        num_envs=num_envs, seed=seed, num_threads=1, observation_noise=True,
+        terminations=TerminationConfig(episode_length_s=0.16),  # 8 control steps: resets inside every batch
+    )
+    return TransformedEnv(G1TrackingEnv(cfg, "arm_wave"), make_dagger_transforms(H, max_prob=0.5, max_len=3))
+
+
+# --------------------------------------------------------------------------------------
+# checks on a collected batch [..., T]
+# --------------------------------------------------------------------------------------
+def check_batch(batch, student, relabel, expect_swap_mix=True):
+    T = batch.shape[-1]
+    assert batch.names[-1] == "time"  # what compute_advantages / GAE need
+    label = batch[keys.TEACHER_ACTION]
+    # labels = the teacher's deterministic actions recomputed offline on the stored teacher windows
+    assert torch.allclose(relabel.label(batch), label, atol=1e-6)
+    # executed action = label exactly where beta_mask, the student's own sample elsewhere
+    swap = batch[keys.BETA_MASK]
+    assert swap.shape == (*batch.shape, 1) and swap.dtype == torch.bool
+    act = batch[keys.ACTION]
+    assert torch.equal(act[swap.expand_as(act)], label[swap.expand_as(label)])
+    assert (act != label).any(-1)[~swap.squeeze(-1)].all()
+    if expect_swap_mix:
+        assert swap.any() and not swap.all()
+    # the student's stored outputs match a recomputation with the current weights
+    with torch.no_grad():
+        rec = student(batch.select(*STUDENT_IN).clone())
+    assert torch.allclose(rec[keys.LOC], batch[keys.LOC], atol=1e-6)
+    assert not torch.equal(batch[keys.LOC], label)  # the teacher did not overwrite the student's loc
+    # label window: slot j = label of policy-window slot j, validity = policy-window validity
+    win, valid = batch[TEACHER_ACTION_WINDOW], batch[TEACHER_ACTION_WINDOW_VALID]
+    assert torch.equal(valid, batch[keys.POLICY_WINDOW_VALID])
+    assert torch.equal(win[..., -1, :], label)
+    assert torch.equal(win, torch.where(valid.unsqueeze(-1), win, torch.zeros_like(win)))
+    for t in range(T):
+        for j in range(H):
+            s = t - (H - 1 - j)
+            if s < 0:
+                continue
+            ok = valid[..., t, j]
+            assert torch.equal(win[..., t, j, :][ok], label[..., s, :][ok])
+    assert batch["next", keys.DONE].any(), "no reset inside the batch"
+
+
+def perturb_(module, scale=0.5, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=g))
+
+
+# --------------------------------------------------------------------------------------
+# unit tests
+# --------------------------------------------------------------------------------------
+def fake_td(n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            keys.POLICY_WINDOW: torch.randn(n, H, D_POL, generator=g),
+            keys.POLICY_WINDOW_VALID: torch.ones(n, H, dtype=torch.bool),
+            keys.POLICY_WINDOW_MASK: torch.zeros(n, H, dtype=torch.bool),
+            keys.TEACHER_WINDOW: torch.randn(n, H, D_TEACH, generator=g),
+            keys.TEACHER_WINDOW_VALID: torch.ones(n, H, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
+
+
+def test_teacher_relabel_unit():
+    student, teacher = make_modules()
+    teacher.train()
+    teacher.requires_grad_(True)
+    policy = make_dagger_policy(student, teacher, beta=0.0, seed=0)
+    relabel = policy[-1]
+    assert isinstance(relabel, TeacherRelabel)
+    assert not teacher.training and not any(p.requires_grad for p in teacher.parameters())
+    policy.train()
+    assert not teacher.training and student.training
+    td = policy(fake_td())
+    with torch.no_grad():
+        exp = teacher(fake_td().select(*TEACHER_IN))[keys.LOC]
+    assert torch.allclose(td[keys.TEACHER_ACTION], exp)
+    assert not td[keys.BETA_MASK].any() and not torch.equal(td[keys.ACTION], td[keys.TEACHER_ACTION])
+    assert not torch.allclose(td[keys.LOC], exp)  # the student's loc survives the teacher pass
+    assert TEACHER_ACTION_WINDOW not in td.keys()  # auto: no label window in the input, none written
+    relabel.beta = 1.0
+    td = policy(fake_td())
+    assert td[keys.BETA_MASK].all() and torch.equal(td[keys.ACTION], td[keys.TEACHER_ACTION])
+    # beta = 0.5: a reproducible per-env mix
+    relabel.beta = 0.5
+    a = TeacherRelabel(teacher, 0.5, seed=3)(student(fake_td()))
+    b = TeacherRelabel(teacher, 0.5, seed=3)(student(fake_td()))
+    assert torch.equal(a[keys.BETA_MASK], b[keys.BETA_MASK])
+    m = a[keys.BETA_MASK].squeeze(-1)
+    assert 0 < m.sum() < m.numel()
+    with pytest.raises(ValueError):
+        relabel.beta = 1.5
+    with pytest.raises(KeyError, match="TeacherLabelHistory"):
+        TeacherRelabel(teacher, label_window=True)(student(fake_td()))
+
+
+def test_label_window_advance():
+    student, teacher = make_modules()
+    relabel = TeacherRelabel(teacher)
+    td = student(fake_td(4))
+    win = torch.arange(4 * H * A, dtype=torch.float32).reshape(4, H, A)
+    valid = torch.zeros(4, H, dtype=torch.bool)
+    valid[:, -2:] = True
+    td.set(TEACHER_ACTION_WINDOW, win)
+    td.set(TEACHER_ACTION_WINDOW_VALID, valid)
+    out = relabel(td)
+    assert torch.equal(out[TEACHER_ACTION_WINDOW][:, :-1], win[:, 1:])
+    assert torch.equal(out[TEACHER_ACTION_WINDOW][:, -1], out[keys.TEACHER_ACTION])
+    assert out[TEACHER_ACTION_WINDOW_VALID][:, -3:].all() and not out[TEACHER_ACTION_WINDOW_VALID][:, :-3].any()
+
+
+def test_beta_schedule():
+    lin = BetaSchedule(1.0, 10, "linear")
+    assert [lin.value(i) for i in (0, 5, 10, 20)] == [1.0, 0.5, 0.0, 0.0]
+    exp = BetaSchedule(0.8, 10, "exponential")
+    vals = [exp(i) for i in range(12)]
+    assert vals[0] == 0.8 and all(x > y for x, y in zip(vals[:10], vals[1:10])) and vals[10] == vals[11] == 0.0
+    assert vals[9] == pytest.approx(0.8 * 0.01 ** 0.9)
+    assert BetaSchedule(0.5, 3, "step").value(2) == 0.5 and BetaSchedule(0.5, 3, "step").value(3) == 0.0
+    assert BetaSchedule(0.3, 3, "constant").value(100) == 0.3
+    assert BetaSchedule(1.0, 4, "linear", beta_final=0.2).value(2) == pytest.approx(0.6)
+    with pytest.raises(ValueError):
+        BetaSchedule(1.2)
+
+
+def test_env_specs_and_label_history_resets():
+    env = make_env()
+    try:
+        assert isinstance(env.transform[-1], TeacherLabelHistory)
+        check_env_specs(env)
+        td = env.reset()
+        assert td[TEACHER_ACTION_WINDOW].shape == (2, H, A) and not td[TEACHER_ACTION_WINDOW_VALID].any()
+        student, teacher = make_modules()
+        policy = make_dagger_policy(student, teacher)
+        with torch.no_grad():
+            for _ in range(3):
+                _, td = env.step_and_maybe_reset(policy(td))
+        win, valid = td[TEACHER_ACTION_WINDOW].clone(), td[TEACHER_ACTION_WINDOW_VALID].clone()
+        assert valid.sum(-1).tolist() == [3, 3]  # carried: the labels of the 3 steps taken
+        # partial reset: env 0 gets a cleared window, env 1 keeps its own
+        td.set("_reset", torch.tensor([[True], [False]]))
+        out = env.reset(td)
+        assert not out[TEACHER_ACTION_WINDOW_VALID][0].any() and not out[TEACHER_ACTION_WINDOW][0].any()
+        assert torch.equal(out[TEACHER_ACTION_WINDOW][1], win[1]) and torch.equal(out[TEACHER_ACTION_WINDOW_VALID][1], valid[1])
+    finally:
+        env.close()
+
+
+# --------------------------------------------------------------------------------------
+# collectors
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("real", [False, True], ids=["stand-in", "temporal-policy"])
+def test_collector_dagger(real):
+    student, teacher = make_modules(real=real)
+    policy = make_dagger_policy(student, teacher, beta=0.5, seed=0)
+    env = make_env()
+    col = Collector(env, policy, frames_per_batch=2 * 20, total_frames=-1, auto_register_policy_transforms=False)
+    try:
+        it = iter(col)
+        b1 = next(it)
+        assert b1.batch_size == (2, 20)
+        check_batch(b1, student, policy[-1])
+        old = b1.select(*STUDENT_IN).clone()
+        perturb_(student)
+        col.update_policy_weights_()
+        b2 = next(it)
+        check_batch(b2, student, policy[-1])
+        # the distillation loss runs on the collected batch and trains the student
+        loss = DistillationLoss(student)
+        out = loss(b2.reshape(-1))
+        total_loss(out).backward()
+        assert torch.isfinite(out["loss_distill"]) and out["loss_distill"] > 0 and torch.isfinite(out["consistency"])
+        net = next(m for m in student.modules() if hasattr(m, "obs_head"))
+        assert net.action_head.weight.grad.abs().sum() > 0 and net.obs_head.weight.grad.abs().sum() > 0
+        opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+        stats = minibatch_update(loss, opt, b2, epochs=3, minibatches=2, generator=torch.Generator().manual_seed(0))
+        assert {"loss_distill", "loss_consistency", "loss", "grad_norm"} <= set(stats)
+        with torch.no_grad():
+            assert total_loss(loss(b2.reshape(-1))) < total_loss(out)
+        with torch.no_grad():
+            assert not torch.allclose(student(old)[keys.LOC], b1[keys.LOC], atol=1e-4)  # weights did change
+    finally:
+        col.shutdown()
+
+
+@pytest.mark.slow
+def test_multisync_collector_dagger():
+    student, teacher = make_modules()
+    policy = make_dagger_policy(student, teacher, beta=0.5)
+    frozen = copy.deepcopy(student)
+    # atomic shared-memory sync: workers see new weights only after update_policy_weights_()
+    col = MultiSyncCollector(
+        [make_env, make_env], policy, frames_per_batch=2 * 2 * 12, total_frames=-1,
+        create_env_kwargs=[{"seed": 0}, {"seed": 1}], auto_register_policy_transforms=False,
+        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+    )
+    try:
+        it = iter(col)
+        b1 = next(it)
+        assert b1.batch_size == (2, 2, 12)
+        check_batch(b1, student, policy[-1])
+        perturb_(student)
+        policy[-1].beta = 1.0
+        b2 = next(it)  # no sync yet: the old weights and the old beta
+        check_batch(b2, frozen, policy[-1])
+        # new student weights and beta = 1 reach the workers with update_policy_weights_()
+        col.update_policy_weights_()
+        b3 = next(it)
+        check_batch(b3, student, policy[-1], expect_swap_mix=False)
+        assert b3[keys.BETA_MASK].all()
+    finally:
+        col.shutdown()
