@@ -1,5 +1,8 @@
 """The ``robodreamer`` command: one entry point, one subcommand per job.
 
+    robodreamer main [--run-dir D] [--preset cpu|paper|smoke] [--resume]  # teacher -> students -> evaluation
+    robodreamer train-teacher [--preset cpu|paper|smoke] [--set k=v ...]  # stage I: PPO + consistency
+    robodreamer distill --teacher T.pt [--preset ...] [--no-masking]       # stage II: DAgger under masking
     robodreamer rollout [--clip NAME] [--policy pd_replay|zero] ...   # env rollout + tracking metrics
     robodreamer convert-motion IN OUT [--input-fps F]                  # CSV / npz -> canonical npz
     robodreamer inspect-motion FILE_OR_BUILTIN                          # fps, ranges, motion filter
@@ -49,6 +52,55 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stage_config(kind: str, args: argparse.Namespace):
+    from robodreamer.training.config import apply_overrides, preset
+
+    extra = {}
+    if getattr(args, "backbone", None):
+        extra["backbone"] = args.backbone
+    if getattr(args, "clip", None):
+        extra["clip"] = args.clip
+    cfg = preset(kind, args.preset, **extra)
+    return apply_overrides(cfg, args.set or [])
+
+
+def _cmd_train_teacher(args: argparse.Namespace) -> int:
+    from robodreamer.training.teacher import train_teacher
+
+    cfg = _stage_config("teacher", args)
+    summary = train_teacher(cfg, args.run_dir, resume=args.resume)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _cmd_distill(args: argparse.Namespace) -> int:
+    from robodreamer.training.student import distill_student
+
+    cfg = _stage_config("student", args)
+    if args.no_masking:
+        cfg.masking = False
+    summary = distill_student(cfg, args.teacher, args.run_dir, resume=args.resume)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _cmd_main(args: argparse.Namespace) -> int:
+    from robodreamer.evaluation.protocols import EvalConfig
+    from robodreamer.training.config import apply_overrides, preset
+    from robodreamer.training.pipeline import run_main_job
+
+    extra = {"clip": args.clip} if args.clip else {}
+    tcfg = apply_overrides(preset("teacher", args.preset, **extra), args.set_teacher or [])
+    scfg = apply_overrides(preset("student", args.preset, clip=tcfg.clip), args.set_student or [])
+    ecfg = EvalConfig(clip=tcfg.clip, mask_prob=scfg.mask_prob, mask_len=scfg.mask_len)
+    if args.preset == "smoke":
+        ecfg.num_envs, ecfg.episode_s = 4, 1.0
+    t0 = time.time()
+    run_main_job(args.run_dir, tcfg, scfg, ecfg, resume=args.resume)
+    print(f"main job finished in {time.time() - t0:.0f} s: {args.run_dir}/summary.json, {args.run_dir}/report.md")
+    return 0
+
+
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     if args.what == "env":
         from robodreamer.benchmarks.env_bench import run
@@ -64,6 +116,29 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="robodreamer", description="RoboDreamer: robust humanoid motion tracking (TorchRL + MuJoCo).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    presets = "cpu (default: learns on a 2-core CPU), paper (4096 envs, paper hyper-parameters), smoke (seconds, for tests)"
+    p = sub.add_parser("main", help="the whole pipeline on a built-in clip: teacher, students, evaluation, report")
+    p.add_argument("--run-dir", default="runs/main")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "smoke"], help=presets)
+    p.add_argument("--clip", default=None, help="built-in clip name or motion file (default: the built-in default clip)")
+    p.add_argument("--resume", action="store_true", help="skip finished phases, continue an interrupted one")
+    p.add_argument("--set-teacher", nargs="*", metavar="KEY=VALUE", help="teacher config overrides, e.g. ppo.lr=3e-4")
+    p.add_argument("--set-student", nargs="*", metavar="KEY=VALUE", help="student config overrides, e.g. mask_prob=0.3")
+    p.set_defaults(func=_cmd_main)
+
+    for name, kind, fn in (("train-teacher", "teacher", _cmd_train_teacher), ("distill", "student", _cmd_distill)):
+        p = sub.add_parser(name, help=f"stage {'I: PPO + consistency teacher' if kind == 'teacher' else 'II: DAgger student under masking'}")
+        p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "smoke"], help=presets)
+        p.add_argument("--run-dir", default=f"runs/{kind}")
+        p.add_argument("--backbone", default=None, choices=["mamba", "mlp", "transformer", "gru", "lstm"])
+        p.add_argument("--clip", default=None)
+        p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/latest.pt")
+        p.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="config overrides (nested: ppo.lr=3e-4)")
+        if kind == "student":
+            p.add_argument("--teacher", required=True, help="teacher checkpoint (teacher.pt)")
+            p.add_argument("--no-masking", action="store_true", help="distil without masking (the ablation)")
+        p.set_defaults(func=fn)
 
     p = sub.add_parser("rollout", help="roll a reference policy on a built-in clip and print tracking metrics")
     p.add_argument("--clip", default=None, help="built-in clip name or motion file (default: the built-in default clip)")

@@ -1,0 +1,1 @@
+"""Training infrastructure: run logging, checkpoints, and the teacher / student loops."""

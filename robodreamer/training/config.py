@@ -1,0 +1,168 @@
+"""Training configurations (dataclasses) with a CPU default preset and the paper's preset.
+
+``TeacherConfig`` (stage I: PPO + consistency) and ``StudentConfig`` (stage II: DAgger
+distillation under masking). ``preset(name)`` returns a copy with a named preset applied:
+
+- ``cpu`` (default): sized to learn on a 2-core CPU in about a quarter of an hour per stage;
+- ``paper``: 4096 envs, 24 steps per env, the paper's hyper-parameters (GPU-cluster scale).
+
+Every field can also be overridden from the command line (``--set key=value``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+
+@dataclass
+class PPOConfig:
+    epochs: int = 5
+    minibatches: int = 4
+    lr: float = 1e-3
+    desired_kl: float = 0.01
+    max_grad_norm: float = 1.0
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 0.01
+    critic_coeff: float = 1.0
+    lambda_cons: float = 1.0
+
+
+@dataclass
+class TeacherConfig:
+    """Stage I. The teacher sees clean policy + privileged tokens over ``history`` steps."""
+
+    clip: str = "arm_wave"
+    backbone: str = "mamba"
+    history: int = 35
+    num_envs: int = 64
+    steps_per_env: int = 24
+    iterations: int = 1500
+    max_minutes: float | None = 14.0  # stop early at this wall-clock budget (None: run all iterations)
+    init_log_std: float = math.log(0.5)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    seed: int = 0
+    save_every: int = 25
+    wandb: str = "disabled"  # "disabled" | "offline" | "online"
+    domain_randomization: bool = True
+    pushes: bool = True
+    num_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        _check_common(self)
+
+
+@dataclass
+class StudentConfig:
+    """Stage II. The student sees noisy, masked 154-d policy tokens; the frozen teacher labels."""
+
+    clip: str = "arm_wave"
+    backbone: str = "mamba"
+    history: int = 35
+    num_envs: int = 64
+    steps_per_env: int = 24
+    iterations: int = 400
+    max_minutes: float | None = 6.0
+    masking: bool = True
+    mask_prob: float = 0.5  # c
+    mask_len: int = 5  # m_max
+    observation_noise: bool = True
+    beta0: float = 1.0  # DAgger: execute the teacher's action with probability beta (decays to 0)
+    beta_iterations: int = 40
+    epochs: int = 2
+    minibatches: int = 4
+    lr: float = 1e-3
+    max_grad_norm: float = 1.0
+    lambda_cons: float = 1.0
+    seed: int = 0
+    save_every: int = 25
+    wandb: str = "disabled"
+    domain_randomization: bool = True
+    pushes: bool = True
+    num_threads: int | None = None
+
+    def __post_init__(self) -> None:
+        _check_common(self)
+        if not 0.0 <= self.mask_prob <= 1.0:
+            raise ValueError(f"mask_prob (c) must be in [0, 1], got {self.mask_prob}")
+        if not 1 <= self.mask_len <= self.history:
+            raise ValueError(f"mask_len must be in [1, history={self.history}], got {self.mask_len}")
+        if not 0.0 <= self.beta0 <= 1.0:
+            raise ValueError(f"beta0 must be in [0, 1], got {self.beta0}")
+
+
+def _check_common(cfg) -> None:
+    for name in ("history", "num_envs", "steps_per_env", "iterations"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{type(cfg).__name__}.{name} must be >= 1, got {getattr(cfg, name)}")
+    from robodreamer.modules.backbones import BACKBONES
+
+    if cfg.backbone not in BACKBONES:
+        raise ValueError(f"unknown backbone {cfg.backbone!r}; choose one of {sorted(BACKBONES)}")
+    if cfg.wandb not in ("disabled", "offline", "online"):
+        raise ValueError(f"wandb must be 'disabled', 'offline' or 'online', got {cfg.wandb!r}")
+
+
+PRESETS = {
+    "teacher": {
+        # CPU: the teacher keeps privileged information but a short history (the PPO update of a
+        # 35-token Mamba window costs ~10x that of 8 tokens here, docs/training.md), 3 epochs,
+        # a lower initial rate (the KL-adaptive rule then tunes it) and no pushes.
+        "cpu": {"history": 8, "ppo": {"epochs": 3, "lr": 3e-4}, "pushes": False},
+        "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
+                  "ppo": {"entropy_coeff": 0.01}},
+        "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None},
+    },
+    "student": {
+        "cpu": {"pushes": False},
+        "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
+                  "epochs": 5},
+        "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None, "mask_len": 3},
+    },
+}
+
+
+def preset(kind: str, name: str = "cpu", **overrides):
+    """``kind`` in {"teacher", "student"}; ``name`` in PRESETS[kind]; ``overrides`` as fields."""
+    cls = TeacherConfig if kind == "teacher" else StudentConfig
+    if name not in PRESETS[kind]:
+        raise ValueError(f"unknown {kind} preset {name!r}; choose one of {sorted(PRESETS[kind])}")
+    values = _deep_merge({}, PRESETS[kind][name])
+    for k, v in overrides.items():
+        values[k] = _deep_merge(values.get(k, {}), v) if isinstance(v, dict) else v
+    if "ppo" in values and isinstance(values["ppo"], dict):
+        values["ppo"] = PPOConfig(**values["ppo"])
+    return cls(**values)
+
+
+def _deep_merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep_merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def apply_overrides(cfg, assignments: list[str]):
+    """Apply ``key=value`` strings (``ppo.lr=3e-4`` for nested fields); values parsed as Python literals."""
+    import ast
+
+    for item in assignments:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        key, raw = item.split("=", 1)
+        try:
+            value = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            value = raw
+        target = cfg
+        *path, last = key.split(".")
+        for p in path:
+            target = getattr(target, p)
+        if not hasattr(target, last):
+            raise ValueError(f"unknown config field {key!r}; fields: {[f.name for f in dataclasses.fields(target)]}")
+        setattr(target, last, value)
+    cfg.__post_init__()
+    return cfg

@@ -1,0 +1,91 @@
+"""Run logging: a progress line on stdout, ``metrics.jsonl`` + ``metrics.csv`` always, wandb optionally.
+
+wandb runs offline unless ``mode="online"`` is asked for (or ``WANDB_MODE`` says so), so
+no network is needed; it is only imported when enabled.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+
+class RunLogger:
+    """Append-only metric log of one training phase.
+
+    Args:
+        run_dir: folder for ``metrics.jsonl`` and ``metrics.csv``.
+        name: phase name (used as the wandb run name and the progress prefix).
+        wandb_mode: ``"disabled"`` (default), ``"offline"`` or ``"online"``.
+        config: a dict stored with the wandb run.
+        print_keys: the figures shown on the progress line, in order.
+    """
+
+    def __init__(self, run_dir: str | Path, name: str, wandb_mode: str = "disabled", config: dict | None = None,
+                 print_keys: tuple[str, ...] = (), total: int | None = None):
+        self.dir = Path(run_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.name = name
+        self.print_keys = print_keys
+        self.total = total
+        self._jsonl = open(self.dir / "metrics.jsonl", "a")
+        self._rows: list[dict] = []
+        if (self.dir / "metrics.jsonl").stat().st_size:
+            with open(self.dir / "metrics.jsonl") as f:
+                self._rows = [json.loads(line) for line in f if line.strip()]
+        self._t0 = time.time()
+        self._wandb = None
+        mode = os.environ.get("WANDB_MODE", wandb_mode) if wandb_mode != "disabled" else "disabled"
+        if mode != "disabled":
+            try:
+                import wandb
+            except ImportError as exc:  # pragma: no cover - depends on the extra
+                raise RuntimeError("wandb logging was requested but wandb is not installed: pip install 'robodreamer[wandb]'") from exc
+            self._wandb = wandb.init(project=os.environ.get("WANDB_PROJECT", "robodreamer"), name=name, mode=mode,
+                                     dir=str(self.dir), config=config or {}, resume="allow")
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        """Record one row (numbers only; non-finite values are kept as NaN)."""
+        row = {"step": int(step), "wall_s": round(time.time() - self._t0, 3)}
+        for k, v in values.items():
+            try:
+                row[k] = float(v)
+            except (TypeError, ValueError):
+                continue
+        self._rows.append(row)
+        self._jsonl.write(json.dumps(row) + "\n")
+        self._jsonl.flush()
+        if self._wandb is not None:
+            self._wandb.log(row, step=int(step))
+        self._print(row)
+
+    def _print(self, row: dict) -> None:
+        parts = [f"[{self.name}] it {row['step']}" + (f"/{self.total}" if self.total else "")]
+        for k in self.print_keys:
+            if k in row and not math.isnan(row[k]):
+                v = row[k]
+                parts.append(f"{k} {v:.3g}" if abs(v) < 1e4 else f"{k} {v:.0f}")
+        parts.append(f"{row['wall_s']:.0f}s")
+        print("  ".join(parts), file=sys.stdout, flush=True)
+
+    @property
+    def rows(self) -> list[dict]:
+        return list(self._rows)
+
+    def close(self) -> None:
+        """Write ``metrics.csv`` (union of all columns) and close the sinks."""
+        keys: list[str] = []
+        for r in self._rows:
+            keys += [k for k in r if k not in keys]
+        with open(self.dir / "metrics.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(self._rows)
+        self._jsonl.close()
+        if self._wandb is not None:
+            self._wandb.finish()

@@ -1,0 +1,133 @@
+"""Stage II: distil a student from the frozen teacher with DAgger under masking (method.md §4).
+
+The student (trained from scratch) acts on a window of noisy 154-d policy tokens whose
+trailing slots are masked at random (``ContinuousMasking``: per episode rho ~ U(0, c), each
+step an activated env masks its last m ~ U{1..m_max} slots). The frozen teacher labels every
+step from its clean privileged window (``TeacherRelabel``); with probability beta (decaying to
+0) the teacher's action is executed instead (DAgger's mixing). The loss is the per-position
+MSE to the teacher's labels + λ·consistency (next clean observation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import torch
+from torchrl.envs import Compose, StepCounter, TransformedEnv
+
+from robodreamer import keys
+from robodreamer.training.checkpoint import load_checkpoint, save_checkpoint
+from robodreamer.training.config import StudentConfig
+from robodreamer.training.logger import RunLogger
+from robodreamer.training.teacher import batch_statistics, make_env_config, teacher_in_keys
+
+
+def make_student_policy(cfg: StudentConfig):
+    from robodreamer.modules import TemporalPolicy
+
+    return TemporalPolicy(154, backbone=cfg.backbone, role="student", window=cfg.history)
+
+
+def make_student_env(cfg: StudentConfig, teacher_history: int):
+    from robodreamer.collectors import make_dagger_transforms
+    from robodreamer.envs import G1TrackingEnv
+
+    env_cfg = make_env_config(cfg, cfg.num_envs, cfg.seed, noise=cfg.observation_noise)
+    base = G1TrackingEnv(env_cfg, cfg.clip)
+    t = make_dagger_transforms(cfg.history, teacher_history, cfg.mask_prob, cfg.mask_len, seed=cfg.seed, masking=cfg.masking)
+    return TransformedEnv(base, Compose(*t, StepCounter()))
+
+
+def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str | Path, resume: bool = False) -> dict:
+    """Distil a student from ``teacher_path``; writes ``run_dir/{latest.pt, student.pt, metrics.*}``."""
+    from torchrl.collectors import Collector
+
+    from robodreamer.collectors import BetaSchedule, make_dagger_policy
+    from robodreamer.modules import make_policy_module
+    from robodreamer.objectives import DistillationLoss, minibatch_update
+    from robodreamer.training.teacher import load_teacher
+
+    run_dir = Path(run_dir)
+    torch.manual_seed(cfg.seed)
+    teacher, tcfg = load_teacher(teacher_path)
+    teacher_module = make_policy_module(teacher, in_keys=teacher_in_keys(), out_keys=[keys.ACTION, keys.ACTION_SEQUENCE + "_teacher", keys.PRED_NEXT_OBS + "_teacher"])
+    env = make_student_env(cfg, tcfg.history)
+    student = make_student_policy(cfg)
+    student_module = make_policy_module(student)
+    policy = make_dagger_policy(student_module, teacher_module, beta=cfg.beta0)
+    relabel = policy[-1]
+    loss = DistillationLoss(student_module, lambda_cons=cfg.lambda_cons)
+    loss.consistency.target_transform = lambda x: student.obs_norm(x[..., :154])
+    optim = torch.optim.Adam(student.parameters(), lr=cfg.lr)
+    beta = BetaSchedule(cfg.beta0, cfg.beta_iterations, kind="linear")
+    start_it, env_steps, elapsed0 = 0, 0, 0.0
+    latest = run_dir / "latest.pt"
+    if resume and latest.is_file():
+        payload = load_checkpoint(latest, modules={"policy": student}, optimizer=optim)
+        start_it, env_steps = payload["step"], payload["extra"]["env_steps"]
+        elapsed0 = payload["extra"].get("elapsed_s", 0.0)
+        print(f"[student] resumed from {latest} at iteration {start_it}")
+    relabel.beta = beta.value(start_it)
+    frames = cfg.num_envs * cfg.steps_per_env
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False)
+    logger = RunLogger(run_dir, "student", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
+                       print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"))
+    t_start = time.time()
+    t_collect = time.time()
+    it = start_it
+    try:
+        for batch in collector:
+            if it >= cfg.iterations:
+                break
+            collect_s = time.time() - t_collect
+            t_update = time.time()
+            stats = minibatch_update(loss, optim, batch, cfg.epochs, cfg.minibatches, cfg.max_grad_norm)
+            student.update_normalizer(batch.get(keys.POLICY_OBS))
+            it += 1
+            env_steps += frames
+            b = beta.value(it)
+            relabel.beta = b
+            collector.update_policy_weights_()
+            update_s = time.time() - t_update
+            row = batch_statistics(batch)
+            row.update(stats)
+            mask = batch.get(keys.POLICY_WINDOW_MASK, None)
+            row.update({"env_steps": env_steps, "collect_s": collect_s, "update_s": update_s, "beta": b,
+                        "steps_per_s": frames / max(collect_s + update_s, 1e-9),
+                        "masked_fraction": float(mask.float().mean()) if mask is not None else 0.0,
+                        "beta_executed": float(batch.get(keys.BETA_MASK).float().mean()) if keys.BETA_MASK in batch.keys() else 0.0})
+            logger.log(it, row)
+            elapsed = elapsed0 + time.time() - t_start
+            out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
+            if it % cfg.save_every == 0 or out_of_time:
+                save_checkpoint(latest, modules={"policy": student}, optimizer=optim, config=cfg, step=it,
+                                extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
+            if out_of_time:
+                print(f"[student] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}")
+                break
+            t_collect = time.time()
+    finally:
+        collector.shutdown()
+        logger.close()
+        env.close()
+    elapsed = elapsed0 + time.time() - t_start
+    save_checkpoint(latest, modules={"policy": student}, optimizer=optim, config=cfg, step=it,
+                    extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
+    save_checkpoint(run_dir / "student.pt", modules={"policy": student}, optimizer=None, config=cfg, step=it,
+                    extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)})
+    rows = logger.rows
+    collect = sum(r.get("collect_s", 0.0) for r in rows)
+    return {"iterations": it, "env_steps": env_steps, "wall_clock_s": elapsed, "collect_s": collect,
+            "update_s": sum(r.get("update_s", 0.0) for r in rows), "env_steps_per_s_collection": env_steps / max(collect, 1e-9)}
+
+
+def load_student(path: str | Path):
+    """The student TemporalPolicy of a ``student.pt`` / ``latest.pt`` checkpoint (eval mode) and its config."""
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = StudentConfig(**payload["config"])
+    policy = make_student_policy(cfg)
+    policy.load_state_dict(payload["modules"]["policy"])
+    policy.eval().requires_grad_(False)
+    return policy, cfg
