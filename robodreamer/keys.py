@@ -20,6 +20,9 @@ POLICY_WINDOW_VALID = "policy_window_valid"  # (N, h) bool, False for slots befo
 POLICY_WINDOW_MASK = "policy_window_mask"  # (N, h) bool, True where the slot is replaced by [M]
 TEACHER_WINDOW = "teacher_window"  # (N, h, 440)
 TEACHER_WINDOW_VALID = "teacher_window_valid"  # (N, h) bool
+CLEAN_WINDOW = "clean_window"  # (N, h, 440) clean teacher tokens over the STUDENT's history: consistency target
+CLEAN_WINDOW_VALID = "clean_window_valid"  # (N, h) bool
+TEACHER_WINDOW_MASK = "teacher_window_mask"  # (N, h) bool, evaluation-time masking of the teacher window
 
 # --- policy / objectives
 LOC, SCALE = "loc", "scale"  # (N, 29) Gaussian parameters of the last window position
@@ -28,4 +31,6 @@ ACTION_SEQUENCE = "action_sequence"  # (N, h, 29) per-position action means
 PRED_NEXT_OBS = "pred_next_obs"  # (N, h, 154) observation head Psi, per position
 STATE_VALUE = "state_value"  # (N, 1) critic output
 TEACHER_ACTION = "teacher_action"  # (N, 29) frozen teacher's deterministic action (DAgger label)
+TEACHER_ACTION_WINDOW = "teacher_action_window"  # (N, h, 29) the teacher's labels for the policy-window slots
+TEACHER_ACTION_WINDOW_VALID = "teacher_action_window_valid"  # (N, h) bool
 BETA_MASK = "beta_mask"  # (N, 1) bool, True where the teacher's action was executed

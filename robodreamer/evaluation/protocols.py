@@ -48,7 +48,7 @@ def make_eval_env(cfg: EvalConfig, kind: str, protocol: str, history: int):
     env_cfg.terminations.episode_length_s = cfg.episode_s
     base = G1TrackingEnv(env_cfg, cfg.clip)
     if kind == "teacher":
-        window, valid, mask = keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID, keys.TEACHER_WINDOW + "_mask"
+        window, valid, mask = keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID, keys.TEACHER_WINDOW_MASK
         src = keys.TEACHER_OBS
     else:
         window, valid, mask = keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK

@@ -32,10 +32,9 @@ from robodreamer.objectives.consistency import ConsistencyLoss, masked_mean
 
 __all__ = ["DistillationLoss", "TEACHER_ACTION_WINDOW", "TEACHER_ACTION_WINDOW_VALID"]
 
-#: (*B, h, 29) teacher labels aligned with the policy window (written by TeacherRelabel)
-TEACHER_ACTION_WINDOW = "teacher_action_window"
-#: (*B, h) bool validity of the label window (False before the episode start)
-TEACHER_ACTION_WINDOW_VALID = "teacher_action_window_valid"
+#: (*B, h, 29) teacher labels aligned with the policy window (written by TeacherRelabel) and validity
+TEACHER_ACTION_WINDOW = keys.TEACHER_ACTION_WINDOW
+TEACHER_ACTION_WINDOW_VALID = keys.TEACHER_ACTION_WINDOW_VALID
 
 _POSITIONS = ("all", "last")
 

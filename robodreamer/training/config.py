@@ -46,7 +46,7 @@ class TeacherConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     seed: int = 0
     save_every: int = 25
-    wandb: str = "disabled"  # "disabled" | "offline" | "online"
+    wandb: str = "auto"  # "auto" (offline if wandb is installed) | "disabled" | "offline" | "online"
     domain_randomization: bool = True
     pushes: bool = True
     num_threads: int | None = None
@@ -79,7 +79,7 @@ class StudentConfig:
     lambda_cons: float = 1.0
     seed: int = 0
     save_every: int = 25
-    wandb: str = "disabled"
+    wandb: str = "auto"
     domain_randomization: bool = True
     pushes: bool = True
     num_threads: int | None = None
@@ -102,25 +102,28 @@ def _check_common(cfg) -> None:
 
     if cfg.backbone not in BACKBONES:
         raise ValueError(f"unknown backbone {cfg.backbone!r}; choose one of {sorted(BACKBONES)}")
-    if cfg.wandb not in ("disabled", "offline", "online"):
-        raise ValueError(f"wandb must be 'disabled', 'offline' or 'online', got {cfg.wandb!r}")
+    if cfg.wandb not in ("auto", "disabled", "offline", "online"):
+        raise ValueError(f"wandb must be 'auto', 'disabled', 'offline' or 'online', got {cfg.wandb!r}")
 
 
 PRESETS = {
     "teacher": {
         # CPU: the teacher keeps privileged information but a short history (the PPO update of a
         # 35-token Mamba window costs ~10x that of 8 tokens here, docs/training.md), 3 epochs,
-        # a lower initial rate (the KL-adaptive rule then tunes it) and no pushes.
-        "cpu": {"history": 8, "ppo": {"epochs": 3, "lr": 3e-4}, "pushes": False},
+        # a lower initial rate (the KL-adaptive rule then tunes it), no pushes, and a smaller
+        # initial action std with BeyondMimic's entropy weight (the action-rate penalty on
+        # exploration noise otherwise eats most of the reward early on).
+        "cpu": {"history": 8, "ppo": {"epochs": 3, "lr": 3e-4, "entropy_coeff": 0.005}, "pushes": False,
+                "init_log_std": math.log(0.3), "max_minutes": 17.0},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
                   "ppo": {"entropy_coeff": 0.01}},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None},
     },
     "student": {
-        "cpu": {"pushes": False},
+        "cpu": {"pushes": False, "max_minutes": 4.0},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
                   "epochs": 5},
-        "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None, "mask_len": 3},
+        "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
     },
 }
 

@@ -1,7 +1,8 @@
 """Run logging: a progress line on stdout, ``metrics.jsonl`` + ``metrics.csv`` always, wandb optionally.
 
-wandb runs offline unless ``mode="online"`` is asked for (or ``WANDB_MODE`` says so), so
-no network is needed; it is only imported when enabled.
+wandb (the optional extra ``robodreamer[wandb]``) is used when installed: ``"auto"`` (the
+default) means offline when wandb is importable and off otherwise, so no network is ever
+needed; ``"online"`` (or ``WANDB_MODE=online``) syncs, ``"disabled"`` turns it off.
 """
 
 from __future__ import annotations
@@ -21,12 +22,12 @@ class RunLogger:
     Args:
         run_dir: folder for ``metrics.jsonl`` and ``metrics.csv``.
         name: phase name (used as the wandb run name and the progress prefix).
-        wandb_mode: ``"disabled"`` (default), ``"offline"`` or ``"online"``.
+        wandb_mode: ``"auto"`` (default), ``"disabled"``, ``"offline"`` or ``"online"``.
         config: a dict stored with the wandb run.
         print_keys: the figures shown on the progress line, in order.
     """
 
-    def __init__(self, run_dir: str | Path, name: str, wandb_mode: str = "disabled", config: dict | None = None,
+    def __init__(self, run_dir: str | Path, name: str, wandb_mode: str = "auto", config: dict | None = None,
                  print_keys: tuple[str, ...] = (), total: int | None = None):
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -40,6 +41,10 @@ class RunLogger:
                 self._rows = [json.loads(line) for line in f if line.strip()]
         self._t0 = time.time()
         self._wandb = None
+        if wandb_mode == "auto":
+            import importlib.util
+
+            wandb_mode = "offline" if importlib.util.find_spec("wandb") is not None else "disabled"
         mode = os.environ.get("WANDB_MODE", wandb_mode) if wandb_mode != "disabled" else "disabled"
         if mode != "disabled":
             try:

@@ -15,13 +15,13 @@ import time
 from pathlib import Path
 
 import torch
-from torchrl.envs import Compose, StepCounter, TransformedEnv
+from torchrl.envs import StepCounter, TransformedEnv
 
 from robodreamer import keys
 from robodreamer.training.checkpoint import load_checkpoint, save_checkpoint
 from robodreamer.training.config import StudentConfig
 from robodreamer.training.logger import RunLogger
-from robodreamer.training.teacher import batch_statistics, make_env_config, teacher_in_keys
+from robodreamer.training.teacher import batch_statistics, make_env_config, stage_summary, teacher_in_keys
 
 
 def make_student_policy(cfg: StudentConfig):
@@ -36,8 +36,14 @@ def make_student_env(cfg: StudentConfig, teacher_history: int):
 
     env_cfg = make_env_config(cfg, cfg.num_envs, cfg.seed, noise=cfg.observation_noise)
     base = G1TrackingEnv(env_cfg, cfg.clip)
+    from robodreamer.envs.transforms import HistoryWindow
+
     t = make_dagger_transforms(cfg.history, teacher_history, cfg.mask_prob, cfg.mask_len, seed=cfg.seed, masking=cfg.masking)
-    return TransformedEnv(base, Compose(*t, StepCounter()))
+    if teacher_history != cfg.history:
+        # the consistency target needs the clean observations of the student's own window length
+        t.append(HistoryWindow(keys.TEACHER_OBS, keys.CLEAN_WINDOW, cfg.history))
+    t.append(StepCounter())
+    return TransformedEnv(base, t)
 
 
 def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str | Path, resume: bool = False) -> dict:
@@ -59,6 +65,8 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     policy = make_dagger_policy(student_module, teacher_module, beta=cfg.beta0)
     relabel = policy[-1]
     loss = DistillationLoss(student_module, lambda_cons=cfg.lambda_cons)
+    if tcfg.history != cfg.history:
+        loss.consistency.set_keys(target_window=keys.CLEAN_WINDOW, target_valid=keys.CLEAN_WINDOW_VALID)
     loss.consistency.target_transform = lambda x: student.obs_norm(x[..., :154])
     optim = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     beta = BetaSchedule(cfg.beta0, cfg.beta_iterations, kind="linear")
@@ -78,9 +86,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     t_collect = time.time()
     it = start_it
     try:
-        for batch in collector:
-            if it >= cfg.iterations:
-                break
+        for batch in collector if it < cfg.iterations else ():
             collect_s = time.time() - t_collect
             t_update = time.time()
             stats = minibatch_update(loss, optim, batch, cfg.epochs, cfg.minibatches, cfg.max_grad_norm)
@@ -106,6 +112,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
                                 extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
             if out_of_time:
                 print(f"[student] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}")
+            if out_of_time or it >= cfg.iterations:
                 break
             t_collect = time.time()
     finally:
@@ -117,10 +124,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
                     extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
     save_checkpoint(run_dir / "student.pt", modules={"policy": student}, optimizer=None, config=cfg, step=it,
                     extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)})
-    rows = logger.rows
-    collect = sum(r.get("collect_s", 0.0) for r in rows)
-    return {"iterations": it, "env_steps": env_steps, "wall_clock_s": elapsed, "collect_s": collect,
-            "update_s": sum(r.get("update_s", 0.0) for r in rows), "env_steps_per_s_collection": env_steps / max(collect, 1e-9)}
+    return stage_summary(logger.rows, it, env_steps, elapsed)
 
 
 def load_student(path: str | Path):

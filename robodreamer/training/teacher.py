@@ -77,6 +77,19 @@ def batch_statistics(batch) -> dict[str, float]:
     return out
 
 
+def stage_summary(rows: list[dict], iterations: int, env_steps: int, elapsed: float) -> dict:
+    """Iterations, env steps, wall-clock and the collection / update split of a training stage."""
+    collect = sum(r.get("collect_s", 0.0) for r in rows)
+    return {
+        "iterations": iterations,
+        "env_steps": env_steps,
+        "wall_clock_s": elapsed,
+        "collect_s": collect,
+        "update_s": sum(r.get("update_s", 0.0) for r in rows),
+        "env_steps_per_s_collection": env_steps / max(collect, 1e-9),
+    }
+
+
 def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False) -> dict:
     """Train a teacher; writes ``run_dir/{latest.pt, teacher.pt, metrics.jsonl, metrics.csv}``.
 
@@ -116,11 +129,8 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     t_start = time.time()
     t_collect = time.time()
     it = start_it
-    summary = {}
     try:
-        for batch in collector:
-            if it >= cfg.iterations:
-                break
+        for batch in collector if it < cfg.iterations else ():
             collect_s = time.time() - t_collect
             t_update = time.time()
             compute_advantages(loss, batch)
@@ -139,11 +149,12 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
             logger.log(it, row)
             elapsed = elapsed0 + time.time() - t_start
             out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
-            if it % cfg.save_every == 0 or it >= cfg.iterations or out_of_time:
+            if it % cfg.save_every == 0:
                 save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
                                 extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed})
             if out_of_time:
                 print(f"[teacher] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}")
+            if out_of_time or it >= cfg.iterations:
                 break
             t_collect = time.time()
     finally:
@@ -155,16 +166,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
                     extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed})
     save_checkpoint(run_dir / "teacher.pt", modules={"policy": policy}, optimizer=None, config=cfg, step=it,
                     extra={"env_steps": env_steps, "kind": "teacher"})
-    rows = logger.rows
-    summary = {
-        "iterations": it,
-        "env_steps": env_steps,
-        "wall_clock_s": elapsed,
-        "collect_s": sum(r.get("collect_s", 0.0) for r in rows),
-        "update_s": sum(r.get("update_s", 0.0) for r in rows),
-    }
-    summary["env_steps_per_s_collection"] = env_steps / max(summary["collect_s"], 1e-9)
-    return summary
+    return stage_summary(logger.rows, it, env_steps, elapsed)
 
 
 def load_teacher(path: str | Path):

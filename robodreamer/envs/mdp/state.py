@@ -17,8 +17,27 @@ from robodreamer.utils.quat import quat_apply, quat_conj, quat_mul, yaw_quat
 _TRACKED = torch.tensor(C.TRACKED_BODY_IDS, dtype=torch.long)
 
 
+class _BodyArrays:
+    """Accessors shared by the robot and reference states (both hold 30-body world arrays)."""
+
+    body_pos_w: torch.Tensor
+    body_quat_w: torch.Tensor
+
+    def tracked(self, field: str) -> torch.Tensor:
+        """One body field restricted to the 14 tracked bodies: (N, 14, k)."""
+        return getattr(self, field).index_select(1, _TRACKED)
+
+    @property
+    def anchor_pos_w(self) -> torch.Tensor:
+        return self.body_pos_w[:, C.ANCHOR_BODY_ID]
+
+    @property
+    def anchor_quat_w(self) -> torch.Tensor:
+        return self.body_quat_w[:, C.ANCHOR_BODY_ID]
+
+
 @dataclass
-class RobotState:
+class RobotState(_BodyArrays):
     """Simulated robot state after a control step."""
 
     joint_pos: torch.Tensor  # (N, 29) rad
@@ -39,21 +58,9 @@ class RobotState:
         for f in self.__dataclass_fields__:
             getattr(self, f)[ids] = getattr(other, f)
 
-    def tracked(self, field: str) -> torch.Tensor:
-        """One body field restricted to the 14 tracked bodies: (N, 14, k)."""
-        return getattr(self, field).index_select(1, _TRACKED)
-
-    @property
-    def anchor_pos_w(self) -> torch.Tensor:
-        return self.body_pos_w[:, C.ANCHOR_BODY_ID]
-
-    @property
-    def anchor_quat_w(self) -> torch.Tensor:
-        return self.body_quat_w[:, C.ANCHOR_BODY_ID]
-
 
 @dataclass
-class ReferenceState:
+class ReferenceState(_BodyArrays):
     """Reference motion at the current frame, plus the yaw/xy re-anchored tracked bodies.
 
     ``body_*`` hold all 30 bodies as stored in the motion file; ``aligned_pos_w`` /
@@ -69,17 +76,6 @@ class ReferenceState:
     body_ang_vel_w: torch.Tensor  # (N, 30, 3)
     aligned_pos_w: torch.Tensor  # (N, 14, 3)
     aligned_quat_w: torch.Tensor  # (N, 14, 4)
-
-    def tracked(self, field: str) -> torch.Tensor:
-        return getattr(self, field).index_select(1, _TRACKED)
-
-    @property
-    def anchor_pos_w(self) -> torch.Tensor:
-        return self.body_pos_w[:, C.ANCHOR_BODY_ID]
-
-    @property
-    def anchor_quat_w(self) -> torch.Tensor:
-        return self.body_quat_w[:, C.ANCHOR_BODY_ID]
 
 
 def make_reference(frames, robot_anchor_pos_w: torch.Tensor, robot_anchor_quat_w: torch.Tensor) -> ReferenceState:
