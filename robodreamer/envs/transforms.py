@@ -133,6 +133,17 @@ class _StatefulTransform(Transform):
     def _state_entries(self, observation_spec: Composite) -> dict:
         raise NotImplementedError
 
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for key, spec in self._state_entries(observation_spec).items():
+            observation_spec[key] = spec
+        return observation_spec
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise NotImplementedError(
+            f"{type(self).__name__} is an online (env) transform; for offline windows use a "
+            "SliceSampler on a replay buffer."
+        )
+
     def transform_state_spec(self, state_spec: Composite | None) -> Composite:
         parent = self.parent
         if parent is None:
@@ -287,17 +298,6 @@ class HistoryWindow(_StatefulTransform):
             self.valid_key: Categorical(2, shape=(*batch, self.window), dtype=torch.bool, device=in_spec.device),
         }
 
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for key, spec in self._state_entries(observation_spec).items():
-            observation_spec[key] = spec
-        return observation_spec
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        raise NotImplementedError(
-            f"{type(self).__name__} is an online (env) transform; for offline windows use a "
-            "SliceSampler on a replay buffer."
-        )
-
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(in_key={self.in_key!r}, out_key={self.out_key!r}, "
@@ -435,14 +435,6 @@ class ContinuousMasking(_Seeded, _StatefulTransform):
             self.mask_key: Categorical(2, shape=(*batch, h), dtype=torch.bool, device=device),
             self.rho_key: Bounded(0.0, 1.0, shape=(*batch, 1), dtype=torch.float32, device=device),
         }
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for key, spec in self._state_entries(observation_spec).items():
-            observation_spec[key] = spec
-        return observation_spec
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        raise NotImplementedError(f"{type(self).__name__} is an online (env) transform.")
 
     def __repr__(self) -> str:
         return (
@@ -762,14 +754,6 @@ class SensorBlackout(_Seeded, _StatefulTransform):
             self.left_key: Unbounded(shape=(*batch, 1), dtype=torch.int64, device=device),
             self.step_key: Unbounded(shape=(*batch, 1), dtype=torch.int64, device=device),
         }
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for key, spec in self._state_entries(observation_spec).items():
-            observation_spec[key] = spec
-        return observation_spec
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        raise NotImplementedError(f"{type(self).__name__} is an online (env) transform.")
 
     def __repr__(self) -> str:
         return (
