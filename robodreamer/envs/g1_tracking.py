@@ -22,8 +22,6 @@ warning) is re-initialised on the spot, its episode is truncated and
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -111,26 +109,13 @@ def policy_noise_scale() -> torch.Tensor:
 
 
 def _as_library(motion):
+    """``motion`` itself when it has the library interface, else ``MotionLibrary(motion)``
+    (which resolves clips, files, folders, built-in names and lists of them)."""
     if hasattr(motion, "get_frames") and hasattr(motion, "lengths"):
-        return motion  # a MotionLibrary or anything with its interface
-    from robodreamer.motion import MotionClip, MotionLibrary, builtin_clip, load_motion
-
-    if isinstance(motion, MotionLibrary):
         return motion
-    if isinstance(motion, MotionClip):
-        return MotionLibrary([motion])
-    if isinstance(motion, (str, Path)):
-        from robodreamer.motion import BUILTIN_CLIPS
+    from robodreamer.motion import MotionLibrary
 
-        if str(motion) in BUILTIN_CLIPS:
-            return MotionLibrary([builtin_clip(str(motion))])
-        path = Path(motion)
-        if path.is_dir():
-            return MotionLibrary(path)
-        return MotionLibrary([load_motion(path)])
-    if isinstance(motion, Sequence):
-        return MotionLibrary(list(motion))
-    raise TypeError(f"motion must be a MotionLibrary, MotionClip, built-in clip name, path or list, got {type(motion).__name__}")
+    return MotionLibrary(motion)
 
 
 class G1TrackingEnv(EnvBase):
@@ -261,9 +246,10 @@ class G1TrackingEnv(EnvBase):
         )
 
     def _reference(self, robot: RobotState, ids: torch.Tensor | None = None):
-        ids = slice(None) if ids is None else ids
-        frames = self.motion.get_frames(self.clip_ids[ids], self.frames[ids])
-        return make_reference(frames, robot.anchor_pos_w[ids], robot.anchor_quat_w[ids])
+        """Reference at the current frames of envs ``ids`` (default all); ``robot`` holds exactly those rows."""
+        sel = slice(None) if ids is None else ids
+        frames = self.motion.get_frames(self.clip_ids[sel], self.frames[sel])
+        return make_reference(frames, robot.anchor_pos_w, robot.anchor_quat_w)
 
     def _initialise(self, ids: torch.Tensor) -> None:
         """Reference state initialisation of envs ``ids`` (clip + start frame sampled)."""
@@ -425,8 +411,7 @@ class G1TrackingEnv(EnvBase):
         """Observations of envs ``ids`` (default all); ``robot`` holds exactly those rows."""
         sel = slice(None) if ids is None else ids
         N = robot.joint_pos.shape[0]
-        frames = self.motion.get_frames(self.clip_ids[sel], self.frames[sel])
-        ref = make_reference(frames, robot.anchor_pos_w, robot.anchor_quat_w)
+        ref = self._reference(robot, ids)
         last_action = self.last_action[sel]
         clean = obs_terms.policy_observation(robot, ref, last_action, self.default_joint_pos, self.encoder_bias[sel])
         priv = obs_terms.privileged_observation(robot, ref, last_action, self.default_joint_pos)

@@ -31,7 +31,7 @@ class ResetNoiseConfig:
     lin_vel_z: float = 0.2
     ang_vel_xy: float = 0.52  # rad/s
     ang_vel_z: float = 0.78
-    joint_pos: float = 0.1  # rad (kept even when enabled=False is not wanted: see joint_noise_in_play)
+    joint_pos: float = 0.1  # rad; with enabled=False it applies only if joint_noise_in_play
     joint_noise_in_play: bool = False
 
 
