@@ -60,3 +60,37 @@ def load_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module] | N
     if restore_rng:
         set_rng_state(payload["rng"])
     return payload
+
+
+def checkpoint_kind(payload: dict) -> str:
+    """``"teacher"`` or ``"student"`` for a loaded checkpoint payload (by its config's fields)."""
+    kind = payload.get("extra", {}).get("kind")
+    if kind in ("teacher", "student"):
+        return kind
+    cfg = payload.get("config", {})
+    if "ppo" in cfg:
+        return "teacher"
+    if "masking" in cfg:
+        return "student"
+    raise ValueError("checkpoint holds neither a teacher nor a student config")
+
+
+def load_policy(path: str | Path):
+    """Any policy checkpoint (``teacher.pt``, ``student.pt``, ``latest.pt``) -> ``(policy, cfg, kind)``.
+
+    ``policy`` is the TemporalPolicy in eval mode with gradients off; ``kind`` is "teacher"
+    (440-d clean privileged tokens) or "student" (154-d policy tokens).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(payload, dict) or "modules" not in payload or "config" not in payload:
+        raise ValueError(f"{path} is not a RoboDreamer checkpoint (expected a dict with 'modules' and 'config')")
+    kind = checkpoint_kind(payload)
+    if kind == "teacher":
+        from robodreamer.training.teacher import load_teacher as load
+    else:
+        from robodreamer.training.student import load_student as load
+    policy, cfg = load(path)
+    return policy, cfg, kind

@@ -37,6 +37,7 @@ class TeacherConfig:
 
     clip: str = "arm_wave"
     backbone: str = "mamba"
+    layers: int | None = None  # backbone depth (None: Mamba/Transformer 2, GRU/LSTM 1, MLP 4 hidden layers)
     history: int = 35
     num_envs: int = 64
     steps_per_env: int = 24
@@ -61,6 +62,7 @@ class StudentConfig:
 
     clip: str = "arm_wave"
     backbone: str = "mamba"
+    layers: int | None = None  # backbone depth (None: Mamba/Transformer 2, GRU/LSTM 1, MLP 4 hidden layers)
     history: int = 35
     num_envs: int = 64
     steps_per_env: int = 24
@@ -69,6 +71,7 @@ class StudentConfig:
     masking: bool = True
     mask_prob: float = 0.5  # c
     mask_len: int = 5  # m_max
+    mask_scope: str = "token"  # "token": a masked slot hides the whole token; "proprio": the command stays visible
     observation_noise: bool = True
     beta0: float = 1.0  # DAgger: execute the teacher's action with probability beta (decays to 0)
     beta_iterations: int = 40
@@ -90,6 +93,8 @@ class StudentConfig:
             raise ValueError(f"mask_prob (c) must be in [0, 1], got {self.mask_prob}")
         if not 1 <= self.mask_len <= self.history:
             raise ValueError(f"mask_len must be in [1, history={self.history}], got {self.mask_len}")
+        if self.mask_scope not in ("token", "proprio"):
+            raise ValueError(f"mask_scope must be 'token' or 'proprio', got {self.mask_scope!r}")
         if not 0.0 <= self.beta0 <= 1.0:
             raise ValueError(f"beta0 must be in [0, 1], got {self.beta0}")
 
@@ -102,6 +107,8 @@ def _check_common(cfg) -> None:
 
     if cfg.backbone not in BACKBONES:
         raise ValueError(f"unknown backbone {cfg.backbone!r}; choose one of {sorted(BACKBONES)}")
+    if cfg.layers is not None and not 1 <= cfg.layers <= 16:
+        raise ValueError(f"{type(cfg).__name__}.layers must be in [1, 16] (or None for the default), got {cfg.layers}")
     if cfg.wandb not in ("auto", "disabled", "offline", "online"):
         raise ValueError(f"wandb must be 'auto', 'disabled', 'offline' or 'online', got {cfg.wandb!r}")
 
@@ -126,6 +133,17 @@ PRESETS = {
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
     },
 }
+
+
+def backbone_kwargs(cfg) -> dict:
+    """Constructor overrides for ``cfg.backbone`` from ``cfg.layers`` (empty: the default depth)."""
+    if cfg.layers is None:
+        return {}
+    if cfg.backbone in ("mamba", "transformer"):
+        return {"n_layers": cfg.layers}
+    if cfg.backbone in ("gru", "lstm"):
+        return {"num_layers": cfg.layers}
+    return {"hidden": (512,) * cfg.layers}  # mlp
 
 
 def preset(kind: str, name: str = "cpu", **overrides):

@@ -26,8 +26,10 @@ from robodreamer.training.teacher import batch_statistics, make_env_config, stag
 
 def make_student_policy(cfg: StudentConfig):
     from robodreamer.modules import TemporalPolicy
+    from robodreamer.training.config import backbone_kwargs
 
-    return TemporalPolicy(154, backbone=cfg.backbone, role="student", window=cfg.history)
+    return TemporalPolicy(154, backbone=cfg.backbone, role="student", window=cfg.history, mask_scope=cfg.mask_scope,
+                          backbone_kwargs=backbone_kwargs(cfg))
 
 
 def make_student_env(cfg: StudentConfig, teacher_history: int):

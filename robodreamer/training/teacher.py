@@ -53,8 +53,10 @@ def make_teacher_env(cfg: TeacherConfig, num_envs: int | None = None, seed: int 
 
 def make_teacher_policy(cfg: TeacherConfig):
     from robodreamer.modules import TemporalPolicy
+    from robodreamer.training.config import backbone_kwargs
 
-    return TemporalPolicy(TEACHER_OBS_DIM, backbone=cfg.backbone, role="teacher", window=cfg.history, init_log_std=cfg.init_log_std)
+    return TemporalPolicy(TEACHER_OBS_DIM, backbone=cfg.backbone, role="teacher", window=cfg.history,
+                          init_log_std=cfg.init_log_std, backbone_kwargs=backbone_kwargs(cfg))
 
 
 def teacher_in_keys() -> list:
