@@ -3,6 +3,7 @@
     robodreamer main [--run-dir D] [--preset cpu|paper|smoke] [--resume]  # teacher -> students -> evaluation
     robodreamer train-teacher [--preset cpu|paper|smoke] [--set k=v ...]  # stage I: PPO + consistency
     robodreamer distill --teacher T.pt [--preset ...] [--no-masking]       # stage II: DAgger under masking
+    robodreamer evaluate CKPT [CKPT ...] [--protocols clean mask ...] [--clips A B] [--out DIR]  # report + plots
     robodreamer rollout [--clip NAME] [--policy pd_replay|zero] ...   # env rollout + tracking metrics
     robodreamer convert-motion IN OUT [--input-fps F]                  # CSV / npz -> canonical npz
     robodreamer inspect-motion FILE_OR_BUILTIN                          # fps, ranges, motion filter
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -49,6 +51,35 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
         with open(args.json, "w") as f:
             json.dump({"clip": clip, "results": results}, f, indent=2)
         print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from robodreamer.evaluation.protocols import EvalConfig, parse_protocol
+    from robodreamer.evaluation.suite import load_entries, masking_event_traces, run_suite, write_report
+    from robodreamer.motion import DEFAULT_CLIP
+
+    if not args.checkpoints and not args.baselines:
+        raise ValueError("give at least one checkpoint or --baselines")
+    protocols = [parse_protocol(p).label for p in args.protocols]  # fail fast on a typo
+    entries = load_entries(args.checkpoints, args.names, args.baselines or [])
+    clips = args.clips or [entries[0].clip or DEFAULT_CLIP]
+    cfg = EvalConfig(clip=clips[0], num_envs=args.episodes, seed=args.seed, episode_s=args.seconds,
+                     mask_prob=args.mask_prob, mask_len=args.mask_len, blackout_len=args.blackout_len,
+                     blackout_prob=args.blackout_prob)
+    print(f"evaluate: {len(entries)} policies x {len(protocols)} protocols x {len(clips)} clips, "
+          f"{cfg.num_envs} episodes each (<= {cfg.episode_s:g} s)")
+    suite = run_suite(entries, protocols, clips, cfg)
+    if not args.no_event:
+        suite["event"] = masking_event_traces(entries, clips[0], cfg, start=args.event_start, length=args.event_len)
+    paths = write_report(suite, args.out, plots=not args.no_plots)
+    if args.video:
+        from robodreamer.evaluation.video import render_rollout
+
+        e = entries[0]
+        paths["video"] = render_rollout(e.kind, e.policy, args.video_protocol, cfg, e.history, args.video)
+    for k, v in paths.items():
+        print(f"  {k:10s} {v}")
     return 0
 
 
@@ -140,6 +171,31 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--no-masking", action="store_true", help="distil without masking (the ablation)")
         p.set_defaults(func=fn)
 
+    p = sub.add_parser("evaluate", help="evaluate checkpoints under sensing/simulator protocols: JSON + markdown + plots")
+    p.add_argument("checkpoints", nargs="*", help="teacher.pt / student.pt / latest.pt files")
+    p.add_argument("--names", nargs="*", default=None, help="display names, one per checkpoint (default: run folder)")
+    p.add_argument("--baselines", nargs="*", default=None, choices=["pd_replay", "zero", "windowed_pd_replay"],
+                   help="hand-built policies to add")
+    p.add_argument("--protocols", nargs="+", default=["clean", "mask", "blackout", "chunk:1", "chunk:2", "chunk:3",
+                                                      "chunk:4", "chunk:5", "refine", "sim2sim"],
+                   help="clean | mask[:C[:M]] | blackout[:M[@S,..]] | chunk:K | refine | sim2sim")
+    p.add_argument("--clips", nargs="*", default=None, help="built-in clips or motion files (default: the training clip)")
+    p.add_argument("--episodes", type=int, default=32, help="episodes per policy, protocol and clip")
+    p.add_argument("--seconds", type=float, default=10.0, help="episode length (s)")
+    p.add_argument("--seed", type=int, default=1234)
+    p.add_argument("--mask-prob", type=float, default=0.5, help="mask protocol: c")
+    p.add_argument("--mask-len", type=int, default=5, help="mask protocol: m_max")
+    p.add_argument("--blackout-len", type=int, default=10, help="blackout protocol: m (control steps)")
+    p.add_argument("--blackout-prob", type=float, default=0.02, help="blackout protocol: start probability per step")
+    p.add_argument("--event-start", type=int, default=50, help="masking-event figure: blackout start step")
+    p.add_argument("--event-len", type=int, default=10, help="masking-event figure: blackout length (steps)")
+    p.add_argument("--no-event", action="store_true", help="skip the masking-event figure")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--video", default=None, help="also render the first policy's rollout here (.gif, headless EGL)")
+    p.add_argument("--video-protocol", default="clean")
+    p.add_argument("--out", default="runs/eval", help="output folder")
+    p.set_defaults(func=_cmd_evaluate)
+
     p = sub.add_parser("rollout", help="roll a reference policy on a built-in clip and print tracking metrics")
     p.add_argument("--clip", default=None, help="built-in clip name or motion file (default: the built-in default clip)")
     p.add_argument("--policy", default="all", choices=["all", "pd_replay", "zero"])
@@ -167,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    words = sys.argv[1:] if argv is None else argv
+    if any(w.startswith("--video") for w in words) and "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"  # headless offscreen rendering (docs/evaluation.md); before mujoco loads
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

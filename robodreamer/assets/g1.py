@@ -108,6 +108,8 @@ class G1ModelConfig:
         integrator: MuJoCo integrator name (``implicitfast``, ``euler``, ``rk4``, ``implicit``).
         floor_friction: sliding friction of the floor plane.
         self_collision: whether robot-robot contacts are simulated.
+        kp_scale / kd_scale: multiply every actuator's stiffness / damping (sim-to-sim tests).
+        mass_scale: multiply every robot link's mass and rotational inertia (sim-to-sim tests).
         visuals: keep Menagerie's visual meshes (rendering). Physics-only models drop them
             with the primitive collision set: the compiled model shrinks from ~71 MB to
             well under 1 MB, which matters when every world gets its own randomised copy.
@@ -121,6 +123,9 @@ class G1ModelConfig:
     floor_friction: float = 1.0
     self_collision: bool = True
     visuals: bool = True
+    kp_scale: float = 1.0
+    kd_scale: float = 1.0
+    mass_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.collision not in ("primitive", "mesh"):
@@ -129,6 +134,9 @@ class G1ModelConfig:
             raise ValueError(f"G1ModelConfig.timestep must be > 0 s, got {self.timestep}")
         if self.iterations < 1 or self.ls_iterations < 1:
             raise ValueError("G1ModelConfig.iterations and ls_iterations must be >= 1")
+        for name in ("kp_scale", "kd_scale", "mass_scale", "floor_friction"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"G1ModelConfig.{name} must be > 0, got {getattr(self, name)}")
         names = {"implicitfast", "euler", "rk4", "implicit"}
         if self.integrator not in names:
             raise ValueError(f"G1ModelConfig.integrator must be one of {sorted(names)}, got {self.integrator!r}")
@@ -171,8 +179,9 @@ def build_g1_spec(config: G1ModelConfig | None = None) -> mujoco.MjSpec:
         act.trntype = mujoco.mjtTrn.mjTRN_JOINT
         act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
         act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
-        act.gainprm[0] = float(C.KP[j])
-        act.biasprm[0:3] = [0.0, -float(C.KP[j]), -float(C.KD[j])]
+        kp, kd = float(C.KP[j]) * cfg.kp_scale, float(C.KD[j]) * cfg.kd_scale
+        act.gainprm[0] = kp
+        act.biasprm[0:3] = [0.0, -kp, -kd]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
         act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.forcerange = [-float(C.EFFORT_LIMIT[j]), float(C.EFFORT_LIMIT[j])]
@@ -273,6 +282,10 @@ def _setup_collisions(spec: mujoco.MjSpec, cfg: G1ModelConfig) -> None:
 def load_g1_model(config: G1ModelConfig | None = None) -> mujoco.MjModel:
     """Compile the G1 scene. Body ids 1..30 follow :data:`g1_constants.BODY_NAMES`."""
     model = build_g1_spec(config).compile()
+    scale = (config or G1ModelConfig()).mass_scale
+    if scale != 1.0:  # robot links only (body 0 is the world)
+        model.body_mass[1:] *= scale
+        model.body_inertia[1:] *= scale
     _check_model(model)
     return model
 

@@ -1,20 +1,40 @@
-"""Evaluation of trained (or hand-built) policies on the G1 tracking env under a protocol.
+"""Evaluation protocols (method.md §6): how the sensing or the simulator is degraded at test time.
 
-Protocols so far: ``clean`` (no masking) and ``mask`` (random trailing masking at test time,
-``ContinuousMasking`` with c = ``mask_prob``, m <= ``mask_len``). The env runs the
-evaluation preset: every episode starts at frame 0, no pushes, no reset perturbation,
-startup domain randomisation kept, actor observation noise on (mjlab's evaluate script).
+A protocol is named by a string; ``parse_protocol`` turns it into a :class:`Protocol`:
+
+=================  ======================================================================
+``clean``          the policy's own window, nothing hidden (the actor noise stays on)
+``mask``           random trailing masking (:class:`ContinuousMasking`): per episode
+                   rho ~ U(0, c), each step an activated env hides its last m ~ U{1..m_max}
+                   slots. ``mask:C`` or ``mask:C:M`` set c and m_max (default: EvalConfig)
+``blackout``       the observation stream drops for m consecutive control steps
+                   (:class:`SensorBlackout`); random starts with probability
+                   ``blackout_prob`` per step, or scripted ones: ``blackout:M`` sets m,
+                   ``blackout:M@S1,S2`` drops m steps starting at steps S1, S2 of each episode
+``chunk:K``        explicit action chunking (K = 1..5): one forward every K steps, its K
+                   actions executed without new observations (reduced sensing frequency)
+``refine``         implicit refinement: mean of the predicted (a_{t-1}, a_t, a_{t+1})
+``sim2sim``        clean sensing in a perturbed MuJoCo configuration (:class:`Sim2SimConfig`)
+=================  ======================================================================
+
+The env runs the evaluation preset: every episode starts at frame 0, no pushes, no reset
+perturbation, startup domain randomisation kept, actor observation noise on (mjlab's
+evaluate script).
 
 Policy kinds:
 - ``"student"``: a 154-d TemporalPolicy on the (noisy) policy window;
-- ``"teacher"``: a 440-d TemporalPolicy on the clean teacher window (under ``mask`` the
-  same masking is applied to its window, fed as [M] tokens it never trained with);
-- ``"pd_replay"``, ``"zero"``: the hand-built baselines of ``robodreamer.modules.baseline_policies``.
+- ``"teacher"``: a 440-d TemporalPolicy on the clean teacher window (under ``mask`` /
+  ``blackout`` the same hiding is applied to its window, fed as [M] tokens it never
+  trained with);
+- ``"pd_replay"``, ``"zero"``: the hand-built baselines of ``robodreamer.modules.baseline_policies``
+  (they read the current observation directly, so masking cannot affect them);
+- ``"windowed_pd_replay"``: PD replay read from the policy *window* with no notion of [M]
+  (a masked last slot gives the default pose): the simplest policy that masking hurts.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torchrl.envs import Compose, TransformedEnv
@@ -22,63 +42,198 @@ from torchrl.envs import Compose, TransformedEnv
 from robodreamer import keys
 from robodreamer.evaluation.rollout import EpisodeStats, evaluate_policy
 
-PROTOCOLS = ("clean", "mask")
+PROTOCOLS = ("clean", "mask", "blackout", "chunk", "refine", "sim2sim")
+WINDOWED_KINDS = ("student", "teacher", "windowed_pd_replay")
+
+
+@dataclass
+class Sim2SimConfig:
+    """The perturbed simulator of the ``sim2sim`` protocol (train in the default MuJoCo
+    configuration, test in this one). Every field differs from training on purpose:
+
+    Attributes:
+        foot_friction: startup range of the foot sliding friction (training: U(0.3, 1.2)).
+        integrator: MuJoCo integrator (training: ``implicitfast``).
+        iterations / ls_iterations: Newton solver iterations (training: 10 / 20).
+        kp_scale / kd_scale: every actuator's stiffness / damping multiplied (training: 1).
+        mass_scale: every link's mass and inertia multiplied (training: 1).
+        delay_substeps: actuation delay drawn per episode in [min, max] 5-ms physics
+            substeps; (4, 6) = 20-30 ms, the real G1's 18-30 ms (training: none).
+    """
+
+    foot_friction: tuple[float, float] = (0.25, 0.5)
+    integrator: str = "euler"
+    iterations: int = 4
+    ls_iterations: int = 8
+    kp_scale: float = 0.9
+    kd_scale: float = 1.2
+    mass_scale: float = 1.1
+    delay_substeps: tuple[int, int] = (4, 6)
+
+    def apply(self, env_cfg) -> None:
+        """Write the perturbation into a ``G1TrackingConfig`` (in place)."""
+        from robodreamer.envs.mdp.events import ActionDelayConfig
+
+        m = env_cfg.model
+        m.integrator, m.iterations, m.ls_iterations = self.integrator, self.iterations, self.ls_iterations
+        m.kp_scale, m.kd_scale, m.mass_scale = self.kp_scale, self.kd_scale, self.mass_scale
+        m.__post_init__()
+        env_cfg.events.domain_randomization.foot_friction = tuple(self.foot_friction)
+        env_cfg.events.action_delay = ActionDelayConfig(*self.delay_substeps)
 
 
 @dataclass
 class EvalConfig:
     clip: str = "arm_wave"
-    num_envs: int = 32
+    num_envs: int = 32  # = episodes per (policy, protocol, clip)
     seed: int = 1234
-    mask_prob: float = 0.5
-    mask_len: int = 5
+    mask_prob: float = 0.5  # c of the ``mask`` protocol
+    mask_len: int = 5  # m_max of the ``mask`` protocol
+    blackout_prob: float = 0.02  # per-step start probability of a random blackout (~1 per second)
+    blackout_len: int = 10  # m of the ``blackout`` protocol (control steps: 200 ms)
     episode_s: float = 10.0
     observation_noise: bool = True
+    sim2sim: Sim2SimConfig = field(default_factory=Sim2SimConfig)
 
 
-def make_eval_env(cfg: EvalConfig, kind: str, protocol: str, history: int):
-    """The transformed evaluation env for a policy ``kind`` under ``protocol``."""
+@dataclass(frozen=True)
+class Protocol:
+    """A parsed protocol: ``name`` in PROTOCOLS plus its parameters (None = EvalConfig's)."""
+
+    name: str
+    chunk: int = 1
+    mask_prob: float | None = None
+    mask_len: int | None = None
+    blackout_len: int | None = None
+    blackout_schedule: tuple[int, ...] | None = None
+
+    @property
+    def label(self) -> str:
+        if self.name == "chunk":
+            return f"chunk:{self.chunk}"
+        if self.name == "mask" and self.mask_prob is not None:
+            return f"mask:{self.mask_prob:g}" + (f":{self.mask_len}" if self.mask_len is not None else "")
+        if self.name == "blackout" and self.blackout_len is not None:
+            s = f"blackout:{self.blackout_len}"
+            return s + ("@" + ",".join(map(str, self.blackout_schedule)) if self.blackout_schedule else "")
+        return self.name
+
+
+def parse_protocol(spec: str | Protocol) -> Protocol:
+    """``"clean" | "mask[:C[:M]]" | "blackout[:M[@S1,S2..]]" | "chunk:K" | "refine" | "sim2sim"``."""
+    if isinstance(spec, Protocol):
+        return spec
+    name, _, arg = str(spec).strip().partition(":")
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {spec!r}; choose from clean, mask[:C[:M]], blackout[:M[@S,..]], "
+                         "chunk:K, refine, sim2sim")
+    try:
+        if name == "chunk":
+            if not arg:
+                raise ValueError("chunk needs a size: chunk:K")
+            k = int(arg)
+            if not 1 <= k <= 16:
+                raise ValueError(f"chunk size must be in [1, 16], got {k}")
+            return Protocol("chunk", chunk=k)
+        if name == "mask" and arg:
+            parts = arg.split(":")
+            c = float(parts[0])
+            m = int(parts[1]) if len(parts) > 1 else None
+            if not 0.0 <= c <= 1.0 or (m is not None and m < 1):
+                raise ValueError("mask:C:M needs 0 <= C <= 1 and M >= 1")
+            return Protocol("mask", mask_prob=c, mask_len=m)
+        if name == "blackout" and arg:
+            m_str, _, sched = arg.partition("@")
+            m = int(m_str)
+            if m < 1:
+                raise ValueError("blackout length must be >= 1")
+            starts = tuple(int(s) for s in sched.split(",")) if sched else None
+            if starts and min(starts) < 0:
+                raise ValueError("blackout start steps must be >= 0")
+            return Protocol("blackout", blackout_len=m, blackout_schedule=starts)
+    except ValueError as exc:
+        raise ValueError(f"bad protocol {spec!r}: {exc}") from None
+    if arg:
+        raise ValueError(f"protocol {name!r} takes no argument, got {spec!r}")
+    return Protocol(name)
+
+
+def window_keys(kind: str):
+    """(obs key, window key, valid key, mask key) of a policy kind."""
+    if kind == "teacher":
+        return keys.TEACHER_OBS, keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID, keys.TEACHER_WINDOW_MASK
+    return keys.POLICY_OBS, keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK
+
+
+def make_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history: int):
+    """The transformed evaluation env for a policy ``kind`` under ``protocol``.
+
+    Returns ``(env, (window_key, valid_key, mask_key))``.
+    """
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
-    from robodreamer.envs.transforms import ContinuousMasking, HistoryWindow
+    from robodreamer.envs.transforms import ContinuousMasking, HistoryWindow, SensorBlackout
 
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; choose one of {PROTOCOLS}")
+    p = parse_protocol(protocol)
     env_cfg = G1TrackingConfig.evaluation(num_envs=cfg.num_envs, seed=cfg.seed)
     env_cfg.observation_noise = cfg.observation_noise
     env_cfg.terminations.episode_length_s = cfg.episode_s
+    if p.name == "sim2sim":
+        cfg.sim2sim.apply(env_cfg)
     base = G1TrackingEnv(env_cfg, cfg.clip)
-    if kind == "teacher":
-        window, valid, mask = keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID, keys.TEACHER_WINDOW_MASK
-        src = keys.TEACHER_OBS
-    else:
-        window, valid, mask = keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK
-        src = keys.POLICY_OBS
-    transforms = [HistoryWindow(src, window, history)]
-    transforms.append(ContinuousMasking(window, mask, max_prob=cfg.mask_prob, max_len=min(cfg.mask_len, history),
-                                        enabled=protocol == "mask", seed=cfg.seed, valid_key=valid))
+    src, window, valid, mask = window_keys(kind)
+    c = cfg.mask_prob if p.mask_prob is None else p.mask_prob
+    m = cfg.mask_len if p.mask_len is None else p.mask_len
+    transforms = [
+        HistoryWindow(src, window, history),
+        ContinuousMasking(window, mask, max_prob=c, max_len=min(m, history), enabled=p.name == "mask",
+                          seed=cfg.seed, valid_key=valid),
+    ]
+    if p.name == "blackout":
+        length = cfg.blackout_len if p.blackout_len is None else p.blackout_len
+        scripted = p.blackout_schedule is not None
+        transforms.append(SensorBlackout(window, mask, prob=0.0 if scripted else cfg.blackout_prob, length=length,
+                                         seed=cfg.seed, schedule=list(p.blackout_schedule or ())))
     return TransformedEnv(base, Compose(*transforms)), (window, valid, mask)
 
 
-def policy_module_for(kind: str, policy, in_keys):
-    """A deterministic TorchRL policy (td -> td with ``"action"``)."""
+def make_eval_policy(kind: str, policy, protocol: str | Protocol, in_keys):
+    """A deterministic TorchRL policy (td -> td with ``"action"``) for ``protocol``."""
     from robodreamer.modules import make_policy_module
-    from robodreamer.modules.baseline_policies import PDReplayPolicy, ZeroPolicy
+    from robodreamer.modules.baseline_policies import PDReplayPolicy, WindowedPDReplay, ZeroPolicy
+    from robodreamer.modules.inference import ChunkedPolicy, RefinedPolicy
 
+    p = parse_protocol(protocol)
     if kind == "pd_replay":
         return PDReplayPolicy()
     if kind == "zero":
         return ZeroPolicy()
+    if kind == "windowed_pd_replay":
+        policy = WindowedPDReplay()
+    elif kind not in ("student", "teacher"):
+        raise ValueError(f"unknown policy kind {kind!r}; choose from student, teacher, pd_replay, zero, windowed_pd_replay")
+    window, valid, mask = in_keys
+    if p.name == "chunk" or kind == "windowed_pd_replay" and p.name != "refine":  # chunk:1 = plain
+        return ChunkedPolicy(policy, chunk_size=p.chunk, window_key=window, valid_key=valid, mask_key=mask)
+    if p.name == "refine":
+        return RefinedPolicy(policy, window_key=window, valid_key=valid, mask_key=mask)
     return make_policy_module(policy, in_keys=list(in_keys))
 
 
+def policy_module_for(kind: str, policy, in_keys):
+    """Plain-inference policy module (kept for callers of the first API)."""
+    return make_eval_policy(kind, policy, "clean", in_keys)
+
+
 @torch.no_grad()
-def evaluate(kind: str, policy, protocol: str, cfg: EvalConfig, history: int = 35) -> EpisodeStats:
+def evaluate(kind: str, policy, protocol: str | Protocol, cfg: EvalConfig, history: int = 35,
+             record_trace: tuple[str, ...] = ()) -> EpisodeStats:
     """One episode per env of ``policy`` (a TemporalPolicy, or None for the baselines)."""
-    env, in_keys = make_eval_env(cfg, kind, protocol, history)
-    module = policy_module_for(kind, policy, in_keys)
     if policy is not None:
         policy.eval()
+        history = getattr(policy, "window", history) if kind in ("student", "teacher") else history
+    env, in_keys = make_eval_env(cfg, kind, protocol, history)
+    module = make_eval_policy(kind, policy, protocol, in_keys)
     try:
-        return evaluate_policy(env, module)
+        return evaluate_policy(env, module, record_trace=record_trace)
     finally:
         env.close()

@@ -3,20 +3,63 @@
 Each of the N envs runs exactly one episode (from its reset until its first done or the
 time-out). Metrics are averaged over the steps the episode is alive, then over episodes
 (mjlab's evaluation convention); success = reached the time-out without a failure.
+
+Confidence intervals: every reported mean comes with a 95 % interval over episodes,
+``mean ± t_{0.975, n-1} · std / sqrt(n)`` (Student t; episodes are independent draws of
+the startup randomisation and noise). ``EpisodeStats.per_episode`` keeps the raw values so
+reports from several runs can be pooled.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import math
+from dataclasses import asdict, dataclass, field
 
 import torch
+
 from robodreamer import keys
 from robodreamer.envs.mdp.metrics import METRIC_NAMES
+
+#: Report fields in the paper's units, from the SI per-episode values (name -> (metric, factor)).
+PAPER_UNITS = {
+    "mpkpe_mm": ("mpkpe", 1000.0),  # mm
+    "r_mpkpe_mm": ("r_mpkpe", 1000.0),
+    "mpjpe": ("mpjpe", 1000.0),  # rad x 1000 (the paper's "mm" on DoF rotations)
+    "vel": ("vel", 1.0),  # m/s
+    "yaw_vel": ("yaw_vel", 1.0),  # rad/s
+}
+
+
+def t_quantile_975(dof: int) -> float:
+    """Two-sided 95 % Student-t quantile for ``dof`` degrees of freedom (table + normal tail)."""
+    table = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
+             10: 2.228, 12: 2.179, 15: 2.131, 20: 2.086, 25: 2.060, 30: 2.042, 40: 2.021, 60: 2.000, 120: 1.980}
+    if dof < 1:
+        return float("nan")
+    best = max(k for k in table if k <= dof)
+    return table[best] if dof <= 120 else 1.960
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """``(mean, half-width of the 95 % CI)`` of a 1-D sequence (half-width 0 for one value)."""
+    v = torch.as_tensor(values, dtype=torch.float64).flatten()
+    if v.numel() == 0:
+        return float("nan"), float("nan")
+    if v.numel() == 1:
+        return float(v[0]), 0.0
+    return float(v.mean()), t_quantile_975(v.numel() - 1) * float(v.std()) / math.sqrt(v.numel())
 
 
 @dataclass
 class EpisodeStats:
-    """Aggregated results of one evaluation (SI units; see ``to_report`` for paper units)."""
+    """Aggregated results of one evaluation (SI units; see ``to_report`` for paper units).
+
+    ``per_episode`` holds one value per episode for every metric (SI, averaged over the
+    episode's alive steps) and for ``episode_length`` (steps), ``success`` (0/1),
+    ``return`` and ``smoothness`` (mean ‖a_t − a_{t−1}‖₂ over the episode, in raw action
+    units). ``trace`` (when recorded) is ``{metric: (T, N) per-step values}`` with NaN
+    after an episode ended.
+    """
 
     num_episodes: int
     success_rate: float
@@ -24,50 +67,104 @@ class EpisodeStats:
     metrics: dict[str, float]  # per-step metric means (m, rad, m/s, rad/s)
     metrics_std: dict[str, float]  # std over episodes
     return_mean: float
+    per_episode: dict[str, list[float]] = field(default_factory=dict)
+    trace: dict[str, list[list[float]]] | None = None
 
     def to_report(self) -> dict[str, float]:
-        """Flat dict in the paper's units: mpkpe_mm, mpjpe (rad x 1000), vel (m/s), yaw_vel (rad/s)."""
+        """Flat dict in the paper's units (mpkpe_mm, mpjpe = rad x 1000, vel m/s, yaw_vel
+        rad/s) plus success_rate, episode_length, return, smoothness, and ``<name>_ci``: the
+        half-width of each one's 95 % CI over episodes (when per-episode values are kept)."""
         m = self.metrics
-        return {
+        out = {
+            "num_episodes": self.num_episodes,
             "success_rate": self.success_rate,
             "episode_length": self.episode_length,
-            "mpkpe_mm": 1000.0 * m["mpkpe"],
-            "r_mpkpe_mm": 1000.0 * m["r_mpkpe"],
-            "mpjpe": 1000.0 * m["mpjpe"],
-            "vel": m["vel"],
-            "yaw_vel": m["yaw_vel"],
+            **{name: factor * m[metric] for name, (metric, factor) in PAPER_UNITS.items()},
             "return": self.return_mean,
         }
+        pe = self.per_episode
+        if pe:
+            out["smoothness"] = mean_ci(pe["smoothness"])[0]
+            for name, (metric, factor) in PAPER_UNITS.items():
+                out[name + "_ci"] = factor * mean_ci(pe[metric])[1]
+            for name, src in (("success_rate", "success"), ("episode_length", "episode_length"),
+                              ("return", "return"), ("smoothness", "smoothness")):
+                out[name + "_ci"] = mean_ci(pe[src])[1]
+        return out
 
     def as_dict(self) -> dict:
         return asdict(self)
 
+    @staticmethod
+    def pool(stats: list["EpisodeStats"]) -> "EpisodeStats":
+        """One ``EpisodeStats`` over the episodes of several (e.g. one per clip)."""
+        if not stats:
+            raise ValueError("nothing to pool")
+        if any(not s.per_episode for s in stats):
+            raise ValueError("pooling needs per-episode values")
+        pe = {k: [v for s in stats for v in s.per_episode[k]] for k in stats[0].per_episode}
+        return stats_from_episodes(pe)
+
+
+def stats_from_episodes(pe: dict[str, list[float]], trace=None) -> EpisodeStats:
+    n = len(pe["episode_length"])
+    std = lambda k: float(torch.tensor(pe[k], dtype=torch.float64).std()) if n > 1 else 0.0  # noqa: E731
+    mean = lambda k: float(torch.tensor(pe[k], dtype=torch.float64).mean())  # noqa: E731
+    return EpisodeStats(
+        num_episodes=n,
+        success_rate=mean("success"),
+        episode_length=mean("episode_length"),
+        metrics={k: mean(k) for k in METRIC_NAMES},
+        metrics_std={k: std(k) for k in METRIC_NAMES},
+        return_mean=mean("return"),
+        per_episode=pe,
+        trace=trace,
+    )
+
 
 @torch.no_grad()
-def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = False) -> EpisodeStats:
+def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = False,
+                    record_trace: tuple[str, ...] = ()) -> EpisodeStats:
     """Run ``policy`` on ``env`` (batch (N,)) until every env has finished one episode.
 
     Args:
         env: a TorchRL env (possibly transformed) whose outputs carry ``("metrics", name)``.
         policy: callable td -> td writing ``"action"``.
         max_steps: cap on control steps (default: the env's episode length).
+        record_trace: metric names whose per-step values (T, N) to keep (NaN once an
+            episode has ended), e.g. ``("mpkpe",)`` for error-over-time plots.
     """
     base = env.base_env if hasattr(env, "base_env") else env
     n = base.cfg.num_envs
     max_steps = max_steps or base.cfg.max_episode_steps
+    for name in record_trace:
+        if name not in METRIC_NAMES:
+            raise ValueError(f"unknown metric {name!r} to trace; choose from {METRIC_NAMES}")
     td = env.reset()
     alive = torch.ones(n, dtype=torch.bool)
     length = torch.zeros(n)
     success = torch.zeros(n, dtype=torch.bool)
     ret = torch.zeros(n)
     sums = {k: torch.zeros(n) for k in METRIC_NAMES}
+    smooth_sum, smooth_count = torch.zeros(n), torch.zeros(n)
+    prev_action = None
+    trace = {k: [] for k in record_trace}
     for t in range(max_steps):
         td = policy(td)
+        action = td.get(keys.ACTION).reshape(n, -1).clone()
+        if prev_action is not None:
+            smooth_sum += alive.float() * (action - prev_action).norm(dim=-1)
+            smooth_count += alive.float()
+        prev_action = action
         td, td_root = env.step_and_maybe_reset(td)
         nxt = td.get("next")
         a = alive.float()
         for k in METRIC_NAMES:
             sums[k] += a * nxt.get((keys.METRICS, k)).reshape(n)
+        for k in record_trace:
+            v = nxt.get((keys.METRICS, k)).reshape(n).clone()
+            v[~alive] = float("nan")
+            trace[k].append(v.tolist())
         ret += a * nxt.get(keys.REWARD).reshape(n)
         length += a
         term = nxt.get(keys.TERMINATED).reshape(n)
@@ -80,12 +177,9 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
             break
         td = td_root
     success |= alive & (length >= base.cfg.max_episode_steps)
-    per_ep = {k: sums[k] / length.clamp_min(1) for k in METRIC_NAMES}
-    return EpisodeStats(
-        num_episodes=n,
-        success_rate=float(success.float().mean()),
-        episode_length=float(length.mean()),
-        metrics={k: float(v.mean()) for k, v in per_ep.items()},
-        metrics_std={k: float(v.std()) if n > 1 else 0.0 for k, v in per_ep.items()},
-        return_mean=float(ret.mean()),
-    )
+    pe = {k: (sums[k] / length.clamp_min(1)).tolist() for k in METRIC_NAMES}
+    pe["episode_length"] = length.tolist()
+    pe["success"] = success.float().tolist()
+    pe["return"] = ret.tolist()
+    pe["smoothness"] = (smooth_sum / smooth_count.clamp_min(1)).tolist()
+    return stats_from_episodes(pe, trace=trace or None)

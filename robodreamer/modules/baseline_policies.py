@@ -48,3 +48,27 @@ class ZeroPolicy(TensorDictModuleBase):
         obs = td.get(self.in_keys[0])
         td.set(self.out_keys[0], torch.zeros(obs.shape[:-1] + (C.NUM_JOINTS,), dtype=obs.dtype))
         return td
+
+
+class WindowedPDReplay(torch.nn.Module):
+    """PD replay with the windowed TemporalPolicy contract and no notion of [M].
+
+    ``forward(window (..., L, 154), valid (..., L), mask (..., L) | None) -> (..., L, 29)``:
+    the action at slot ``j`` is the PD replay action of slot ``j``'s command,
+    ``(q̂_j − q_default) / scale``; a masked slot gives 0 (the default pose), as a policy
+    that never saw [M] has nothing to fall back on. Unmasked, its last-slot action equals
+    :class:`PDReplayPolicy`'s; it is the reference "unmasked policy" of the evaluation tests
+    and works with the chunked / refined inference wrappers.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("default", torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32))
+        self.register_buffer("scale", torch.tensor(C.ACTION_SCALE, dtype=torch.float32))
+
+    def forward(self, window: torch.Tensor, valid: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
+        action = (window[..., : C.NUM_JOINTS] - self.default) / self.scale
+        if mask is not None:
+            action = action * (~mask.bool()).unsqueeze(-1).to(action.dtype)
+        return action

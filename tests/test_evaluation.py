@@ -1,0 +1,186 @@
+"""Evaluation protocols, confidence intervals, the suite report, plots and the video path.
+
+Orderings are checked on hand-built policies whose behaviour under each protocol is known:
+PD replay reads the current observation directly (sensing protocols cannot change it);
+windowed PD replay reads its window and has no notion of [M] (masking must hurt it).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from robodreamer.evaluation.protocols import EvalConfig, Protocol, Sim2SimConfig, evaluate, parse_protocol
+from robodreamer.evaluation.rollout import EpisodeStats, mean_ci, t_quantile_975
+
+
+def test_parse_protocol_labels_and_errors():
+    assert parse_protocol("clean") == Protocol("clean")
+    assert parse_protocol("chunk:3").chunk == 3 and parse_protocol("chunk:3").label == "chunk:3"
+    p = parse_protocol("mask:0.3:4")
+    assert (p.mask_prob, p.mask_len, p.label) == (0.3, 4, "mask:0.3:4")
+    b = parse_protocol("blackout:10@20,60")
+    assert (b.blackout_len, b.blackout_schedule, b.label) == (10, (20, 60), "blackout:10@20,60")
+    for bad in ("chunk", "chunk:0", "chunk:x", "mask:2", "blackout:0", "refine:2", "noise", "sim2sim:1"):
+        with pytest.raises(ValueError):
+            parse_protocol(bad)
+
+
+def test_mean_ci_is_the_student_t_interval():
+    v = [1.0, 2.0, 3.0, 4.0, 6.0]
+    mean, half = mean_ci(v)
+    std = torch.tensor(v, dtype=torch.float64).std().item()
+    assert mean == pytest.approx(3.2)
+    assert half == pytest.approx(2.776 * std / math.sqrt(5))
+    assert mean_ci([7.0]) == (7.0, 0.0)
+    assert t_quantile_975(1000) == pytest.approx(1.96)
+    pooled = EpisodeStats.pool([_fake_stats([1.0, 2.0]), _fake_stats([3.0])])
+    assert pooled.num_episodes == 3 and pooled.episode_length == pytest.approx(2.0)
+
+
+def _fake_stats(lengths):
+    from robodreamer.envs.mdp.metrics import METRIC_NAMES
+    from robodreamer.evaluation.rollout import stats_from_episodes
+
+    n = len(lengths)
+    pe = {k: [0.1] * n for k in METRIC_NAMES}
+    pe.update({"episode_length": lengths, "success": [0.0] * n, "return": [1.0] * n, "smoothness": [0.0] * n})
+    return stats_from_episodes(pe)
+
+
+SHORT = dict(num_envs=3, episode_s=0.8)  # 40 steps: before PD replay falls (~60 steps)
+
+
+def _arms_forward_clip():
+    """1.5 s standing with both shoulders pitched 0.3 rad forward of the default pose: a
+    reference that differs from the default pose from frame 0 on, so a policy that falls
+    back to the default pose on [M] pays for it in E_mpjpe (PD replay survives all 40 steps)."""
+    import numpy as np
+
+    from robodreamer.assets import g1_constants as C
+    from robodreamer.motion.builtin import place_root
+    from robodreamer.motion.convert import clip_from_qpos
+
+    q = np.tile(np.asarray(C.DEFAULT_JOINT_POS, dtype=np.float64), (75, 1))
+    for side in ("left", "right"):
+        q[:, C.JOINT_NAMES.index(f"{side}_shoulder_pitch_joint")] -= 0.3
+    return clip_from_qpos(place_root(q, np.ones((75, 2))), 50.0, "arms_forward")
+
+
+def _report(kind, protocol, clip="squat", history=10, **kw):
+    return evaluate(kind, None, protocol, EvalConfig(clip=clip, **{**SHORT, **kw}), history=history).to_report()
+
+
+def test_sensing_protocols_do_not_change_pd_replay():
+    """PD replay reads the current observation, not the window: masking and blackouts
+    must leave it exactly unchanged (same seeds), i.e. 'blackout makes PD replay no worse'."""
+    clean = _report("pd_replay", "clean")
+    for proto in ("mask", "blackout", "blackout:5@10"):
+        assert _report("pd_replay", proto) == clean, proto
+    # and the windowed variant, unmasked, is the same policy
+    assert _report("windowed_pd_replay", "clean") == clean
+    assert _report("windowed_pd_replay", "chunk:1") == clean
+
+
+def test_masking_and_chunking_hurt_a_policy_without_mask_training():
+    clip = _arms_forward_clip()
+    clean = _report("windowed_pd_replay", "clean", clip)
+    masked = _report("windowed_pd_replay", "mask:1.0:5", clip)
+    chunked = _report("windowed_pd_replay", "chunk:4", clip)
+    for name, rep in (("mask", masked), ("chunk:4", chunked)):
+        assert rep["mpjpe"] > clean["mpjpe"] + 1.0, name  # joint error (rad x 1000) grows
+        assert rep["smoothness"] > clean["smoothness"], name  # and the actions jump
+    # a 10-step blackout from step 15: the joint error during it grows, identical before it
+    cfg = EvalConfig(clip=clip, **SHORT)
+    traces = [torch.tensor(evaluate("windowed_pd_replay", None, p, cfg, history=10, record_trace=("mpjpe",))
+                           .trace["mpjpe"]).mean(1) for p in ("clean", "blackout:10@15")]
+    assert torch.equal(traces[0][:15], traces[1][:15])
+    assert traces[1][16:26].mean() > traces[0][16:26].mean() + 0.005  # rad (0.0097 measured)
+
+
+def test_sim2sim_perturbs_the_simulator():
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.assets import g1_constants as C
+
+    cfg = G1TrackingConfig.evaluation(num_envs=1)
+    s = Sim2SimConfig()
+    s.apply(cfg)
+    env = G1TrackingEnv(cfg, "stand")
+    nominal = G1TrackingEnv(G1TrackingConfig.evaluation(num_envs=1), "stand")
+    try:
+        assert env.model.actuator_gainprm[:, 0] == pytest.approx(s.kp_scale * torch.tensor(C.KP).numpy())
+        assert env.model.actuator_biasprm[:, 2] == pytest.approx(-s.kd_scale * torch.tensor(C.KD).numpy())
+        assert env.model.body_mass[1:].sum() == pytest.approx(s.mass_scale * nominal.model.body_mass[1:].sum())
+        assert env.model.opt.iterations == s.iterations
+        assert cfg.events.action_delay.min_substeps == 4 and cfg.events.action_delay.max_substeps == 6
+    finally:
+        env.close()
+        nominal.close()
+    assert _report("pd_replay", "sim2sim") != _report("pd_replay", "clean")
+
+
+def test_suite_writes_json_markdown_and_headless_plots(tmp_path):
+    from robodreamer.evaluation.suite import PolicyEntry, masking_event_traces, run_suite, write_report
+
+    entries = [PolicyEntry("pd_replay", "pd_replay"), PolicyEntry("windowed", "windowed_pd_replay", history=6)]
+    cfg = EvalConfig(num_envs=2, episode_s=0.3)
+    suite = run_suite(entries, ["clean", "mask", "chunk:1", "chunk:2"], ["stand", "squat"], cfg, progress=False)
+    assert set(suite["results"]["windowed"]) == {"clean", "mask", "chunk:1", "chunk:2"}
+    assert set(suite["results"]["pd_replay"]) == {"clean", "mask"}  # chunking needs a windowed policy
+    rec = suite["results"]["windowed"]["clean"]
+    assert set(rec["per_clip"]) == {"stand", "squat"} and rec["overall"]["num_episodes"] == 4
+    suite["event"] = masking_event_traces(entries, "squat", cfg, start=5, length=3)
+    tr = suite["event"]["traces"]["windowed"]
+    assert len(tr["clean"]) == len(tr["event"]) == 15
+    assert tr["clean"][:6] == tr["event"][:6]  # identical until the blackout starts to matter
+    paths = write_report(suite, tmp_path)
+    data = json.loads(paths["json"].read_text())
+    assert data["clips"] == ["stand", "squat"]
+    md = paths["markdown"].read_text()
+    assert "| windowed | chunk:2 |" in md and "## Clip `squat`" in md
+    for key in ("protocols", "chunking", "event"):
+        assert paths[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", key
+
+
+def _tiny_student_checkpoint(path):
+    from robodreamer.training.checkpoint import save_checkpoint
+    from robodreamer.training.config import StudentConfig
+    from robodreamer.training.student import make_student_policy
+
+    cfg = StudentConfig(history=6, mask_len=3, clip="stand")
+    save_checkpoint(path, modules={"policy": make_student_policy(cfg)}, optimizer=None, config=cfg, step=0,
+                    extra={"kind": "student"})
+    return path
+
+
+def test_cli_evaluate_checkpoint_and_video(tmp_path):
+    ckpt = _tiny_student_checkpoint(tmp_path / "student.pt")
+    out = tmp_path / "eval"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("MUJOCO_GL", None)
+    proc = subprocess.run(
+        [sys.executable, "-m", "robodreamer.cli", "evaluate", str(ckpt), "--names", "student", "--baselines", "pd_replay",
+         "--episodes", "2", "--seconds", "0.3", "--protocols", "clean", "chunk:2", "refine", "--no-event",
+         "--out", str(out), "--video", str(out / "roll.gif")],
+        capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads((out / "results.json").read_text())
+    assert set(data["results"]["student"]) == {"clean", "chunk:2", "refine"}
+    assert data["policies"]["student"]["kind"] == "student"
+    assert (out / "roll.gif").read_bytes()[:6] == b"GIF89a"
+
+
+def test_cli_evaluate_rejects_bad_input(tmp_path, capsys):
+    from robodreamer.cli import main
+
+    assert main(["evaluate", "--baselines", "pd_replay", "--protocols", "chunk:0", "--out", str(tmp_path)]) == 2
+    assert "bad protocol" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert main(["evaluate", "--out", str(tmp_path)]) == 2
