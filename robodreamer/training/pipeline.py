@@ -23,7 +23,9 @@ from pathlib import Path
 
 import torch
 
-from robodreamer.evaluation.protocols import PROTOCOLS, EvalConfig, evaluate
+from robodreamer.evaluation.protocols import EvalConfig, evaluate
+
+MAIN_JOB_PROTOCOLS = ("clean", "mask")  # the full set: robodreamer evaluate (docs/evaluation.md)
 from robodreamer.training.config import StudentConfig, TeacherConfig, preset
 from robodreamer.training.student import distill_student, load_student, make_student_policy
 from robodreamer.training.teacher import load_teacher, train_teacher
@@ -84,7 +86,7 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
     results = {}
     for name, (kind, pol, hist) in policies.items():
         results[name] = {}
-        for protocol in PROTOCOLS:
+        for protocol in MAIN_JOB_PROTOCOLS:
             stats = evaluate(kind, pol, protocol, ecfg, history=hist)
             results[name][protocol] = stats.to_report()
             r = results[name][protocol]
