@@ -4,6 +4,7 @@
     robodreamer train-teacher [--preset cpu|paper|smoke] [--set k=v ...]  # stage I: PPO + consistency
     robodreamer distill --teacher T.pt [--preset ...] [--no-masking]       # stage II: DAgger under masking
     robodreamer evaluate CKPT [CKPT ...] [--protocols clean mask ...] [--clips A B] [--out DIR]  # report + plots
+    robodreamer experiment NAME [--scale cpu|paper|smoke] [--clips A B] [--teacher CLIP=PATH]  # a paper table
     robodreamer rollout [--clip NAME] [--policy pd_replay|zero] ...   # env rollout + tracking metrics
     robodreamer convert-motion IN OUT [--input-fps F]                  # CSV / npz -> canonical npz
     robodreamer inspect-motion FILE_OR_BUILTIN                          # fps, ranges, motion filter
@@ -80,6 +81,23 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         paths["video"] = render_rollout(e.kind, e.policy, args.video_protocol, cfg, e.history, args.video)
     for k, v in paths.items():
         print(f"  {k:10s} {v}")
+    return 0
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from robodreamer.training.experiments import run_experiment
+
+    teachers = {}
+    for item in args.teacher or []:
+        clip, sep, path = item.partition("=")
+        if not sep:
+            raise ValueError(f"--teacher takes CLIP=PATH, got {item!r}")
+        teachers[clip] = path
+    clips = args.clips or ["arm_wave", "squat"]
+    out = args.out or f"runs/experiments/{args.name}"
+    run_experiment(args.name, out, clips, scale=args.scale, teachers=teachers, variants=args.variants,
+                   set_student=args.set_student or [], set_teacher=args.set_teacher or [], episodes=args.episodes,
+                   train_only=args.train_only)
     return 0
 
 
@@ -195,6 +213,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video-protocol", default="clean")
     p.add_argument("--out", default="runs/eval", help="output folder")
     p.set_defaults(func=_cmd_evaluate)
+
+    from robodreamer.training.experiments import EXPERIMENTS
+
+    p = sub.add_parser("experiment", help="train + evaluate one of the paper's comparisons, write its table (recipes/README.md)")
+    p.add_argument("name", choices=sorted(EXPERIMENTS))
+    p.add_argument("--scale", default="cpu", choices=["cpu", "paper", "smoke"],
+                   help="cpu: shared teacher per clip, 40-iteration students; paper: the paper's budgets")
+    p.add_argument("--clips", nargs="*", default=None, help="default: arm_wave squat")
+    p.add_argument("--teacher", nargs="*", metavar="CLIP=PATH", help="reuse a trained teacher for a clip")
+    p.add_argument("--variants", nargs="*", default=None, help="only these rows")
+    p.add_argument("--episodes", type=int, default=None, help="evaluation episodes per variant, protocol and clip")
+    p.add_argument("--set-student", nargs="*", metavar="KEY=VALUE")
+    p.add_argument("--set-teacher", nargs="*", metavar="KEY=VALUE")
+    p.add_argument("--train-only", action="store_true", help="train the missing checkpoints, skip evaluation")
+    p.add_argument("--out", default=None, help="default: runs/experiments/NAME")
+    p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("rollout", help="roll a reference policy on a built-in clip and print tracking metrics")
     p.add_argument("--clip", default=None, help="built-in clip name or motion file (default: the built-in default clip)")
