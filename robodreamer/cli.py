@@ -10,6 +10,8 @@
     robodreamer inspect-motion FILE_OR_BUILTIN                          # fps, ranges, motion filter
     robodreamer benchmark env [--json PATH]                             # env vs physics ceiling
     robodreamer benchmark policy [--json PATH] [--quick]                # backbone latency table
+    robodreamer benchmark collector [--workers 2] [--num-envs 64]      # single vs MultiSync / MultiAsync
+    robodreamer benchmark warp [--device cuda] [--widths 1024 4096]     # MuJoCo Warp vs C MuJoCo steps/s
 """
 
 from __future__ import annotations
@@ -155,6 +157,16 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
         from robodreamer.benchmarks.env_bench import run
 
         run(num_envs=args.num_envs, steps=args.steps, repeats=args.repeats, motion=args.clip, json_path=args.json)
+    elif args.what == "collector":
+        from robodreamer.benchmarks.collector_bench import run
+
+        run(num_envs=args.num_envs, steps=args.batch_steps, workers=args.workers, repeats=args.repeats, clip=args.clip,
+            json_path=args.json)
+    elif args.what == "warp":
+        from robodreamer.benchmarks.warp_bench import run
+
+        run(widths=tuple(args.widths), device=args.device, steps=args.batch_steps, cpu_widths=tuple(args.cpu_widths),
+            json_path=args.json)
     else:
         from robodreamer.benchmarks.policy_bench import run
 
@@ -245,13 +257,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_motion_commands(sub)
 
     p = sub.add_parser("benchmark", help="speed benchmarks (print numbers and ratios against a same-run baseline)")
-    p.add_argument("what", choices=["env", "policy"])
+    p.add_argument("what", choices=["env", "policy", "collector", "warp"])
     p.add_argument("--json", default=None, help="write the records here")
     p.add_argument("--num-envs", type=int, default=64, help="env: number of worlds")
     p.add_argument("--steps", type=int, default=200, help="env: control steps per repeat")
     p.add_argument("--repeats", type=int, default=3, help="env: repeats (median reported)")
     p.add_argument("--clip", default=None, help="env: motion clip")
     p.add_argument("--quick", action="store_true", help="policy: small batches (smoke test)")
+    p.add_argument("--workers", type=int, default=2, help="collector: worker processes (num-envs in all)")
+    p.add_argument("--batch-steps", type=int, default=24, help="collector: steps per env per batch; warp: control steps timed")
+    p.add_argument("--widths", type=int, nargs="+", default=[1024, 2048, 4096], help="warp: numbers of worlds")
+    p.add_argument("--cpu-widths", type=int, nargs="+", default=[64, 256, 1024, 4096], help="warp: C-backend widths (best kept)")
+    p.add_argument("--device", default="cuda", help="warp: Warp device (cpu for a small smoke run)")
     p.set_defaults(func=_cmd_benchmark)
     return parser
 

@@ -199,6 +199,28 @@ def test_action_to_pd_target_and_delay():
     env.close()
 
 
+def test_delay_longer_than_a_control_step():
+    """30 ms = 6 substeps at decimation 4: substeps 0-1 use the target of two steps ago,
+    2-3 the previous one; the real G1's 18-30 ms must be representable."""
+    from robodreamer.envs.mdp.events import ActionDelayConfig
+
+    cfg = G1TrackingConfig(num_envs=1, seed=0)
+    cfg.events.action_delay = ActionDelayConfig(6, 6)
+    env = G1TrackingEnv(cfg, "stand")
+    env.reset()
+    assert int(env.delay[0]) == 6 and env.target_history.shape[1] == 2
+    reset_pose = env.prev_target.clone()
+    base = torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32) - env.encoder_bias
+    scale = torch.tensor(C.ACTION_SCALE, dtype=torch.float32)
+    rows = [torch.from_numpy(env._pd_targets(torch.full((1, 29), float(k)))).float()[0] for k in (1, 2, 3)]
+    torch.testing.assert_close(rows[0], reset_pose.expand(4, 29))  # nothing commanded 20-30 ms ago yet
+    torch.testing.assert_close(rows[1][:2], reset_pose.expand(2, 29))
+    torch.testing.assert_close(rows[1][2:], (base + 1 * scale).expand(2, 29))  # step 1's command, 30 ms late
+    torch.testing.assert_close(rows[2][:2], (base + 1 * scale).expand(2, 29))
+    torch.testing.assert_close(rows[2][2:], (base + 2 * scale).expand(2, 29))
+    env.close()
+
+
 def test_bad_config_raises_clear_errors():
     with pytest.raises(ValueError, match="num_envs"):
         G1TrackingConfig(num_envs=0)

@@ -4,6 +4,8 @@
   (per-step teacher labels and beta-mixing inside the collector policy),
   :class:`TeacherLabelHistory` (env transform carrying the label window for per-position
   distillation), :func:`make_dagger_transforms`, :class:`BetaSchedule`.
+- ``robodreamer.collectors.distributed``: :func:`make_collector` (the stage configs'
+  ``collector`` = single / multisync / multiasync / ray, with weight sync), :func:`init_ray`.
 """
 
 from robodreamer.collectors.dagger import (

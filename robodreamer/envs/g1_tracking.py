@@ -5,7 +5,8 @@ One env instance holds N MuJoCo worlds (batch size ``(num_envs,)``). Per control
 
 1. raw actions a (N, 29) -> PD targets q* = q_default + scale·a − encoder_bias, held
    (with an optional per-episode actuation delay) over the substeps;
-2. physics on a thread pool (``robodreamer.envs.physics.MujocoBatch``);
+2. physics for all worlds at once (``robodreamer.envs.physics.MujocoBatch``, C MuJoCo on a
+   thread pool, or ``robodreamer.envs.physics_warp.WarpBatch``, MuJoCo Warp on a GPU);
 3. rewards, terminations and tracking metrics against the reference frame k;
 4. the motion clock advances to k+1 (a clip that ends is resampled, as in mjlab);
 5. observations against frame k+1.
@@ -44,6 +45,20 @@ from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_da
 from robodreamer.utils.quat import quat_apply_inverse, quat_mul
 
 
+#: Values of ``G1TrackingConfig.physics_backend``.
+PHYSICS_BACKENDS = ("mujoco", "warp")
+
+
+def make_physics(cfg: "G1TrackingConfig", model):
+    """The batched physics backend ``cfg.physics_backend`` selects, for ``cfg.num_envs`` worlds."""
+    threshold = cfg.rewards.undesired_contact_threshold
+    if cfg.physics_backend == "warp":
+        from robodreamer.envs.physics_warp import WarpBatch
+
+        return WarpBatch(model, cfg.num_envs, cfg.num_threads, threshold, device=cfg.warp_device)
+    return MujocoBatch(model, cfg.num_envs, cfg.num_threads, threshold)
+
+
 @dataclass
 class G1TrackingConfig:
     """Everything that defines the tracking task. Defaults run on a 2-core CPU.
@@ -56,6 +71,10 @@ class G1TrackingConfig:
         observation_noise: add the actor's uniform noise (tracking_spec §3) to ``"policy"``;
             ``"teacher_obs"`` and ``"privileged"`` stay clean.
         emit_teacher_obs: also output ``"teacher_obs"`` = clean policy obs ++ privileged obs.
+        physics_backend: ``"mujoco"`` (C MuJoCo through ``mujoco.rollout``, the default) or
+            ``"warp"`` (MuJoCo Warp, ``robodreamer.envs.physics_warp``; ``pip install
+            'robodreamer[warp]'``). Observations, rewards and terminations are the same code.
+        warp_device: the Warp device of the ``"warp"`` backend (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
     """
 
     num_envs: int = 64
@@ -70,8 +89,12 @@ class G1TrackingConfig:
     events: ev.EventsConfig = field(default_factory=ev.EventsConfig)
     observation_noise: bool = False
     emit_teacher_obs: bool = True
+    physics_backend: str = "mujoco"
+    warp_device: str = "cpu"
 
     def __post_init__(self) -> None:
+        if self.physics_backend not in PHYSICS_BACKENDS:
+            raise ValueError(f"G1TrackingConfig.physics_backend must be one of {PHYSICS_BACKENDS}, got {self.physics_backend!r}")
         if self.num_envs < 1:
             raise ValueError(f"G1TrackingConfig.num_envs must be >= 1, got {self.num_envs}")
         if self.decimation < 1:
@@ -136,7 +159,7 @@ class G1TrackingEnv(EnvBase):
         super().__init__(device=cfg.device, batch_size=torch.Size([N]))
         self.motion = _as_library(motion)
         self.model = load_g1_model(replace(cfg.model, visuals=False))
-        self.physics = MujocoBatch(self.model, N, cfg.num_threads, cfg.rewards.undesired_contact_threshold)
+        self.physics = make_physics(cfg, self.model)
         self.kinematics = TreeKinematics(self.model)
         self._imu_offset = torch.tensor(self.model.site_pos[self.model.site("imu_in_pelvis").id], dtype=torch.float32)
         self.sampler = AdaptiveStartSampler(cfg.sampling, self.motion.lengths, fps=1.0 / cfg.step_dt)
@@ -153,7 +176,11 @@ class G1TrackingEnv(EnvBase):
         self.frames = torch.zeros(N, dtype=torch.long)
         self.episode_steps = torch.zeros(N, dtype=torch.long)
         self.last_action = torch.zeros(N, C.NUM_JOINTS, dtype=f32)
-        self.prev_target = torch.zeros(N, C.NUM_JOINTS, dtype=f32)
+        # PD targets of the last steps, newest first (index 0 = previous step), for actuation
+        # delays of up to max_substeps (longer than one control step included)
+        lag_steps = max(1, -(-cfg.events.action_delay.max_substeps // cfg.decimation))
+        self.target_history = torch.zeros(N, lag_steps, C.NUM_JOINTS, dtype=f32)
+        self.prev_target = self.target_history[:, 0]
         self.delay = torch.zeros(N, dtype=torch.long)
         self.push_timer = torch.zeros(N, dtype=torch.long)
         self.encoder_bias = torch.zeros(N, C.NUM_JOINTS, dtype=f32)
@@ -284,7 +311,7 @@ class G1TrackingEnv(EnvBase):
         self._dirty[ids] = True
         ad = g.action_delay
         self.delay[ids] = torch.randint(ad.min_substeps, ad.max_substeps + 1, (n,), generator=self._rng)
-        self.prev_target[ids] = qj
+        self.target_history[ids] = qj[:, None]
         if g.push.enabled:
             self.push_timer[ids] = ev.sample_push_interval(g.push, n, self._rng, self.cfg.step_dt)
 
@@ -330,14 +357,21 @@ class G1TrackingEnv(EnvBase):
         return nxt
 
     def _pd_targets(self, action: torch.Tensor) -> np.ndarray:
-        """(N, decimation, 29) PD targets per substep, applying the per-env delay."""
+        """(N, decimation, 29) PD targets per substep, applying the per-env delay.
+
+        With a delay of d substeps, substep s of this step uses the target commanded
+        ceil((d - s) / decimation) steps ago (0 = this step's): the command the actuator
+        sees at time t is the newest one issued at or before t - d x timestep.
+        """
         target = self.default_joint_pos + self.action_scale * action - self.encoder_bias
         dec = self.cfg.decimation
         sub = torch.arange(dec)[None, :]
-        # substep s still uses the previous target while s < delay (delays > decimation hold it for the whole step)
-        use_prev = (sub < self.delay[:, None])[..., None]
-        targets = torch.where(use_prev, self.prev_target[:, None], target[:, None])
-        self.prev_target = target
+        lag = self.target_history.shape[1]
+        steps_back = ((self.delay[:, None] - sub).clamp_min(0) + dec - 1).div(dec, rounding_mode="floor").clamp_max(lag)
+        stack = torch.cat((target[:, None], self.target_history), dim=1)  # (N, 1 + lag, 29)
+        targets = stack.gather(1, steps_back[..., None].expand(-1, -1, C.NUM_JOINTS))
+        self.target_history = stack[:, :lag].clone()
+        self.prev_target = self.target_history[:, 0]
         return targets.double().numpy()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

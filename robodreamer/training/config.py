@@ -51,6 +51,12 @@ class TeacherConfig:
     domain_randomization: bool = True
     pushes: bool = True
     num_threads: int | None = None
+    # collection (docs/scale_out.md): "single" (one process), "multisync" / "multiasync" (TorchRL
+    # MultiSync/MultiAsyncCollector, num_workers processes on this machine) or "ray" (RayCollector
+    # on the cluster at ray_address, else $RAY_ADDRESS, else a local one); num_envs is split evenly
+    collector: str = "single"
+    num_workers: int = 1
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         _check_common(self)
@@ -86,6 +92,12 @@ class StudentConfig:
     domain_randomization: bool = True
     pushes: bool = True
     num_threads: int | None = None
+    # collection (docs/scale_out.md): "single" (one process), "multisync" / "multiasync" (TorchRL
+    # MultiSync/MultiAsyncCollector, num_workers processes on this machine) or "ray" (RayCollector
+    # on the cluster at ray_address, else $RAY_ADDRESS, else a local one); num_envs is split evenly
+    collector: str = "single"
+    num_workers: int = 1
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         _check_common(self)
@@ -99,10 +111,31 @@ class StudentConfig:
             raise ValueError(f"beta0 must be in [0, 1], got {self.beta0}")
 
 
+COLLECTORS = ("single", "multisync", "multiasync", "ray")
+
+
+def envs_per_worker(cfg) -> int:
+    """Envs simulated by each collector worker: ``num_envs / num_workers`` (an error unless it divides)."""
+    if cfg.collector not in COLLECTORS:
+        raise ValueError(f"collector must be one of {COLLECTORS}, got {cfg.collector!r}")
+    if cfg.num_workers < 1:
+        raise ValueError(f"{type(cfg).__name__}.num_workers must be >= 1, got {cfg.num_workers}")
+    if cfg.collector == "single":
+        if cfg.num_workers != 1:
+            raise ValueError(f"collector='single' runs one process; num_workers must be 1, got {cfg.num_workers} "
+                             "(use collector='multisync', 'multiasync' or 'ray')")
+        return cfg.num_envs
+    if cfg.num_envs % cfg.num_workers:
+        raise ValueError(f"num_envs={cfg.num_envs} is not divisible by num_workers={cfg.num_workers}: "
+                         "every collector worker simulates num_envs / num_workers envs")
+    return cfg.num_envs // cfg.num_workers
+
+
 def _check_common(cfg) -> None:
     for name in ("history", "num_envs", "steps_per_env", "iterations"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{type(cfg).__name__}.{name} must be >= 1, got {getattr(cfg, name)}")
+    envs_per_worker(cfg)
     from robodreamer.modules.backbones import BACKBONES
 
     if cfg.backbone not in BACKBONES:

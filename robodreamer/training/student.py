@@ -11,6 +11,7 @@ MSE to the teacher's labels + λ·consistency (next clean observation).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from pathlib import Path
 
@@ -50,9 +51,8 @@ def make_student_env(cfg: StudentConfig, teacher_history: int):
 
 def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str | Path, resume: bool = False) -> dict:
     """Distil a student from ``teacher_path``; writes ``run_dir/{latest.pt, student.pt, metrics.*}``."""
-    from torchrl.collectors import Collector
-
     from robodreamer.collectors import BetaSchedule, make_dagger_policy
+    from robodreamer.collectors.distributed import make_collector
     from robodreamer.modules import make_policy_module
     from robodreamer.objectives import DistillationLoss, minibatch_update
     from robodreamer.training.teacher import load_teacher
@@ -61,7 +61,8 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     torch.manual_seed(cfg.seed)
     teacher, tcfg = load_teacher(teacher_path)
     teacher_module = make_policy_module(teacher, in_keys=teacher_in_keys(), out_keys=[keys.ACTION, keys.ACTION_SEQUENCE + "_teacher", keys.PRED_NEXT_OBS + "_teacher"])
-    env = make_student_env(cfg, tcfg.history)
+    make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
+    env = make_env(cfg) if cfg.collector == "single" else None  # other collectors: envs in the workers
     student = make_student_policy(cfg)
     student_module = make_policy_module(student)
     policy = make_dagger_policy(student_module, teacher_module, beta=cfg.beta0)
@@ -80,8 +81,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         elapsed0 = payload["extra"].get("elapsed_s", 0.0)
         print(f"[student] resumed from {latest} at iteration {start_it}")
     relabel.beta = beta.value(start_it)
-    frames = cfg.num_envs * cfg.steps_per_env
-    collector = Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False)
+    collector, env = make_collector(cfg, make_env, policy, env=env)
     logger = RunLogger(run_dir, "student", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"))
     t_start = time.time()
@@ -90,6 +90,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     try:
         for batch in collector if it < cfg.iterations else ():
             collect_s = time.time() - t_collect
+            frames = batch.numel()  # num_envs x steps_per_env (multiasync: one worker's share)
             t_update = time.time()
             stats = minibatch_update(loss, optim, batch, cfg.epochs, cfg.minibatches, cfg.max_grad_norm)
             student.update_normalizer(batch.get(keys.POLICY_OBS))
@@ -120,7 +121,8 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     finally:
         collector.shutdown()
         logger.close()
-        env.close()
+        if env is not None:
+            env.close()
     elapsed = elapsed0 + time.time() - t_start
     save_checkpoint(latest, modules={"policy": student}, optimizer=optim, config=cfg, step=it,
                     extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})

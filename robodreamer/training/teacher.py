@@ -98,14 +98,13 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     Returns a summary dict (iterations, env steps, wall-clock, steps/s split into
     collection and update).
     """
-    from torchrl.collectors import Collector
-
+    from robodreamer.collectors.distributed import make_collector
     from robodreamer.modules import make_critic, make_ppo_actor
     from robodreamer.objectives import KLAdaptiveLR, TeacherLoss, compute_advantages, ppo_update
 
     run_dir = Path(run_dir)
     torch.manual_seed(cfg.seed)
-    env = make_teacher_env(cfg)
+    env = make_teacher_env(cfg) if cfg.collector == "single" else None  # other collectors: envs in the workers
     policy = make_teacher_policy(cfg)
     actor = make_ppo_actor(policy, in_keys=teacher_in_keys())
     critic = make_critic()
@@ -124,8 +123,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         elapsed0 = payload["extra"].get("elapsed_s", 0.0)
         schedule.load_state_dict(payload["extra"]["lr_schedule"])
         print(f"[teacher] resumed from {latest} at iteration {start_it}")
-    frames = cfg.num_envs * cfg.steps_per_env
-    collector = Collector(env, actor, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False)
+    collector, env = make_collector(cfg, make_teacher_env, actor, env=env)
     logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s"))
     t_start = time.time()
@@ -134,6 +132,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     try:
         for batch in collector if it < cfg.iterations else ():
             collect_s = time.time() - t_collect
+            frames = batch.numel()  # num_envs x steps_per_env (multiasync: one worker's share)
             t_update = time.time()
             compute_advantages(loss, batch)
             stats = ppo_update(loss, optim, batch, p.epochs, p.minibatches, p.max_grad_norm, schedule)
@@ -162,7 +161,8 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     finally:
         collector.shutdown()
         logger.close()
-        env.close()
+        if env is not None:
+            env.close()
     elapsed = elapsed0 + time.time() - t_start
     save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
                     extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed})
