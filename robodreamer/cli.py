@@ -8,6 +8,8 @@
     robodreamer rollout [--clip NAME] [--policy pd_replay|zero] ...   # env rollout + tracking metrics
     robodreamer convert-motion IN OUT [--input-fps F]                  # CSV / npz -> canonical npz
     robodreamer inspect-motion FILE_OR_BUILTIN                          # fps, ranges, motion filter
+    robodreamer export CKPT [--format onnx|torchscript] [--mode windowed|recurrent] [--out PATH]  # deployable model
+    robodreamer play POLICY [--mode plain|chunk:K|refine|recurrent] [--latency-ms L] [--dropout P]  # 50 Hz sim run
     robodreamer benchmark env [--json PATH]                             # env vs physics ceiling
     robodreamer benchmark policy [--json PATH] [--quick]                # backbone latency table
     robodreamer benchmark collector [--workers 2] [--num-envs 64]      # single vs MultiSync / MultiAsync
@@ -253,8 +255,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_rollout)
 
     from robodreamer.motion.cli import add_commands as add_motion_commands
+    from robodreamer.deploy.cli import add_commands as add_deploy_commands
 
     add_motion_commands(sub)
+    add_deploy_commands(sub)
 
     p = sub.add_parser("benchmark", help="speed benchmarks (print numbers and ratios against a same-run baseline)")
     p.add_argument("what", choices=["env", "policy", "collector", "warp"])

@@ -1,0 +1,273 @@
+"""The 50 Hz runner and the robot interfaces (simulated G1 with latency / dropouts, bridge stub)."""
+
+import json
+import sys
+import time
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from robodreamer.assets import g1_constants as C
+from robodreamer.cli import main
+from robodreamer.deploy.export import export_policy
+from robodreamer.deploy.interfaces import MujocoRobot, ReplayRobot, UnitreeBridge
+from robodreamer.deploy.runner import Runner, TorchPolicyBackend, format_report, parse_mode, run_policy
+from robodreamer.training.checkpoint import load_policy, save_checkpoint
+from robodreamer.training.config import StudentConfig
+from robodreamer.training.student import make_student_policy
+
+H = 8
+DT = 0.02
+
+
+@pytest.fixture(scope="module")
+def student_ckpt(tmp_path_factory):
+    """A random-weight Mamba student (h = 8) with non-trivial normaliser, [M] token and head."""
+    torch.manual_seed(0)
+    cfg = StudentConfig(history=H)
+    p = make_student_policy(cfg)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        p.obs_norm.mean.copy_(torch.randn(154, generator=g) * 0.5)
+        p.obs_norm.var.copy_(torch.rand(154, generator=g) + 0.5)
+        p.obs_norm.count.fill_(100)
+        p.mask_token.copy_(torch.randn(p.d_model, generator=g))
+        p.action_head.weight.mul_(20.0)  # actions of O(0.1): the robot moves, but a random policy stays upright ~1 s
+    path = tmp_path_factory.mktemp("play") / "student.pt"
+    save_checkpoint(path, modules={"policy": p}, optimizer=None, config=cfg, step=0, extra={"kind": "student"})
+    return path
+
+
+def test_runner_short_run_gives_finite_metrics_and_timing(student_ckpt):
+    rep = run_policy(student_ckpt, mode="plain", seconds=1.0, realtime=False, latency_ms=20, dropout=0.1, seed=1)
+    t, m = rep["timing"], rep["tracking"]
+    assert 1 <= t["steps"] <= 50 and m["episode_length"] == t["steps"]
+    for key in ("compute_ms", "robot_io_ms", "work_ms", "period_ms"):
+        stats = t[key]
+        assert all(np.isfinite(v) and v > 0 for v in stats.values()), key
+        assert stats["p50"] <= stats["p99"] <= stats["max"]
+    assert t["budget_ms"] == 20.0 and 0 <= t["overruns"] <= t["steps"]
+    for key in ("mpkpe_mm", "mpjpe", "vel", "yaw_vel"):
+        assert np.isfinite(m[key]) and m[key] > 0, key
+    assert 10.0 < m["mpkpe_mm"] < 1000.0  # a body-position error in mm, not m
+    assert m["fell"] in (0.0, 1.0) and m["success"] == (1.0 - m["fell"] if m["episode_length"] == 50 else 0.0)
+    text = format_report(rep)
+    assert "E_mpkpe" in text and "loop period" in text and "overruns" in text
+
+
+def test_realtime_mode_paces_the_loop_at_50_hz(student_ckpt):
+    robot = MujocoRobot("arm_wave", seed=0)
+    try:
+        runner = Runner(student_ckpt, robot, mode="plain", realtime=True)
+        t0 = time.perf_counter()
+        ep = runner.run_episode(seconds=0.3)
+        wall = time.perf_counter() - t0
+    finally:
+        robot.close()
+    assert ep.steps == 15
+    period = np.asarray(ep.period_s)
+    assert wall >= 14 * DT  # cannot run faster than real time
+    assert 0.018 <= np.median(period) <= 0.035  # as fast as possible would be ~5 ms per step here
+
+
+def test_dropouts_become_exactly_the_masked_slots(student_ckpt):
+    rate = 0.3
+    policy, cfg, kind = load_policy(student_ckpt)
+
+    class Spy(TorchPolicyBackend):
+        seen = []
+
+        def windowed(self, window, valid, mask):
+            self.seen.append((valid.clone(), mask.clone()))
+            return super().windowed(window, valid, mask)
+
+    backend = Spy(policy, cfg, kind)
+    robot = MujocoRobot("arm_wave", dropout=rate, seed=3)
+    runner = Runner(backend, robot, mode="plain", realtime=False, record=True)
+    current, slots = [], []
+    try:
+        for _ in range(3):
+            ep = runner.run_episode(seconds=1.0)
+            dropped = np.asarray(robot.dropped[: ep.steps])
+            masks = np.stack([r.window_mask for r in ep.records])
+            valid = np.stack([r.window_valid for r in ep.records])
+            assert not dropped[0]  # the reset observation always arrives
+            np.testing.assert_array_equal(masks[:, -1], dropped)  # exactly the dropped steps are masked ...
+            for k in range(ep.steps):  # ... and stay masked while they are in the window
+                lo = max(0, k - H + 1)
+                np.testing.assert_array_equal(masks[k, H - (k - lo + 1):], dropped[lo: k + 1])
+                assert not masks[k][~valid[k]].any()
+            current.append(masks[:, -1])
+    finally:
+        robot.close()
+    current = np.concatenate(current)
+    assert len(current) >= 100
+    assert abs(current.mean() - rate) < 0.1
+    # what the policy itself was given: the same masks (plain mode passes the window unshifted)
+    seen_valid = torch.cat([v for v, _ in Spy.seen]).numpy()
+    seen_mask = torch.cat([m for _, m in Spy.seen]).numpy()
+    assert len(Spy.seen) == len(current)
+    np.testing.assert_array_equal(seen_mask[:, -1], current)
+    assert abs(seen_mask[seen_valid].mean() - rate) < 0.1
+
+
+def _held(robot, targets):
+    """Write the targets in turn; return the (decimation, 29) actuator targets and joint positions per step."""
+    applied, q = [], []
+    for tgt in targets:
+        robot.write_targets(tgt)
+        applied.append(robot.applied_targets.copy())
+        q.append(robot.read_state().joint_pos.copy())
+    return applied, q
+
+
+def test_latency_delays_what_reaches_the_actuators():
+    kwargs = dict(seed=5, domain_randomization=False)  # no encoder bias: the actuators get q* itself
+    robots = {lat: MujocoRobot("arm_wave", latency_ms=lat, **kwargs) for lat in (0.0, 30.0)}
+    try:
+        first = {lat: r.reset() for lat, r in robots.items()}
+        A = robots[0.0].env.prev_target[0].double().numpy()  # the reset pose: the latency line's initial target
+        B = A + 0.15
+        seq = [A, A, A, B, B, B]
+        res = {lat: _held(r, seq) for lat, r in robots.items()}
+        # zero latency: B acts from the first substep of the step it was written in
+        assert np.allclose(res[0.0][0][3], B)
+        # 30 ms = 6 substeps of 5 ms: written at t = 60 ms, active from t = 90 ms (step 4, substep 2)
+        app = res[30.0][0]
+        assert all(np.allclose(a, A) for a in app[:4])
+        assert np.allclose(app[4][:2], A) and np.allclose(app[4][2:], B)
+        assert np.allclose(app[5], B)
+        # physically: the delayed robot follows the zero-latency one only one step later
+        q0, q30 = res[0.0][1], res[30.0][1]
+        for k in range(3):  # (1e-6: the float32 raw action round trip of the zero-latency robot's targets)
+            np.testing.assert_allclose(q30[k], q0[k], atol=1e-6)
+        assert np.abs(q30[3] - q0[3]).max() > 1e-3  # zero latency already moved towards B, the delayed one not
+        np.testing.assert_allclose(first[0.0].policy_obs, first[30.0].policy_obs)
+    finally:
+        for r in robots.values():
+            r.close()
+
+
+def test_latency_jitter_stays_in_range_and_keeps_order():
+    robot = MujocoRobot("arm_wave", latency_ms=25.0, jitter_ms=10.0, seed=2)
+    try:
+        robot.reset()
+        for _ in range(30):
+            robot.write_targets(C.DEFAULT_JOINT_POS)
+            robot.read_state()
+        log = np.asarray(robot.env.activation_log)
+    finally:
+        robot.close()
+    delay = log[:, 1] - log[:, 0]
+    assert delay.min() >= 0.015 - 1e-9 and delay.max() <= 0.035 + 1e-9 and delay.std() > 1e-3
+    assert (np.diff(log[:, 1]) >= 0).all()  # commands never overtake each other
+
+
+def _record(ckpt, mode, states=None, seconds=H * DT, **robot_kwargs):
+    robot = ReplayRobot(states) if states is not None else MujocoRobot("arm_wave", **robot_kwargs)
+    try:
+        ep = Runner(ckpt, robot, mode=mode, realtime=False, record=True).run_episode(seconds)
+    finally:
+        robot.close()
+    return ep
+
+
+def test_recurrent_equals_windowed_over_the_first_h_steps(student_ckpt, tmp_path):
+    """RecurrentMambaPolicy's documented equivalence: the first h steps of an episode, masks
+    that never change once a slot is in the window -- which is what dropouts give."""
+    n = 2 * H
+    ep = _record(student_ckpt, "plain", seconds=n * DT, dropout=0.25, seed=4)
+    assert ep.steps == n and any(not r.fresh for r in ep.records[:H])  # some dropouts inside the first h steps
+    states = [r.state for r in ep.records] + [ep.final_state]
+    plain = np.stack([r.action for r in ep.records])
+    ts_rec = tmp_path / "rec.ts"
+    ts_win = tmp_path / "win.ts"
+    export_policy(student_ckpt, ts_rec, format="torchscript", mode="recurrent")
+    export_policy(student_ckpt, ts_win, format="torchscript", mode="windowed")
+    for policy, mode in ((student_ckpt, "recurrent"), (ts_rec, "recurrent"), (ts_win, "plain")):
+        other = np.stack([r.action for r in _record(policy, mode, states=states, seconds=n * DT).records])
+        np.testing.assert_allclose(other[:H], plain[:H], atol=1e-5, rtol=1e-5)
+        if mode == "recurrent":  # after h steps the window forgets, the recurrence does not
+            first, after = np.abs(other[:H] - plain[:H]).max(), np.abs(other[H:] - plain[H:]).max()
+            assert after > 1e-5 and after > 10 * first
+        else:
+            np.testing.assert_allclose(other, plain, atol=1e-5, rtol=1e-5)
+
+
+def test_chunk_and_refine_modes_run_open_loop(student_ckpt):
+    ep = _record(student_ckpt, "plain", seconds=12 * DT, seed=6)
+    states = [r.state for r in ep.records] + [ep.final_state]
+    chunk = np.stack([r.action for r in _record(student_ckpt, "chunk:3", states=states, seconds=12 * DT).records])
+    policy, _, _ = load_policy(student_ckpt)
+    # step 3 starts a new chunk: its actions are the last 3 outputs of [o_1 .. o_3, M, M] (h = 8)
+    win = torch.zeros(1, H, 154)
+    valid = torch.zeros(1, H, dtype=torch.bool)
+    for j, s in enumerate(states[:4]):
+        win[0, H - 6 + j] = torch.from_numpy(s.policy_obs)
+    valid[0, H - 6:] = True
+    mask = torch.zeros(1, H, dtype=torch.bool)
+    mask[0, -2:] = True
+    with torch.no_grad():
+        expect = policy(win, valid, mask)[0][0, -3:].numpy()
+    np.testing.assert_allclose(chunk[3:6], expect, atol=1e-5)
+    refine = _record(student_ckpt, "refine", states=states, seconds=12 * DT)
+    assert len(refine.records) == 12 and np.isfinite(np.stack([r.action for r in refine.records])).all()
+
+
+def test_bridge_stub_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "unitree_sdk2py", None)  # the SDK is missing
+    with pytest.raises(ImportError, match=r"pip install -e \.\[robot\].*unitree-sdk2"):
+        UnitreeBridge()
+    monkeypatch.setitem(sys.modules, "unitree_sdk2py", types.ModuleType("unitree_sdk2py"))  # present
+    with pytest.raises(RuntimeError, match="stub"):
+        UnitreeBridge("enp2s0")
+
+
+def test_bad_modes_and_robot_settings(student_ckpt):
+    assert parse_mode("chunk:5", 8).chunk == 5 and str(parse_mode("chunk:2")) == "chunk:2"
+    for bad in ("chunk:0", "chunk:9", "chunk:x", "fast"):
+        with pytest.raises(ValueError):
+            parse_mode(bad, 8)
+    with pytest.raises(ValueError, match="refine"):
+        parse_mode("refine", 2)
+    with pytest.raises(ValueError, match="dropout"):
+        MujocoRobot("arm_wave", dropout=1.0)
+    with pytest.raises(ValueError, match="latency"):
+        MujocoRobot("arm_wave", latency_ms=-1)
+
+
+def test_cli_export_and_play(student_ckpt, tmp_path, capsys):
+    out = tmp_path / "s.ts"
+    assert main(["export", str(student_ckpt), "--format", "torchscript", "--out", str(out)]) == 0
+    assert out.is_file() and (tmp_path / "s.ts.json").is_file()
+    rep_path = tmp_path / "rep.json"
+    assert main(["play", str(out), "--mode", "chunk:2", "--seconds", "0.2", "--no-realtime", "--latency-ms", "30",
+                 "--dropout", "0.1", "--json", str(rep_path)]) == 0
+    text = capsys.readouterr().out
+    assert "E_mpkpe" in text and "chunk:2" in text
+    rep = json.loads(rep_path.read_text())
+    assert rep["mode"] == "chunk:2" and rep["format"] == "torchscript" and rep["timing"]["steps"] == 10
+    assert rep["robot"]["latency_ms"] == 30.0 and rep["clip"] == "arm_wave"
+    assert main(["play", str(out), "--mode", "turbo", "--no-realtime", "--seconds", "0.1"]) == 2
+    assert main(["export", str(tmp_path / "missing.pt")]) == 2
+    assert main(["play", str(out), "--mode", "recurrent", "--no-realtime", "--seconds", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "unknown inference mode" in err and "no checkpoint" in err
+
+
+def test_play_records_an_offscreen_video(student_ckpt, tmp_path):
+    """Offscreen rendering (EGL when MUJOCO_GL is unset and there is no display)."""
+    video = tmp_path / "v.gif"
+    robot = MujocoRobot("arm_wave", seed=0, video_path=str(video), video_size=(120, 160))
+    try:
+        Runner(student_ckpt, robot, realtime=False).run_episode(seconds=0.2)
+    finally:
+        robot.close()
+    from PIL import Image
+
+    with Image.open(video) as im:  # 10 steps + the reset frame at 25 fps
+        assert im.n_frames == 6 and im.size == (160, 120)
+        frame = np.asarray(im.convert("RGB"))
+    assert frame.std() > 5.0  # a rendered scene, not a blank image
