@@ -78,3 +78,14 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path):
     assert (main / "report.md").is_file() and (main / "summary.json").is_file()
     saved = json.loads((main / "summary.json").read_text())
     assert saved["teacher"]["clean"]["mpkpe_mm"] == summary["teacher"]["clean"]["mpkpe_mm"]
+
+
+def test_stage_configs_select_the_physics_backend():
+    from robodreamer.training.config import StudentConfig, TeacherConfig
+    from robodreamer.training.teacher import make_env_config
+
+    with pytest.raises(ValueError, match="physics_backend"):
+        TeacherConfig(physics_backend="bullet")
+    env_cfg = make_env_config(StudentConfig(physics_backend="warp", warp_device="cuda:1"), 8, 0)
+    assert (env_cfg.physics_backend, env_cfg.warp_device) == ("warp", "cuda:1")
+    assert make_env_config(TeacherConfig(), 8, 0).physics_backend == "mujoco"

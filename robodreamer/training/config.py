@@ -57,6 +57,8 @@ class TeacherConfig:
     collector: str = "single"
     num_workers: int = 1
     ray_address: str | None = None
+    physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
+    warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
 
     def __post_init__(self) -> None:
         _check_common(self)
@@ -98,6 +100,8 @@ class StudentConfig:
     collector: str = "single"
     num_workers: int = 1
     ray_address: str | None = None
+    physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
+    warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
 
     def __post_init__(self) -> None:
         _check_common(self)
@@ -136,6 +140,8 @@ def _check_common(cfg) -> None:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{type(cfg).__name__}.{name} must be >= 1, got {getattr(cfg, name)}")
     envs_per_worker(cfg)
+    if cfg.physics_backend not in ("mujoco", "warp"):
+        raise ValueError(f"{type(cfg).__name__}.physics_backend must be 'mujoco' or 'warp', got {cfg.physics_backend!r}")
     from robodreamer.modules.backbones import BACKBONES
 
     if cfg.backbone not in BACKBONES:

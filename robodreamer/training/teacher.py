@@ -35,6 +35,9 @@ def make_env_config(clip_cfg, num_envs: int, seed: int, *, noise: bool = False, 
     cfg = G1TrackingConfig.evaluation(num_envs=num_envs, seed=seed) if evaluation else G1TrackingConfig(num_envs=num_envs, seed=seed)
     cfg.observation_noise = noise
     cfg.num_threads = getattr(clip_cfg, "num_threads", None)
+    cfg.physics_backend = getattr(clip_cfg, "physics_backend", "mujoco")
+    cfg.warp_device = getattr(clip_cfg, "warp_device", "cpu")
+    cfg.__post_init__()  # validates the backend name
     if not getattr(clip_cfg, "domain_randomization", True):
         cfg.events.domain_randomization.enabled = False
     if not getattr(clip_cfg, "pushes", True):
