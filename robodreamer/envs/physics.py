@@ -58,6 +58,23 @@ def restitution_to_dampratio(e: np.ndarray) -> np.ndarray:
     return np.where(e <= 1e-6, 1.0, zeta)
 
 
+def init_model_lookups(batch, model: mujoco.MjModel, num_worlds: int) -> None:
+    """The model indices both physics backends need (foot / robot geoms, torso body, the
+    contact sensors of the undesired-contact bodies) and the per-world outputs."""
+    batch._foot_geoms = np.array(
+        [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name in C.FOOT_BODY_NAMES and model.geom_contype[g]],
+        dtype=int,
+    )
+    batch._robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] != 0 and model.geom_contype[g]], dtype=int)
+    batch._torso_body = model.body(C.ANCHOR_BODY_NAME).id
+    batch._base_ipos = model.body_ipos[batch._torso_body].copy()
+    undesired = [n for n in C.BODY_NAMES if n not in ALLOWED_CONTACT_BODIES]
+    batch._contact_adr = np.array([model.sensor_adr[model.sensor(f"contact_{n}").id] for n in undesired])
+    batch.diverged = np.zeros(num_worlds, dtype=bool)
+    batch.contact_count = np.zeros(num_worlds, dtype=np.int64)
+    batch.params = None  # WorldParams | None
+
+
 class MujocoBatch:
     """N MuJoCo G1 worlds.
 
@@ -92,18 +109,7 @@ class MujocoBatch:
         self._models: list[mujoco.MjModel] = [model] * num_worlds
         self.contact_threshold = contact_threshold
 
-        self._foot_geoms = np.array(
-            [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name in C.FOOT_BODY_NAMES and model.geom_contype[g]],
-            dtype=int,
-        )
-        self._robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] != 0 and model.geom_contype[g]], dtype=int)
-        self._torso_body = model.body(C.ANCHOR_BODY_NAME).id
-        self._base_ipos = model.body_ipos[self._torso_body].copy()
-        undesired = [n for n in C.BODY_NAMES if n not in ALLOWED_CONTACT_BODIES]
-        self._contact_adr = np.array([model.sensor_adr[model.sensor(f"contact_{n}").id] for n in undesired])
-        self.diverged = np.zeros(num_worlds, dtype=bool)
-        self.contact_count = np.zeros(num_worlds, dtype=np.int64)
-        self.params: WorldParams | None = None
+        init_model_lookups(self, model, num_worlds)
 
     # ------------------------------------------------------------------ parameters
     def set_params(self, params: WorldParams | None) -> None:

@@ -42,8 +42,7 @@ import os
 import mujoco
 import numpy as np
 
-from robodreamer.envs.physics import ALLOWED_CONTACT_BODIES, DIVERGENCE_QVEL_LIMIT, WorldParams
-from robodreamer.assets import g1_constants as C
+from robodreamer.envs.physics import DIVERGENCE_QVEL_LIMIT, WorldParams, init_model_lookups
 
 #: Per-world constraint / contact capacity. The C backend peaked at 10 contacts and 40
 #: constraint rows per world over 150 random-action steps of 32 worlds (falls included).
@@ -116,19 +115,8 @@ class WarpBatch:
         self.qpos = self.state[:, 1 : 1 + model.nq]
         self.qvel = self.state[:, 1 + model.nq :]
 
-        self._foot_geoms = np.array(
-            [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name in C.FOOT_BODY_NAMES and model.geom_contype[g]],
-            dtype=int,
-        )
-        self._robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] != 0 and model.geom_contype[g]], dtype=int)
-        self._torso_body = model.body(C.ANCHOR_BODY_NAME).id
-        self._base_ipos = model.body_ipos[self._torso_body].copy()
-        undesired = [n for n in C.BODY_NAMES if n not in ALLOWED_CONTACT_BODIES]
-        self._contact_adr = np.array([model.sensor_adr[model.sensor(f"contact_{n}").id] for n in undesired])
-        self.diverged = np.zeros(num_worlds, dtype=bool)
-        self.contact_count = np.zeros(num_worlds, dtype=np.int64)
+        init_model_lookups(self, model, num_worlds)
         self.overflow_count = 0
-        self.params: WorldParams | None = None
 
         from mujoco_warp._src.types import OverflowType
 
