@@ -89,3 +89,7 @@ def test_stage_configs_select_the_physics_backend():
     env_cfg = make_env_config(StudentConfig(physics_backend="warp", warp_device="cuda:1"), 8, 0)
     assert (env_cfg.physics_backend, env_cfg.warp_device) == ("warp", "cuda:1")
     assert make_env_config(TeacherConfig(), 8, 0).physics_backend == "mujoco"
+    delayed = make_env_config(StudentConfig(action_delay_substeps=(4, 6)), 8, 0).events.action_delay
+    assert (delayed.min_substeps, delayed.max_substeps) == (4, 6)
+    with pytest.raises(ValueError, match="min_substeps"):
+        make_env_config(StudentConfig(action_delay_substeps=(6, 4)), 8, 0)

@@ -58,6 +58,7 @@ class TeacherConfig:
     num_workers: int = 1
     ray_address: str | None = None
     physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
+    action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
     warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
 
     def __post_init__(self) -> None:
@@ -101,6 +102,7 @@ class StudentConfig:
     num_workers: int = 1
     ray_address: str | None = None
     physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
+    action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
     warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
 
     def __post_init__(self) -> None:

@@ -37,6 +37,9 @@ def make_env_config(clip_cfg, num_envs: int, seed: int, *, noise: bool = False, 
     cfg.num_threads = getattr(clip_cfg, "num_threads", None)
     cfg.physics_backend = getattr(clip_cfg, "physics_backend", "mujoco")
     cfg.warp_device = getattr(clip_cfg, "warp_device", "cpu")
+    from robodreamer.envs.mdp.events import ActionDelayConfig
+
+    cfg.events.action_delay = ActionDelayConfig(*getattr(clip_cfg, "action_delay_substeps", (0, 0)))  # validates
     cfg.__post_init__()  # validates the backend name
     if not getattr(clip_cfg, "domain_randomization", True):
         cfg.events.domain_randomization.enabled = False
