@@ -149,7 +149,16 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None):
         )
         return collector, None
     # ray
+    from datetime import timedelta
+
+    import torchrl.weight_update._ray as ray_sync
     from torchrl.collectors.distributed import RayCollector
+
+    # TorchRL's Ray weight sync waits 60 s (a private module constant) for every remote
+    # collector to join its TCP store; a worker that is still importing torch and building
+    # its env on a loaded machine misses that and the run dies with DistStoreError (seen in
+    # CI-like runs at load ~4 on 2 cores). Allow RAY_WEIGHT_SYNC_TIMEOUT_S (default 600 s).
+    ray_sync._DIST_TIMEOUT = timedelta(seconds=float(os.environ.get("RAY_WEIGHT_SYNC_TIMEOUT_S", 600)))
 
     address = ray_address(cfg)
     init_ray(address, num_cpus=None if address else max(os.cpu_count() or 1, cfg.num_workers))
