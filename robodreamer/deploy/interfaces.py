@@ -147,7 +147,7 @@ def _make_delayed_env_class():
         then the actuators keep the previous active target. ``applied_targets`` holds the
         (decimation, 29) targets the actuators got in the last step (encoder bias included,
         exactly what ``mujoco.rollout`` received as ctrl). The env's own per-episode
-        ``action_delay`` (at most one control step) is not used: it stays at 0.
+        ``action_delay`` (per-episode, no jitter) is not used here: it stays at 0.
         """
 
         def setup_latency(self, latency_s: float, jitter_s: float, rng: np.random.Generator) -> None:
