@@ -32,7 +32,25 @@ class PPOConfig:
 
 
 @dataclass
-class TeacherConfig:
+class StageEnvConfig:
+    """How a training stage simulates and collects; shared by ``TeacherConfig`` and ``StudentConfig``."""
+
+    domain_randomization: bool = True
+    pushes: bool = True
+    action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
+    num_threads: int | None = None
+    physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
+    warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
+    # collection (docs/scale_out.md): "single" (one process), "multisync" / "multiasync" (TorchRL
+    # MultiSync/MultiAsyncCollector, num_workers processes on this machine) or "ray" (RayCollector
+    # on the cluster at ray_address, else $RAY_ADDRESS, else a local one); num_envs is split evenly
+    collector: str = "single"
+    num_workers: int = 1
+    ray_address: str | None = None
+
+
+@dataclass
+class TeacherConfig(StageEnvConfig):
     """Stage I. The teacher sees clean policy + privileged tokens over ``history`` steps."""
 
     clip: str = "arm_wave"
@@ -48,25 +66,13 @@ class TeacherConfig:
     seed: int = 0
     save_every: int = 25
     wandb: str = "auto"  # "auto" (offline if wandb is installed) | "disabled" | "offline" | "online"
-    domain_randomization: bool = True
-    pushes: bool = True
-    num_threads: int | None = None
-    # collection (docs/scale_out.md): "single" (one process), "multisync" / "multiasync" (TorchRL
-    # MultiSync/MultiAsyncCollector, num_workers processes on this machine) or "ray" (RayCollector
-    # on the cluster at ray_address, else $RAY_ADDRESS, else a local one); num_envs is split evenly
-    collector: str = "single"
-    num_workers: int = 1
-    ray_address: str | None = None
-    physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
-    action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
-    warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
 
     def __post_init__(self) -> None:
         _check_common(self)
 
 
 @dataclass
-class StudentConfig:
+class StudentConfig(StageEnvConfig):
     """Stage II. The student sees noisy, masked 154-d policy tokens; the frozen teacher labels."""
 
     clip: str = "arm_wave"
@@ -92,18 +98,6 @@ class StudentConfig:
     seed: int = 0
     save_every: int = 25
     wandb: str = "auto"
-    domain_randomization: bool = True
-    pushes: bool = True
-    num_threads: int | None = None
-    # collection (docs/scale_out.md): "single" (one process), "multisync" / "multiasync" (TorchRL
-    # MultiSync/MultiAsyncCollector, num_workers processes on this machine) or "ray" (RayCollector
-    # on the cluster at ray_address, else $RAY_ADDRESS, else a local one); num_envs is split evenly
-    collector: str = "single"
-    num_workers: int = 1
-    ray_address: str | None = None
-    physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
-    action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
-    warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
 
     def __post_init__(self) -> None:
         _check_common(self)
