@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 from pathlib import Path
 
 import torch
@@ -22,7 +21,7 @@ from robodreamer import keys
 from robodreamer.training.checkpoint import load_checkpoint, save_checkpoint
 from robodreamer.training.config import StudentConfig
 from robodreamer.training.logger import RunLogger
-from robodreamer.training.teacher import batch_statistics, make_env_config, stage_summary, teacher_in_keys
+from robodreamer.training.teacher import make_env_config, run_stage_loop, stage_summary, teacher_in_keys
 
 
 def make_student_policy(cfg: StudentConfig):
@@ -84,48 +83,25 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     collector, env = make_collector(cfg, make_env, policy, env=env)
     logger = RunLogger(run_dir, "student", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"))
-    t_start = time.time()
-    t_collect = time.time()
-    it = start_it
-    try:
-        for batch in collector if it < cfg.iterations else ():
-            collect_s = time.time() - t_collect
-            frames = batch.numel()  # num_envs x steps_per_env (multiasync: one worker's share)
-            t_update = time.time()
-            stats = minibatch_update(loss, optim, batch, cfg.epochs, cfg.minibatches, cfg.max_grad_norm)
-            student.update_normalizer(batch.get(keys.POLICY_OBS))
-            it += 1
-            env_steps += frames
-            b = beta.value(it)
-            relabel.beta = b
-            collector.update_policy_weights_()
-            update_s = time.time() - t_update
-            row = batch_statistics(batch)
-            row.update(stats)
-            mask = batch.get(keys.POLICY_WINDOW_MASK, None)
-            row.update({"env_steps": env_steps, "collect_s": collect_s, "update_s": update_s, "beta": b,
-                        "steps_per_s": frames / max(collect_s + update_s, 1e-9),
-                        "masked_fraction": float(mask.float().mean()) if mask is not None else 0.0,
-                        "beta_executed": float(batch.get(keys.BETA_MASK).float().mean()) if keys.BETA_MASK in batch.keys() else 0.0})
-            logger.log(it, row)
-            elapsed = elapsed0 + time.time() - t_start
-            out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
-            if it % cfg.save_every == 0 or out_of_time:
-                save_checkpoint(latest, modules={"policy": student}, optimizer=optim, config=cfg, step=it,
-                                extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
-            if out_of_time:
-                print(f"[student] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}")
-            if out_of_time or it >= cfg.iterations:
-                break
-            t_collect = time.time()
-    finally:
-        collector.shutdown()
-        logger.close()
-        if env is not None:
-            env.close()
-    elapsed = elapsed0 + time.time() - t_start
-    save_checkpoint(latest, modules={"policy": student}, optimizer=optim, config=cfg, step=it,
-                    extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
+
+    def update(batch, it):
+        stats = minibatch_update(loss, optim, batch, cfg.epochs, cfg.minibatches, cfg.max_grad_norm)
+        student.update_normalizer(batch.get(keys.POLICY_OBS))
+        b = beta.value(it)
+        relabel.beta = b
+        collector.update_policy_weights_()
+        mask = batch.get(keys.POLICY_WINDOW_MASK, None)
+        stats.update({"beta": b,
+                      "masked_fraction": float(mask.float().mean()) if mask is not None else 0.0,
+                      "beta_executed": float(batch.get(keys.BETA_MASK).float().mean()) if keys.BETA_MASK in batch.keys() else 0.0})
+        return stats
+
+    def save_latest(it, env_steps, elapsed):
+        save_checkpoint(latest, modules={"policy": student}, optimizer=optim, config=cfg, step=it,
+                        extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
+
+    it, env_steps, elapsed = run_stage_loop(cfg, "student", collector, env, logger, update, save_latest,
+                                            start_it, env_steps, elapsed0)
     save_checkpoint(run_dir / "student.pt", modules={"policy": student}, optimizer=None, config=cfg, step=it,
                     extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)})
     return stage_summary(logger.rows, it, env_steps, elapsed)

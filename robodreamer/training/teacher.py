@@ -98,6 +98,55 @@ def stage_summary(rows: list[dict], iterations: int, env_steps: int, elapsed: fl
     }
 
 
+def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, start_it: int, env_steps: int,
+                   elapsed0: float) -> tuple[int, int, float]:
+    """The iteration loop both stages run, from ``start_it`` to ``cfg.iterations``.
+
+    Per batch: ``update(batch, it)`` (``it`` = the iteration being completed; it updates the
+    modules, syncs the collector's weights and returns the stats to log), then one logged row
+    (batch statistics, the stats, env steps, collection / update time and rates) and
+    ``save_latest(it, env_steps, elapsed)`` every ``cfg.save_every`` iterations and at the end.
+    Stops at ``cfg.iterations`` or after ``cfg.max_minutes`` of wall clock (resumed time
+    included). Shuts the collector, the logger and ``env`` (when not None) down.
+
+    Returns ``(iterations done, env steps, elapsed seconds)``.
+    """
+    t_start = t_collect = time.time()
+    it = start_it
+    try:
+        for batch in collector if it < cfg.iterations else ():
+            collect_s = time.time() - t_collect
+            frames = batch.numel()  # num_envs x steps_per_env (multiasync: one worker's share)
+            t_update = time.time()
+            stats = update(batch, it + 1)
+            update_s = time.time() - t_update
+            it += 1
+            env_steps += frames
+            row = batch_statistics(batch)
+            row.update(stats)
+            row.update({"env_steps": env_steps, "collect_s": collect_s, "update_s": update_s,
+                        "steps_per_s": frames / max(collect_s + update_s, 1e-9),
+                        "collect_steps_per_s": frames / max(collect_s, 1e-9)})
+            logger.log(it, row)
+            elapsed = elapsed0 + time.time() - t_start
+            out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
+            if it % cfg.save_every == 0:
+                save_latest(it, env_steps, elapsed)
+            if out_of_time:
+                print(f"[{name}] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}")
+            if out_of_time or it >= cfg.iterations:
+                break
+            t_collect = time.time()
+    finally:
+        collector.shutdown()
+        logger.close()
+        if env is not None:
+            env.close()
+    elapsed = elapsed0 + time.time() - t_start
+    save_latest(it, env_steps, elapsed)
+    return it, env_steps, elapsed
+
+
 def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False) -> dict:
     """Train a teacher; writes ``run_dir/{latest.pt, teacher.pt, metrics.jsonl, metrics.csv}``.
 
@@ -132,46 +181,22 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     collector, env = make_collector(cfg, make_teacher_env, actor, env=env)
     logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s"))
-    t_start = time.time()
-    t_collect = time.time()
-    it = start_it
-    try:
-        for batch in collector if it < cfg.iterations else ():
-            collect_s = time.time() - t_collect
-            frames = batch.numel()  # num_envs x steps_per_env (multiasync: one worker's share)
-            t_update = time.time()
-            compute_advantages(loss, batch)
-            stats = ppo_update(loss, optim, batch, p.epochs, p.minibatches, p.max_grad_norm, schedule)
-            policy.update_normalizer(batch.get(keys.TEACHER_OBS))
-            critic.module.update_normalizer(batch.get(keys.PRIVILEGED_OBS), batch.get(keys.POLICY_OBS))
-            collector.update_policy_weights_()
-            update_s = time.time() - t_update
-            it += 1
-            env_steps += frames
-            row = batch_statistics(batch)
-            row.update(stats)
-            row.update({"env_steps": env_steps, "collect_s": collect_s, "update_s": update_s,
-                        "steps_per_s": frames / max(collect_s + update_s, 1e-9),
-                        "collect_steps_per_s": frames / max(collect_s, 1e-9), "action_std": float(policy.log_std.detach().exp().mean())})
-            logger.log(it, row)
-            elapsed = elapsed0 + time.time() - t_start
-            out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
-            if it % cfg.save_every == 0:
-                save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
-                                extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed})
-            if out_of_time:
-                print(f"[teacher] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}")
-            if out_of_time or it >= cfg.iterations:
-                break
-            t_collect = time.time()
-    finally:
-        collector.shutdown()
-        logger.close()
-        if env is not None:
-            env.close()
-    elapsed = elapsed0 + time.time() - t_start
-    save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
-                    extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed})
+
+    def update(batch, it):
+        compute_advantages(loss, batch)
+        stats = ppo_update(loss, optim, batch, p.epochs, p.minibatches, p.max_grad_norm, schedule)
+        policy.update_normalizer(batch.get(keys.TEACHER_OBS))
+        critic.module.update_normalizer(batch.get(keys.PRIVILEGED_OBS), batch.get(keys.POLICY_OBS))
+        collector.update_policy_weights_()
+        stats["action_std"] = float(policy.log_std.detach().exp().mean())
+        return stats
+
+    def save_latest(it, env_steps, elapsed):
+        save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
+                        extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed})
+
+    it, env_steps, elapsed = run_stage_loop(cfg, "teacher", collector, env, logger, update, save_latest,
+                                            start_it, env_steps, elapsed0)
     save_checkpoint(run_dir / "teacher.pt", modules={"policy": policy}, optimizer=None, config=cfg, step=it,
                     extra={"env_steps": env_steps, "kind": "teacher"})
     return stage_summary(logger.rows, it, env_steps, elapsed)
