@@ -20,6 +20,8 @@ from torchrl.envs import TransformedEnv, check_env_specs
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
+from helpers import LastLocScale
+
 from robodreamer import keys
 from robodreamer.collectors import (
     TEACHER_ACTION_WINDOW,
@@ -61,19 +63,9 @@ class TinyTemporal(nn.Module):
         return 0.1 * self.action_head(h).reshape(*lead, n, -1), self.obs_head(h).reshape(*lead, n, -1)
 
 
-class LastLocScale(nn.Module):
-    def __init__(self, act_dim=A, init_std=0.1):
-        super().__init__()
-        self.log_std = nn.Parameter(torch.full((act_dim,), float(torch.tensor(init_std).log())))
-
-    def forward(self, seq):
-        loc = seq[..., -1, :]
-        return loc, self.log_std.exp().expand_as(loc)
-
-
 def make_actor(obs_dim, in_keys):
     backbone = TensorDictModule(TinyTemporal(obs_dim), in_keys=in_keys, out_keys=[keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS])
-    head = TensorDictModule(LastLocScale(), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
+    head = TensorDictModule(LastLocScale(A, 0.1), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
     return ProbabilisticActor(
         TensorDictSequential(backbone, head), in_keys=[keys.LOC, keys.SCALE],
         distribution_class=IndependentNormal, return_log_prob=True,

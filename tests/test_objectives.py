@@ -14,6 +14,8 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
+from helpers import LastLocScale
+
 from robodreamer import keys
 from robodreamer.objectives import (
     ConsistencyLoss,
@@ -62,21 +64,9 @@ class TinyTemporal(nn.Module):
         return self.action_head(h).reshape(*lead, n, -1), self.obs_head(h).reshape(*lead, n, -1)
 
 
-class LastLocScale(nn.Module):
-    """Gaussian of the last position: loc = action mean, scale = exp(learned log-std)."""
-
-    def __init__(self, act_dim=A, init_std=0.5):
-        super().__init__()
-        self.log_std = nn.Parameter(torch.full((act_dim,), float(torch.tensor(init_std).log())))
-
-    def forward(self, seq):
-        loc = seq[..., -1, :]
-        return loc, self.log_std.exp().expand_as(loc)
-
-
 def make_actor(policy, in_keys=(keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID)):
     backbone = TensorDictModule(policy, in_keys=list(in_keys), out_keys=[keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS])
-    head = TensorDictModule(LastLocScale(), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
+    head = TensorDictModule(LastLocScale(A, 0.5), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
     return ProbabilisticActor(
         TensorDictSequential(backbone, head),
         in_keys=[keys.LOC, keys.SCALE],
