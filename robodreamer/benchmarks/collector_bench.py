@@ -27,12 +27,13 @@ recorded around every mode.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
 import numpy as np
 import torch
+
+from robodreamer.benchmarks import write_record
 
 MODES = ("single", "multisync", "multiasync", "single-1t")
 
@@ -125,11 +126,7 @@ def run(num_envs: int = 64, steps: int = 24, batches: int = 4, warmup: int = 1, 
     print(f"  single baseline = mean of the first and last single runs; drift between them {100 * drift:+.1f} %")
     rec = {"num_envs": num_envs, "steps": steps, "batches": batches, "warmup": warmup, "workers": workers, "repeats": repeats,
            "clip": clip, "single_baseline_steps_per_s": base, "single_drift": drift, "records": records}
-    if json_path:
-        with open(json_path, "w") as f:
-            json.dump(rec, f, indent=2)
-        print(f"  wrote {json_path}")
-    return rec
+    return write_record(rec, json_path)
 
 
 if __name__ == "__main__":

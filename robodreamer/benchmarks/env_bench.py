@@ -17,8 +17,6 @@ The ratio env / ceiling is the share of the physics limit the env keeps.
 
 from __future__ import annotations
 
-import json
-import os
 import time
 
 import mujoco
@@ -27,6 +25,7 @@ import numpy as np
 import torch
 
 from robodreamer.assets import g1_constants as C
+from robodreamer.benchmarks import write_record
 
 
 def _load() -> str:
@@ -125,8 +124,4 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
     print(f"  (ceiling rolled in segments of {int(round(episode_len))} control steps = the env's mean episode under random actions)")
     print(f"  ratio env / ceiling                              : {rec['ratio']:10.2f}   (target >= 0.8)")
     print(f"  loadavg before/after: {load_before} / {rec['loadavg_after']}")
-    if json_path:
-        with open(json_path, "w") as f:
-            json.dump(rec, f, indent=2)
-        print(f"  wrote {json_path}")
-    return rec
+    return write_record(rec, json_path)

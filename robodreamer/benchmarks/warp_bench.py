@@ -21,12 +21,12 @@ recorded at the start and the end.
 
 from __future__ import annotations
 
-import json
 import time
 
 import torch
 
 from robodreamer.assets import g1_constants as C
+from robodreamer.benchmarks import write_record
 
 
 def _load() -> str:
@@ -98,11 +98,7 @@ def run(widths: tuple[int, ...] = (1024, 2048, 4096), device: str = "cuda", step
     print(f"  best C width: {best['num_envs']} worlds on {best['threads']} threads; loadavg {load_before} -> {_load()}")
     rec = {"device": device, "steps": steps, "warmup": warmup, "best_c_num_envs": best["num_envs"], "rows": c_rows + w_rows,
            "loadavg_before": load_before, "loadavg_after": _load()}
-    if json_path:
-        with open(json_path, "w") as f:
-            json.dump(rec, f, indent=2)
-        print(f"  wrote {json_path}")
-    return rec
+    return write_record(rec, json_path)
 
 
 if __name__ == "__main__":

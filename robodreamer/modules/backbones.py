@@ -23,7 +23,6 @@ softmax are not counted). FLOPs = 2 x MACs.
 
 from __future__ import annotations
 
-import math
 
 import torch
 import torch.nn.functional as F
