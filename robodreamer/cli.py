@@ -203,13 +203,14 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--no-masking", action="store_true", help="distil without masking (the ablation)")
         p.set_defaults(func=fn)
 
+    from robodreamer.evaluation.suite import DEFAULT_PROTOCOLS
+
     p = sub.add_parser("evaluate", help="evaluate checkpoints under sensing/simulator protocols: JSON + markdown + plots")
     p.add_argument("checkpoints", nargs="*", help="teacher.pt / student.pt / latest.pt files")
     p.add_argument("--names", nargs="*", default=None, help="display names, one per checkpoint (default: run folder)")
     p.add_argument("--baselines", nargs="*", default=None, choices=["pd_replay", "zero", "windowed_pd_replay"],
                    help="hand-built policies to add")
-    p.add_argument("--protocols", nargs="+", default=["clean", "mask", "blackout", "chunk:1", "chunk:2", "chunk:3",
-                                                      "chunk:4", "chunk:5", "refine", "sim2sim"],
+    p.add_argument("--protocols", nargs="+", default=list(DEFAULT_PROTOCOLS),
                    help="clean | mask[:C[:M]] | blackout[:M[@S,..]] | chunk:K | refine | sim2sim")
     p.add_argument("--clips", nargs="*", default=None, help="built-in clips or motion files (default: the training clip)")
     p.add_argument("--episodes", type=int, default=32, help="episodes per policy, protocol and clip")

@@ -43,7 +43,6 @@ from robodreamer import keys
 from robodreamer.evaluation.rollout import EpisodeStats, evaluate_policy
 
 PROTOCOLS = ("clean", "mask", "blackout", "chunk", "refine", "sim2sim")
-WINDOWED_KINDS = ("student", "teacher", "windowed_pd_replay")
 
 
 @dataclass
@@ -217,11 +216,6 @@ def make_eval_policy(kind: str, policy, protocol: str | Protocol, in_keys):
     if p.name == "refine":
         return RefinedPolicy(policy, window_key=window, valid_key=valid, mask_key=mask)
     return make_policy_module(policy, in_keys=list(in_keys))
-
-
-def policy_module_for(kind: str, policy, in_keys):
-    """Plain-inference policy module (kept for callers of the first API)."""
-    return make_eval_policy(kind, policy, "clean", in_keys)
 
 
 @torch.no_grad()
