@@ -20,10 +20,10 @@ def test_every_experiment_has_valid_variants_and_protocols():
             parse_protocol(p)
         for v in exp.variants:
             for scale in SCALES:
-                cfg = student_config(exp, v, scale, "stand")
+                cfg = student_config(v, scale, "stand")
                 for k, val in v.student.items():
                     assert getattr(cfg, k) == val, (exp.name, v.name, k)
-    hist = student_config(EXPERIMENTS["history"], EXPERIMENTS["history"].variants[-1], "cpu", "stand")
+    hist = student_config(EXPERIMENTS["history"].variants[-1], "cpu", "stand")
     assert hist.history == 45 and hist.iterations == 40 and hist.max_minutes is None
     layers = teacher_config(EXPERIMENTS["layers"].variants[0], "paper", "stand")
     assert layers.layers == 1 and layers.num_envs == 4096
@@ -33,7 +33,7 @@ def test_every_experiment_has_valid_variants_and_protocols():
 def test_layers_field_changes_the_backbone_depth():
     from robodreamer.training.student import make_student_policy
 
-    cfg = student_config(EXPERIMENTS["layers"], EXPERIMENTS["layers"].variants[2], "smoke", "stand")
+    cfg = student_config(EXPERIMENTS["layers"].variants[2], "smoke", "stand")
     assert len(make_student_policy(cfg).backbone.mamba.layers) == 3
 
 

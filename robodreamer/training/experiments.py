@@ -111,7 +111,7 @@ SCALES = {
 }
 
 
-def student_config(exp: Experiment, variant: Variant, scale: str, clip: str, extra: list[str] = ()):
+def student_config(variant: Variant, scale: str, clip: str, extra: list[str] = ()):
     s = SCALES[scale]
     cfg = preset("student", s["student_preset"], clip=clip, **s["student"])
     for k, v in variant.student.items():
@@ -190,7 +190,7 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
             tpath = teacher_for(clip, v)
             path = out / clip / v.name / "student.pt"
             if not path.is_file():
-                scfg = student_config(exp, v, scale, clip, set_student)
+                scfg = student_config(v, scale, clip, set_student)
                 print(f"== [{name}] student '{v.name}' on '{clip}' ({scfg.backbone}, h={scfg.history}, "
                       f"masking={scfg.masking}, m<={scfg.mask_len}, λ_cons={scfg.lambda_cons}) ==", flush=True)
                 t0 = time.perf_counter()
@@ -204,19 +204,24 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
     results: dict = {}
     info: dict = {}
     t_eval = time.perf_counter()
+    def load(clip: str, v: Variant):
+        if v.name == "teacher":
+            return ("teacher", *load_teacher(teacher_for(clip, chosen[-1])))
+        return ("student", *load_student(students[(clip, v.name)]))
+
     for v in chosen + [Variant("teacher")]:
-        is_teacher = v.name == "teacher"
+        loaded = {clip: load(clip, v) for clip in clips}  # (kind, policy, cfg), once per clip
+        kind, pol, cfg = loaded[clips[0]]
+        info[v.name] = {"kind": kind, "backbone": cfg.backbone, "history": cfg.history,
+                        "params": sum(p.numel() for p in pol.parameters()),
+                        "mflops_per_forward": 2 * policy_macs(pol, cfg.history) / 1e6,
+                        "latency_ms_b1": latency_ms(pol, pol.obs_dim, cfg.history)}
         results[v.name] = {}
         for proto in exp.protocols:
             label = parse_protocol(proto).label
             stats, per_clip = [], {}
             for clip in clips:
-                if is_teacher:
-                    pol, cfg = load_teacher(teacher_for(clip, chosen[-1]))
-                    kind = "teacher"
-                else:
-                    pol, cfg = load_student(students[(clip, v.name)])
-                    kind = "student"
+                kind, pol, cfg = loaded[clip]
                 if label.startswith("chunk:") and parse_protocol(label).chunk > cfg.history:
                     continue
                 c = dataclasses.replace(ecfg, clip=clip, mask_len=min(ecfg.mask_len, cfg.history))
@@ -227,11 +232,6 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
                 print(f"[{name} eval {time.perf_counter() - t_eval:5.0f}s] {v.name:>24s} {label:>9s} {clip:>10s}: "
                       f"E_mpkpe {r['mpkpe_mm']:6.1f} ± {r['mpkpe_mm_ci']:4.1f} mm  length {r['episode_length']:5.1f}",
                       flush=True)
-                if v.name not in info:
-                    info[v.name] = {"kind": kind, "backbone": cfg.backbone, "history": cfg.history,
-                                    "params": sum(p.numel() for p in pol.parameters()),
-                                    "mflops_per_forward": 2 * policy_macs(pol, cfg.history) / 1e6,
-                                    "latency_ms_b1": latency_ms(pol, pol.obs_dim, cfg.history)}
             if stats:
                 results[v.name][label] = {"overall": EpisodeStats.pool(stats).to_report(), "per_clip": per_clip}
     summary = {
@@ -270,12 +270,10 @@ def experiment_table(summary: dict) -> str:
 
 
 def _plots(summary: dict, out: Path) -> None:
-    try:
-        from robodreamer.evaluation import plots as P
-    except ImportError:
-        return
+    from robodreamer.evaluation import plots as P
+
     res = summary["results"]
-    try:
+    try:  # matplotlib is an optional extra
         if any(p.startswith("chunk:") for p in summary["protocols"]):
             P.plot_chunk_curve(res, out / "chunking_mpkpe.png")
         bars = [p for p in summary["protocols"] if not p.startswith("chunk:")]
