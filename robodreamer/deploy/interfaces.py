@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import abc
 import collections
-import os
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 
 from robodreamer.assets import g1_constants as C
+from robodreamer.evaluation.video import VideoRecorder, display_available, visual_model
 
 __all__ = ["RobotState", "RobotInterface", "MujocoRobot", "UnitreeBridge", "ReplayRobot", "SDK_EXTRA"]
 
@@ -252,7 +252,7 @@ class MujocoRobot(RobotInterface):
         if viewer:
             self._viewer = _LiveViewer(self.env)
         if video_path:
-            self._video = _VideoRecorder(self.env, video_path, video_fps, video_size, self.control_dt)
+            self._video = VideoRecorder(self.env, video_path, video_fps, video_size, self.control_dt)
 
     # -------------------------------------------------------------- RobotInterface
     @property
@@ -346,30 +346,18 @@ class MujocoRobot(RobotInterface):
             self._video.capture()
 
 
-def _display_available() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def _visual_model():
-    from dataclasses import replace
-
-    from robodreamer.assets import G1ModelConfig, load_g1_model
-
-    return load_g1_model(replace(G1ModelConfig(), visuals=True))
-
-
 class _LiveViewer:
     """``mujoco.viewer.launch_passive`` on a copy of world 0 with visual meshes."""
 
     def __init__(self, env):
-        if not _display_available():
+        if not display_available():
             raise RuntimeError("the live viewer needs a display (DISPLAY / WAYLAND_DISPLAY); use video_path for "
                                "offscreen recording instead")
         import mujoco
         import mujoco.viewer
 
         self.env = env
-        self.model = _visual_model()
+        self.model = visual_model()
         self.data = mujoco.MjData(self.model)
         self.handle = mujoco.viewer.launch_passive(self.model, self.data)
 
@@ -383,113 +371,6 @@ class _LiveViewer:
 
     def close(self) -> None:
         self.handle.close()
-
-
-class _OffscreenRenderer:
-    """RGB frames of a model without a window.
-
-    Backend: ``MUJOCO_GL`` if set (``egl`` / ``osmesa``: an explicit context from
-    ``mujoco.egl`` / ``mujoco.osmesa``; ``glfw``: ``mujoco.Renderer``), else ``glfw`` with a
-    display and EGL without one. The explicit context is created here, so this works even when
-    ``mujoco`` was imported before ``MUJOCO_GL`` could be set (the CLI imports it early).
-    """
-
-    def __init__(self, model, height: int, width: int):
-        import importlib
-
-        import mujoco
-
-        self.model, self.h, self.w = model, int(height), int(width)
-        backend = os.environ.get("MUJOCO_GL", "").lower().strip() or ("glfw" if _display_available() else "egl")
-        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.w)
-        model.vis.global_.offheight = max(model.vis.global_.offheight, self.h)
-        self._renderer = self._ctx = None
-        try:
-            if backend in ("egl", "osmesa"):
-                self._ctx = importlib.import_module(f"mujoco.{backend}").GLContext(self.w, self.h)
-                self._ctx.make_current()
-                self._scene = mujoco.MjvScene(model, maxgeom=10000)
-                self._opt, self._pert = mujoco.MjvOption(), mujoco.MjvPerturb()
-                self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
-                mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
-                self._rect = mujoco.MjrRect(0, 0, self.w, self.h)
-            else:
-                self._renderer = mujoco.Renderer(model, self.h, self.w)
-        except Exception as exc:  # no usable OpenGL backend
-            raise RuntimeError(f"offscreen rendering with MUJOCO_GL={backend!r} failed ({exc}); EGL (libEGL) works on "
-                               "this project's machines, OSMesa needs libosmesa6") from exc
-        self.backend = backend
-
-    def render(self, data, camera) -> np.ndarray:
-        import mujoco
-
-        if self._renderer is not None:
-            self._renderer.update_scene(data, camera=camera)
-            return self._renderer.render().copy()
-        self._ctx.make_current()
-        mujoco.mjv_updateScene(self.model, data, self._opt, self._pert, camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
-        mujoco.mjr_render(self._rect, self._scene, self._con)
-        rgb = np.empty((self.h, self.w, 3), dtype=np.uint8)
-        mujoco.mjr_readPixels(rgb, None, self._rect, self._con)
-        return np.flipud(rgb).copy()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-        if self._ctx is not None:
-            self._con.free()
-            self._ctx.free()
-            self._ctx = None
-
-
-class _VideoRecorder:
-    """Offscreen frames of world 0 (tracking camera on the pelvis) written at ``close``."""
-
-    def __init__(self, env, path: str, fps: float, size: tuple[int, int], control_dt: float):
-        import mujoco
-
-        suffix = os.path.splitext(path)[1].lower()
-        if suffix not in (".gif", ".mp4"):
-            raise ValueError(f"video path must end in .gif or .mp4, got {path!r}")
-        self.env, self.path, self.fps, self.suffix = env, path, float(fps), suffix
-        self.model = _visual_model()
-        self.data = mujoco.MjData(self.model)
-        self.renderer = _OffscreenRenderer(self.model, *size)
-        self.camera = mujoco.MjvCamera()
-        self.camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
-        self.camera.trackbodyid = self.model.body("pelvis").id
-        self.camera.distance, self.camera.elevation, self.camera.azimuth = 3.0, -15.0, 135.0
-        self.every = max(1, int(round(1.0 / (self.fps * control_dt))))
-        self.fps = 1.0 / (self.every * control_dt)
-        self.frames: list[np.ndarray] = []
-        self._count = 0
-
-    def capture(self) -> None:
-        import mujoco
-
-        self._count += 1
-        if (self._count - 1) % self.every:
-            return
-        self.data.qpos[:] = self.env.physics.qpos[0]
-        mujoco.mj_forward(self.model, self.data)
-        self.frames.append(self.renderer.render(self.data, self.camera))
-
-    def close(self) -> None:
-        self.renderer.close()
-        if not self.frames:
-            return
-        if self.suffix == ".gif":
-            from PIL import Image
-
-            imgs = [Image.fromarray(f) for f in self.frames]
-            imgs[0].save(self.path, save_all=True, append_images=imgs[1:], duration=int(round(1000 / self.fps)), loop=0)
-        else:
-            try:
-                import imageio.v2 as imageio
-            except ImportError as exc:
-                raise RuntimeError("writing .mp4 needs imageio with ffmpeg (pip install imageio[ffmpeg]); "
-                                   "or use a .gif path") from exc
-            imageio.mimwrite(self.path, self.frames, fps=self.fps)
 
 
 # ----------------------------------------------------------------------------------------
