@@ -180,7 +180,6 @@ class G1TrackingEnv(EnvBase):
         # delays of up to max_substeps (longer than one control step included)
         lag_steps = max(1, -(-cfg.events.action_delay.max_substeps // cfg.decimation))
         self.target_history = torch.zeros(N, lag_steps, C.NUM_JOINTS, dtype=f32)
-        self.prev_target = self.target_history[:, 0]
         self.delay = torch.zeros(N, dtype=torch.long)
         self.push_timer = torch.zeros(N, dtype=torch.long)
         self.encoder_bias = torch.zeros(N, C.NUM_JOINTS, dtype=f32)
@@ -356,6 +355,11 @@ class G1TrackingEnv(EnvBase):
             nxt = torch.minimum(nxt, self.motion.lengths[self.clip_ids[ids]] - 1)
         return nxt
 
+    @property
+    def prev_target(self) -> torch.Tensor:
+        """(N, 29) the PD targets of the previous control step (after a reset: the reset pose)."""
+        return self.target_history[:, 0]
+
     def _pd_targets(self, action: torch.Tensor) -> np.ndarray:
         """(N, decimation, 29) PD targets per substep, applying the per-env delay.
 
@@ -371,7 +375,6 @@ class G1TrackingEnv(EnvBase):
         stack = torch.cat((target[:, None], self.target_history), dim=1)  # (N, 1 + lag, 29)
         targets = stack.gather(1, steps_back[..., None].expand(-1, -1, C.NUM_JOINTS))
         self.target_history = stack[:, :lag].clone()
-        self.prev_target = self.target_history[:, 0]
         return targets.double().numpy()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
