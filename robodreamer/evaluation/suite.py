@@ -97,7 +97,7 @@ def run_suite(entries: list[PolicyEntry], protocols=DEFAULT_PROTOCOLS, clips: li
                           f"length {r['episode_length']:5.1f}  success {r['success_rate']:.2f}", flush=True)
             results[e.name][p.label] = {"overall": EpisodeStats.pool(stats).to_report(), "per_clip": per_clip}
     return {
-        "config": _jsonable(dataclasses.asdict(cfg)),
+        "config": dataclasses.asdict(cfg),
         "clips": clips,
         "protocols": [p.label for p in parsed],
         "policies": {e.name: {"kind": e.kind, "history": e.history, "source": e.source} for e in entries},
@@ -196,11 +196,3 @@ def _sim2sim_text(s: dict) -> str:
     return (f"foot friction U{tuple(s['foot_friction'])}, {s['integrator']} integrator, {s['iterations']}/"
             f"{s['ls_iterations']} solver iterations, kp x{s['kp_scale']}, kd x{s['kd_scale']}, link masses "
             f"x{s['mass_scale']}, action delay {5 * s['delay_substeps'][0]}-{5 * s['delay_substeps'][1]} ms")
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return x
