@@ -3,6 +3,16 @@
 import json
 
 
+def loadavg(fields: int | None = 3) -> str:
+    """The first ``fields`` entries of ``/proc/loadavg`` (all with None; "n/a" where absent)."""
+    try:
+        with open("/proc/loadavg") as f:
+            parts = f.read().split()
+    except OSError:
+        return "n/a"
+    return " ".join(parts[:fields] if fields else parts)
+
+
 def write_record(rec: dict, json_path: str | None) -> dict:
     """Write a benchmark's record to ``json_path`` (when given) and return it."""
     if json_path:

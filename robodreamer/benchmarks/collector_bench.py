@@ -33,17 +33,9 @@ import time
 import numpy as np
 import torch
 
-from robodreamer.benchmarks import write_record
+from robodreamer.benchmarks import loadavg, write_record
 
 MODES = ("single", "multisync", "multiasync", "single-1t")
-
-
-def _load() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split(" ")[:3])
-    except OSError:
-        return "n/a"
 
 
 def _student_env(cfg):
@@ -66,7 +58,7 @@ def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, wor
     cfg = preset("student", "cpu", clip=clip, num_envs=num_envs, steps_per_env=steps, collector=kind,
                  num_workers=n_workers, wandb="disabled", num_threads=1 if one_thread else None)
     policy = make_policy_module(make_student_policy(cfg))
-    load_before = _load()
+    load_before = loadavg()
     threads = torch.get_num_threads()
     if one_thread:
         torch.set_num_threads(1)
@@ -97,7 +89,7 @@ def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, wor
     return {"mode": mode, "workers": n_workers, "envs_per_worker": num_envs // n_workers, "batch_shape": shape,
             "threads_per_process": f"{physics_threads} physics / {1 if one_thread or kind != 'single' else threads} torch",
             "startup_s": startup_s, "env_steps_per_s": float(np.median(rates)), "env_steps_per_s_all": rates,
-            "loadavg_before": load_before, "loadavg_after": _load()}
+            "loadavg_before": load_before, "loadavg_after": loadavg()}
 
 
 def run(num_envs: int = 64, steps: int = 24, batches: int = 4, warmup: int = 1, workers: int = 2, repeats: int = 3,

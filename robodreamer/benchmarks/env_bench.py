@@ -25,15 +25,7 @@ import numpy as np
 import torch
 
 from robodreamer.assets import g1_constants as C
-from robodreamer.benchmarks import write_record
-
-
-def _load() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return f.read().split(" ")[0]
-    except OSError:
-        return "n/a"
+from robodreamer.benchmarks import loadavg, write_record
 
 
 def measure_env(num_envs: int, steps: int, motion: str, repeats: int, seed: int = 0) -> tuple[list[float], object]:
@@ -98,7 +90,7 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
     from robodreamer.motion import DEFAULT_CLIP
 
     motion = motion or DEFAULT_CLIP
-    load_before = _load()
+    load_before = loadavg(1)
     env_rates, env, episode_len = measure_env(num_envs, steps, motion, repeats)
     ceil_rates = measure_ceiling(env, steps, repeats, segment=int(round(episode_len)))
     env.close()
@@ -116,7 +108,7 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
         "env_steps_per_s_all": env_rates,
         "ceiling_steps_per_s_all": ceil_rates,
         "loadavg_before": load_before,
-        "loadavg_after": _load(),
+        "loadavg_after": loadavg(1),
     }
     print(f"G1TrackingEnv, {num_envs} envs, {steps} control steps x {repeats} repeats, motion '{motion}', {rec['threads']} threads")
     print(f"  full env (obs, rewards, terminations, DR, pushes): {env_rate:10.0f} env-steps/s   {[round(r) for r in env_rates]}")

@@ -42,6 +42,7 @@ from contextlib import contextmanager
 
 import torch
 
+from robodreamer.benchmarks import loadavg
 from robodreamer.modules.backbones import param_count
 from robodreamer.modules.mamba import native_status
 from robodreamer.modules.policy import TemporalPolicy
@@ -53,14 +54,6 @@ BACKBONE_NAMES = ("mamba", "mlp", "transformer", "gru", "lstm")
 WINDOW = 35
 ACTION_DIM = 29
 PRED_DIM = 154
-
-
-def _loadavg() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return f.read().strip()
-    except OSError:
-        return "n/a"
 
 
 @contextmanager
@@ -274,7 +267,7 @@ def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 
     }
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    meta = {"kind": "meta", "name": "meta", "loadavg_start": _loadavg(), "threads": cfg["threads"],
+    meta = {"kind": "meta", "name": "meta", "loadavg_start": loadavg(None), "threads": cfg["threads"],
             "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
             "native_kernel": native_status(), "quick": quick, "cpu_count": os.cpu_count(), **cfg}
     if verbose:
@@ -326,7 +319,7 @@ def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 
             paired["fwd_bwd"] = _paired(fa, fb, paired_rounds)
     by_name = {r["name"]: r for r in records}
     targets = _targets(by_name, paired)
-    meta["loadavg_end"] = _loadavg()
+    meta["loadavg_end"] = loadavg(None)
     if verbose:
         print()
         _print_table(records)

@@ -26,15 +26,7 @@ import time
 import torch
 
 from robodreamer.assets import g1_constants as C
-from robodreamer.benchmarks import write_record
-
-
-def _load() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split(" ")[:3])
-    except OSError:
-        return "n/a"
+from robodreamer.benchmarks import loadavg, write_record
 
 
 def measure(backend: str, num_envs: int, steps: int, device: str = "cpu", warmup: int = 5, motion: str | None = None,
@@ -80,7 +72,7 @@ def measure(backend: str, num_envs: int, steps: int, device: str = "cpu", warmup
 def run(widths: tuple[int, ...] = (1024, 2048, 4096), device: str = "cuda", steps: int = 24,
         cpu_widths: tuple[int, ...] = (64, 256, 1024, 4096), warmup: int = 5, json_path: str | None = None) -> dict:
     """Sweep the C backend over ``cpu_widths``, then Warp over ``widths``; print rates and ratios."""
-    load_before = _load()
+    load_before = loadavg()
     c_rows = [measure("mujoco", n, steps, warmup=warmup) for n in cpu_widths]
     best = max(c_rows, key=lambda r: r["env_steps_per_s"])
     best_phys = max(r["physics_steps_per_s"] for r in c_rows)
@@ -95,9 +87,9 @@ def run(widths: tuple[int, ...] = (1024, 2048, 4096), device: str = "cuda", step
         print(f"  {r['backend']:<8} {r['device']:<8} {r['num_envs']:>6} {r['setup_s']:>8.1f} {r['env_steps_per_s']:>12.0f} "
               f"{r['env_ratio_vs_best_c']:>8.2f} {r['physics_steps_per_s']:>16.0f} {r['physics_ratio_vs_best_c']:>8.2f} "
               f"{100 * r['physics_share']:>8.0f}%")
-    print(f"  best C width: {best['num_envs']} worlds on {best['threads']} threads; loadavg {load_before} -> {_load()}")
+    print(f"  best C width: {best['num_envs']} worlds on {best['threads']} threads; loadavg {load_before} -> {loadavg()}")
     rec = {"device": device, "steps": steps, "warmup": warmup, "best_c_num_envs": best["num_envs"], "rows": c_rows + w_rows,
-           "loadavg_before": load_before, "loadavg_after": _load()}
+           "loadavg_before": load_before, "loadavg_after": loadavg()}
     return write_record(rec, json_path)
 
 
