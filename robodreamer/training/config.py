@@ -32,9 +32,20 @@ class PPOConfig:
 
 
 @dataclass
-class StageEnvConfig:
-    """How a training stage simulates and collects; shared by ``TeacherConfig`` and ``StudentConfig``."""
+class StageConfig:
+    """What both training stages share (``TeacherConfig``, ``StudentConfig``): the clip, the
+    backbone and its window, the env batch, run bookkeeping, and how the stage simulates and
+    collects."""
 
+    clip: str = "arm_wave"
+    backbone: str = "mamba"
+    layers: int | None = None  # backbone depth (None: Mamba/Transformer 2, GRU/LSTM 1, MLP 4 hidden layers)
+    history: int = 35
+    num_envs: int = 64
+    steps_per_env: int = 24
+    seed: int = 0
+    save_every: int = 25
+    wandb: str = "auto"  # "auto" (offline if wandb is installed) | "disabled" | "offline" | "online"
     domain_randomization: bool = True
     pushes: bool = True
     action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
@@ -50,37 +61,22 @@ class StageEnvConfig:
 
 
 @dataclass
-class TeacherConfig(StageEnvConfig):
+class TeacherConfig(StageConfig):
     """Stage I. The teacher sees clean policy + privileged tokens over ``history`` steps."""
 
-    clip: str = "arm_wave"
-    backbone: str = "mamba"
-    layers: int | None = None  # backbone depth (None: Mamba/Transformer 2, GRU/LSTM 1, MLP 4 hidden layers)
-    history: int = 35
-    num_envs: int = 64
-    steps_per_env: int = 24
     iterations: int = 1500
     max_minutes: float | None = 14.0  # stop early at this wall-clock budget (None: run all iterations)
     init_log_std: float = math.log(0.5)
     ppo: PPOConfig = field(default_factory=PPOConfig)
-    seed: int = 0
-    save_every: int = 25
-    wandb: str = "auto"  # "auto" (offline if wandb is installed) | "disabled" | "offline" | "online"
 
     def __post_init__(self) -> None:
         _check_common(self)
 
 
 @dataclass
-class StudentConfig(StageEnvConfig):
+class StudentConfig(StageConfig):
     """Stage II. The student sees noisy, masked 154-d policy tokens; the frozen teacher labels."""
 
-    clip: str = "arm_wave"
-    backbone: str = "mamba"
-    layers: int | None = None  # backbone depth (None: Mamba/Transformer 2, GRU/LSTM 1, MLP 4 hidden layers)
-    history: int = 35
-    num_envs: int = 64
-    steps_per_env: int = 24
     iterations: int = 400
     max_minutes: float | None = 6.0
     masking: bool = True
@@ -95,9 +91,6 @@ class StudentConfig(StageEnvConfig):
     lr: float = 1e-3
     max_grad_norm: float = 1.0
     lambda_cons: float = 1.0
-    seed: int = 0
-    save_every: int = 25
-    wandb: str = "auto"
 
     def __post_init__(self) -> None:
         _check_common(self)
