@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -108,6 +109,10 @@ def test_forced_fall_triggers_anchor_terminations(env):
     ref = env._reference(robot)
     fails = compute_terminations(env.cfg.terminations, robot, ref)
     assert fails["anchor_pos"].all() and fails["ee_body_pos"].all() and not fails["anchor_ori"].any()
+    # the easy-start curriculum switches the end-effector term off; the anchor terms stay
+    loose = dataclasses.replace(env.cfg.terminations, end_effector=False)
+    fails = compute_terminations(loose, robot, ref)
+    assert fails["anchor_pos"].all() and not fails["ee_body_pos"].any() and not fails["anchor_ori"].any()
     # lie the robot down in the simulator (pitched 90 deg, pelvis at 0.15 m): every env fails
     td = env.reset()
     env.physics.qpos[:, 2] = 0.15

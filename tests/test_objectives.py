@@ -469,3 +469,207 @@ def test_teacher_loss_with_temporal_policy(backbone):
     with torch.no_grad():
         after = total_loss(loss(flat)).item()
     assert after < before and stats["kl"] > 0
+
+
+# --------------------------------------------------------------------------------------
+# exact values by hand: GAE time-out vs termination, clipped surrogate, KL-adaptive rate
+# --------------------------------------------------------------------------------------
+def first_feature_critic():
+    """Critic whose value is the first privileged feature: V(s) = s[0] (weights set by hand)."""
+    net = nn.Linear(D_PRIV, 1)
+    with torch.no_grad():
+        net.weight.zero_()
+        net.weight[0, 0] = 1.0
+        net.bias.zero_()
+    return ValueOperator(net, in_keys=[keys.PRIVILEGED_OBS])
+
+
+def three_step_batch(last_terminated: bool):
+    """[1, 3] batch, V(s_t) = 1, 2, 3, V(s'_t) = 2, 3, 5, rewards 0.5, -1, 2; the last step ends
+    the episode, by a time-out (truncated) or by a termination."""
+    obs = torch.zeros(1, 3, D_PRIV)
+    obs[0, :, 0] = torch.tensor([1.0, 2.0, 3.0])
+    nxt = torch.zeros(1, 3, D_PRIV)
+    nxt[0, :, 0] = torch.tensor([2.0, 3.0, 5.0])
+    done = torch.tensor([False, False, True]).reshape(1, 3, 1)
+    ended_by = done if last_terminated else torch.zeros_like(done)
+    return TensorDict(
+        {
+            keys.PRIVILEGED_OBS: obs,
+            "next": {
+                keys.PRIVILEGED_OBS: nxt,
+                keys.REWARD: torch.tensor([0.5, -1.0, 2.0]).reshape(1, 3, 1),
+                keys.DONE: done.clone(),
+                keys.TERMINATED: ended_by.clone(),
+                keys.TRUNCATED: done & ~ended_by,
+            },
+        },
+        batch_size=[1, 3],
+        names=[None, "time"],
+    )
+
+
+def test_gae_time_out_bootstraps_and_termination_does_not():
+    actor, _ = make_actor(TinyTemporal())
+    gamma, lmbda = 0.9, 0.8
+    loss = TeacherLoss(actor, first_feature_critic(), gamma=gamma, lmbda=lmbda, advantage_normalization="none")
+    timeout = compute_advantages(loss, three_step_batch(last_terminated=False), normalize=False)
+    term = compute_advantages(loss, three_step_batch(last_terminated=True), normalize=False)
+    assert torch.allclose(timeout[keys.STATE_VALUE].flatten(), torch.tensor([1.0, 2.0, 3.0]))
+    # deltas: d0 = 0.5 + 0.9 * 2 - 1 = 1.3, d1 = -1 + 0.9 * 3 - 2 = -0.3,
+    #   time-out:    d2 = 2 + 0.9 * 5 - 3 = 3.5 (bootstrapped with V(s'_2) = 5)
+    #   termination: d2 = 2 - 3 = -1
+    # A2 = d2, A1 = d1 + 0.72 * A2, A0 = d0 + 0.72 * A1 (gamma * lambda = 0.72)
+    adv_timeout = torch.tensor([1.3 + 0.72 * (-0.3 + 0.72 * 3.5), -0.3 + 0.72 * 3.5, 3.5])  # 2.8984, 2.22, 3.5
+    adv_term = torch.tensor([1.3 + 0.72 * (-0.3 - 0.72), -0.3 - 0.72, -1.0])  # 0.5656, -1.02, -1
+    assert torch.allclose(timeout["advantage"].flatten(), torch.tensor([2.8984, 2.22, 3.5]), atol=1e-5)
+    assert torch.allclose(timeout["advantage"].flatten(), adv_timeout, atol=1e-5)
+    assert torch.allclose(term["advantage"].flatten(), torch.tensor([0.5656, -1.02, -1.0]), atol=1e-5)
+    assert torch.allclose(term["advantage"].flatten(), adv_term, atol=1e-5)
+    # value target = advantage + V(s_t) (V = 1, 2, 3)
+    assert torch.allclose(timeout["value_target"].flatten(), torch.tensor([3.8984, 4.22, 6.5]), atol=1e-5)
+    assert torch.allclose(term["value_target"].flatten(), torch.tensor([1.5656, 0.98, 2.0]), atol=1e-5)
+    # the two differ by the bootstrapped term gamma * V(s'_2) = 4.5, discounted by (gamma lambda)^k
+    diff = (timeout["advantage"] - term["advantage"]).flatten()
+    assert torch.allclose(diff, 4.5 * torch.tensor([0.72**2, 0.72, 1.0]), atol=1e-5)
+    assert torch.allclose((timeout["value_target"] - term["value_target"]).flatten(), diff, atol=1e-6)
+
+
+def test_clipped_surrogate_by_hand():
+    # actor: N(loc = last slot of the input sequence, scale = 1), one action dim
+    head = TensorDictModule(LastLocScale(1, 1.0), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
+    actor = ProbabilisticActor(head, in_keys=[keys.LOC, keys.SCALE], distribution_class=IndependentNormal,
+                               return_log_prob=True)
+    loss = TeacherLoss(actor, make_critic(), lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.2,
+                       advantage_normalization="none")
+    c = 0.5 * torch.log(torch.tensor(2 * torch.pi)).item()
+    # sample 0: a = 1, loc = 0 -> log p = -0.5 - c; sample 1: a = 0, loc = 0 -> log p = -c
+    # stored log-probs make the ratios r = 1.5 and 1.1
+    new_lp = torch.tensor([-0.5 - c, -c])
+    old_lp = new_lp - torch.log(torch.tensor([1.5, 1.1]))
+    batch = TensorDict(
+        {
+            keys.ACTION_SEQUENCE: torch.zeros(2, 2, 1),
+            keys.ACTION: torch.tensor([[1.0], [0.0]]),
+            keys.ACTION_LOG_PROB: old_lp,
+            keys.LOC: torch.zeros(2, 1),
+            keys.SCALE: torch.ones(2, 1),
+            keys.PRIVILEGED_OBS: torch.zeros(2, D_PRIV),
+            "advantage": torch.tensor([[1.0], [-0.5]]),
+            "value_target": torch.zeros(2, 1),
+            keys.STATE_VALUE: torch.zeros(2, 1),
+        },
+        batch_size=[2],
+    )
+    out = loss(batch)
+    # sample 0: min(1.5 * 1, clip(1.5, 0.8, 1.2) * 1) = 1.2 (clipped)
+    # sample 1: min(1.1 * -0.5, 1.1 * -0.5) = -0.55 (inside the clip range)
+    assert out["loss_objective"].item() == pytest.approx(-(1.2 - 0.55) / 2, abs=1e-5)  # -0.325
+    assert "loss_entropy" not in out.keys() and out["loss_consistency"].item() == 0.0
+    # a looser clip leaves sample 0 unclipped: -(1.5 - 0.55) / 2
+    loose = TeacherLoss(actor, make_critic(), lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.6,
+                        advantage_normalization="none")
+    assert loose(batch)["loss_objective"].item() == pytest.approx(-(1.5 - 0.55) / 2, abs=1e-5)
+    # stored loc / scale equal the current ones: exact KL 0
+    assert out["kl_exact"].item() == pytest.approx(0.0, abs=1e-7)
+
+
+def test_kl_adaptive_lr_exact_sequence_and_bounds():
+    opt = torch.optim.Adam([nn.Parameter(torch.zeros(1))], lr=1e-3)
+    sched = KLAdaptiveLR(opt, desired_kl=0.01, factor=1.5)
+    got = [sched.step(kl) for kl in (0.03, 0.015, 0.004, float("nan"), 0.0)]
+    expected = [1e-3 / 1.5, 1e-3 / 1.5, 1e-3, 1e-3, 1e-3]  # /1.5, dead band, *1.5, nan, exactly 0
+    assert got == [pytest.approx(e, rel=1e-12) for e in expected]
+    assert opt.param_groups[0]["lr"] == got[-1]
+    assert sched.step(torch.tensor(0.021)) == pytest.approx(1e-3 / 1.5, rel=1e-12)  # 0-d tensor, just above 2x
+    # clamping at both bounds
+    sched = KLAdaptiveLR(opt, lr=6e-4, min_lr=5e-4, max_lr=2e-3)
+    assert sched.step(1.0) == 5e-4  # 6e-4 / 1.5 = 4e-4 -> floor
+    assert sched.step(1.0) == 5e-4
+    assert sched.step(1e-3) == pytest.approx(7.5e-4)
+    assert sched.step(1e-3) == pytest.approx(1.125e-3)
+    assert sched.step(1e-3) == pytest.approx(1.6875e-3)
+    assert sched.step(1e-3) == 2e-3  # 2.53e-3 -> ceiling
+    assert opt.param_groups[0]["lr"] == 2e-3
+    # the initial rate is clamped too
+    assert KLAdaptiveLR(opt, lr=1.0, max_lr=2e-3).lr == 2e-3
+    assert KLAdaptiveLR(opt, lr=1e-9, min_lr=1e-6).lr == 1e-6
+
+
+def test_kl_adaptive_lr_groups():
+    actor_p, critic_p = nn.Parameter(torch.zeros(1)), nn.Parameter(torch.zeros(1))
+    opt = torch.optim.Adam([{"params": [actor_p], "lr": 1e-3}, {"params": [critic_p], "lr": 5e-4}])
+    sched = KLAdaptiveLR(opt, groups=[0])
+    assert sched.groups == [0] and sched.lr == 1e-3
+    sched.step(0.05)
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-3 / 1.5) and opt.param_groups[1]["lr"] == 5e-4
+    sched.step(0.001)
+    sched.step(0.001)
+    assert opt.param_groups[0]["lr"] == pytest.approx(1.5e-3) and opt.param_groups[1]["lr"] == 5e-4
+    sched.load_state_dict({"lr": 2e-4})
+    assert opt.param_groups[0]["lr"] == 2e-4 and opt.param_groups[1]["lr"] == 5e-4
+    # the start rate is read from the first adapted group
+    only_critic = KLAdaptiveLR(opt, groups=[1])
+    assert only_critic.lr == 5e-4 and opt.param_groups[0]["lr"] == 2e-4
+    # default: every group
+    KLAdaptiveLR(opt, lr=3e-4)
+    assert [g["lr"] for g in opt.param_groups] == [3e-4, 3e-4]
+    for bad in ([2], [], [-1], [0, 5]):
+        with pytest.raises(ValueError, match="groups"):
+            KLAdaptiveLR(opt, groups=bad)
+
+
+class RecordingKLAdaptiveLR(KLAdaptiveLR):
+    """KLAdaptiveLR that records each KL it is stepped with and the rate after the step."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.calls = []
+
+    def step(self, kl):
+        lr = super().step(kl)
+        self.calls.append((float(kl), lr))
+        return lr
+
+
+def test_ppo_update_adapts_the_rate_per_minibatch():
+    # stored loc = the current policy's loc: the first minibatch's exact KL is 0 -> rate unchanged
+    loss, actor, *_ = make_teacher_loss(lambda_cons=0.0)
+    batch = compute_advantages(loss, make_batch(actor, B=4, T=4))
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    sched = RecordingKLAdaptiveLR(opt)
+    stats = ppo_update(loss, opt, batch, epochs=1, minibatches=2, lr_schedule=sched, kl_adapt="minibatch",
+                       generator=torch.Generator().manual_seed(0))
+    assert len(sched.calls) == 2  # one adaptation per minibatch step, none after the iteration
+    assert sched.calls[0] == (0.0, 1e-3)
+    assert stats["lr"] == 1e-3 and stats["lr_next"] == sched.lr == opt.param_groups[0]["lr"]
+
+    # stored loc shifted by 3 in every one of the A = 3 dims (scale 0.5 both ways):
+    # KL = 3 * 3^2 / (2 * 0.5^2) = 54 > 2 * 0.01 on every minibatch -> lr / 1.5 per minibatch
+    loss, actor, *_ = make_teacher_loss(lambda_cons=0.0)
+    batch = compute_advantages(loss, make_batch(actor, B=4, T=4))
+    batch[keys.LOC] = batch[keys.LOC] + 3.0
+    assert loss(batch.reshape(-1))["kl_exact"].item() == pytest.approx(54.0, rel=1e-5)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    sched = RecordingKLAdaptiveLR(opt)
+    stats = ppo_update(loss, opt, batch, epochs=1, minibatches=2, lr_schedule=sched, kl_adapt="minibatch",
+                       generator=torch.Generator().manual_seed(0))
+    assert sched.calls[0][0] == pytest.approx(54.0, rel=1e-5)
+    assert len(sched.calls) == 2 and all(kl > 0.02 for kl, _ in sched.calls)
+    assert [lr for _, lr in sched.calls] == [pytest.approx(1e-3 / 1.5), pytest.approx(1e-3 / 1.5**2)]
+    assert stats["lr"] == 1e-3 and stats["lr_next"] == pytest.approx(1e-3 / 1.5**2)
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-3 / 1.5**2)
+    assert stats["kl"] > 0.02  # the whole-batch KL after the update is still reported
+
+    # the same batch with the per-iteration rule: one step only
+    loss, actor, *_ = make_teacher_loss(lambda_cons=0.0)
+    batch = compute_advantages(loss, make_batch(actor, B=4, T=4))
+    batch[keys.LOC] = batch[keys.LOC] + 3.0
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    sched = RecordingKLAdaptiveLR(opt)
+    stats = ppo_update(loss, opt, batch, epochs=1, minibatches=2, lr_schedule=sched, kl_adapt="iteration",
+                       generator=torch.Generator().manual_seed(0))
+    assert len(sched.calls) == 1 and stats["lr_next"] == pytest.approx(1e-3 / 1.5)
+
+    with pytest.raises(ValueError, match="kl_adapt"):
+        ppo_update(loss, opt, batch, epochs=1, minibatches=2, lr_schedule=sched, kl_adapt="bogus")

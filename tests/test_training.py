@@ -93,3 +93,281 @@ def test_stage_configs_select_the_physics_backend():
     assert (delayed.min_substeps, delayed.max_substeps) == (4, 6)
     with pytest.raises(ValueError, match="min_substeps"):
         make_env_config(StudentConfig(action_delay_substeps=(6, 4)), 8, 0)
+
+
+# --------------------------------------------------------------------------------------
+# main-job report: verdict, masking sentence, learning curves (no training: a fake run_dir)
+# --------------------------------------------------------------------------------------
+def _result(success, length, mpkpe, ci=None):
+    r = {"success_rate": success, "episode_length": length, "mpkpe_mm": mpkpe, "mpjpe": 10.0, "vel": 0.1, "yaw_vel": 0.2}
+    if ci is not None:
+        r["mpkpe_mm_ci"] = ci
+    return r
+
+
+def fake_summary(teacher_success, teacher_length=500.0, masked_mpkpe=60.0, unmasked_mpkpe=80.0):
+    results = {
+        "teacher": {"clean": _result(teacher_success, teacher_length, 45.0), "mask": _result(teacher_success, teacher_length, 50.0)},
+        "student_masked": {"clean": _result(0.8, 450.0, 55.0), "mask": _result(0.75, 430.0, masked_mpkpe, ci=4.2)},
+        "student_unmasked": {"clean": _result(0.85, 460.0, 52.0), "mask": _result(0.6, 400.0, unmasked_mpkpe, ci=5.1)},
+    }
+    return {
+        "config": {"teacher": {"clip": "arm_wave"}, "eval": {"episode_s": 10.0}},
+        "results": results,
+        "wall_clock_s": {"teacher": 100.0, "evaluation": 10.0},
+        "env_steps_per_s": {"teacher": 2000.0, "student_masked": None, "student_unmasked": 1500.0},
+        "env_benchmark_steps_per_s": 5000.0,
+    }
+
+
+def write_metrics(path, rows, torn_tail=None):
+    path.mkdir(parents=True, exist_ok=True)
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    (path / "metrics.jsonl").write_text(text + (torn_tail or ""))
+
+
+def teacher_rows(n=4, with_eval=True):
+    rows = []
+    for i in range(1, n + 1):
+        row = {"step": i, "env_steps": 250_000 * i, "episode_length": 10.0 * i, "reward": 0.1 * i,
+               "metrics/mpkpe": 0.2 / i, "lr": 1e-3 / i, "kl": 0.01 * i}
+        if with_eval and i % 2 == 0:
+            row["eval/success_rate"] = 0.25 * i
+        rows.append(row)
+    rows[0]["kl"] = float("nan")  # json writes NaN; it must be skipped, not crash the log axis
+    return rows
+
+
+def test_report_warns_when_the_teacher_did_not_learn(tmp_path):
+    from robodreamer.training.pipeline import TEACHER_SUCCESS_THRESHOLD, write_report
+
+    assert TEACHER_SUCCESS_THRESHOLD == 0.5
+    summary = fake_summary(teacher_success=0.0, teacher_length=37.5)
+    write_report(tmp_path, summary, plots=False)
+    report = (tmp_path / "report.md").read_text()
+    assert summary["verdict"] == {"teacher_tracks": False, "teacher_clean_success": 0.0, "threshold": 0.5}
+    lines = report.splitlines()
+    warning = next(line for line in lines if line.startswith("WARNING: the teacher did not learn to track"))
+    assert lines.index(warning) < lines.index(next(line for line in lines if line.startswith("| policy")))  # near the top
+    assert "0.00" in warning and "0.50" in warning and "37.5 of 500 steps" in warning
+    assert "inherit a falling teacher" in warning and "The teacher tracks" not in report
+    # just below the threshold is still a failure; at the threshold it tracks
+    summary = fake_summary(teacher_success=0.49)
+    write_report(tmp_path, summary, plots=False)
+    assert summary["verdict"]["teacher_tracks"] is False and "did not learn" in (tmp_path / "report.md").read_text()
+    summary = fake_summary(teacher_success=0.5)
+    write_report(tmp_path, summary, plots=False)
+    assert summary["verdict"]["teacher_tracks"] is True
+
+
+def test_report_says_the_teacher_tracks(tmp_path):
+    from robodreamer.training.pipeline import verdict_line, write_report
+
+    summary = fake_summary(teacher_success=0.95)
+    write_report(tmp_path, summary, plots=False)
+    report = (tmp_path / "report.md").read_text()
+    assert "The teacher tracks: clean success 0.95, E_mpkpe 45.0 mm." in report
+    assert "WARNING" not in report and "did not learn" not in report
+    assert summary["verdict"] == {"teacher_tracks": True, "teacher_clean_success": 0.95, "threshold": 0.5}
+    assert verdict_line(summary) == "The teacher tracks: clean success 0.95, E_mpkpe 45.0 mm."
+    # the table is still there, with the values
+    assert "| teacher | clean | 0.95 | 500.0 | 45.0 |" in report
+
+
+def test_report_masking_sentence_direction_ci_and_success(tmp_path):
+    from robodreamer.training.pipeline import masking_sentence, write_report
+
+    # masked student worse under mask: 85 vs 80 mm is 6.2 % higher
+    summary = fake_summary(teacher_success=0.95, masked_mpkpe=85.0, unmasked_mpkpe=80.0)
+    write_report(tmp_path, summary, plots=False)
+    report = (tmp_path / "report.md").read_text()
+    sentence = next(line for line in report.splitlines() if line.startswith("Under test-time masking"))
+    assert "6.2 % higher" in sentence and "lower" not in sentence and "reduction" not in sentence
+    assert "85.0 ± 4.2 mm" in sentence and "80.0 ± 5.1 mm" in sentence
+    assert "masked student 0.75" in sentence and "unmasked student 0.60" in sentence
+    # masked student better: 60 vs 80 mm is 25.0 % lower
+    summary = fake_summary(teacher_success=0.95, masked_mpkpe=60.0, unmasked_mpkpe=80.0)
+    write_report(tmp_path, summary, plots=False)
+    sentence = next(line for line in (tmp_path / "report.md").read_text().splitlines() if line.startswith("Under test-time masking"))
+    assert "25.0 % lower" in sentence and "higher" not in sentence
+    # without per-episode values: no CI, no crash
+    no_ci = masking_sentence(_result(0.5, 300.0, 70.0), _result(0.4, 250.0, 70.0))
+    assert "±" not in no_ci and "70.0 mm" in no_ci and "the same with and without" in no_ci
+    assert "masked student 0.50, unmasked student 0.40" in no_ci
+
+
+def test_plot_curves_writes_a_png_and_survives_a_torn_line(tmp_path, monkeypatch):
+    from robodreamer.training import pipeline
+    from robodreamer.training.pipeline import _millions, _plot_curves, _read_metrics, write_report
+
+    assert [_millions(x) for x in (0, 500_000, 1_000_000, 2_500_000, 12_000_000)] == ["0", "0.5M", "1M", "2.5M", "12M"]
+    write_metrics(tmp_path / "teacher", teacher_rows(), torn_tail='{"step": 5, "env_steps": 1250000, "rew')
+    student = [{"step": i, "env_steps": 100_000 * i, "episode_length": 20.0 * i, "reward": 0.2, "metrics/mpkpe": 0.1}
+               for i in (1, 2, 3)]
+    write_metrics(tmp_path / "student_masked", student, torn_tail="\n   \n")
+    rows = _read_metrics(tmp_path / "teacher" / "metrics.jsonl")
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]  # the torn last line is skipped
+    plotted = _plot_curves(tmp_path)
+    png = (tmp_path / "learning_curves.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+    assert plotted == {
+        "episode length (steps)": ["teacher", "student_masked"],
+        "reward per step": ["teacher", "student_masked"],
+        "E_mpkpe (mm)": ["teacher", "student_masked"],
+        "learning rate": ["teacher"],
+        "KL (collecting || updated)": ["teacher"],
+        "teacher eval success rate": ["teacher"],
+    }
+    # write_report links the picture when plotting works, and keeps the report when it fails
+    calls = []
+    monkeypatch.setattr(pipeline, "_plot_curves", lambda run_dir: calls.append(run_dir))
+    write_report(tmp_path, fake_summary(teacher_success=0.95))
+    report = (tmp_path / "report.md").read_text()
+    assert calls == [tmp_path] and "![learning curves](learning_curves.png)" in report and "not plotted" not in report
+
+    def broken(run_dir):
+        raise RuntimeError("no display")
+
+    monkeypatch.setattr(pipeline, "_plot_curves", broken)
+    write_report(tmp_path, fake_summary(teacher_success=0.95))
+    report = (tmp_path / "report.md").read_text()
+    assert "(learning curves not plotted: no display)" in report and "![learning curves]" not in report
+    assert "The teacher tracks" in report
+
+
+def test_plot_curves_without_periodic_evaluation(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from robodreamer.training.pipeline import _plot_curves
+
+    write_metrics(tmp_path / "teacher", teacher_rows(with_eval=False))
+    seen = {}
+    real_savefig = plt.Figure.savefig
+
+    def spy(fig, *args, **kw):  # look at the figure as it is saved
+        for ax in fig.axes:
+            seen[ax.get_title()] = ax
+        return real_savefig(fig, *args, **kw)
+
+    plt.Figure.savefig = spy
+    try:
+        plotted = _plot_curves(tmp_path)
+    finally:
+        plt.Figure.savefig = real_savefig
+    assert plotted["teacher eval success rate"] == [] and plotted["learning rate"] == ["teacher"]
+    eval_ax = seen["teacher eval success rate"]
+    assert [t.get_text() for t in eval_ax.texts] == ["no periodic evaluation"]
+    assert seen["learning rate"].get_yscale() == "log" and seen["KL (collecting || updated)"].get_yscale() == "log"
+    assert all(ax.get_xlabel() == "env steps (M)" for ax in seen.values()) and len(seen) == 6
+    # E_mpkpe in mm: metres x 1000 (0.2 m at the first row); KL's NaN row is dropped
+    (line,) = seen["E_mpkpe (mm)"].get_lines()
+    assert list(line.get_xdata()) == [250_000, 500_000, 750_000, 1_000_000]
+    assert list(line.get_ydata()) == pytest.approx([200.0, 100.0, 200.0 / 3, 50.0])
+    (kl_line,) = seen["KL (collecting || updated)"].get_lines()
+    assert list(kl_line.get_xdata()) == [500_000, 750_000, 1_000_000]
+    assert list(kl_line.get_ydata()) == pytest.approx([0.02, 0.03, 0.04])
+    assert (tmp_path / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_stage_config_task_options_reach_the_training_env_but_not_evaluation():
+    from robodreamer.training.teacher import make_env_config
+
+    cfg = preset("teacher", "cpu", reset_noise=False, end_effector_termination=False, start_sampling="uniform")
+    env_cfg = make_env_config(cfg, 4, 0)
+    assert not env_cfg.events.reset_noise.enabled and not env_cfg.terminations.end_effector
+    assert env_cfg.sampling.mode == "uniform"
+    default = make_env_config(preset("teacher", "paper"), 4, 0)
+    assert default.events.reset_noise.enabled and default.terminations.end_effector and default.sampling.mode == "adaptive"
+    ev = make_env_config(cfg, 4, 0, evaluation=True)  # evaluation keeps frame-0 starts and every termination
+    assert ev.sampling.mode == "start" and ev.terminations.end_effector and not ev.events.reset_noise.enabled
+    with pytest.raises(ValueError, match="start_sampling"):
+        preset("teacher", "cpu", start_sampling="random")
+    with pytest.raises(ValueError, match="kl_adapt"):
+        preset("teacher", "cpu", ppo={"kl_adapt": "epoch"})
+    with pytest.raises(ValueError, match="easy_fraction"):
+        preset("teacher", "cpu", easy_fraction=1.5)
+    with pytest.raises(ValueError, match="collector='single'"):
+        preset("teacher", "cpu", easy_fraction=0.5, collector="multisync", num_workers=2)
+    with pytest.raises(ValueError, match="d_model"):
+        preset("teacher", "cpu", d_model=2)
+
+
+def test_easy_start_curriculum_switches_the_env_at_the_stated_progress():
+    from types import SimpleNamespace
+
+    from robodreamer.envs import G1TrackingConfig
+    from robodreamer.training.teacher import EasyStartCurriculum
+
+    env_cfg = G1TrackingConfig(num_envs=2)
+    env = SimpleNamespace(base_env=SimpleNamespace(cfg=env_cfg))
+    cfg = preset("teacher", "cpu", iterations=100, max_minutes=10.0, easy_fraction=0.6)
+    cur = EasyStartCurriculum(cfg, env)
+    assert cur.update(0, 0.0) == {"curriculum/easy": 1.0}
+    assert not env_cfg.events.reset_noise.enabled and not env_cfg.terminations.end_effector
+    assert cur.update(59, 100.0) == {"curriculum/easy": 1.0}  # 59 % of the iterations, 17 % of the minutes
+    assert cur.update(60, 100.0) == {"curriculum/easy": 0.0}  # 60 % of the iterations
+    assert env_cfg.events.reset_noise.enabled and env_cfg.terminations.end_effector
+    # the wall-clock budget counts too: 6 of 10 minutes at iteration 10
+    cur2 = EasyStartCurriculum(cfg, SimpleNamespace(base_env=SimpleNamespace(cfg=G1TrackingConfig(num_envs=2))))
+    assert cur2.update(10, 359.0)["curriculum/easy"] == 1.0 and cur2.update(10, 360.0)["curriculum/easy"] == 0.0
+    # after the easy phase the env runs the configured task (here: still no reset noise)
+    cfg3 = preset("teacher", "cpu", iterations=10, max_minutes=None, easy_fraction=0.5, reset_noise=False)
+    env3 = SimpleNamespace(base_env=SimpleNamespace(cfg=G1TrackingConfig(num_envs=2)))
+    cur3 = EasyStartCurriculum(cfg3, env3)
+    cur3.update(0, 0.0), cur3.update(5, 0.0)
+    assert not env3.base_env.cfg.events.reset_noise.enabled and env3.base_env.cfg.terminations.end_effector
+    assert EasyStartCurriculum(preset("teacher", "cpu", easy_fraction=0.0), env).update(0, 0.0) == {}
+
+
+def test_teacher_optimizer_gives_the_critic_a_fixed_rate():
+    from robodreamer.modules import make_critic, make_ppo_actor
+    from robodreamer.objectives import TeacherLoss
+    from robodreamer.training.teacher import make_teacher_optimizer, make_teacher_policy, teacher_in_keys
+
+    cfg = preset("teacher", "smoke", d_model=16, ppo={"lr": 3e-4, "critic_lr": 1e-3})
+    policy = make_teacher_policy(cfg)
+    critic = make_critic(hidden=(8,))
+    loss = TeacherLoss(make_ppo_actor(policy, in_keys=teacher_in_keys()), critic)
+    optim, schedule = make_teacher_optimizer(loss, critic, cfg.ppo)
+    actor_group, critic_group = optim.param_groups
+    assert {id(p) for p in critic_group["params"]} == {id(p) for p in critic.parameters()}
+    assert {id(p) for p in actor_group["params"]} == {id(p) for p in policy.parameters()}
+    schedule.step(1.0)  # far above desired_kl: the actor's rate falls, the critic's stays
+    assert actor_group["lr"] == pytest.approx(3e-4 / 1.5) and critic_group["lr"] == 1e-3
+    cfg.ppo.critic_lr = None
+    optim, schedule = make_teacher_optimizer(loss, critic, cfg.ppo)
+    assert len(optim.param_groups) == 1
+    schedule.step(1.0)
+    assert optim.param_groups[0]["lr"] == pytest.approx(3e-4 / 1.5)
+
+
+@pytest.mark.slow
+def test_teacher_warmup_curriculum_and_periodic_evaluation_run(tmp_path):
+    from robodreamer.training.teacher import make_teacher_policy, train_teacher
+
+    cfg = preset("teacher", "smoke", iterations=3, d_model=16, easy_fraction=0.5, eval_every=2, eval_episodes=2,
+                 ppo={"normalizer_warmup": True, "critic_lr": 1e-3})
+    torch.manual_seed(cfg.seed)
+    initial = make_teacher_policy(cfg).state_dict()
+    cfg.iterations = 1
+    train_teacher(cfg, tmp_path)
+    after_warmup = torch.load(tmp_path / "latest.pt", weights_only=False)["modules"]["policy"]
+    # the first batch only fed the normalisers: every parameter is still the initial one
+    for name, value in initial.items():
+        if name.startswith("obs_norm."):
+            continue
+        assert torch.equal(after_warmup[name], value), name
+    assert int(after_warmup["obs_norm.count"]) == cfg.num_envs * cfg.steps_per_env
+    cfg.iterations = 3
+    train_teacher(cfg, tmp_path, resume=True)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    assert rows[0]["normalizer_warmup"] == 1.0 and "kl" not in rows[0] and "kl" in rows[1]
+    # batch 1 at progress 0, batch 2 at 1/3 (< 0.5: still easy), batch 3 at 2/3
+    assert [r["curriculum/easy"] for r in rows] == [1.0, 1.0, 0.0]
+    assert "eval/success_rate" in rows[1] and "eval/success_rate" not in rows[2]
+    assert 0.0 <= rows[1]["eval/success_rate"] <= 1.0 and rows[1]["eval/episode_length"] > 0
+    assert 0.0 <= rows[1]["sampling/sampling_entropy"] <= 1.0 + 1e-6

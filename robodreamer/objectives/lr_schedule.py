@@ -42,6 +42,8 @@ class KLAdaptiveLR:
         desired_kl: target KL (0.01).
         factor: multiplicative step (1.5).
         min_lr, max_lr: bounds (1e-5, 1e-2).
+        groups: indices of the param groups the rate is written to (default: all); a group
+            left out (e.g. a critic with a fixed rate) keeps its own ``lr``.
     """
 
     def __init__(
@@ -52,6 +54,7 @@ class KLAdaptiveLR:
         factor: float = 1.5,
         min_lr: float = 1e-5,
         max_lr: float = 1e-2,
+        groups: list[int] | None = None,
     ):
         if desired_kl <= 0:
             raise ValueError(f"desired_kl must be > 0, got {desired_kl}")
@@ -60,11 +63,15 @@ class KLAdaptiveLR:
         if not 0 < min_lr <= max_lr:
             raise ValueError(f"need 0 < min_lr <= max_lr, got {min_lr}, {max_lr}")
         self.optimizer = optimizer
+        n_groups = len(optimizer.param_groups)
+        self.groups = list(range(n_groups)) if groups is None else [int(g) for g in groups]
+        if not self.groups or any(not 0 <= g < n_groups for g in self.groups):
+            raise ValueError(f"groups must be a non-empty list of param-group indices in [0, {n_groups}), got {groups}")
         self.desired_kl = float(desired_kl)
         self.factor = float(factor)
         self.min_lr = float(min_lr)
         self.max_lr = float(max_lr)
-        start = optimizer.param_groups[0]["lr"] if lr is None else lr
+        start = optimizer.param_groups[self.groups[0]]["lr"] if lr is None else lr
         self.lr = self._clamp(float(start))
         self._apply()
 
@@ -72,8 +79,8 @@ class KLAdaptiveLR:
         return min(self.max_lr, max(self.min_lr, lr))
 
     def _apply(self) -> None:
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.lr
+        for g in self.groups:
+            self.optimizer.param_groups[g]["lr"] = self.lr
 
     def step(self, kl) -> float:
         """Adapt with the measured KL (float or 0-d tensor); returns the new rate."""

@@ -158,6 +158,8 @@ class TeacherLoss(ClipPPOLoss):
             actor_td = self.__dict__["_actor_outputs"]
         finally:
             self.__dict__["_actor_outputs"] = None
+        if actor_td is not None:
+            td_out.set("kl_exact", _exact_kl(tensordict, actor_td))
         coeff = self.consistency.coeff
         if coeff == 0.0:
             zero = torch.zeros((), device=td_out.device)
@@ -178,6 +180,17 @@ class TeacherLoss(ClipPPOLoss):
         td_out.set("loss_consistency", coeff * value)
         td_out.set("consistency", value.detach())
         return td_out
+
+
+def _exact_kl(stored: TensorDictBase, current: TensorDictBase) -> torch.Tensor:
+    """Mean exact Gaussian ``KL(collecting || current)`` of a minibatch (0-d, no gradient);
+    NaN when the batch holds no stored ``loc`` / ``scale``."""
+    old_loc, old_scale = stored.get(keys.LOC, None), stored.get(keys.SCALE, None)
+    new_loc, new_scale = current.get(keys.LOC, None), current.get(keys.SCALE, None)
+    if old_loc is None or old_scale is None or new_loc is None or new_scale is None or new_loc is old_loc:
+        return torch.full((), float("nan"))
+    with torch.no_grad():
+        return gaussian_kl(old_loc, old_scale, new_loc, new_scale).mean()
 
 
 def compute_advantages(loss: ClipPPOLoss, batch: TensorDictBase, normalize: bool | None = None) -> TensorDictBase:
@@ -223,13 +236,17 @@ def minibatch_update(
     minibatches: int = 4,
     max_grad_norm: float | None = 1.0,
     generator: torch.Generator | None = None,
+    minibatch_schedule: KLAdaptiveLR | None = None,
 ) -> dict[str, float]:
     """``epochs`` passes over a random split of the flattened batch into ``minibatches``.
 
     Each minibatch: ``loss_module(mb)`` -> :func:`total_loss` -> backward -> clip the
     gradient norm of the optimiser's parameters to ``max_grad_norm`` (None: no clipping)
-    -> ``optimizer.step()``. Returns the mean over minibatches of every scalar output
-    entry, plus ``loss`` (the total) and ``grad_norm`` (before clipping).
+    -> ``optimizer.step()``. With ``minibatch_schedule`` (rsl_rl's rule), the rate is
+    adapted before each step on the minibatch's exact KL between the collecting policy and
+    the policy of this forward pass (the loss's ``kl_exact`` output). Returns the mean over
+    minibatches of every scalar output entry, plus ``loss`` (the total) and ``grad_norm``
+    (before clipping).
     """
     if epochs < 1 or minibatches < 1:
         raise ValueError(f"epochs and minibatches must be >= 1, got {epochs}, {minibatches}")
@@ -252,6 +269,10 @@ def minibatch_update(
             else:
                 grads = [p.grad.norm() for p in params if p.grad is not None]
                 grad_norm = torch.stack(grads).norm() if grads else torch.zeros(())
+            if minibatch_schedule is not None:
+                if "kl_exact" not in out.keys():
+                    raise KeyError("minibatch KL adaptation needs a loss that writes 'kl_exact' (TeacherLoss)")
+                minibatch_schedule.step(out.get("kl_exact"))
             optimizer.step()
             for key, value in out.items(include_nested=True, leaves_only=True):
                 if value.numel() == 1:
@@ -304,6 +325,7 @@ def ppo_update(
     max_grad_norm: float | None = 1.0,
     lr_schedule: KLAdaptiveLR | None = None,
     *,
+    kl_adapt: str = "iteration",
     generator: torch.Generator | None = None,
     loc_key=keys.LOC,
     scale_key=keys.SCALE,
@@ -312,7 +334,9 @@ def ppo_update(
 
     Runs :func:`minibatch_update`, then measures the exact KL between the collecting
     policy (stored ``loc`` / ``scale``) and the updated one over the whole batch
-    (:func:`policy_kl`) and, with ``lr_schedule``, adapts the learning rate once.
+    (:func:`policy_kl`). With ``lr_schedule`` the learning rate is adapted once on that KL
+    (``kl_adapt="iteration"``) or before every minibatch step on the minibatch's KL
+    (``kl_adapt="minibatch"``, rsl_rl).
 
     Returns the mean loss terms and diagnostics of the minibatches plus ``kl``, ``lr``
     (the rate used by this update) and, with a schedule, ``lr_next``. ``kl`` is NaN when
@@ -324,8 +348,12 @@ def ppo_update(
             f"ppo_update: no {adv_key!r} in the batch; call compute_advantages(loss, batch) on the "
             "unflattened [*B, T] batch first"
         )
-    lr_used = float(optimizer.param_groups[0]["lr"])
-    stats = minibatch_update(loss_module, optimizer, batch, epochs, minibatches, max_grad_norm, generator)
+    if kl_adapt not in ("iteration", "minibatch"):
+        raise ValueError(f"kl_adapt must be 'iteration' or 'minibatch', got {kl_adapt!r}")
+    group = lr_schedule.groups[0] if lr_schedule is not None else 0
+    lr_used = float(optimizer.param_groups[group]["lr"])
+    per_minibatch = lr_schedule if kl_adapt == "minibatch" else None
+    stats = minibatch_update(loss_module, optimizer, batch, epochs, minibatches, max_grad_norm, generator, per_minibatch)
     has_params = batch.get(loc_key, None) is not None and batch.get(scale_key, None) is not None
     if has_params:
         kl = policy_kl(loss_module, batch, loc_key, scale_key, chunk_size=math.ceil(batch.numel() / minibatches))
@@ -336,5 +364,5 @@ def ppo_update(
     stats["kl"] = kl
     stats["lr"] = lr_used
     if lr_schedule is not None:
-        stats["lr_next"] = lr_schedule.step(kl)
+        stats["lr_next"] = lr_schedule.step(kl) if kl_adapt == "iteration" else lr_schedule.lr
     return stats

@@ -29,6 +29,19 @@ class PPOConfig:
     entropy_coeff: float = 0.01
     critic_coeff: float = 1.0
     lambda_cons: float = 1.0
+    # "iteration": adapt once per iteration on the exact KL over the whole batch after the update;
+    # "minibatch": rsl_rl's rule, before every optimiser step on that minibatch's exact KL
+    kl_adapt: str = "iteration"
+    critic_lr: float | None = None  # a fixed rate for the critic in its own Adam group (None: it shares the actor's adapted rate)
+    normalizer_warmup: bool = False  # the first batch only fills the observation normalisers (no update on raw inputs)
+
+    def __post_init__(self) -> None:
+        if self.kl_adapt not in ("iteration", "minibatch"):
+            raise ValueError(f"ppo.kl_adapt must be 'iteration' or 'minibatch', got {self.kl_adapt!r}")
+        if self.epochs < 1 or self.minibatches < 1:
+            raise ValueError(f"ppo.epochs and ppo.minibatches must be >= 1, got {self.epochs}, {self.minibatches}")
+        if self.lr <= 0 or (self.critic_lr is not None and self.critic_lr <= 0):
+            raise ValueError(f"ppo.lr and ppo.critic_lr must be > 0, got {self.lr}, {self.critic_lr}")
 
 
 @dataclass
@@ -40,6 +53,7 @@ class StageConfig:
     clip: str = "arm_wave"
     backbone: str = "mamba"
     layers: int | None = None  # backbone depth (None: Mamba/Transformer 2, GRU/LSTM 1, MLP 4 hidden layers)
+    d_model: int | None = None  # token width of the backbone (None: the role's default, teacher 256 / student 128)
     history: int = 35
     num_envs: int = 64
     steps_per_env: int = 24
@@ -48,6 +62,9 @@ class StageConfig:
     wandb: str = "auto"  # "auto" (offline if wandb is installed) | "disabled" | "offline" | "online"
     domain_randomization: bool = True
     pushes: bool = True
+    reset_noise: bool = True  # perturb the reference state written at reset (tracking_spec §4.4)
+    end_effector_termination: bool = True  # end an episode when a hand/foot height is off by > 0.25 m
+    start_sampling: str = "adaptive"  # reset phase: "adaptive" (failure-weighted bins) | "uniform" | "start"
     action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
     num_threads: int | None = None
     physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
@@ -68,9 +85,25 @@ class TeacherConfig(StageConfig):
     max_minutes: float | None = 14.0  # stop early at this wall-clock budget (None: run all iterations)
     init_log_std: float = math.log(0.5)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    # curriculum: the first ``easy_fraction`` of the budget (of max_minutes when set, else of
+    # iterations) trains with easy starts: no reset noise and no end-effector termination; the
+    # rest with the task as configured (reset_noise, end_effector_termination)
+    easy_fraction: float = 0.0
+    # a cheap clean evaluation (frame-0 starts, every termination, eval_episodes episodes) every
+    # eval_every iterations, logged as eval/success_rate, eval/episode_length, eval/mpkpe_mm (0: off)
+    eval_every: int = 0
+    eval_episodes: int = 16
 
     def __post_init__(self) -> None:
         _check_common(self)
+        self.ppo.__post_init__()
+        if not 0.0 <= self.easy_fraction <= 1.0:
+            raise ValueError(f"TeacherConfig.easy_fraction must be in [0, 1], got {self.easy_fraction}")
+        if self.easy_fraction > 0 and self.collector != "single":
+            raise ValueError("TeacherConfig.easy_fraction (the easy-start curriculum) switches the env in this process; "
+                             f"it needs collector='single', got {self.collector!r}")
+        if self.eval_every < 0 or self.eval_episodes < 1:
+            raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
 
 
 @dataclass
@@ -129,12 +162,16 @@ def _check_common(cfg) -> None:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{type(cfg).__name__}.{name} must be >= 1, got {getattr(cfg, name)}")
     envs_per_worker(cfg)
+    if cfg.start_sampling not in ("adaptive", "uniform", "start"):
+        raise ValueError(f"{type(cfg).__name__}.start_sampling must be 'adaptive', 'uniform' or 'start', got {cfg.start_sampling!r}")
     if cfg.physics_backend not in ("mujoco", "warp"):
         raise ValueError(f"{type(cfg).__name__}.physics_backend must be 'mujoco' or 'warp', got {cfg.physics_backend!r}")
     from robodreamer.modules.backbones import BACKBONES
 
     if cfg.backbone not in BACKBONES:
         raise ValueError(f"unknown backbone {cfg.backbone!r}; choose one of {sorted(BACKBONES)}")
+    if cfg.d_model is not None and not 4 <= cfg.d_model <= 4096:
+        raise ValueError(f"{type(cfg).__name__}.d_model must be in [4, 4096] (or None for the default), got {cfg.d_model}")
     if cfg.layers is not None and not 1 <= cfg.layers <= 16:
         raise ValueError(f"{type(cfg).__name__}.layers must be in [1, 16] (or None for the default), got {cfg.layers}")
     if cfg.wandb not in ("auto", "disabled", "offline", "online"):

@@ -8,7 +8,8 @@
     run_dir/summary.json        per policy and protocol: success_rate, episode_length,
                                 mpkpe_mm, mpjpe, vel, yaw_vel; wall_clock_s per phase;
                                 env_steps_per_s (collection) and the same-run env benchmark
-    run_dir/report.md           the tables, and learning_curves.png
+    run_dir/report.md           a verdict (did the teacher learn to track?), the tables,
+                                and learning_curves.png
 
 With ``resume=True`` finished phases are skipped and an interrupted one continues from its
 ``latest.pt``.
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
@@ -31,6 +33,10 @@ from robodreamer.training.student import distill_student, load_student, make_stu
 from robodreamer.training.teacher import load_teacher, train_teacher
 
 POLICIES = ("untrained", "pd_replay", "teacher", "student_masked", "student_unmasked")
+PHASES = ("teacher", "student_masked", "student_unmasked")
+# below this clean success rate the teacher is reported as not tracking: the students
+# distilled from it then inherit a falling teacher
+TEACHER_SUCCESS_THRESHOLD = 0.5
 
 
 def _phase(summary: dict, name: str, fn) -> dict:
@@ -95,6 +101,7 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
     summary["results"] = results
     summary.update(results)  # top-level entry per policy, as the interface asks
     summary["wall_clock_s"]["evaluation"] = time.time() - t0
+    verdict = teacher_verdict(summary)
 
     from robodreamer.benchmarks.env_bench import measure_env
 
@@ -105,12 +112,81 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
     summary["wall_clock_s"]["total_this_call"] = time.time() - t_job
     save()
     write_report(run_dir, summary)
+    if verdict is not None:
+        print("== verdict ==")
+        print(verdict_line(summary))
     return summary
 
 
-def write_report(run_dir: Path, summary: dict) -> None:
-    """``report.md`` (tables) and ``learning_curves.png`` (reward / episode length / E_mpkpe)."""
+def _full_episode_steps(summary: dict) -> int:
+    """Control steps of a full evaluation episode (``eval.episode_s`` / control dt; 500 at 10 s)."""
+    episode_s = float(summary.get("config", {}).get("eval", {}).get("episode_s", 10.0))
+    try:
+        from robodreamer.envs.g1_tracking import G1TrackingConfig
+
+        dt = float(G1TrackingConfig().step_dt)
+    except Exception:  # the report must not depend on the env stack being importable
+        dt = 0.02
+    return int(math.ceil(episode_s / dt - 1e-9))
+
+
+def teacher_verdict(summary: dict, threshold: float = TEACHER_SUCCESS_THRESHOLD) -> dict | None:
+    """``summary["verdict"]``: does the teacher track (clean success rate >= ``threshold``)?
+
+    Returns (and stores) ``{"teacher_tracks", "teacher_clean_success", "threshold"}``, or None
+    (nothing stored) when the summary holds no clean teacher result.
+    """
+    clean = summary.get("results", {}).get("teacher", {}).get("clean")
+    if clean is None:
+        return None
+    success = float(clean["success_rate"])
+    verdict = {"teacher_tracks": bool(success >= threshold), "teacher_clean_success": success, "threshold": float(threshold)}
+    summary["verdict"] = verdict
+    return verdict
+
+
+def verdict_line(summary: dict) -> str:
+    """The verdict in plain words (one line); (re)computes ``summary["verdict"]``."""
+    verdict = teacher_verdict(summary)
+    if verdict is None:
+        return "No clean teacher evaluation: no verdict on whether the teacher tracks."
+    clean = summary["results"]["teacher"]["clean"]
+    if verdict["teacher_tracks"]:
+        return f"The teacher tracks: clean success {clean['success_rate']:.2f}, E_mpkpe {clean['mpkpe_mm']:.1f} mm."
+    return (f"WARNING: the teacher did not learn to track: clean success rate {clean['success_rate']:.2f} "
+            f"(threshold {verdict['threshold']:.2f}), clean episode length {clean['episode_length']:.1f} of "
+            f"{_full_episode_steps(summary)} steps. The student results inherit a falling teacher and should "
+            "not be read as the method's.")
+
+
+def _with_ci(value: float, ci) -> str:
+    return f"{value:.1f} ± {ci:.1f}" if ci is not None else f"{value:.1f}"
+
+
+def masking_sentence(masked: dict, unmasked: dict) -> str:
+    """The masked vs unmasked student under test-time masking, with the direction in words
+    (lower / higher), the 95 % CI half-widths when kept, and both success rates."""
+    a, b = float(masked["mpkpe_mm"]), float(unmasked["mpkpe_mm"])
+    ci_a, ci_b = masked.get("mpkpe_mm_ci"), unmasked.get("mpkpe_mm_ci")
+    if a == b:
+        change = "the same with and without masking training"
+    else:
+        direction = "lower" if a < b else "higher"
+        amount = f"{100 * abs(a - b) / b:.1f} % " if b > 0 else ""
+        change = f"{amount}{direction} with masking training than without"
+    note = " (± 95 % CI half-width over episodes)" if ci_a is not None or ci_b is not None else ""
+    return (f"Under test-time masking, E_mpkpe is {_with_ci(a, ci_a)} mm for the masked student and "
+            f"{_with_ci(b, ci_b)} mm for the unmasked student{note}: {change}. Success rate under mask: "
+            f"masked student {float(masked['success_rate']):.2f}, unmasked student {float(unmasked['success_rate']):.2f}.")
+
+
+def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
+    """``report.md`` (verdict, tables) and, with ``plots``, ``learning_curves.png``; sets
+    ``summary["verdict"]``."""
+    run_dir = Path(run_dir)
     lines = ["# RoboDreamer main job", "", f"Clip: `{summary['config']['teacher']['clip']}`.", ""]
+    if teacher_verdict(summary) is not None:
+        lines += [verdict_line(summary), ""]
     lines += ["| policy | protocol | success | episode length | E_mpkpe (mm) | E_mpjpe (rad x 1000) | E_vel (m/s) | E_yaw-vel (rad/s) |",
               "|---|---|---|---|---|---|---|---|"]
     for name in POLICIES:
@@ -118,43 +194,99 @@ def write_report(run_dir: Path, summary: dict) -> None:
             lines.append(f"| {name} | {protocol} | {r['success_rate']:.2f} | {r['episode_length']:.1f} | {r['mpkpe_mm']:.1f} | "
                          f"{r['mpjpe']:.1f} | {r['vel']:.3f} | {r['yaw_vel']:.3f} |")
     res = summary["results"]
-    if "student_masked" in res and "student_unmasked" in res:
-        a, b = res["student_masked"]["mask"]["mpkpe_mm"], res["student_unmasked"]["mask"]["mpkpe_mm"]
-        lines += ["", f"Under test-time masking, masking training changes E_mpkpe from {b:.1f} mm (unmasked student) "
-                      f"to {a:.1f} mm (masked student): {100 * (b - a) / b:+.1f} % reduction."]
+    masked, unmasked = res.get("student_masked", {}).get("mask"), res.get("student_unmasked", {}).get("mask")
+    if masked is not None and unmasked is not None:
+        lines += ["", masking_sentence(masked, unmasked)]
     lines += ["", "| phase | wall-clock (s) |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in summary["wall_clock_s"].items()]
     lines += ["", "| stage | env steps/s during collection |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in summary["env_steps_per_s"].items() if v]
     lines += [f"| env benchmark (random actions, same machine, same job) | {summary['env_benchmark_steps_per_s']:.0f} |", ""]
-    try:
-        _plot_curves(run_dir)
-        lines.append("![learning curves](learning_curves.png)")
-    except Exception as exc:  # matplotlib missing or headless issues must not lose the report
-        lines.append(f"(learning curves not plotted: {exc})")
+    if plots:
+        try:
+            _plot_curves(run_dir)
+            lines.append("![learning curves](learning_curves.png)")
+        except Exception as exc:  # matplotlib missing or headless issues must not lose the report
+            lines.append(f"(learning curves not plotted: {exc})")
     (run_dir / "report.md").write_text("\n".join(lines) + "\n")
 
 
-def _plot_curves(run_dir: Path) -> None:
+def _read_metrics(path: Path) -> list[dict]:
+    """The rows of a ``metrics.jsonl``; blank, torn (e.g. a half-written last line) or
+    non-object lines are skipped."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict):
+            rows.append(row)
+    return rows
+
+
+def _millions(x: float, _pos=None) -> str:
+    """Tick label of an env-step count: 500000 -> "0.5M", 0 -> "0"."""
+    return "0" if x == 0 else f"{x / 1e6:.3g}M"
+
+
+# (title, metrics key, scale applied to the values, log y axis)
+CURVE_PANELS = (
+    ("episode length (steps)", "episode_length", 1.0, False),
+    ("reward per step", "reward", 1.0, False),
+    ("E_mpkpe (mm)", "metrics/mpkpe", 1000.0, False),  # metrics.jsonl holds metres
+    ("learning rate", "lr", 1.0, True),
+    ("KL (collecting || updated)", "kl", 1.0, True),
+    ("teacher eval success rate", "eval/success_rate", 1.0, False),
+)
+
+
+def _plot_curves(run_dir: Path) -> dict[str, list[str]]:
+    """``learning_curves.png``: 2 x 3 panels over env steps (millions), one line per phase
+    that logged the panel's key. Returns ``{panel title: phases plotted}``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
 
-    phases = [p for p in ("teacher", "student_masked", "student_unmasked") if (run_dir / p / "metrics.jsonl").is_file()]
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-    for p in phases:
-        rows = [json.loads(line) for line in (run_dir / p / "metrics.jsonl").read_text().splitlines() if line.strip()]
-        x = [r.get("env_steps", r["step"]) for r in rows]
-        for ax, key in zip(axes, ("reward", "episode_length", "metrics/mpkpe")):
-            pts = [(xi, r[key]) for xi, r in zip(x, rows) if key in r]
-            if pts:
-                ax.plot(*zip(*pts), label=p)
-    for ax, title in zip(axes, ("reward per step", "episode length (steps)", "E_mpkpe (m)")):
+    run_dir = Path(run_dir)
+    data = {p: _read_metrics(run_dir / p / "metrics.jsonl") for p in PHASES if (run_dir / p / "metrics.jsonl").is_file()}
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
+    plotted: dict[str, list[str]] = {}
+    for ax, (title, key, factor, log) in zip(axes.flat, CURVE_PANELS):
+        plotted[title] = []
+        for phase, rows in data.items():
+            pts = []
+            for r in rows:
+                x, y = r.get("env_steps", r.get("step")), r.get(key)
+                if not isinstance(x, (int, float)) or not isinstance(y, (int, float)) or not math.isfinite(y):
+                    continue
+                if log and y <= 0:
+                    continue
+                pts.append((x, factor * y))
+            if not pts:
+                continue
+            style = {"marker": "o", "markersize": 4} if key == "eval/success_rate" else {}
+            ax.plot(*zip(*pts), label=phase, **style)
+            plotted[title].append(phase)
         ax.set_title(title)
-        ax.set_xlabel("env steps")
+        ax.set_xlabel("env steps (M)")
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=5))
+        ax.xaxis.set_major_formatter(FuncFormatter(_millions))
         ax.grid(alpha=0.3)
-    axes[0].legend()
+        if log and plotted[title]:
+            ax.set_yscale("log")
+        if key == "eval/success_rate":
+            if plotted[title]:
+                ax.set_ylim(-0.05, 1.05)
+            else:
+                ax.text(0.5, 0.5, "no periodic evaluation", ha="center", va="center", transform=ax.transAxes)
+        if plotted[title]:
+            ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(run_dir / "learning_curves.png", dpi=90)
     plt.close(fig)
+    return plotted

@@ -29,7 +29,7 @@ def make_student_policy(cfg: StudentConfig):
     from robodreamer.training.config import backbone_kwargs
 
     return TemporalPolicy(154, backbone=cfg.backbone, role="student", window=cfg.history, mask_scope=cfg.mask_scope,
-                          backbone_kwargs=backbone_kwargs(cfg))
+                          d_model=getattr(cfg, "d_model", None), backbone_kwargs=backbone_kwargs(cfg))
 
 
 def make_student_env(cfg: StudentConfig, teacher_history: int):

@@ -45,6 +45,10 @@ def make_env_config(clip_cfg, num_envs: int, seed: int, *, noise: bool = False, 
         cfg.events.domain_randomization.enabled = False
     if not getattr(clip_cfg, "pushes", True):
         cfg.events.push.enabled = False
+    if not evaluation:  # evaluation keeps its own starts (frame 0, no perturbation) and every termination
+        cfg.events.reset_noise.enabled = getattr(clip_cfg, "reset_noise", True)
+        cfg.terminations.end_effector = getattr(clip_cfg, "end_effector_termination", True)
+        cfg.sampling.mode = getattr(clip_cfg, "start_sampling", "adaptive")
     return cfg
 
 
@@ -62,7 +66,8 @@ def make_teacher_policy(cfg: TeacherConfig):
     from robodreamer.training.config import backbone_kwargs
 
     return TemporalPolicy(TEACHER_OBS_DIM, backbone=cfg.backbone, role="teacher", window=cfg.history,
-                          init_log_std=cfg.init_log_std, backbone_kwargs=backbone_kwargs(cfg))
+                          d_model=getattr(cfg, "d_model", None), init_log_std=cfg.init_log_std,
+                          backbone_kwargs=backbone_kwargs(cfg))
 
 
 def teacher_in_keys() -> list:
@@ -119,7 +124,7 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
             frames = batch.numel()  # num_envs x steps_per_env (multiasync: one worker's share)
             t_update = time.time()
             stats = update(batch, it + 1)
-            update_s = time.time() - t_update
+            update_s = time.time() - t_update - stats.get("eval_s", 0.0)  # a periodic evaluation is not update time
             it += 1
             env_steps += frames
             row = batch_statistics(batch)
@@ -147,6 +152,89 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
     return it, env_steps, elapsed
 
 
+class EasyStartCurriculum:
+    """Easy starts for the first ``cfg.easy_fraction`` of the budget, then the configured task.
+
+    While easy, the training env writes the reference state at reset without perturbation and
+    only the anchor height / orientation terms end an episode (perf_anchors §6.1: with the
+    paper's starts an untrained policy falls before it learns anything). Afterwards the env
+    runs ``cfg.reset_noise`` / ``cfg.end_effector_termination`` (the paper's task by default),
+    so the final policy has met the terminations and starts that evaluation applies. Progress
+    is the larger of ``it / iterations`` and ``elapsed / max_minutes``. ``env`` is the
+    training env of this process (None with multi-process collectors: no curriculum).
+    """
+
+    def __init__(self, cfg: TeacherConfig, env):
+        self.cfg, self.easy = cfg, None
+        self.base = getattr(env, "base_env", env)
+
+    def progress(self, it: int, elapsed_s: float) -> float:
+        cfg = self.cfg
+        frac = it / cfg.iterations
+        if cfg.max_minutes is not None:
+            frac = max(frac, elapsed_s / (60.0 * cfg.max_minutes))
+        return frac
+
+    def update(self, it: int, elapsed_s: float) -> dict[str, float]:
+        """Set the env's task for the coming iteration; returns ``{"curriculum/easy": 0 or 1}``."""
+        if self.base is None or self.cfg.easy_fraction <= 0:
+            return {}
+        easy = self.progress(it, elapsed_s) < self.cfg.easy_fraction
+        if easy != self.easy:
+            env_cfg = self.base.cfg
+            env_cfg.events.reset_noise.enabled = False if easy else self.cfg.reset_noise
+            env_cfg.terminations.end_effector = False if easy else self.cfg.end_effector_termination
+            if self.easy is not None:
+                print(f"[teacher] curriculum: easy starts end at iteration {it}; training on the configured task from now on")
+            self.easy = easy
+        return {"curriculum/easy": float(easy)}
+
+
+def env_statistics(env) -> dict[str, float]:
+    """The adaptive start sampler's entropy and top-1 bin probability (empty without an env here)."""
+    base = getattr(env, "base_env", env)
+    sampler = getattr(base, "sampler", None)
+    if sampler is None or sampler.cfg.mode != "adaptive":
+        return {}
+    return {f"sampling/{k}": v for k, v in sampler.stats().items()}
+
+
+def periodic_evaluation(cfg: TeacherConfig, policy) -> dict[str, float]:
+    """A cheap clean evaluation of the current teacher: ``cfg.eval_episodes`` episodes from
+    frame 0 with every termination (the main job's evaluation, fewer episodes). Restores the
+    policy's training mode. Returns eval/{success_rate, episode_length, mpkpe_mm, seconds}."""
+    from robodreamer.evaluation.protocols import EvalConfig, evaluate
+
+    t0 = time.time()
+    was_training = policy.training
+    try:
+        with torch.no_grad():
+            stats = evaluate("teacher", policy, "clean", EvalConfig(clip=cfg.clip, num_envs=cfg.eval_episodes), history=cfg.history)
+    finally:
+        policy.train(was_training)
+    r = stats.to_report()
+    return {"eval/success_rate": r["success_rate"], "eval/episode_length": r["episode_length"],
+            "eval/mpkpe_mm": r["mpkpe_mm"], "eval_s": time.time() - t0}
+
+
+def make_teacher_optimizer(loss, critic, p):
+    """Adam over the loss's parameters and the KL-adaptive rate of the actor.
+
+    With ``p.critic_lr`` the critic's parameters get their own group at that fixed rate (the
+    KL rule then adapts the actor's group only); otherwise one group shares the adapted rate.
+    """
+    from robodreamer.objectives import KLAdaptiveLR
+
+    if p.critic_lr is None:
+        optim = torch.optim.Adam(loss.parameters(), lr=p.lr)
+        return optim, KLAdaptiveLR(optim, desired_kl=p.desired_kl)
+    critic_ids = {id(q) for q in critic.parameters()}
+    actor_params = [q for q in loss.parameters() if id(q) not in critic_ids]
+    critic_params = [q for q in loss.parameters() if id(q) in critic_ids]
+    optim = torch.optim.Adam([{"params": actor_params, "lr": p.lr}, {"params": critic_params, "lr": p.critic_lr}])
+    return optim, KLAdaptiveLR(optim, desired_kl=p.desired_kl, groups=[0])
+
+
 def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False) -> dict:
     """Train a teacher; writes ``run_dir/{latest.pt, teacher.pt, metrics.jsonl, metrics.csv}``.
 
@@ -155,7 +243,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     """
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.modules import make_critic, make_ppo_actor
-    from robodreamer.objectives import KLAdaptiveLR, TeacherLoss, compute_advantages, ppo_update
+    from robodreamer.objectives import TeacherLoss, compute_advantages, ppo_update
 
     run_dir = Path(run_dir)
     torch.manual_seed(cfg.seed)
@@ -167,8 +255,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     loss = TeacherLoss(actor, critic, lambda_cons=p.lambda_cons, clip_epsilon=p.clip_epsilon, entropy_coeff=p.entropy_coeff,
                        critic_coeff=p.critic_coeff, gamma=p.gamma, lmbda=p.lmbda)
     loss.consistency.target_transform = lambda x: policy.obs_norm(x)  # Psi predicts normalised observations
-    optim = torch.optim.Adam(loss.parameters(), lr=p.lr)
-    schedule = KLAdaptiveLR(optim, desired_kl=p.desired_kl)
+    optim, schedule = make_teacher_optimizer(loss, critic, p)
     start_it, env_steps, elapsed0 = 0, 0, 0.0
     latest = run_dir / "latest.pt"
     modules = {"policy": policy, "critic": critic}
@@ -178,17 +265,32 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         elapsed0 = payload["extra"].get("elapsed_s", 0.0)
         schedule.load_state_dict(payload["extra"]["lr_schedule"])
         print(f"[teacher] resumed from {latest} at iteration {start_it}")
+    curriculum = EasyStartCurriculum(cfg, env)
+    curriculum.update(start_it, elapsed0)
     collector, env = make_collector(cfg, make_teacher_env, actor, env=env)
     logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
-                       print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s"))
+                       print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s",
+                               "eval/success_rate"))
+
+    t_run = time.time()
 
     def update(batch, it):
-        compute_advantages(loss, batch)
-        stats = ppo_update(loss, optim, batch, p.epochs, p.minibatches, p.max_grad_norm, schedule)
+        if it == 1 and p.normalizer_warmup:
+            # the first batch only fills the normalisers: no update on raw (unnormalised) inputs
+            stats = {"normalizer_warmup": 1.0}
+        else:
+            compute_advantages(loss, batch)
+            stats = ppo_update(loss, optim, batch, p.epochs, p.minibatches, p.max_grad_norm, schedule, kl_adapt=p.kl_adapt)
         policy.update_normalizer(batch.get(keys.TEACHER_OBS))
         critic.module.update_normalizer(batch.get(keys.PRIVILEGED_OBS), batch.get(keys.POLICY_OBS))
         collector.update_policy_weights_()
         stats["action_std"] = float(policy.log_std.detach().exp().mean())
+        if curriculum.easy is not None:
+            stats["curriculum/easy"] = float(curriculum.easy)  # the task this batch was collected on
+        curriculum.update(it, elapsed0 + time.time() - t_run)  # the task of the next batch
+        stats.update(env_statistics(env))
+        if cfg.eval_every and it % cfg.eval_every == 0:
+            stats.update(periodic_evaluation(cfg, policy))
         return stats
 
     def save_latest(it, env_steps, elapsed):

@@ -18,6 +18,7 @@ class TerminationConfig:
     end_effector_height_threshold: float = 0.25  # m
     episode_length_s: float = 10.0
     enabled: bool = True
+    end_effector: bool = True  # False: only the anchor height / orientation terms end an episode
 
 
 def anchor_pos(robot: RobotState, ref: ReferenceState, threshold: float) -> torch.Tensor:
@@ -48,4 +49,6 @@ def compute_terminations(cfg: TerminationConfig, robot: RobotState, ref: Referen
     }
     if not cfg.enabled:
         terms = {k: torch.zeros_like(v) for k, v in terms.items()}
+    elif not cfg.end_effector:
+        terms["ee_body_pos"] = torch.zeros_like(terms["ee_body_pos"])
     return terms
