@@ -121,6 +121,15 @@ def test_forced_fall_triggers_anchor_terminations(env):
     td = env.step(td.set("action", torch.zeros(4, 29)))
     assert td["next", keys.TERMINATED].all()
     assert not td["next", keys.TRUNCATED].any()
+    # the fall is attributed to the terms that fired: the pelvis is 0.6 m low and the torso lies flat
+    m = td["next", keys.METRICS]
+    assert (m["fail_anchor_pos"] == 1).all() and (m["fail_anchor_ori"] == 1).all()
+    # a step on which nothing ends reports no failure term
+    td = env.reset()
+    env.set_robot_to_reference()
+    td = env.step(td.set("action", torch.zeros(4, 29)))
+    assert not td["next", keys.DONE].any()
+    assert all((m == 0).all() for k, m in td["next", keys.METRICS].items() if k.startswith("fail_"))
 
 
 def test_partial_reset_leaves_other_envs_untouched():

@@ -17,7 +17,8 @@ Output keys (see ``robodreamer.keys``): ``"policy"`` (N,154), ``"privileged"`` (
 
 A world whose simulation diverges (NaN/inf, exploding velocities, MuJoCo's bad-qacc
 warning) is re-initialised on the spot, its episode is truncated and
-``("metrics", "diverged")`` is 1 for that step; the run never crashes.
+``("metrics", "diverged")`` is 1 for that step; the run never crashes. ``("metrics",
+"fail_<term>")`` is 1 on the step where that termination term ended the episode.
 """
 
 from __future__ import annotations
@@ -44,6 +45,10 @@ from robodreamer.envs.kinematics import TreeKinematics
 from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_dampratio
 from robodreamer.utils.quat import quat_apply_inverse, quat_mul
 
+
+#: Every ``("metrics", name)`` entry: the tracking metrics, ``diverged`` and, per failure term,
+#: ``fail_<term>`` (1 on the step where that term ended the episode).
+EXTRA_METRICS = (*METRIC_NAMES, "diverged", "fail_anchor_pos", "fail_anchor_ori", "fail_ee_body_pos")
 
 #: Values of ``G1TrackingConfig.physics_backend``.
 PHYSICS_BACKENDS = ("mujoco", "warp")
@@ -196,7 +201,7 @@ class G1TrackingEnv(EnvBase):
         obs = {
             keys.POLICY_OBS: Unbounded(shape=(N, obs_terms.POLICY_OBS_DIM), dtype=torch.float32),
             keys.PRIVILEGED_OBS: Unbounded(shape=(N, obs_terms.PRIVILEGED_OBS_DIM), dtype=torch.float32),
-            keys.METRICS: Composite({name: Unbounded(shape=(N, 1)) for name in (*METRIC_NAMES, "diverged")}, shape=B),
+            keys.METRICS: Composite({name: Unbounded(shape=(N, 1)) for name in EXTRA_METRICS}, shape=B),
             keys.REWARD_TERMS: Composite({name: Unbounded(shape=(N, 1)) for name in self.cfg.rewards.weights()}, shape=B),
         }
         if self.cfg.emit_teacher_obs:
@@ -337,7 +342,7 @@ class G1TrackingEnv(EnvBase):
             out = TensorDict({k: torch.zeros((N,) + v.shape[1:]) for k, v in obs.items()}, batch_size=[N])
             out[ids] = obs
         zeros = torch.zeros(N, 1)
-        out.set(keys.METRICS, TensorDict({k: zeros.clone() for k in (*METRIC_NAMES, "diverged")}, batch_size=[N]))
+        out.set(keys.METRICS, TensorDict({k: zeros.clone() for k in EXTRA_METRICS}, batch_size=[N]))
         out.set(keys.REWARD_TERMS, TensorDict({k: zeros.clone() for k in self.cfg.rewards.weights()}, batch_size=[N]))
         false = torch.zeros(N, 1, dtype=torch.bool)
         out.update({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})
@@ -400,6 +405,8 @@ class G1TrackingEnv(EnvBase):
         terminated = torch.stack(list(fails.values()), -1).any(-1) & ~diverged
         metrics = tracking_metrics(robot, ref)
         metrics["diverged"] = diverged.float()
+        for name, fired in fails.items():  # which failure term ended the episode (several may fire at once)
+            metrics[f"fail_{name}"] = (fired & terminated).float()
         reward = torch.where(diverged, torch.zeros_like(reward), reward)
 
         self.episode_steps += 1

@@ -82,6 +82,10 @@ def batch_statistics(batch) -> dict[str, float]:
     if done.any():
         out["episode_length"] = float(nxt.get("step_count").squeeze(-1)[done].float().mean())
         out["fall_rate"] = float(nxt.get(keys.TERMINATED).squeeze(-1)[done].float().mean())
+        metrics = nxt.get(keys.METRICS)
+        for term in ("anchor_pos", "anchor_ori", "ee_body_pos"):  # share of the ended episodes each term ended
+            if f"fail_{term}" in metrics.keys():
+                out[f"ended_by/{term}"] = float(metrics.get(f"fail_{term}").squeeze(-1)[done].mean())
     for name in ("mpkpe", "mpjpe", "vel", "yaw_vel"):
         out[f"metrics/{name}"] = float(nxt.get((keys.METRICS, name)).mean())
     out["metrics/diverged"] = float(nxt.get((keys.METRICS, "diverged")).sum())
