@@ -142,8 +142,11 @@ def _cmd_main(args: argparse.Namespace) -> int:
     from robodreamer.training.pipeline import run_main_job
 
     extra = {"clip": args.clip} if args.clip else {}
+    if args.seed is not None:
+        extra["seed"] = args.seed
     tcfg = apply_overrides(preset("teacher", args.preset, **extra), args.set_teacher or [])
-    scfg = apply_overrides(preset("student", args.preset, clip=tcfg.clip), args.set_student or [])
+    seed = {"seed": args.seed} if args.seed is not None else {}
+    scfg = apply_overrides(preset("student", args.preset, clip=tcfg.clip, **seed), args.set_student or [])
     ecfg = EvalConfig(clip=tcfg.clip, mask_prob=scfg.mask_prob, mask_len=scfg.mask_len)
     if args.preset == "smoke":
         ecfg.num_envs, ecfg.episode_s = 4, 1.0
@@ -185,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "smoke"], help=presets)
     p.add_argument("--clip", default=None, help="built-in clip name or motion file (default: the built-in default clip)")
     p.add_argument("--resume", action="store_true", help="skip finished phases, continue an interrupted one")
+    p.add_argument("--seed", type=int, default=None, help="seed of the teacher and both students (default: the preset's, 0)")
     p.add_argument("--set-teacher", nargs="*", metavar="KEY=VALUE", help="teacher config overrides, e.g. ppo.lr=3e-4")
     p.add_argument("--set-student", nargs="*", metavar="KEY=VALUE", help="student config overrides, e.g. mask_prob=0.3")
     p.set_defaults(func=_cmd_main)

@@ -84,6 +84,10 @@ class TeacherConfig(StageConfig):
     iterations: int = 1500
     max_minutes: float | None = 14.0  # stop early at this wall-clock budget (None: run all iterations)
     init_log_std: float = math.log(0.5)
+    # initial action mean: "zero" (PPO practice) or "gravity": the static action that holds the
+    # default standing pose against gravity (robodreamer.assets.statics; with the soft actuators
+    # a zero action lets the robot sink and fall within ~1.5 s)
+    init_action: str = "zero"
     ppo: PPOConfig = field(default_factory=PPOConfig)
     # curriculum: the first ``easy_fraction`` of the budget (of max_minutes when set, else of
     # iterations) trains with easy starts: no reset noise and no end-effector termination; the
@@ -97,6 +101,8 @@ class TeacherConfig(StageConfig):
     def __post_init__(self) -> None:
         _check_common(self)
         self.ppo.__post_init__()
+        if self.init_action not in ("zero", "gravity"):
+            raise ValueError(f"TeacherConfig.init_action must be 'zero' or 'gravity', got {self.init_action!r}")
         if not 0.0 <= self.easy_fraction <= 1.0:
             raise ValueError(f"TeacherConfig.easy_fraction must be in [0, 1], got {self.easy_fraction}")
         if self.easy_fraction > 0 and self.collector != "single":
@@ -180,19 +186,22 @@ def _check_common(cfg) -> None:
 
 PRESETS = {
     "teacher": {
-        # CPU: the teacher keeps privileged information but a short history (the PPO update of a
-        # 35-token Mamba window costs ~10x that of 8 tokens here, docs/training.md), 3 epochs,
-        # a lower initial rate (the KL-adaptive rule then tunes it), no pushes, and a smaller
-        # initial action std with BeyondMimic's entropy weight (the action-rate penalty on
-        # exploration noise otherwise eats most of the reward early on).
-        "cpu": {"history": 8, "ppo": {"epochs": 3, "lr": 3e-4, "entropy_coeff": 0.005}, "pushes": False,
-                "init_log_std": math.log(0.3), "max_minutes": 17.0},
+        # CPU (docs/training.md, "The CPU preset"): a Mamba teacher with privileged information, a
+        # short history and a narrower width (the PPO update of a 35-token d256 window costs ~20x
+        # that of 4 tokens at d128 here), easy starts for the first 80 % of the budget, then the
+        # paper's starts and terminations; the first batch only fills the normalisers; the critic
+        # at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no pushes;
+        # BeyondMimic's entropy weight; a periodic 16-episode evaluation.
+        "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 22.0,
+                "easy_fraction": 0.8, "eval_every": 50, "eval_episodes": 16,
+                "ppo": {"epochs": 5, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
+                        "normalizer_warmup": True}},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
                   "ppo": {"entropy_coeff": 0.01}},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None},
     },
     "student": {
-        "cpu": {"pushes": False, "max_minutes": 4.0},
+        "cpu": {"pushes": False, "max_minutes": 3.5},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},

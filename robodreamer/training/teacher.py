@@ -156,6 +156,20 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
     return it, env_steps, elapsed
 
 
+def init_action_mean(policy, init_action: str) -> None:
+    """Set the action head's bias: 0 ("zero") or the gravity-compensating standing action
+    ("gravity", :func:`robodreamer.assets.statics.gravity_compensation_action`). The head's
+    weights start at 1 % of their default scale, so the initial mean is close to the bias."""
+    if init_action == "zero":
+        return
+    if init_action != "gravity":
+        raise ValueError(f"init_action must be 'zero' or 'gravity', got {init_action!r}")
+    from robodreamer.assets.statics import gravity_compensation_action
+
+    with torch.no_grad():
+        policy.action_head.bias.copy_(torch.as_tensor(gravity_compensation_action(), dtype=policy.action_head.bias.dtype))
+
+
 class EasyStartCurriculum:
     """Easy starts for the first ``cfg.easy_fraction`` of the budget, then the configured task.
 
@@ -253,6 +267,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     torch.manual_seed(cfg.seed)
     env = make_teacher_env(cfg) if cfg.collector == "single" else None  # other collectors: envs in the workers
     policy = make_teacher_policy(cfg)
+    init_action_mean(policy, cfg.init_action)
     actor = make_ppo_actor(policy, in_keys=teacher_in_keys())
     critic = make_critic()
     p = cfg.ppo
