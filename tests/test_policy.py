@@ -278,3 +278,22 @@ def test_benchmark_quick_smoke(tmp_path):
                 assert k in r
             assert r["latency_b1_ms"] > 0 and r["throughput_b256"] > 0 and r["flops"] > 0
     assert any(r["kind"] == "target" for r in recs)
+
+
+def test_training_update_benchmark_uses_the_cpu_preset_sizes():
+    from robodreamer.benchmarks.policy_bench import measure_training_updates
+    from robodreamer.modules.backbones import param_count
+    from robodreamer.training.config import preset
+    from robodreamer.training.teacher import make_teacher_policy
+
+    tc = preset("teacher", "cpu")
+    cfg = {"threads": 1, "min_time": 0.0, "repeats": 1}
+    recs = measure_training_updates(cfg, torch.Generator().manual_seed(0), verbose=False)
+    assert [r["window"] for r in recs] == [tc.history, 1, 35]
+    batch = tc.num_envs * tc.steps_per_env // tc.ppo.minibatches
+    assert all(r["minibatch"] == batch and r["updates_per_iteration"] == tc.ppo.epochs * tc.ppo.minibatches for r in recs)
+    assert recs[0]["params"] == param_count(make_teacher_policy(tc))
+    for r in recs:
+        assert r["update_s_per_iteration"] == pytest.approx(r["minibatch_s"] * r["updates_per_iteration"])
+        assert r["ratio_to_mlp"] == pytest.approx(r["minibatch_s"] / recs[1]["minibatch_s"])
+    assert recs[1]["ratio_to_mlp"] == 1.0

@@ -14,7 +14,9 @@ tokens, d_model 128) the full :class:`~robodreamer.modules.policy.TemporalPolicy
   PPO minibatch (default 4096 windows, processed as micro-batches of 512 with gradient
   accumulation for every model alike; ``quick`` uses 64), all threads, seconds.
 
-Plus the recurrent Mamba step (one new token with carried conv + SSM state; FLOPs per
+Plus the PPO update at the CPU preset's sizes (``kind`` "update": its Mamba teacher, the MLP
+control and the paper-size teacher on the preset's minibatch, seconds per minibatch and per
+iteration, and the ratio to the MLP control), the recurrent Mamba step (one new token with carried conv + SSM state; FLOPs per
 step) and the pure-PyTorch fallback scan of the Mamba policies, and a reference
 ``gru256_ref`` (student tokens, GRU hidden 256, 1 layer: perf_anchors' "GRU-256 1-layer").
 Timings are medians of repeats (``*_min`` fields: the fastest repeat); the machine's
@@ -152,6 +154,65 @@ def _measure_model(name, policy, role, obs_dim, cfg, gen, fwd_bwd=True, fwd_bwd_
         rec["fwd_bwd_s"], rec["fwd_bwd_min_s"], rec["fwd_bwd_batch"] = med, mn, B
         policy.eval()
     return rec
+
+
+def _measure_update(name, policy, window: int, batch: int, updates: int, cfg, gen) -> dict:
+    """One PPO-style minibatch step (forward on ``batch`` windows of ``window`` tokens, an MSE
+    loss on the last action and on every Psi output, backward, Adam) at all threads; the
+    record's ``update_s_per_iteration`` is ``updates`` (epochs x minibatches) such steps."""
+    obs_dim = policy.obs_dim
+    w = torch.randn(batch, window, obs_dim, generator=gen)
+    valid = torch.ones(batch, window, dtype=torch.bool)
+    ta = torch.randn(batch, ACTION_DIM, generator=gen)
+    tp = torch.randn(batch, window, PRED_DIM, generator=gen)
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-5)
+    policy.train()
+
+    def fn():
+        a, o = policy(w, valid)
+        loss = (a[:, -1] - ta).square().mean() + (o - tp).square().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    with _threads(cfg["threads"]):
+        med, mn = _time(fn, cfg["min_time"], cfg["repeats"], warmup=2)
+    policy.eval()
+    return {"kind": "update", "name": name, "role": policy.role, "backbone": policy.backbone_name,
+            "params": param_count(policy), "window": window, "minibatch": batch, "minibatch_s": med,
+            "minibatch_min_s": mn, "updates_per_iteration": updates, "update_s_per_iteration": med * updates}
+
+
+def measure_training_updates(cfg, gen, verbose: bool = True) -> list[dict]:
+    """The PPO update at the sizes the CPU preset trains with: its Mamba teacher, the MLP
+    control (history 1) and the paper-size teacher (d_model 256, 35 tokens), each on the
+    preset's minibatch (num_envs x steps_per_env / minibatches windows) and its
+    epochs x minibatches steps per iteration."""
+    from robodreamer.training.config import preset
+    from robodreamer.training.teacher import make_teacher_policy
+
+    tc = preset("teacher", "cpu")
+    batch = tc.num_envs * tc.steps_per_env // tc.ppo.minibatches
+    updates = tc.ppo.epochs * tc.ppo.minibatches
+    models = (
+        (f"cpu_teacher_{tc.backbone}_d{tc.d_model}_h{tc.history}", make_teacher_policy(tc), tc.history),
+        ("cpu_teacher_mlp_h1", make_teacher_policy(preset("teacher", "cpu", backbone="mlp", history=1, d_model=None)), 1),
+        ("paper_teacher_mamba_d256_h35", make_teacher_policy(preset("teacher", "paper")), 35),
+    )
+    out = []
+    for name, pol, window in models:
+        rec = _measure_update(name, pol, window, batch, updates, cfg, gen)
+        out.append(rec)
+        if verbose:
+            print(f"  {name}: minibatch of {batch} windows {1e3 * rec['minibatch_s']:.1f} ms, "
+                  f"{updates} per iteration = {rec['update_s_per_iteration']:.2f} s", flush=True)
+    mlp = out[1]["minibatch_s"]
+    for rec in out:
+        rec["ratio_to_mlp"] = rec["minibatch_s"] / mlp
+    if verbose:
+        print("  update cost relative to the MLP control (same run): "
+              + ", ".join(f"{r['name']} {r['ratio_to_mlp']:.2f}x" for r in out), flush=True)
+    return out
 
 
 def _measure_step(name, policy, role, obs_dim, cfg, gen):
@@ -303,6 +364,8 @@ def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 
             rec["note"] = "perf_anchors' GRU-256 1-layer, as a full policy on student tokens"
             records.append(rec)
             keep["gru256_ref"] = ref
+    if "teacher" in roles:
+        records += measure_training_updates(cfg, gen, verbose)
     # target comparisons again, interleaving the two models round by round (load-robust)
     paired = {}
     if paired_rounds and "mamba_student" in keep and "gru256_ref" in keep:
