@@ -69,7 +69,9 @@ def test_realtime_mode_paces_the_loop_at_50_hz(student_ckpt):
     assert ep.steps == 15
     period = np.asarray(ep.period_s)
     assert wall >= 14 * DT  # cannot run faster than real time
-    assert 0.018 <= np.median(period) <= 0.035  # as fast as possible would be ~5 ms per step here
+    # paced: never faster than 20 ms (as fast as possible would be ~5 ms per step here); the upper
+    # bound only catches a pathologically slow loop (a loaded 2-core CI machine reached 41 ms)
+    assert 0.018 <= np.median(period) <= 0.06
 
 
 def test_dropouts_become_exactly_the_masked_slots(student_ckpt):
