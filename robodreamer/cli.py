@@ -142,10 +142,8 @@ def _cmd_main(args: argparse.Namespace) -> int:
     from robodreamer.training.pipeline import run_main_job
 
     extra = {"clip": args.clip} if args.clip else {}
-    if args.seed is not None:
-        extra["seed"] = args.seed
-    tcfg = apply_overrides(preset("teacher", args.preset, **extra), args.set_teacher or [])
     seed = {"seed": args.seed} if args.seed is not None else {}
+    tcfg = apply_overrides(preset("teacher", args.preset, **extra, **seed), args.set_teacher or [])
     scfg = apply_overrides(preset("student", args.preset, clip=tcfg.clip, **seed), args.set_student or [])
     ecfg = EvalConfig(clip=tcfg.clip, mask_prob=scfg.mask_prob, mask_len=scfg.mask_len)
     if args.preset == "smoke":

@@ -40,7 +40,7 @@ from robodreamer.envs.mdp.metrics import METRIC_NAMES, tracking_metrics
 from robodreamer.envs.mdp.rewards import RewardConfig, compute_rewards, total_reward
 from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
 from robodreamer.envs.mdp.state import RobotState, make_reference
-from robodreamer.envs.mdp.terminations import TerminationConfig, compute_terminations
+from robodreamer.envs.mdp.terminations import TERMINATION_TERMS, TerminationConfig, compute_terminations
 from robodreamer.envs.kinematics import TreeKinematics
 from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_dampratio
 from robodreamer.utils.quat import quat_apply_inverse, quat_mul
@@ -48,7 +48,7 @@ from robodreamer.utils.quat import quat_apply_inverse, quat_mul
 
 #: Every ``("metrics", name)`` entry: the tracking metrics, ``diverged`` and, per failure term,
 #: ``fail_<term>`` (1 on the step where that term ended the episode).
-EXTRA_METRICS = (*METRIC_NAMES, "diverged", "fail_anchor_pos", "fail_anchor_ori", "fail_ee_body_pos")
+ENV_METRICS = (*METRIC_NAMES, "diverged", *(f"fail_{t}" for t in TERMINATION_TERMS))
 
 #: Values of ``G1TrackingConfig.physics_backend``.
 PHYSICS_BACKENDS = ("mujoco", "warp")
@@ -201,7 +201,7 @@ class G1TrackingEnv(EnvBase):
         obs = {
             keys.POLICY_OBS: Unbounded(shape=(N, obs_terms.POLICY_OBS_DIM), dtype=torch.float32),
             keys.PRIVILEGED_OBS: Unbounded(shape=(N, obs_terms.PRIVILEGED_OBS_DIM), dtype=torch.float32),
-            keys.METRICS: Composite({name: Unbounded(shape=(N, 1)) for name in EXTRA_METRICS}, shape=B),
+            keys.METRICS: Composite({name: Unbounded(shape=(N, 1)) for name in ENV_METRICS}, shape=B),
             keys.REWARD_TERMS: Composite({name: Unbounded(shape=(N, 1)) for name in self.cfg.rewards.weights()}, shape=B),
         }
         if self.cfg.emit_teacher_obs:
@@ -342,7 +342,7 @@ class G1TrackingEnv(EnvBase):
             out = TensorDict({k: torch.zeros((N,) + v.shape[1:]) for k, v in obs.items()}, batch_size=[N])
             out[ids] = obs
         zeros = torch.zeros(N, 1)
-        out.set(keys.METRICS, TensorDict({k: zeros.clone() for k in EXTRA_METRICS}, batch_size=[N]))
+        out.set(keys.METRICS, TensorDict({k: zeros.clone() for k in ENV_METRICS}, batch_size=[N]))
         out.set(keys.REWARD_TERMS, TensorDict({k: zeros.clone() for k in self.cfg.rewards.weights()}, batch_size=[N]))
         false = torch.zeros(N, 1, dtype=torch.bool)
         out.update({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})

@@ -120,14 +120,11 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
 
 def _full_episode_steps(summary: dict) -> int:
     """Control steps of a full evaluation episode (``eval.episode_s`` / control dt; 500 at 10 s)."""
-    episode_s = float(summary.get("config", {}).get("eval", {}).get("episode_s", 10.0))
-    try:
-        from robodreamer.envs.g1_tracking import G1TrackingConfig
+    from robodreamer.envs import G1TrackingConfig
 
-        dt = float(G1TrackingConfig().step_dt)
-    except Exception:  # the report must not depend on the env stack being importable
-        dt = 0.02
-    return int(math.ceil(episode_s / dt - 1e-9))
+    cfg = G1TrackingConfig()
+    cfg.terminations.episode_length_s = float(summary.get("config", {}).get("eval", {}).get("episode_s", 10.0))
+    return cfg.max_episode_steps
 
 
 def teacher_verdict(summary: dict, threshold: float = TEACHER_SUCCESS_THRESHOLD) -> dict | None:

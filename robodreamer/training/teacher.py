@@ -76,6 +76,8 @@ def teacher_in_keys() -> list:
 
 def batch_statistics(batch) -> dict[str, float]:
     """Reward, episode and tracking figures of one collected batch [N, T]."""
+    from robodreamer.envs.mdp.terminations import TERMINATION_TERMS
+
     nxt = batch.get("next")
     done = nxt.get(keys.DONE).squeeze(-1)
     out = {"reward": float(nxt.get(keys.REWARD).mean())}
@@ -83,7 +85,7 @@ def batch_statistics(batch) -> dict[str, float]:
         out["episode_length"] = float(nxt.get("step_count").squeeze(-1)[done].float().mean())
         out["fall_rate"] = float(nxt.get(keys.TERMINATED).squeeze(-1)[done].float().mean())
         metrics = nxt.get(keys.METRICS)
-        for term in ("anchor_pos", "anchor_ori", "ee_body_pos"):  # share of the ended episodes each term ended
+        for term in TERMINATION_TERMS:  # share of the ended episodes each term ended
             if f"fail_{term}" in metrics.keys():
                 out[f"ended_by/{term}"] = float(metrics.get(f"fail_{term}").squeeze(-1)[done].mean())
     for name in ("mpkpe", "mpjpe", "vel", "yaw_vel"):

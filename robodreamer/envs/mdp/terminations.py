@@ -11,6 +11,10 @@ from robodreamer.envs.mdp.state import ReferenceState, RobotState
 from robodreamer.utils.quat import projected_gravity
 
 
+#: The failure terms of :func:`compute_terminations`, in its order.
+TERMINATION_TERMS = ("anchor_pos", "anchor_ori", "ee_body_pos")
+
+
 @dataclass
 class TerminationConfig:
     anchor_height_threshold: float = 0.25  # m
