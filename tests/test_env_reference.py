@@ -1,0 +1,87 @@
+"""Speed-ups keep the env's values: a fixed-seed 50-step rollout equals a recorded reference.
+
+The reference (``tests/data/env_reference_50.npz``) was recorded from the env before the
+throughput work of issue 13 (``python tests/test_env_reference.py --record``). Every
+observation, reward, reward term, metric and done flag of the rollout is compared:
+
+- rewards, reward terms, metrics and done flags as they are, (N, T) each;
+- the observations (N, T, 154 / 286), before and after each step, through 16 fixed random projections per step and env,
+  which keeps the file small (~125 kB) while any change of a single element beyond the
+  tolerance still shows (each projection weights every element with a Gaussian).
+
+The rollout exercises everything the env does: observation noise, domain randomisation,
+pushes, reset noise, adaptive start sampling and partial resets (random actions make
+robots fall every few steps). Re-record only for an intended change of the task's values.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from robodreamer import keys
+
+REFERENCE = Path(__file__).parent / "data" / "env_reference_50.npz"
+NUM_ENVS, STEPS, NUM_PROJECTIONS = 8, 50, 16
+
+
+def _rollout() -> dict[str, np.ndarray]:
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+
+    cfg = G1TrackingConfig(num_envs=NUM_ENVS, seed=3, observation_noise=True, num_threads=1)
+    env = G1TrackingEnv(cfg, "arm_wave")
+    g = torch.Generator().manual_seed(5)
+
+    def policy(td):
+        td.set(keys.ACTION, torch.rand(NUM_ENVS, 29, generator=g) * 2.0 - 1.0)
+        return td
+
+    ro = env.rollout(STEPS, policy, break_when_any_done=False, tensordict=env.reset())
+    env.close()
+    nxt = ro["next"]
+    out = {
+        "reward": nxt[keys.REWARD][..., 0],
+        "done": nxt[keys.DONE][..., 0].float(),
+        "terminated": nxt[keys.TERMINATED][..., 0].float(),
+    }
+    for group in (keys.REWARD_TERMS, keys.METRICS):
+        for name, value in nxt[group].items():
+            out[f"{group}/{name}"] = value[..., 0]
+    rng = np.random.default_rng(0)
+    for name in (keys.POLICY_OBS, keys.PRIVILEGED_OBS):
+        for where, td in (("root", ro), ("next", nxt)):
+            x = td[name].double().numpy()  # (N, T, D)
+            proj = rng.normal(size=(x.shape[-1], NUM_PROJECTIONS))
+            out[f"{where}/{name}@proj"] = torch.from_numpy(x @ proj)
+    return {k: v.double().numpy() for k, v in out.items()}
+
+
+def test_fixed_seed_rollout_equals_recorded_reference():
+    ref = np.load(REFERENCE)
+    got = _rollout()
+    assert sorted(got) == sorted(ref.files), "the env's output keys changed"
+    # the rollout must actually exercise falls and partial resets, or the check is weak
+    assert ref["done"].sum() >= 5
+    for name in ref.files:
+        r, g = ref[name], got[name]
+        assert g.shape == r.shape, name
+        scale = 1.0 + np.abs(r)
+        err = np.abs(g - r) / scale
+        assert err.max() < 1e-4, f"{name}: max relative deviation {err.max():.2e} at {np.unravel_index(err.argmax(), err.shape)}"
+
+
+def record() -> None:
+    REFERENCE.parent.mkdir(exist_ok=True)
+    data = _rollout()
+    np.savez_compressed(REFERENCE, **{k: v.astype(np.float32) for k, v in data.items()})
+    print(f"wrote {REFERENCE} ({REFERENCE.stat().st_size / 1e3:.0f} kB), {int(data['done'].sum())} episode ends")
+
+
+if __name__ == "__main__":
+    if "--record" in sys.argv:
+        record()
+    else:
+        print("usage: python tests/test_env_reference.py --record   (only for an intended change of the env's values)")
