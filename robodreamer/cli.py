@@ -158,7 +158,8 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     if args.what == "env":
         from robodreamer.benchmarks.env_bench import run
 
-        run(num_envs=args.num_envs, steps=args.steps, repeats=args.repeats, motion=args.clip, json_path=args.json)
+        run(num_envs=args.num_envs, steps=args.steps, repeats=args.repeats, motion=args.clip, json_path=args.json,
+            scaling=tuple(args.scaling), collection_batches=args.collection_batches)
     elif args.what == "collector":
         from robodreamer.benchmarks.collector_bench import run
 
@@ -269,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=200, help="env: control steps per repeat")
     p.add_argument("--repeats", type=int, default=3, help="env: repeats (median reported)")
     p.add_argument("--clip", default=None, help="env: motion clip")
+    p.add_argument("--scaling", type=int, nargs="*", default=[16, 64, 256, 1024], help="env: widths of the per-N table (none: skip)")
+    p.add_argument("--collection-batches", type=int, default=8, help="env: timed batches of each training collection (0: skip)")
     p.add_argument("--quick", action="store_true", help="policy: small batches (smoke test)")
     p.add_argument("--workers", type=int, default=2, help="collector: worker processes (num-envs in all)")
     p.add_argument("--batch-steps", type=int, default=24, help="collector: steps per env per batch; warp: control steps timed")

@@ -1,11 +1,11 @@
-"""Torch forward kinematics and quaternion helpers equal MuJoCo."""
+"""The env's batched body kinematics and the torch quaternion helpers equal MuJoCo."""
 
 import mujoco
 import numpy as np
 import torch
 
 from robodreamer.assets import G1ModelConfig, load_g1_model
-from robodreamer.envs.kinematics import TreeKinematics
+from robodreamer.envs.kinematics import BodyKinematics
 from robodreamer.utils.quat import matrix_to_quat, quat_apply, quat_error_angle, quat_mul, quat_to_matrix
 
 
@@ -21,9 +21,11 @@ def _random_states(n, rng):
 def test_fk_matches_mujoco_poses_and_origin_velocities():
     model = load_g1_model(G1ModelConfig(visuals=False))
     data = mujoco.MjData(model)
-    fk = TreeKinematics(model, torch.float64)
+    fk = BodyKinematics(model, torch.float64)
     qpos, qvel = _random_states(6, np.random.default_rng(0))
-    xpos, xquat, lin, ang = fk.forward(torch.tensor(qpos), torch.tensor(qvel))
+    xpos, xquat, lin, ang = fk.forward(qpos, qvel)
+    again = fk.forward(qpos[:2], qvel[:2])  # another batch size must not disturb the first result
+    torch.testing.assert_close(again[2], lin[:2], rtol=0, atol=0)
     for i in range(6):
         data.qpos[:] = qpos[i]
         data.qvel[:] = qvel[i]

@@ -12,7 +12,11 @@ worlds:
   same run), each from fresh reference-state-initialised start states drawn by the env;
   only the ``mujoco.rollout`` calls are timed.
 
-The ratio env / ceiling is the share of the physics limit the env keeps.
+The ratio env / ceiling is the share of the physics limit the env keeps. The record also holds
+the same pair at other widths (``scaling``: microseconds per env-step of each, so a reader sees
+whether our per-env overhead grows with N) and the rate of both training collections
+(``collection_steps_per_s`` / ``collection_ratio`` = teacher collection / env, and the same
+``student_collection_*`` for DAgger with the frozen teacher), measured in the same process.
 """
 
 from __future__ import annotations
@@ -85,35 +89,96 @@ def measure_ceiling(env, steps: int, repeats: int, segment: int, seed: int = 0) 
     return rates
 
 
-def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | None = None, json_path: str | None = None) -> dict:
-    """Measure and print; returns the record written to ``json_path``."""
+def measure_collection(stage: str, num_envs: int, batches: int, motion: str, seed: int = 0) -> float:
+    """Env-steps/s of a training stage's collection, built as the training loop builds it (CPU
+    preset, single collector), without the update: ``"teacher"`` = env + ``HistoryWindow`` +
+    the sampling Mamba actor; ``"student"`` = env + noisy/masked/clean windows + the student
+    + the frozen teacher relabelling every step (DAgger). Policies are freshly initialised:
+    the cost of a forward pass does not depend on the weights."""
+    import functools
+
+    from robodreamer.collectors.distributed import make_collector
+    from robodreamer.modules import make_policy_module, make_ppo_actor
+    from robodreamer.training.config import preset
+    from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
+
+    torch.manual_seed(seed)
+    tcfg = preset("teacher", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
+    if stage == "teacher":
+        cfg, make_env = tcfg, make_teacher_env
+        policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
+    else:
+        from robodreamer import keys
+        from robodreamer.collectors import make_dagger_policy
+        from robodreamer.training.student import make_student_env, make_student_policy
+
+        cfg = preset("student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
+        make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
+        teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)
+        teacher_module = make_policy_module(teacher, in_keys=teacher_in_keys(),
+                                            out_keys=[keys.ACTION, keys.ACTION_SEQUENCE + "_teacher", keys.PRED_NEXT_OBS + "_teacher"])
+        policy = make_dagger_policy(make_policy_module(make_student_policy(cfg)), teacher_module, beta=cfg.beta0)
+    collector, env = make_collector(cfg, make_env, policy, env=make_env(cfg))
+    it = iter(collector)
+    next(it)  # warm-up (first forward passes, kernel self-test)
+    frames, t0 = 0, time.perf_counter()
+    for _ in range(batches):
+        frames += next(it).numel()
+    rate = frames / (time.perf_counter() - t0)
+    collector.shutdown()
+    env.close()
+    return rate
+
+
+def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | None = None, json_path: str | None = None,
+        scaling: tuple[int, ...] = (16, 64, 256, 1024), collection_batches: int = 8) -> dict:
+    """Measure and print; returns the record written to ``json_path``.
+
+    ``num_envs`` is the headline width (env, ceiling and both collections); ``scaling`` adds
+    env and ceiling at other widths (each with ``max(20, steps * 64 // N)`` control steps, so
+    every width costs about the same time); ``()`` / ``collection_batches=0`` skip those parts.
+    """
     from robodreamer.motion import DEFAULT_CLIP
 
     motion = motion or DEFAULT_CLIP
     load_before = loadavg(1)
-    env_rates, env, episode_len = measure_env(num_envs, steps, motion, repeats)
-    ceil_rates = measure_ceiling(env, steps, repeats, segment=int(round(episode_len)))
-    env.close()
-    env_rate, ceil_rate = float(np.median(env_rates)), float(np.median(ceil_rates))
-    rec = {
-        "num_envs": num_envs,
-        "steps": steps,
-        "repeats": repeats,
-        "motion": motion,
-        "threads": env.physics.num_threads,
-        "env_steps_per_s": env_rate,
-        "ceiling_steps_per_s": ceil_rate,
-        "ratio": env_rate / ceil_rate,
-        "mean_episode_steps_random_actions": episode_len,
-        "env_steps_per_s_all": env_rates,
-        "ceiling_steps_per_s_all": ceil_rates,
-        "loadavg_before": load_before,
-        "loadavg_after": loadavg(1),
-    }
-    print(f"G1TrackingEnv, {num_envs} envs, {steps} control steps x {repeats} repeats, motion '{motion}', {rec['threads']} threads")
-    print(f"  full env (obs, rewards, terminations, DR, pushes): {env_rate:10.0f} env-steps/s   {[round(r) for r in env_rates]}")
-    print(f"  physics ceiling (mujoco.rollout, all cores)      : {ceil_rate:10.0f} env-steps/s   {[round(r) for r in ceil_rates]}")
-    print(f"  (ceiling rolled in segments of {int(round(episode_len))} control steps = the env's mean episode under random actions)")
-    print(f"  ratio env / ceiling                              : {rec['ratio']:10.2f}   (target >= 0.8)")
+
+    def env_and_ceiling(n: int, n_steps: int) -> dict:
+        env_rates, env, episode_len = measure_env(n, n_steps, motion, repeats)
+        ceil_rates = measure_ceiling(env, n_steps, repeats, segment=int(round(episode_len)))
+        threads = env.physics.num_threads
+        env.close()
+        env_rate, ceil_rate = float(np.median(env_rates)), float(np.median(ceil_rates))
+        return {"num_envs": n, "steps": n_steps, "threads": threads, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
+                "ratio": env_rate / ceil_rate, "env_us_per_env_step": 1e6 / env_rate, "ceiling_us_per_env_step": 1e6 / ceil_rate,
+                "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": episode_len,
+                "env_steps_per_s_all": env_rates, "ceiling_steps_per_s_all": ceil_rates}
+
+    head = env_and_ceiling(num_envs, steps)
+    rec = {"steps": steps, "repeats": repeats, "motion": motion, "torch_threads": torch.get_num_threads(), **head}
+    print(f"G1TrackingEnv, {num_envs} envs, {steps} control steps x {repeats} repeats, motion '{motion}', "
+          f"{head['threads']} physics threads, {torch.get_num_threads()} torch threads")
+    print(f"  full env (obs, rewards, terminations, DR, pushes): {head['env_steps_per_s']:10.0f} env-steps/s   {[round(r) for r in head['env_steps_per_s_all']]}")
+    print(f"  physics ceiling (mujoco.rollout, all cores)      : {head['ceiling_steps_per_s']:10.0f} env-steps/s   {[round(r) for r in head['ceiling_steps_per_s_all']]}")
+    print(f"  (ceiling rolled in segments of {int(round(head['mean_episode_steps_random_actions']))} control steps = the env's mean episode under random actions)")
+    print(f"  ratio env / ceiling                              : {head['ratio']:10.2f}   (target >= 0.8)")
+    if collection_batches > 0:
+        for stage in ("teacher", "student"):
+            rate = measure_collection(stage, num_envs, collection_batches, motion)
+            prefix = "collection" if stage == "teacher" else "student_collection"
+            rec[f"{prefix}_steps_per_s"] = rate
+            rec[f"{prefix}_ratio"] = rate / head["env_steps_per_s"]
+            what = "teacher collection (env + window + Mamba actor)" if stage == "teacher" else "student DAgger collection (+ frozen teacher)"
+            print(f"  {what:49s}: {rate:10.0f} env-steps/s   ratio to the env {rate / head['env_steps_per_s']:.2f} (target >= 0.7)")
+    rec["scaling"] = []
+    for n in scaling:
+        row = head if n == num_envs else env_and_ceiling(n, max(20, steps * 64 // n))
+        rec["scaling"].append({k: v for k, v in row.items() if not k.endswith("_all")})
+    if rec["scaling"]:
+        print("  width | env steps/s | ceiling steps/s | ratio | us per env-step: env / ceiling / overhead")
+        for r in rec["scaling"]:
+            print(f"  {r['num_envs']:5d} | {r['env_steps_per_s']:11.0f} | {r['ceiling_steps_per_s']:15.0f} | {r['ratio']:5.2f} |"
+                  f" {r['env_us_per_env_step']:7.1f} / {r['ceiling_us_per_env_step']:7.1f} / {r['overhead_us_per_env_step']:7.1f}")
+    rec["loadavg_before"], rec["loadavg_after"] = load_before, loadavg(1)
     print(f"  loadavg before/after: {load_before} / {rec['loadavg_after']}")
     return write_record(rec, json_path)

@@ -41,7 +41,7 @@ from robodreamer.envs.mdp.rewards import RewardConfig, compute_rewards, total_re
 from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
 from robodreamer.envs.mdp.state import RobotState, make_reference
 from robodreamer.envs.mdp.terminations import TERMINATION_TERMS, TerminationConfig, compute_terminations
-from robodreamer.envs.kinematics import TreeKinematics
+from robodreamer.envs.kinematics import BodyKinematics
 from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_dampratio
 from robodreamer.utils.quat import quat_apply_inverse, quat_mul
 
@@ -165,7 +165,7 @@ class G1TrackingEnv(EnvBase):
         self.motion = _as_library(motion)
         self.model = load_g1_model(replace(cfg.model, visuals=False))
         self.physics = make_physics(cfg, self.model)
-        self.kinematics = TreeKinematics(self.model)
+        self.kinematics = BodyKinematics(self.model)
         self._imu_offset = torch.tensor(self.model.site_pos[self.model.site("imu_in_pelvis").id], dtype=torch.float32)
         self.sampler = AdaptiveStartSampler(cfg.sampling, self.motion.lengths, fps=1.0 / cfg.step_dt)
         self._rng = torch.Generator().manual_seed(cfg.seed)
@@ -255,13 +255,13 @@ class G1TrackingEnv(EnvBase):
         batched forward kinematics. Reading all envs clears the edited-state marks."""
         if ids is None:
             self._dirty.zero_()
-            qpos = torch.from_numpy(self.physics.qpos).to(torch.float32)
-            qvel = torch.from_numpy(self.physics.qvel).to(torch.float32)
+            qpos_np, qvel_np = self.physics.qpos, self.physics.qvel
         else:
             self._dirty[ids] = False
-            qpos = torch.from_numpy(self.physics.qpos[ids.numpy()]).to(torch.float32)
-            qvel = torch.from_numpy(self.physics.qvel[ids.numpy()]).to(torch.float32)
-        xpos, xquat, lin, ang = self.kinematics.forward(qpos, qvel)
+            qpos_np, qvel_np = self.physics.qpos[ids.numpy()], self.physics.qvel[ids.numpy()]
+        xpos, xquat, lin, ang = self.kinematics.forward(qpos_np, qvel_np)
+        qpos = torch.from_numpy(qpos_np).to(torch.float32)
+        qvel = torch.from_numpy(qvel_np).to(torch.float32)
         w_b = qvel[:, 3:6]
         # velocimeter on the pelvis IMU site: origin velocity in the pelvis frame + ω × offset
         v_b = quat_apply_inverse(xquat[:, 0], lin[:, 0]) + torch.cross(w_b, self._imu_offset.expand_as(w_b), dim=-1)
@@ -457,8 +457,9 @@ class G1TrackingEnv(EnvBase):
         N = robot.joint_pos.shape[0]
         ref = self._reference(robot, ids)
         last_action = self.last_action[sel]
-        clean = obs_terms.policy_observation(robot, ref, last_action, self.default_joint_pos, self.encoder_bias[sel])
-        priv = obs_terms.privileged_observation(robot, ref, last_action, self.default_joint_pos)
+        anchor_ori = obs_terms.motion_anchor_ori_b(robot, ref)  # in both groups: computed once
+        clean = obs_terms.policy_observation(robot, ref, last_action, self.default_joint_pos, self.encoder_bias[sel], anchor_ori)
+        priv = obs_terms.privileged_observation(robot, ref, last_action, self.default_joint_pos, anchor_ori)
         policy = clean
         if self.cfg.observation_noise:
             u = torch.rand(clean.shape, generator=self._rng) * 2.0 - 1.0

@@ -8,19 +8,61 @@ from __future__ import annotations
 import torch
 
 
+def _bilinear(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """Σ_ij a_i b_j table[i, j, :] as one outer product and one matmul (3 tensor ops instead
+    of ~30 for the written-out products; the env calls these on small batches where the
+    per-op overhead is the cost, docs/env_design.md)."""
+    outer = a[..., :, None] * b[..., None, :]
+    return outer.flatten(-2) @ table.flatten(0, 1)
+
+
+def _hamilton_table() -> torch.Tensor:
+    """(4, 4, 4): (a ⊗ b)_k = Σ_ij a_i b_j T[i, j, k]."""
+    T = torch.zeros(4, 4, 4, dtype=torch.float64)
+    # w = aw bw − ax bx − ay by − az bz
+    for i, sgn in ((0, 1), (1, -1), (2, -1), (3, -1)):
+        T[i, i, 0] = sgn
+    # x = aw bx + ax bw + ay bz − az by
+    T[0, 1, 1], T[1, 0, 1], T[2, 3, 1], T[3, 2, 1] = 1, 1, 1, -1
+    # y = aw by − ax bz + ay bw + az bx
+    T[0, 2, 2], T[1, 3, 2], T[2, 0, 2], T[3, 1, 2] = 1, -1, 1, 1
+    # z = aw bz + ax by − ay bx + az bw
+    T[0, 3, 3], T[1, 2, 3], T[2, 1, 3], T[3, 0, 3] = 1, 1, -1, 1
+    return T
+
+
+def _rotation_table() -> torch.Tensor:
+    """(4, 4, 9): R(q) row-major = Σ_ij q_i q_j T[i, j, :], the homogeneous form of the
+    rotation matrix of a unit quaternion (R00 = w² + x² − y² − z², R01 = 2(xy − wz), ...)."""
+    T = torch.zeros(4, 4, 9, dtype=torch.float64)
+    w, x, y, z = range(4)
+    for k, signs in ((0, (1, 1, -1, -1)), (4, (1, -1, 1, -1)), (8, (1, -1, -1, 1))):
+        for i, sg in enumerate(signs):
+            T[i, i, k] = sg
+    for k, (i, j, sg) in {1: (x, y, 1), 3: (x, y, 1), 2: (x, z, 1), 6: (x, z, 1), 5: (y, z, 1), 7: (y, z, 1)}.items():
+        T[i, j, k] += sg
+        T[j, i, k] += sg
+    for k, (i, sg) in {1: (z, -1), 3: (z, 1), 2: (y, 1), 6: (y, -1), 5: (x, -1), 7: (x, 1)}.items():
+        T[w, i, k] += sg
+        T[i, w, k] += sg
+    return T
+
+
+_TABLES: dict[tuple[str, torch.dtype, torch.device], torch.Tensor] = {}
+
+
+def _table(name: str, like: torch.Tensor) -> torch.Tensor:
+    key = (name, like.dtype, like.device)
+    if key not in _TABLES:
+        src = _hamilton_table() if name == "hamilton" else _rotation_table()
+        _TABLES[key] = src.to(dtype=like.dtype, device=like.device)
+    return _TABLES[key]
+
+
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product a ⊗ b."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack(
-        (
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ),
-        dim=-1,
-    )
+    a, b = torch.broadcast_tensors(a, b)
+    return _bilinear(a, b, _table("hamilton", a))
 
 
 def quat_conj(q: torch.Tensor) -> torch.Tensor:
@@ -42,15 +84,7 @@ def quat_apply_inverse(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """Rotation matrices (..., 3, 3) of unit quaternions."""
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        (
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ),
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
+    return _bilinear(q, q, _table("rotation", q)).reshape(q.shape[:-1] + (3, 3))
 
 
 def matrix_to_6d(R: torch.Tensor) -> torch.Tensor:
@@ -63,9 +97,14 @@ def quat_to_6d(q: torch.Tensor) -> torch.Tensor:
 
 
 def quat_error_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Rotation angle of a ⊗ b* in [0, pi] (rad), sign-invariant. Shape (...)."""
-    d = quat_mul(a, quat_conj(b))
-    return 2.0 * torch.atan2(d[..., 1:].norm(dim=-1), d[..., 0].abs())
+    """Rotation angle of a ⊗ b* in [0, pi] (rad), sign-invariant, for unit a, b. Shape (...).
+
+    With φ the angle between a and b as 4-vectors, the rotation angle is 2·min(φ, π − φ) and
+    ‖a − b‖ = 2 sin(φ/2), ‖a + b‖ = 2 cos(φ/2); so angle = 4·atan2(min, max) of the two norms,
+    which stays accurate for small angles (unlike 2·acos|a·b|)."""
+    d = (a - b).norm(dim=-1)
+    s = (a + b).norm(dim=-1)
+    return 4.0 * torch.atan2(torch.minimum(d, s), torch.maximum(d, s))
 
 
 def yaw_of(q: torch.Tensor) -> torch.Tensor:
@@ -98,10 +137,10 @@ def quat_from_euler_xyz(roll: torch.Tensor, pitch: torch.Tensor, yaw: torch.Tens
 
 
 def projected_gravity(q: torch.Tensor) -> torch.Tensor:
-    """Gravity direction (0, 0, -1) expressed in the frame of q (..., 3)."""
-    g = torch.zeros(q.shape[:-1] + (3,), dtype=q.dtype, device=q.device)
-    g[..., 2] = -1.0
-    return quat_apply_inverse(q, g)
+    """Gravity direction (0, 0, -1) expressed in the frame of unit q (..., 3): minus the last
+    row of R(q), written out (5 small ops instead of a rotation)."""
+    w, x, y, z = q.unbind(-1)
+    return torch.stack((2.0 * (w * y - x * z), -2.0 * (w * x + y * z), 2.0 * (x * x + y * y) - 1.0), dim=-1)
 
 
 def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:

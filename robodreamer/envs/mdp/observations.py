@@ -89,12 +89,15 @@ def policy_observation(
     last_action: torch.Tensor,
     default_joint_pos: torch.Tensor,
     encoder_bias: torch.Tensor,
+    anchor_ori_b: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """The 154-d actor observation (no state estimation), noise-free."""
+    """The 154-d actor observation (no state estimation), noise-free. ``anchor_ori_b``: the
+    :func:`motion_anchor_ori_b` term when the caller already has it (the env shares it
+    between both groups), else computed here."""
     return torch.cat(
         (
             command(ref),
-            motion_anchor_ori_b(robot, ref),
+            motion_anchor_ori_b(robot, ref) if anchor_ori_b is None else anchor_ori_b,
             base_ang_vel(robot),
             joint_pos_rel(robot, default_joint_pos, encoder_bias),
             joint_vel(robot),
@@ -105,14 +108,19 @@ def policy_observation(
 
 
 def privileged_observation(
-    robot: RobotState, ref: ReferenceState, last_action: torch.Tensor, default_joint_pos: torch.Tensor
+    robot: RobotState,
+    ref: ReferenceState,
+    last_action: torch.Tensor,
+    default_joint_pos: torch.Tensor,
+    anchor_ori_b: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """The 286-d critic / teacher observation (never noisy, no encoder bias)."""
+    """The 286-d critic / teacher observation (never noisy, no encoder bias); ``anchor_ori_b``
+    as in :func:`policy_observation`."""
     return torch.cat(
         (
             command(ref),
             motion_anchor_pos_b(robot, ref),
-            motion_anchor_ori_b(robot, ref),
+            motion_anchor_ori_b(robot, ref) if anchor_ori_b is None else anchor_ori_b,
             body_pos_b(robot),
             body_ori_b(robot),
             base_lin_vel(robot),

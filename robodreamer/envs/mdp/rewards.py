@@ -130,8 +130,8 @@ def compute_rewards(
 def total_reward(cfg: RewardConfig, terms: dict[str, torch.Tensor], dt: float) -> torch.Tensor:
     """Σ weight × value (× dt when ``scale_by_dt``); non-finite terms count as 0. (N,)."""
     scale = dt if cfg.scale_by_dt else 1.0
-    total = torch.zeros_like(next(iter(terms.values())))
-    for name, w in cfg.weights().items():
-        v = terms[name]
-        total = total + w * scale * torch.where(torch.isfinite(v), v, torch.zeros_like(v))
-    return total
+    weights = cfg.weights()
+    values = torch.stack([terms[name] for name in weights], dim=-1)  # (N, terms)
+    values = torch.where(torch.isfinite(values), values, torch.zeros((), dtype=values.dtype))
+    w = torch.tensor([scale * v for v in weights.values()], dtype=values.dtype)
+    return values @ w
