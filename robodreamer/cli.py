@@ -9,6 +9,7 @@
     robodreamer convert-motion IN OUT [--input-fps F]                  # CSV / npz -> canonical npz
     robodreamer inspect-motion FILE_OR_BUILTIN                          # fps, ranges, motion filter
     robodreamer export CKPT [--format onnx|torchscript] [--mode windowed|recurrent] [--out PATH]  # deployable model
+    robodreamer convert-checkpoint OLD NEW --trust                     # an old checkpoint -> the safe format
     robodreamer play POLICY [--mode plain|chunk:K|refine|recurrent] [--latency-ms L] [--dropout P]  # 50 Hz sim run
     robodreamer benchmark env [--json PATH]                             # env vs physics ceiling
     robodreamer benchmark policy [--json PATH] [--quick]                # backbone latency table
@@ -154,6 +155,16 @@ def _cmd_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert_checkpoint(args: argparse.Namespace) -> int:
+    from robodreamer.training.checkpoint import convert_checkpoint
+
+    if not args.trust:
+        raise ValueError(f"converting loads {args.old} with weights_only=False, which runs any code it holds; "
+                         "pass --trust if you trust its author")
+    print(f"wrote {convert_checkpoint(args.old, args.new)} (loads with weights_only=True)")
+    return 0
+
+
 def _cmd_benchmark(args: argparse.Namespace) -> int:
     if args.what == "env":
         from robodreamer.benchmarks.env_bench import run
@@ -255,6 +266,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--verbose", action="store_true")
     p.set_defaults(func=_cmd_rollout)
+
+    p = sub.add_parser("convert-checkpoint", help="rewrite a checkpoint of the old (pickled) format in the safe format")
+    p.add_argument("old", metavar="OLD", help="checkpoint written before the safe format")
+    p.add_argument("new", metavar="NEW", help="where to write the converted checkpoint")
+    p.add_argument("--trust", action="store_true", help="required: OLD is loaded once with weights_only=False")
+    p.set_defaults(func=_cmd_convert_checkpoint)
 
     from robodreamer.motion.cli import add_commands as add_motion_commands
     from robodreamer.deploy.cli import add_commands as add_deploy_commands

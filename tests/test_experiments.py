@@ -41,7 +41,7 @@ def test_smoke_experiment_trains_evaluates_and_writes_its_table(tmp_path):
     out = tmp_path / "chunking"
     summary = run_experiment("chunking", out, ["stand"], scale="smoke", variants=["k1-3", "k1-3_no_consistency"])
     for v, lam in (("k1-3", 1.0), ("k1-3_no_consistency", 0.0)):
-        cfg = torch.load(out / "stand" / v / "student.pt", weights_only=False)["config"]
+        cfg = torch.load(out / "stand" / v / "student.pt", weights_only=True)["config"]
         assert cfg["mask_len"] == 3 and cfg["lambda_cons"] == lam
     assert (out / "stand" / "teacher" / "teacher.pt").is_file()  # one shared teacher
     data = json.loads((out / "results.json").read_text())

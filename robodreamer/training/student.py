@@ -107,11 +107,20 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     return stage_summary(logger.rows, it, env_steps, elapsed)
 
 
-def load_student(path: str | Path):
-    """The student TemporalPolicy of a ``student.pt`` / ``latest.pt`` checkpoint (eval mode) and its config."""
-    payload = torch.load(path, map_location="cpu", weights_only=False)
-    cfg = StudentConfig(**payload["config"])
+def student_from_payload(payload: dict, path: str | Path):
+    """The student TemporalPolicy (eval mode) and its config from a loaded checkpoint payload."""
+    from robodreamer.training.checkpoint import config_from_dict
+
+    cfg = config_from_dict(StudentConfig, payload["config"], path)
     policy = make_student_policy(cfg)
     policy.load_state_dict(payload["modules"]["policy"])
     policy.eval().requires_grad_(False)
     return policy, cfg
+
+
+def load_student(path: str | Path):
+    """The student TemporalPolicy of a ``student.pt`` / ``latest.pt`` checkpoint (eval mode) and its
+    config; loads with ``weights_only=True``."""
+    from robodreamer.training.checkpoint import load_payload
+
+    return student_from_payload(load_payload(path), path)

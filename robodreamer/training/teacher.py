@@ -325,15 +325,20 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     return stage_summary(logger.rows, it, env_steps, elapsed)
 
 
-def load_teacher(path: str | Path):
-    """The frozen teacher TemporalPolicy of a ``teacher.pt`` (or ``latest.pt``) checkpoint, and its config."""
-    from robodreamer.training.config import PPOConfig
+def teacher_from_payload(payload: dict, path: str | Path):
+    """The frozen teacher TemporalPolicy and its config from a loaded checkpoint payload."""
+    from robodreamer.training.checkpoint import config_from_dict
 
-    payload = torch.load(path, map_location="cpu", weights_only=False)
-    raw = dict(payload["config"])
-    raw["ppo"] = PPOConfig(**raw.get("ppo", {}))
-    cfg = TeacherConfig(**raw)
+    cfg = config_from_dict(TeacherConfig, payload["config"], path)
     policy = make_teacher_policy(cfg)
     policy.load_state_dict(payload["modules"]["policy"])
     policy.eval().requires_grad_(False)
     return policy, cfg
+
+
+def load_teacher(path: str | Path):
+    """The frozen teacher TemporalPolicy of a ``teacher.pt`` (or ``latest.pt``) checkpoint, and its
+    config; loads with ``weights_only=True``."""
+    from robodreamer.training.checkpoint import load_payload
+
+    return teacher_from_payload(load_payload(path), path)
