@@ -47,7 +47,7 @@ def test_config_presets_and_overrides_validate():
 
 
 @pytest.mark.slow
-def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path):
+def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeypatch):
     from robodreamer.training.pipeline import run_main_job
     from robodreamer.training.teacher import train_teacher
     from robodreamer.evaluation.protocols import EvalConfig
@@ -56,19 +56,35 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path):
     cfg = preset("teacher", "smoke", iterations=1)
     s1 = train_teacher(cfg, run)
     assert s1["iterations"] == 1
-    first = torch.load(run / "latest.pt", weights_only=False)
+    first = torch.load(run / "latest.pt", weights_only=True)
     cfg2 = preset("teacher", "smoke", iterations=2)
     s2 = train_teacher(cfg2, run, resume=True)
     assert s2["iterations"] == 2 and s2["env_steps"] == 2 * cfg.num_envs * cfg.steps_per_env
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2]
-    second = torch.load(run / "latest.pt", weights_only=False)
+    second = torch.load(run / "latest.pt", weights_only=True)
     changed = [not torch.equal(first["modules"]["policy"][k], second["modules"]["policy"][k]) for k in first["modules"]["policy"]]
     assert any(changed)  # the resumed run trained further from the saved weights
 
+    # killed between phases: the teacher finished, the first student had not started
+    import robodreamer.training.pipeline as pipeline
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
     main = tmp_path / "main"
+    monkeypatch.setattr(pipeline, "distill_student", killed)
+    with pytest.raises(KeyboardInterrupt):
+        run_main_job(main, preset("teacher", "smoke"), preset("student", "smoke"), EvalConfig(num_envs=2, episode_s=0.4, mask_len=3))
+    monkeypatch.undo()
+    teacher_bytes, teacher_log = (main / "teacher" / "teacher.pt").read_bytes(), (main / "teacher" / "metrics.jsonl").read_text()
+    assert json.loads((main / "summary.json").read_text())["teacher_training"]["iterations"] == 2
     summary = run_main_job(main, preset("teacher", "smoke"), preset("student", "smoke"),
-                           EvalConfig(num_envs=2, episode_s=0.4, mask_len=3))
+                           EvalConfig(num_envs=2, episode_s=0.4, mask_len=3), resume=True)
+    # the resumed job kept the finished teacher (not retrained) and its phase summary
+    assert (main / "teacher" / "teacher.pt").read_bytes() == teacher_bytes
+    assert (main / "teacher" / "metrics.jsonl").read_text() == teacher_log
+    assert summary["teacher_training"]["iterations"] == 2 and summary["student_masked_training"]["iterations"] == 2
     for name in ("untrained", "pd_replay", "teacher", "student_masked", "student_unmasked"):
         for protocol in ("clean", "mask"):
             r = summary[name][protocol]
@@ -354,7 +370,7 @@ def test_teacher_warmup_curriculum_and_periodic_evaluation_run(tmp_path):
     initial = make_teacher_policy(cfg).state_dict()
     cfg.iterations = 1
     train_teacher(cfg, tmp_path)
-    after_warmup = torch.load(tmp_path / "latest.pt", weights_only=False)["modules"]["policy"]
+    after_warmup = torch.load(tmp_path / "latest.pt", weights_only=True)["modules"]["policy"]
     # the first batch only fed the normalisers: every parameter is still the initial one
     for name, value in initial.items():
         if name.startswith("obs_norm."):

@@ -16,6 +16,25 @@ import time
 from pathlib import Path
 
 
+def read_rows(path: Path, max_step: int) -> tuple[list[dict], int]:
+    """The rows of ``path`` (a ``metrics.jsonl``; missing: none) with ``step <= max_step``, and
+    how many lines were dropped (later steps, torn or non-row lines, blank lines)."""
+    if not path.is_file():
+        return [], 0
+    rows, dropped = [], 0
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            dropped += 1
+            continue
+        if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= max_step:
+            rows.append(row)
+        else:
+            dropped += 1
+    return rows, dropped
+
+
 class RunLogger:
     """Append-only metric log of one training phase.
 
@@ -25,20 +44,28 @@ class RunLogger:
         wandb_mode: ``"auto"`` (default), ``"disabled"``, ``"offline"`` or ``"online"``.
         config: a dict stored with the wandb run.
         print_keys: the figures shown on the progress line, in order.
+        start_step: the last iteration the run continues from (0: a fresh run). An existing
+            ``metrics.jsonl`` keeps only its rows with ``step <= start_step``: the rows of
+            iterations after the checkpoint a resumed run continues from (they are done again),
+            a torn line (a run killed while writing it) and blank lines are dropped, and the file
+            is rewritten (atomically) without them, so every iteration is logged exactly once.
     """
 
     def __init__(self, run_dir: str | Path, name: str, wandb_mode: str = "auto", config: dict | None = None,
-                 print_keys: tuple[str, ...] = (), total: int | None = None):
+                 print_keys: tuple[str, ...] = (), total: int | None = None, start_step: int = 0):
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.name = name
         self.print_keys = print_keys
         self.total = total
+        path = self.dir / "metrics.jsonl"
+        self._rows, self.dropped = read_rows(path, start_step)
+        kept = "".join(json.dumps(r) + "\n" for r in self._rows)
+        if path.is_file() and path.read_text() != kept:  # also a last row that lost its newline
+            tmp = self.dir / "metrics.jsonl.tmp"
+            tmp.write_text(kept)
+            os.replace(tmp, path)
         self._jsonl = open(self.dir / "metrics.jsonl", "a")
-        self._rows: list[dict] = []
-        if (self.dir / "metrics.jsonl").stat().st_size:
-            with open(self.dir / "metrics.jsonl") as f:
-                self._rows = [json.loads(line) for line in f if line.strip()]
         self._t0 = time.time()
         self._wandb = None
         if wandb_mode == "auto":

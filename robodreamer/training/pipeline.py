@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -60,8 +61,10 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
     summary["config"] = {"teacher": dataclasses.asdict(tcfg), "student": dataclasses.asdict(scfg), "eval": dataclasses.asdict(ecfg)}
     t_job = time.time()
 
-    def save():
-        summary_path.write_text(json.dumps(summary, indent=2))
+    def save():  # atomically: a run killed while writing keeps the previous summary
+        tmp = summary_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, summary_path)
 
     teacher_path = run_dir / "teacher" / "teacher.pt"
     if not (resume and teacher_path.is_file()):

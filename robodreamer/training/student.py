@@ -82,7 +82,8 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     relabel.beta = beta.value(start_it)
     collector, env = make_collector(cfg, make_env, policy, env=env)
     logger = RunLogger(run_dir, "student", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
-                       print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"))
+                       print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"),
+                       start_step=start_it)
 
     def update(batch, it):
         stats = minibatch_update(loss, optim, batch, cfg.epochs, cfg.minibatches, cfg.max_grad_norm)

@@ -291,7 +291,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     collector, env = make_collector(cfg, make_teacher_env, actor, env=env)
     logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s",
-                               "eval/success_rate"))
+                               "eval/success_rate"), start_step=start_it)
 
     t_run = time.time()
 
