@@ -96,7 +96,7 @@ def test_every_cli_command_refuses_a_malicious_checkpoint_in_one_line(tmp_path, 
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "Traceback" not in err, (argv, err)
-        assert "builtins.exec" in err and "evil.pt" in err or "latest.pt" in err, (argv, err)
+        assert "builtins.exec" in err and ("evil.pt" in err or "latest.pt" in err), (argv, err)
         assert not target.exists(), argv
 
 
@@ -143,9 +143,21 @@ def test_truncated_or_foreign_files_give_one_line_errors(tmp_path):
     torn.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(ValueError, match="not a readable checkpoint"):
         load_checkpoint(torn)
+    torch.save([1, 2], tmp_path / "list.pt")
     with pytest.raises(ValueError, match="not a RoboDreamer checkpoint"):
-        torch.save([1, 2], tmp_path / "list.pt")
         load_policy(tmp_path / "list.pt")
+    # a safe file whose weights do not fit its config
+    cfg = dataclasses.asdict(preset("teacher", "smoke", d_model=16))
+    torch.save({"modules": {"policy": {"action_head.bias": torch.zeros(3)}}, "config": cfg, "extra": {"kind": "teacher"}},
+               tmp_path / "misfit.pt")
+    with pytest.raises(ValueError, match=r"module 'policy' does not fit its config"):
+        load_policy(tmp_path / "misfit.pt")
+    with pytest.raises(ValueError, match="has no module 'net'"):
+        load_checkpoint(tmp_path / "misfit.pt", modules={"net": torch.nn.Linear(3, 2)})
+    cfg["not_a_field"] = 1
+    torch.save({"modules": {"policy": {}}, "config": cfg, "extra": {"kind": "teacher"}}, tmp_path / "newer.pt")
+    with pytest.raises(ValueError, match=r"fields this version does not know: \['not_a_field'\]"):
+        load_policy(tmp_path / "newer.pt")
 
 
 def test_a_torn_metrics_line_and_redone_iterations_are_dropped(tmp_path):

@@ -134,14 +134,25 @@ def load_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module] | N
     path = Path(path)
     payload = load_payload(path)
     for k, m in (modules or {}).items():
-        if k not in payload["modules"]:
-            raise KeyError(f"checkpoint {path} has no module '{k}' (has {sorted(payload['modules'])})")
-        m.load_state_dict(payload["modules"][k])
+        load_module_state(m, payload, k, path)
     if optimizer is not None and payload.get("optimizer") is not None:
         optimizer.load_state_dict(payload["optimizer"])
     if restore_rng:
         set_rng_state(payload["rng"])
     return payload
+
+
+def load_module_state(module: torch.nn.Module, payload: dict, name: str, path: str | Path) -> None:
+    """Load ``payload["modules"][name]`` into ``module``; a missing or mismatching state is a
+    one-line ValueError."""
+    states = payload["modules"]
+    if not isinstance(states, dict) or name not in states:
+        raise ValueError(f"checkpoint {path} has no module '{name}' (has {sorted(states) if isinstance(states, dict) else []})")
+    try:
+        module.load_state_dict(states[name])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"checkpoint {path}: module '{name}' does not fit its config: {first}") from None
 
 
 def config_from_dict(cls, raw: dict, path: str | Path):

@@ -110,11 +110,11 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
 
 def student_from_payload(payload: dict, path: str | Path):
     """The student TemporalPolicy (eval mode) and its config from a loaded checkpoint payload."""
-    from robodreamer.training.checkpoint import config_from_dict
+    from robodreamer.training.checkpoint import config_from_dict, load_module_state
 
     cfg = config_from_dict(StudentConfig, payload["config"], path)
     policy = make_student_policy(cfg)
-    policy.load_state_dict(payload["modules"]["policy"])
+    load_module_state(policy, payload, "policy", path)
     policy.eval().requires_grad_(False)
     return policy, cfg
 

@@ -327,11 +327,11 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
 
 def teacher_from_payload(payload: dict, path: str | Path):
     """The frozen teacher TemporalPolicy and its config from a loaded checkpoint payload."""
-    from robodreamer.training.checkpoint import config_from_dict
+    from robodreamer.training.checkpoint import config_from_dict, load_module_state
 
     cfg = config_from_dict(TeacherConfig, payload["config"], path)
     policy = make_teacher_policy(cfg)
-    policy.load_state_dict(payload["modules"]["policy"])
+    load_module_state(policy, payload, "policy", path)
     policy.eval().requires_grad_(False)
     return policy, cfg
 
