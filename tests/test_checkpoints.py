@@ -110,6 +110,8 @@ def test_old_checkpoints_convert_only_with_trust(tmp_path, capsys):
                 "extra": {"env_steps": np.int64(96), "kind": "student"}}, old)
     with pytest.raises(UnsafeCheckpointError, match="numpy"):
         load_checkpoint(old)
+    with pytest.raises(ValueError, match="to a new path"):
+        convert_checkpoint(old, old)
     assert main(["convert-checkpoint", str(old), str(tmp_path / "new.pt")]) == 2
     assert "--trust" in capsys.readouterr().err and not (tmp_path / "new.pt").exists()
     assert main(["convert-checkpoint", str(old), str(tmp_path / "new.pt"), "--trust"]) == 0
