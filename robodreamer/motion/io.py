@@ -14,6 +14,22 @@ Formats (tracking_spec §2):
   body data are ignored and regenerated.
 - **LAFAN1-retargeted CSV**: no header, 36 comma-separated columns: root pos (3), root
   quat **x, y, z, w** (4), 29 joints; 30 fps unless ``input_fps`` says otherwise.
+- **GMR pickle** (``.pkl``/``.pickle``): a dict with ``fps``, ``root_pos`` (T, 3),
+  ``root_rot`` (T, 4) **x, y, z, w**, ``dof_pos`` (T, 29); ``local_body_pos`` /
+  ``link_body_list`` (another body set) are ignored. Read by a restricted unpickler
+  (:mod:`robodreamer.motion.safe_pickle`) that never runs code from the file.
+- **Full-qpos npz** (other tools): detected by shape and content, not by one key name: a
+  (T, 36) array under any key (``qpos``, ``joint_pos``, ``dof_pos``, ...) whose columns 3:7
+  are unit quaternions, or ``root_pos`` (T, 3) + ``root_rot``/``root_quat`` (T, 4) +
+  ``dof_pos``/``joint_pos`` (T, 29). (T, 35) velocities and body arrays of any body set
+  are ignored. The root quaternion order is detected from the content (a humanoid's
+  pelvis is upright most of the time) unless ``quat_order`` states it; an ambiguous file
+  raises an error naming the keys and shapes found and the ``layout`` / ``quat_order``
+  option (CLI ``--layout`` / ``--quat-order``) that resolves it.
+
+Third-party body data is never trusted: every non-canonical path regenerates all 30
+bodies by FK on our model, and a canonical 50 Hz mjlab npz is spot-checked against FK
+(8 frames) and regenerated when it disagrees.
 
 Every problem raises one :class:`MotionFormatError` naming the file and the problem.
 """
@@ -36,31 +52,61 @@ from robodreamer.motion.clip import (
     describe_name_mismatch,
 )
 from robodreamer.motion.convert import NQ, clip_from_qpos, resample_qpos
+from robodreamer.motion.kinematics import forward_kinematics
 from robodreamer.motion.rotations import wxyz_to_xyzw, xyzw_to_wxyz
+from robodreamer.motion.safe_pickle import safe_load_pickle
 
 #: Frame rate assumed for LAFAN1 CSV files when ``input_fps`` is not given.
 CSV_DEFAULT_FPS = 30.0
-MOTION_EXTENSIONS = (".npz", ".csv")
+PICKLE_EXTENSIONS = (".pkl", ".pickle")
+MOTION_EXTENSIONS = (".npz", ".csv", *PICKLE_EXTENSIONS)
+#: npz layouts: detected ("auto") or stated; "qpos:KEY" names the (T, 36) array to use.
+LAYOUTS = ("auto", "mjlab", "qpos", "root+dof")
+QUAT_ORDERS = ("auto", "wxyz", "xyzw")
 _MJLAB_KEYS = tuple(CLIP_ARRAYS)
+#: key names of the split root + joints layout (GMR's names, and common variants)
+_ROOT_POS_KEYS = ("root_pos", "root_trans", "root_translation", "trans")
+_ROOT_ROT_KEYS = ("root_rot", "root_quat", "root_orientation")
+_DOF_KEYS = ("dof_pos", "joint_pos", "dof")
+#: largest body-position disagreement (m) between a canonical npz and FK on our model
+FK_CHECK_TOL = 1e-3
+_LAYOUT_HINT = "layout='qpos:KEY' or layout='root+dof' (CLI: --layout qpos:KEY | root+dof | mjlab)"
 
 
-def load_motion(path: str | Path, input_fps: float | None = None, name: str | None = None) -> MotionClip:
+def load_motion(
+    path: str | Path,
+    input_fps: float | None = None,
+    name: str | None = None,
+    layout: str = "auto",
+    quat_order: str = "auto",
+) -> MotionClip:
     """Read a motion file into a canonical 50 Hz :class:`MotionClip`.
 
     Args:
-        path: ``.npz`` (mjlab layout or ``qpos`` layout) or ``.csv`` (LAFAN1 layout).
-        input_fps: frame rate of the file's frames (Hz). Overrides the npz ``fps`` entry;
-            CSV default 30. Non-50 Hz data is resampled to 50 Hz.
+        path: ``.npz`` (mjlab layout or a full-qpos layout), ``.csv`` (LAFAN1 layout) or
+            ``.pkl``/``.pickle`` (GMR layout).
+        input_fps: frame rate of the file's frames (Hz). Overrides the file's ``fps``
+            entry; CSV default 30. Non-50 Hz data is resampled to 50 Hz.
         name: clip name; defaults to the file stem.
+        layout: npz only: ``"auto"`` (detect), ``"mjlab"``, ``"qpos"``, ``"qpos:KEY"``
+            (the (T, 36) array stored under KEY) or ``"root+dof"``.
+        quat_order: order of the stored root quaternion, ``"wxyz"`` or ``"xyzw"``;
+            ``"auto"``: the format's own (CSV and GMR: xyzw; mjlab: wxyz), detected from
+            the content for full-qpos npz files.
 
     Raises:
-        MotionFormatError: unknown extension, unreadable file, missing keys, wrong shapes,
-            wrong joint count or names, NaN/inf, non-unit quaternions, too few frames.
+        MotionFormatError: unknown extension, unreadable file, refused pickle content,
+            missing keys, ambiguous layout, wrong shapes, wrong joint count or names,
+            NaN/inf, non-unit quaternions, too few frames.
     """
     path = Path(path)
     name = name or path.stem
     if input_fps is not None and not (np.isfinite(input_fps) and input_fps > 0):
         raise MotionFormatError(f"{path}: input_fps must be a positive number, got {input_fps!r}")
+    if quat_order not in QUAT_ORDERS:
+        raise MotionFormatError(f"{path}: quat_order must be one of {QUAT_ORDERS}, got {quat_order!r}")
+    if layout.partition(":")[0] not in LAYOUTS or (":" in layout and not layout.startswith("qpos:")):
+        raise MotionFormatError(f"{path}: layout must be one of {LAYOUTS} or 'qpos:KEY', got {layout!r}")
     suffix = path.suffix.lower()
     if suffix not in MOTION_EXTENSIONS:
         raise MotionFormatError(
@@ -69,14 +115,16 @@ def load_motion(path: str | Path, input_fps: float | None = None, name: str | No
     if not path.is_file():
         raise MotionFormatError(f"{path}: no such motion file")
     if suffix == ".csv":
-        return _load_csv(path, name, input_fps)
-    return _load_npz(path, name, input_fps)
+        return _load_csv(path, name, input_fps, quat_order)
+    if suffix in PICKLE_EXTENSIONS:
+        return _load_pickle(path, name, input_fps, quat_order)
+    return _load_npz(path, name, input_fps, layout, quat_order)
 
 
 # --------------------------------------------------------------------------- CSV
 
 
-def _load_csv(path: Path, name: str, input_fps: float | None) -> MotionClip:
+def _load_csv(path: Path, name: str, input_fps: float | None, quat_order: str = "auto") -> MotionClip:
     try:
         with warnings.catch_warnings():  # an empty file only warns; reported below instead
             warnings.simplefilter("ignore", UserWarning)
@@ -93,7 +141,8 @@ def _load_csv(path: Path, name: str, input_fps: float | None) -> MotionClip:
             f"got {rows.shape[1]} ({rows.shape[1] - 7} joint columns instead of {C.NUM_JOINTS})"
         )
     qpos = rows.copy()
-    qpos[:, 3:7] = xyzw_to_wxyz(rows[:, 3:7])
+    if quat_order != "wxyz":  # the LAFAN1 layout stores x, y, z, w
+        qpos[:, 3:7] = xyzw_to_wxyz(rows[:, 3:7])
     fps = CSV_DEFAULT_FPS if input_fps is None else float(input_fps)
     return clip_from_qpos(qpos, fps, name, source=str(path))
 
@@ -159,14 +208,29 @@ def _array(data: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:
     return arr
 
 
-def _load_npz(path: Path, name: str, input_fps: float | None) -> MotionClip:
+def _load_npz(path: Path, name: str, input_fps: float | None, layout: str = "auto",
+              quat_order: str = "auto") -> MotionClip:
     data = _read_npz(path)
     _check_joint_names(data, path)
-    if "qpos" in data:
-        qpos = _array(data, "qpos", path)
+    kind, key = _npz_layout(data, path, layout)
+    if kind == "qpos":
+        qpos = _array(data, key, path)
+        if qpos.ndim == 2 and qpos.shape[1] == NQ:
+            qpos = qpos.astype(np.float64)
+            qpos[:, 3:7] = _root_quat_wxyz(qpos[:, 3:7], quat_order, path, f"'{key}' columns 3:7")
         fps = _fps_of(data, path, input_fps, default=None)
         return clip_from_qpos(qpos, fps, name, source=str(path))
+    if kind == "root+dof":
+        pos_key, rot_key, dof_key = _split_keys(data)
+        qpos = _qpos_from_parts(data, (pos_key, rot_key, dof_key), path, quat_order, default_order=None)
+        fps = _fps_of(data, path, input_fps, default=None)
+        return clip_from_qpos(qpos, fps, name, source=str(path))
+    if quat_order == "xyzw":
+        raise MotionFormatError(f"{path}: an mjlab npz stores w, x, y, z quaternions; quat_order='xyzw' does not apply")
+    return _load_mjlab(data, path, name, input_fps)
 
+
+def _load_mjlab(data: dict[str, np.ndarray], path: Path, name: str, input_fps: float | None) -> MotionClip:
     missing = [k for k in _MJLAB_KEYS if k not in data]
     if missing:
         raise MotionFormatError(
@@ -219,7 +283,15 @@ def _load_npz(path: Path, name: str, input_fps: float | None) -> MotionClip:
             body_lin_vel_w=arrays["body_lin_vel_w"].astype(np.float32),
             body_ang_vel_w=arrays["body_ang_vel_w"].astype(np.float32),
         )
-        return clip.validate(str(path))
+        clip.validate(str(path))
+        mismatch = _fk_mismatch(clip)
+        if mismatch is None:
+            return clip
+        warnings.warn(
+            f"{path}: stored body data disagrees with FK on the G1 model ({mismatch}); body data regenerated by FK "
+            "from joint_pos and the pelvis pose",
+            stacklevel=3,
+        )
 
     # Different rate or body set: keep joints + pelvis pose, regenerate the rest by FK.
     if body_names is not None:
@@ -242,6 +314,207 @@ def _load_npz(path: Path, name: str, input_fps: float | None) -> MotionClip:
         (arrays["body_pos_w"][:, root], arrays["body_quat_w"][:, root], jp), axis=1
     ).astype(np.float64)
     return clip_from_qpos(qpos, fps, name, source=str(path))
+
+
+def _fk_mismatch(clip: MotionClip, num_checks: int = 8) -> str | None:
+    """None when the stored body positions equal FK of (root, joints) on ``num_checks`` frames
+    spread over the clip (within FK_CHECK_TOL); else a description of the largest difference."""
+    frames = np.unique(np.linspace(0, clip.num_frames - 1, num_checks).round().astype(np.int64))
+    kin = forward_kinematics(clip.qpos()[frames])
+    err = np.linalg.norm(kin.body_pos_w - clip.body_pos_w[frames].astype(np.float64), axis=-1)
+    if err.max() <= FK_CHECK_TOL:
+        return None
+    f, b = (int(i) for i in np.unravel_index(np.argmax(err), err.shape))
+    return f"body {C.BODY_NAMES[b]} off by {err.max():.4f} m at frame {int(frames[f])}"
+
+
+def _is_qpos_like(arr) -> bool:
+    """A numeric (T, 36) array whose columns 3:7 are (mostly) unit quaternions."""
+    arr = np.asarray(arr)
+    if arr.ndim != 2 or arr.shape[1] != NQ or arr.shape[0] == 0 or not np.issubdtype(arr.dtype, np.number):
+        return False
+    q = arr[:, 3:7].astype(np.float64)
+    q = q[np.isfinite(q).all(axis=1)]
+    if len(q) == 0:
+        return True  # all NaN: check_qpos reports it
+    return float(np.mean(np.abs(np.linalg.norm(q, axis=1) - 1.0) < 1e-2)) >= 0.9
+
+
+def _split_keys(data: dict) -> tuple[str, str, str] | None:
+    """(root position key, root rotation key, joint key) of a split root + joints layout, or None."""
+    found = []
+    for names in (_ROOT_POS_KEYS, _ROOT_ROT_KEYS, _DOF_KEYS):
+        hit = [k for k in names if k in data and np.asarray(data[k]).ndim == 2]
+        if not hit:
+            return None
+        found.append(hit[0])
+    return tuple(found)
+
+
+def _shapes(data: dict) -> str:
+    return ", ".join(f"{k} {tuple(np.shape(v))}" for k, v in sorted(data.items()))
+
+
+def _npz_layout(data: dict[str, np.ndarray], path: Path, layout: str) -> tuple[str, str | None]:
+    """("mjlab" | "qpos" | "root+dof", qpos key) of an npz; see the module docstring."""
+    kind, _, key = layout.partition(":")
+    if kind == "mjlab":
+        return "mjlab", None
+    if kind == "qpos" and key:
+        if key not in data:
+            raise MotionFormatError(f"{path}: layout names key '{key}', which is not in the file; found {_shapes(data)}")
+        return "qpos", key
+    if kind == "root+dof":
+        if _split_keys(data) is None:
+            raise MotionFormatError(
+                f"{path}: layout 'root+dof' needs one of {list(_ROOT_POS_KEYS)}, one of {list(_ROOT_ROT_KEYS)} and "
+                f"one of {list(_DOF_KEYS)}; found {_shapes(data)}"
+            )
+        return "root+dof", None
+    if kind == "auto" and all(k in data for k in _MJLAB_KEYS):
+        return "mjlab", None
+    cands = [k for k in sorted(data) if _is_qpos_like(data[k])]
+    if len(cands) > 1 and all(np.array_equal(np.asarray(data[k]), np.asarray(data[cands[0]])) for k in cands[1:]):
+        cands = cands[:1]  # the same trajectory stored twice
+    if len(cands) > 1:
+        raise MotionFormatError(
+            f"{path}: ambiguous layout: {len(cands)} different (T, {NQ}) qpos-like arrays {cands} (found {_shapes(data)}); "
+            f"choose one with layout='qpos:{cands[0]}' (CLI: --layout qpos:{cands[0]})"
+        )
+    split = _split_keys(data) if kind == "auto" else None
+    if cands and split is not None:
+        q = np.asarray(data[cands[0]], dtype=np.float64)
+        parts = [np.asarray(data[k]) for k in split]
+        same = (all(p.shape[0] == q.shape[0] for p in parts) and parts[0].shape[1:] == (3,) and parts[2].shape[1:] == (C.NUM_JOINTS,)
+                and np.allclose(q[:, :3], parts[0], atol=1e-6) and np.allclose(q[:, 7:], parts[2], atol=1e-6))
+        if not same:
+            raise MotionFormatError(
+                f"{path}: ambiguous layout: a (T, {NQ}) qpos '{cands[0]}' and a split root + joints layout {list(split)} "
+                f"that disagree (found {_shapes(data)}); choose one with {_LAYOUT_HINT}"
+            )
+    if cands:
+        return "qpos", cands[0]
+    if split is not None:
+        return "root+dof", None
+    if "qpos" in data:
+        return "qpos", "qpos"  # wrong shape or content: check_qpos names the problem
+    if kind == "qpos":
+        raise MotionFormatError(f"{path}: layout 'qpos' but no (T, {NQ}) array with unit quaternions in columns 3:7; "
+                                f"found {_shapes(data)}")
+    missing = [k for k in _MJLAB_KEYS if k not in data]
+    raise MotionFormatError(
+        f"{path}: missing keys {missing} (an mjlab motion npz needs {list(_MJLAB_KEYS)} and 'fps'; alternatively a "
+        f"(T, {NQ}) qpos array = root pos, root quat, {C.NUM_JOINTS} joints, or root_pos (T, 3) + root_rot (T, 4) + "
+        f"dof_pos (T, {C.NUM_JOINTS}), with 'fps'); found keys {sorted(data)}"
+    )
+
+
+def detect_quat_order(quat: np.ndarray, source: str, what: str = "root quaternion") -> str:
+    """``"wxyz"`` or ``"xyzw"``: the order under which a (T, 4) root trajectory is upright.
+
+    A humanoid's pelvis z axis points up most of the time; its world z component is
+    1 - 2(x² + y²) in (w, x, y, z) terms. Both readings are averaged over the finite frames;
+    the order whose mean is above 0.8 and at least 0.25 above the other's wins. (Stored
+    x, y, z, w at heading ψ reads as w, x, y, z with mean up-axis z = mean cos ψ, so clips
+    that keep within ~40° of heading 0 need ``quat_order``.)
+
+    Raises:
+        MotionFormatError: neither order is clearly upright (e.g. a clip that always faces
+            yaw 180°, where both readings are upright, or a clip lying on the floor).
+    """
+    q = np.asarray(quat, dtype=np.float64)
+    q = q[np.isfinite(q).all(axis=1)]
+    norm = np.linalg.norm(q, axis=1)
+    q = q[norm > 1e-9] / norm[norm > 1e-9, None]
+    if len(q) == 0:
+        return "wxyz"  # nothing to decide on: check_qpos reports the bad values
+    up_wxyz = float(np.mean(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)))
+    up_xyzw = float(np.mean(1.0 - 2.0 * (q[:, 0] ** 2 + q[:, 1] ** 2)))
+    if up_wxyz > 0.8 and up_wxyz - up_xyzw > 0.25:
+        return "wxyz"
+    if up_xyzw > 0.8 and up_xyzw - up_wxyz > 0.25:
+        return "xyzw"
+    raise MotionFormatError(
+        f"{source}: cannot tell the order of {what} from the content (mean pelvis up-axis z {up_wxyz:+.2f} read as "
+        f"w,x,y,z, {up_xyzw:+.2f} read as x,y,z,w); state it with quat_order='wxyz' or 'xyzw' (CLI: --quat-order)"
+    )
+
+
+def _root_quat_wxyz(quat: np.ndarray, order: str, path: Path, what: str, default: str | None = None) -> np.ndarray:
+    """A (T, 4) root quaternion array in wxyz: ``order``, else ``default``, else detected."""
+    if order == "auto":
+        order = default or detect_quat_order(quat, str(path), what)
+    quat = np.asarray(quat, dtype=np.float64)
+    return xyzw_to_wxyz(quat) if order == "xyzw" else quat.copy()
+
+
+def _qpos_from_parts(data: dict, keys: tuple[str, str, str], path: Path, quat_order: str,
+                     default_order: str | None) -> np.ndarray:
+    """(T, 36) wxyz qpos from a root position (T, 3), a root quaternion (T, 4) and joints (T, 29)."""
+    pos_key, rot_key, dof_key = keys
+    arrs = {k: _array(data, k, path) for k in keys}
+    widths = {pos_key: 3, rot_key: 4}
+    for k, width in widths.items():
+        a = arrs[k]
+        if a.ndim != 2 or a.shape[1] != width:
+            raise MotionFormatError(f"{path}: {k} has shape {tuple(a.shape)}, expected (T, {width})")
+    dof = arrs[dof_key]
+    if dof.ndim != 2 or dof.shape[1] != C.NUM_JOINTS:
+        raise MotionFormatError(
+            f"{path}: {dof_key} has shape {tuple(dof.shape)}, expected (T, {C.NUM_JOINTS}) "
+            f"({dof.shape[-1] if dof.ndim else 0} joints instead of {C.NUM_JOINTS})"
+        )
+    counts = {k: a.shape[0] for k, a in arrs.items()}
+    if len(set(counts.values())) != 1:
+        raise MotionFormatError(f"{path}: frame counts differ: {counts}")
+    quat = _root_quat_wxyz(arrs[rot_key], quat_order, path, f"'{rot_key}'", default_order)
+    return np.concatenate((arrs[pos_key].astype(np.float64), quat, dof.astype(np.float64)), axis=1)
+
+
+# --------------------------------------------------------------------------- GMR pickle
+
+
+def _load_pickle(path: Path, name: str, input_fps: float | None, quat_order: str) -> MotionClip:
+    data = safe_load_pickle(path)
+    if not isinstance(data, dict):
+        raise MotionFormatError(
+            f"{path}: a GMR motion pickle holds a dict (fps, root_pos, root_rot, dof_pos), got {type(data).__name__}"
+        )
+    data = {str(k): v for k, v in data.items()}
+    needed = ("root_pos", "root_rot", "dof_pos")
+    missing = [k for k in needed if k not in data]
+    if missing:
+        raise MotionFormatError(
+            f"{path}: missing keys {missing} (a GMR motion pickle holds fps, root_pos (T, 3), root_rot (T, 4) x y z w, "
+            f"dof_pos (T, {C.NUM_JOINTS})); found keys {sorted(data)}"
+        )
+    for key in (*needed, "fps"):
+        if key in data and np.asarray(data[key]).dtype == object:
+            raise MotionFormatError(f"{path}: '{key}' must be numeric, got {type(data[key]).__name__} of objects")
+    arrays = {k: np.asarray(v) for k, v in data.items() if k in (*needed, "fps", "joint_names")}
+    _check_joint_names(arrays, path)
+    qpos = _qpos_from_parts(arrays, needed, path, quat_order, default_order="xyzw")  # GMR stores x, y, z, w
+    fps = _fps_of(arrays, path, input_fps, default=None)
+    return clip_from_qpos(qpos, fps, name, source=str(path))
+
+
+def save_gmr_pickle(clip: MotionClip, path: str | Path, fps: float = 30.0) -> Path:
+    """Write ``clip`` as a GMR motion pickle (dict of numpy arrays, root_rot x y z w),
+    resampled to ``fps`` with the loader's lerp/slerp. Returns the path."""
+    import pickle
+
+    path = Path(path)
+    qpos = resample_qpos(clip.qpos(), float(clip.fps), float(fps))
+    payload = {
+        "fps": float(fps),
+        "root_pos": qpos[:, :3].copy(),
+        "root_rot": wxyz_to_xyzw(qpos[:, 3:7]),
+        "dof_pos": qpos[:, 7:].copy(),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+        pickle.dump(payload, f)
+    return path
 
 
 def _unit_quats(quat: np.ndarray, path: Path, key: str) -> np.ndarray:
