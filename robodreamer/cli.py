@@ -6,8 +6,8 @@
     robodreamer evaluate CKPT [CKPT ...] [--protocols clean mask ...] [--clips A B] [--out DIR]  # report + plots
     robodreamer experiment NAME [--scale cpu|paper|smoke] [--clips A B] [--teacher CLIP=PATH]  # a paper table
     robodreamer rollout [--clip NAME] [--policy pd_replay|zero] ...   # env rollout + tracking metrics
-    robodreamer convert-motion IN OUT [--input-fps F]                  # CSV / npz -> canonical npz
-    robodreamer inspect-motion FILE_OR_BUILTIN                          # fps, ranges, motion filter
+    robodreamer convert-motion IN OUT [--input-fps F] [--layout L]     # CSV / GMR pkl / npz (file, folder, glob) -> canonical npz
+    robodreamer inspect-motion FILE_OR_BUILTIN_OR_FOLDER                # fps, ranges, motion filter (folder: index table)
     robodreamer export CKPT [--format onnx|torchscript] [--mode windowed|recurrent] [--out PATH]  # deployable model
     robodreamer play POLICY [--mode plain|chunk:K|refine|recurrent] [--latency-ms L] [--dropout P]  # 50 Hz sim run
     robodreamer benchmark env [--json PATH]                             # env vs physics ceiling

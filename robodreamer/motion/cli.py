@@ -2,7 +2,13 @@
 
 :func:`add_commands` registers both on an ``argparse`` sub-parser collection; each
 sub-parser sets ``func`` to a handler ``handler(args) -> int`` (exit code: 0 ok, 2 bad
-input). ``python -m robodreamer.motion`` runs them stand-alone (plus ``filter-table``).
+input; a dataset conversion with failed files returns 1 after converting the rest).
+``python -m robodreamer.motion`` runs them stand-alone (plus ``filter-table``).
+
+``convert-motion IN OUT``: IN one file and OUT a ``.npz`` converts one file; IN a folder,
+a glob or a comma list (or OUT a folder) converts a whole dataset in parallel into the
+folder OUT and writes ``OUT/motions.json`` (:mod:`robodreamer.motion.dataset`).
+``inspect-motion`` on a folder or an index file prints the index as a table.
 """
 
 from __future__ import annotations
@@ -16,38 +22,65 @@ import numpy as np
 from robodreamer.motion.builtin import BUILTIN_CLIPS, builtin_clip
 from robodreamer.motion.clip import MotionClip, MotionFormatError
 from robodreamer.motion.filter import motion_filter
-from robodreamer.motion.io import load_motion, save_motion
+from robodreamer.motion.io import LAYOUTS, QUAT_ORDERS, load_motion, save_motion
 
 
 def add_commands(subparsers: "argparse._SubParsersAction") -> None:
     """Add ``convert-motion`` and ``inspect-motion`` to ``subparsers``."""
     conv = subparsers.add_parser(
         "convert-motion",
-        help="convert a LAFAN1 CSV or a motion npz to the canonical 50 Hz mjlab npz",
-        description="Read IN (.csv LAFAN1 layout, or .npz mjlab / qpos layout), resample to 50 Hz, "
-        "regenerate body poses and velocities by forward kinematics where needed, write OUT (.npz).",
+        help="convert motion files (LAFAN1 CSV, GMR pickle, mjlab / full-qpos npz; one file or a dataset) "
+        "to canonical 50 Hz mjlab npz",
+        description="Read IN (.csv LAFAN1 layout, .pkl GMR layout, .npz mjlab / full-qpos layout), resample to "
+        "50 Hz, regenerate body poses and velocities by forward kinematics where needed, write OUT (.npz). "
+        "IN may also be a folder (recursive), a glob (quote it) or a comma list: then OUT is a folder, the files "
+        "are converted in parallel, up-to-date outputs are skipped, and OUT/motions.json indexes the clips.",
     )
-    conv.add_argument("input", metavar="IN", help="input motion file (.csv or .npz)")
-    conv.add_argument("output", metavar="OUT", help="output .npz path")
+    conv.add_argument("input", metavar="IN", help="motion file, folder, glob or comma list")
+    conv.add_argument("output", metavar="OUT", help="output .npz path (one file) or output folder (a dataset)")
     conv.add_argument("--input-fps", type=float, default=None, help="frame rate of IN (CSV default 30)")
-    conv.add_argument("--name", default=None, help="clip name (default: the input file stem)")
+    conv.add_argument("--name", default=None, help="clip name (one file only; default: the input file stem)")
+    _add_format_options(conv)
+    conv.add_argument("--workers", type=int, default=None, help="dataset: worker processes (default: all cores)")
+    conv.add_argument("--force", action="store_true", help="dataset: convert even up-to-date outputs")
+    conv.add_argument("--no-progress", action="store_true", help="dataset: no progress bar")
     conv.set_defaults(func=convert_motion)
 
     insp = subparsers.add_parser(
         "inspect-motion",
-        help="print a summary and the stability-filter result of a motion file or built-in clip",
+        help="print a summary and the stability-filter result of a motion file or built-in clip, "
+        "or the index table of a dataset folder / motions.json",
     )
     insp.add_argument(
-        "motion", metavar="FILE_OR_BUILTIN_NAME", help=f"motion file, or one of {', '.join(BUILTIN_CLIPS)}"
+        "motion", metavar="FILE_OR_BUILTIN_NAME", help=f"motion file, folder, index file, or one of {', '.join(BUILTIN_CLIPS)}"
     )
     insp.add_argument("--input-fps", type=float, default=None, help="frame rate of the file (CSV default 30)")
+    _add_format_options(insp)
     insp.set_defaults(func=inspect_motion)
+
+
+def _add_format_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--layout", default="auto",
+                   help=f"npz layout: {', '.join(LAYOUTS)} or qpos:KEY (the (T, 36) array under KEY); default: detect")
+    p.add_argument("--quat-order", default="auto", choices=QUAT_ORDERS,
+                   help="root quaternion order in the file (default: the format's own; detected for full-qpos npz)")
+
+
+def _format_kwargs(args: argparse.Namespace) -> dict:
+    return {"input_fps": getattr(args, "input_fps", None), "layout": getattr(args, "layout", "auto"),
+            "quat_order": getattr(args, "quat_order", "auto")}
 
 
 def convert_motion(args: argparse.Namespace) -> int:
     """Handler of ``convert-motion``."""
+    from robodreamer.motion.dataset import is_glob
+
+    single = (Path(args.input).is_file() and "," not in args.input and not is_glob(args.input)
+              and Path(args.output).suffix.lower() == ".npz")
+    if not single:
+        return _convert_dataset(args)
     try:
-        clip = load_motion(args.input, input_fps=args.input_fps, name=args.name)
+        clip = load_motion(args.input, name=args.name, **_format_kwargs(args))
         out = save_motion(clip, args.output)
     except MotionFormatError as exc:
         print(f"convert-motion: {exc}", file=sys.stderr)
@@ -59,16 +92,45 @@ def convert_motion(args: argparse.Namespace) -> int:
     return 0
 
 
-def _resolve(spec: str, input_fps: float | None) -> MotionClip:
+def _convert_dataset(args: argparse.Namespace) -> int:
+    from robodreamer.motion.dataset import convert_dataset
+
+    if Path(args.output).suffix.lower() == ".npz":
+        print(f"convert-motion: {args.input} names several files; OUT must be a folder, got {args.output}", file=sys.stderr)
+        return 2
+    if args.name:
+        print("convert-motion: --name applies to one file only (dataset clips are named by their paths)", file=sys.stderr)
+        return 2
+    try:
+        report = convert_dataset(args.input, args.output, workers=args.workers, force=args.force,
+                                 progress=not args.no_progress, **_format_kwargs(args))
+    except MotionFormatError as exc:
+        print(f"convert-motion: {exc}", file=sys.stderr)
+        return 2
+    print(report.summary())
+    return 1 if report.failed else 0
+
+
+def _resolve(spec: str, args: argparse.Namespace | None = None) -> MotionClip:
     if not Path(spec).exists() and spec in BUILTIN_CLIPS:
         return builtin_clip(spec)
-    return load_motion(spec, input_fps=input_fps)
+    return load_motion(spec, **(_format_kwargs(args) if args is not None else {}))
 
 
 def inspect_motion(args: argparse.Namespace) -> int:
     """Handler of ``inspect-motion``."""
+    from robodreamer.motion.dataset import index_entries_of_folder, index_table, read_index
+
+    path = Path(args.motion)
     try:
-        clip = _resolve(args.motion, getattr(args, "input_fps", None))
+        if path.is_dir():
+            print(index_table(index_entries_of_folder(path)))
+            return 0
+        if path.is_file() and path.suffix.lower() == ".json":
+            data = read_index(path)
+            print(index_table(data["clips"] + [{"name": Path(f["source"]).stem, **f} for f in data.get("failed", [])]))
+            return 0
+        clip = _resolve(args.motion, args)
     except MotionFormatError as exc:
         print(f"inspect-motion: {exc}", file=sys.stderr)
         return 2

@@ -4,10 +4,19 @@ All clips are concatenated along the frame axis into one float32 tensor per quan
 clip c occupies rows ``starts[c] : starts[c] + lengths[c]``. :meth:`MotionLibrary.get_frames`
 turns (clip, frame) pairs into row indices and does one ``index_select`` per tensor, so
 its cost does not depend on the number of clips and has no Python loop over envs.
+
+Memory is proportional to the total number of frames: 448 float32 per frame (1.8 kB),
+held once (on a CPU library, ``clips`` are numpy views into the concatenated tensors).
+
+A clip *spec* (what ``--clip`` and ``G1TrackingEnv(motion=...)`` accept) is resolved by
+:func:`resolve_motion_spec`: a built-in name, a motion file, a folder (every motion file
+inside, recursively), a glob, an index file (``motions.json`` written by
+``convert-motion``, with per-clip weights) or a comma-separated list of any of these.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -16,7 +25,7 @@ import numpy as np
 import torch
 
 from robodreamer.motion.clip import CANONICAL_FPS, CLIP_ARRAYS, MotionClip, MotionFormatError
-from robodreamer.motion.io import MOTION_EXTENSIONS, load_motion
+from robodreamer.motion.io import load_motion
 
 
 @dataclass
@@ -70,11 +79,11 @@ class MotionLibrary:
     """Clips for the tracking env.
 
     Args:
-        clips_or_folder: a folder (every ``*.npz``/``*.csv`` inside, sorted by name), one
-            file, or a sequence whose items are :class:`MotionClip` objects, file paths or
-            built-in clip names (``BUILTIN_CLIPS``; a string that is an existing path wins).
-        weights: per-clip sampling weights (C,), non-negative, not all zero; None = uniform.
-            They are normalised to sum to 1.
+        clips_or_folder: a clip spec (see :func:`resolve_motion_spec`: built-in name, file,
+            folder, glob, index file, comma list), a :class:`MotionClip`, or a sequence of
+            any of these.
+        weights: per-clip sampling weights (C,), non-negative, not all zero; None = the
+            index files' ``weight`` entries where given, else uniform. Normalised to sum to 1.
         device: torch device of the stored tensors.
 
     Attributes:
@@ -84,7 +93,10 @@ class MotionLibrary:
         starts: (C,) LongTensor, first row of each clip in the concatenated tensors.
         weights: (C,) FloatTensor, normalised sampling weights.
         fps: 50.0 (every clip must be at 50 Hz).
-        clips: the source :class:`MotionClip` objects (numpy, for inspection).
+        clips: the :class:`MotionClip` objects (numpy, for inspection; on a CPU library
+            views into the concatenated tensors, so nothing is stored twice).
+        sources: where each clip came from (file path or ``builtin:NAME`` / ``clip:NAME``).
+        total_frames: sum of ``lengths``.
 
     Raises:
         MotionFormatError: a clip is malformed or not at 50 Hz, or a folder holds no clips.
@@ -97,9 +109,10 @@ class MotionLibrary:
         weights: Sequence[float] | np.ndarray | torch.Tensor | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
-        clips = _collect_clips(clips_or_folder)
-        if not clips:
+        resolved = _collect(clips_or_folder)
+        if not resolved:
             raise MotionFormatError(f"MotionLibrary: no motion clips given ({clips_or_folder!r})")
+        clips = [c for c, _, _ in resolved]
         for clip in clips:
             clip.validate()
             if abs(float(clip.fps) - CANONICAL_FPS) > 1e-9:
@@ -107,20 +120,40 @@ class MotionLibrary:
                     f"motion '{clip.name}': fps is {clip.fps:g}, the library needs {CANONICAL_FPS:g} Hz clips "
                     "(convert with clip_from_qpos or load_motion, which resample)"
                 )
+        if weights is None and any(w is not None for _, _, w in resolved):
+            weights = [1.0 if w is None else w for _, _, w in resolved]
         self.device = torch.device(device)
-        self.clips: tuple[MotionClip, ...] = tuple(clips)
+        self.sources: tuple[str, ...] = tuple(s for _, s, _ in resolved)
+        del resolved
         self.names: tuple[str, ...] = tuple(c.name for c in clips)
         self.num_clips = len(clips)
         self.fps = CANONICAL_FPS
         lengths = np.array([c.num_frames for c in clips], dtype=np.int64)
         self.lengths = torch.as_tensor(lengths, device=self.device)
-        self.starts = torch.as_tensor(np.concatenate(([0], np.cumsum(lengths)[:-1])), device=self.device)
+        starts = np.concatenate(([0], np.cumsum(lengths)[:-1]))
+        self.starts = torch.as_tensor(starts, device=self.device)
         self.total_frames = int(lengths.sum())
         self.weights = _normalised_weights(weights, self.num_clips).to(self.device)
-        self._data: dict[str, torch.Tensor] = {
-            key: torch.as_tensor(np.concatenate([getattr(c, key) for c in clips], axis=0), device=self.device)
-            for key in CLIP_ARRAYS
-        }
+        # one quantity at a time: fill the concatenated tensor, then point the clips at their
+        # rows, so the per-clip copies are freed as we go (peak ~1.3x, steady 1x the frames)
+        clips = [dataclasses.replace(c) for c in clips]  # shallow copies: cached built-ins stay untouched
+        self._data: dict[str, torch.Tensor] = {}
+        for key, trailing in CLIP_ARRAYS.items():
+            big = torch.empty((self.total_frames, *trailing), dtype=torch.float32)
+            rows = big.numpy()
+            for c, s0, n in zip(clips, starts.tolist(), lengths.tolist()):
+                rows[s0 : s0 + n] = getattr(c, key)
+                if self.device.type == "cpu":
+                    view = rows[s0 : s0 + n]
+                    view.flags.writeable = False  # the library's own rows
+                    setattr(c, key, view)
+            self._data[key] = big.to(self.device)
+        self.clips: tuple[MotionClip, ...] = tuple(clips)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the concatenated frame tensors."""
+        return sum(t.numel() * t.element_size() for t in self._data.values())
 
     # ------------------------------------------------------------------ queries
 
@@ -181,37 +214,75 @@ class MotionLibrary:
 
     def to(self, device: str | torch.device) -> "MotionLibrary":
         """A copy of the library on another device (clips shared)."""
-        return MotionLibrary(list(self.clips), self.weights.cpu(), device)
+        lib = MotionLibrary(list(self.clips), self.weights.cpu(), device)
+        lib.sources = self.sources
+        return lib
 
 
-def _collect_clips(src: ClipSource | Sequence[ClipSource]) -> list[MotionClip]:
+# (clip, source, weight or None) triples
+_Resolved = list[tuple[MotionClip, str, float | None]]
+
+
+def resolve_motion_spec(spec: str | Path) -> list[tuple[Path | str, str | None, float | None]]:
+    """What a clip spec names: ``(file path or built-in name, clip name or None, weight or None)``.
+
+    ``spec`` is tried in this order: an existing folder (every motion file inside,
+    recursively, sorted; names = relative paths without extension), an existing ``.json``
+    index file (its clips, files relative to the index, with their weights), an existing
+    motion file, a built-in clip name, a glob, a comma-separated list of specs.
+
+    Raises:
+        MotionFormatError: nothing matches (the message lists what was tried).
+    """
+    from robodreamer.motion.builtin import BUILTIN_CLIPS
+    from robodreamer.motion.dataset import expand_inputs, is_glob, read_index
+
+    text = str(spec).strip()
+    path = Path(text)
+    if path.is_dir() or (is_glob(text) and not path.exists()):
+        return [(f, name, None) for f, name in expand_inputs(text)]
+    if path.is_file() and path.suffix.lower() == ".json":
+        data = read_index(path)
+        if not data["clips"]:
+            raise MotionFormatError(f"{path}: the motion index lists no clips")
+        return [(path.parent / e["file"], e["name"], float(e.get("weight", 1.0))) for e in data["clips"]]
+    if path.is_file():
+        return [(path, None, None)]
+    if text in BUILTIN_CLIPS:
+        return [(text, None, None)]
+    if "," in text:
+        return [item for part in text.split(",") if part.strip() for item in resolve_motion_spec(part)]
+    raise MotionFormatError(
+        f"{text}: not a motion file, folder, glob, index (.json), comma list or built-in clip "
+        f"(built-ins: {', '.join(BUILTIN_CLIPS)})"
+    )
+
+
+def expand_clip_spec(spec: str | Path) -> list[str]:
+    """One spec string per clip of ``spec`` (files and built-in names), for per-clip loops
+    such as the evaluation suite. Names from an index are not kept (the file stem is used)."""
+    return [str(src) for src, _, _ in resolve_motion_spec(spec)]
+
+
+def _collect(src) -> _Resolved:
     if isinstance(src, MotionClip):
-        return [src]
+        return [(src, f"clip:{src.name}", None)]
     if isinstance(src, (str, Path)):
-        path = Path(src)
-        if path.is_dir():
-            files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in MOTION_EXTENSIONS)
-            if not files:
-                raise MotionFormatError(f"{path}: folder holds no motion files ({', '.join(MOTION_EXTENSIONS)})")
-            return [load_motion(p) for p in files]
-        return [_one_clip(src)]
+        out = []
+        for item, name, weight in resolve_motion_spec(src):
+            out.append((_load_item(item, name), str(item), weight))
+        return out
     if isinstance(src, Iterable):
-        return [_one_clip(item) for item in src]
+        return [r for item in src for r in _collect(item)]
     raise TypeError(f"MotionLibrary: expected clips, paths or a folder, got {type(src).__name__}")
 
 
-def _one_clip(item: ClipSource) -> MotionClip:
-    if isinstance(item, MotionClip):
-        return item
-    if isinstance(item, (str, Path)):
-        path = Path(item)
-        if not path.exists() and isinstance(item, str):
-            from robodreamer.motion.builtin import BUILTIN_CLIPS, builtin_clip
+def _load_item(item: Path | str, name: str | None) -> MotionClip:
+    if isinstance(item, str) and not Path(item).exists():
+        from robodreamer.motion.builtin import builtin_clip
 
-            if item in BUILTIN_CLIPS:
-                return builtin_clip(item)
-        return load_motion(path)
-    raise TypeError(f"MotionLibrary: expected a MotionClip, a path or a built-in name, got {type(item).__name__}")
+        return builtin_clip(item)
+    return load_motion(item, name=name)
 
 
 def _normalised_weights(weights, num_clips: int) -> torch.Tensor:
