@@ -156,3 +156,19 @@ def test_cli_dataset_convert_and_inspect(tmp_path, capsys, raw_folder):
     args = _parser().parse_args(["convert-motion", str(raw_folder), str(tmp_path / "x.npz")])
     assert args.func(args) == 2
     assert "OUT must be a folder" in capsys.readouterr().err
+
+
+def test_vectorised_support_distance_equals_the_per_frame_hull():
+    from robodreamer.motion.filter import _distance_to_hull, support_distances
+
+    rng = np.random.default_rng(0)
+    T, P = 2000, 12
+    pts = rng.normal(size=(T, P, 2))
+    valid = rng.random((T, P)) < 0.4  # 0 to 12 valid points per frame, often 1 or 2
+    p = rng.normal(size=(T, 2)) * 1.5
+    new = support_distances(p, pts, valid)
+    ref = np.array([_distance_to_hull(p[k], pts[k, valid[k]]) for k in range(T)])
+    assert np.array_equal(np.isinf(new), np.isinf(ref)) and np.isinf(ref).any()
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(new[fin], ref[fin], atol=1e-12)
+    assert 0.05 < np.mean(ref == 0) < 0.5 and np.all(new[ref == 0] == 0)

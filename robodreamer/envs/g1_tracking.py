@@ -167,7 +167,7 @@ class G1TrackingEnv(EnvBase):
         self.physics = make_physics(cfg, self.model)
         self.kinematics = TreeKinematics(self.model)
         self._imu_offset = torch.tensor(self.model.site_pos[self.model.site("imu_in_pelvis").id], dtype=torch.float32)
-        self.sampler = AdaptiveStartSampler(cfg.sampling, self.motion.lengths, fps=1.0 / cfg.step_dt)
+        self.sampler = AdaptiveStartSampler.for_library(cfg.sampling, self.motion, fps=1.0 / cfg.step_dt)
         self._rng = torch.Generator().manual_seed(cfg.seed)
 
         f32 = torch.float32
@@ -288,7 +288,7 @@ class G1TrackingEnv(EnvBase):
         if n == 0:
             return
         g = self.cfg.events
-        clips = self.motion.sample_clips(n, self._rng)
+        clips = self.sampler.sample_clips(n, self._rng)  # library weights, failure-weighted in adaptive mode
         starts = self.sampler.sample(clips, self._rng)
         self.clip_ids[ids] = clips
         self.frames[ids] = starts

@@ -95,9 +95,7 @@ def motion_filter(
     zmp_offset = np.where(denom > 1e-3, np.linalg.norm(shift, axis=1), np.inf)
 
     points, bottom = foot_points(clip.body_pos_w, clip.body_quat_w)
-    support = np.array(
-        [_distance_to_hull(com[k, :2], points[k, bottom[k] <= contact_height, :2]) for k in range(clip.num_frames)]
-    )
+    support = support_distances(com[:, :2], points[..., :2], bottom <= contact_height)
     stable = (zmp_offset <= eps_stab) & (support <= eps_stab)
     run = longest_false_run(stable)
     if not stable[0]:
@@ -169,6 +167,43 @@ def _distance_to_hull(p: np.ndarray, points: np.ndarray) -> float:
     t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0.0, 1.0)
     closest = a + t[:, None] * ab
     return float(np.min(np.linalg.norm(closest - p, axis=1)))
+
+
+def support_distances(p: np.ndarray, points: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per-frame distance from p[k] (T, 2) to the convex hull of the valid points[k] (T, P, 2).
+
+    Vectorised over frames (no hull is built): outside the hull, the nearest hull point lies
+    on a hull edge, which is a segment between two of the points, and no segment between
+    two points is nearer than the hull (it lies inside it), so the distance is the minimum
+    over all point pairs (i <= j; i = j covers a single point) of the point-segment
+    distance. Inside (distance 0) iff p lies in a triangle of three of the points
+    (Carathéodory). Equal to :func:`_distance_to_hull` per frame; inf where no point is valid.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    P = pts.shape[1]
+    i, j = np.triu_indices(P)
+    a, b = pts[:, i], pts[:, j]  # (T, pairs, 2)
+    ab = b - a
+    ap = p[:, None] - a
+    t = np.clip(np.einsum("tkd,tkd->tk", ap, ab) / np.maximum(np.einsum("tkd,tkd->tk", ab, ab), 1e-18), 0.0, 1.0)
+    dist = np.linalg.norm(ap - t[..., None] * ab, axis=-1)
+    dist = np.where(valid[:, i] & valid[:, j], dist, np.inf).min(axis=1)
+    if P >= 3:
+        tri = np.array([(x, y, z) for x in range(P) for y in range(x + 1, P) for z in range(y + 1, P)])
+        A, B, Cc = pts[:, tri[:, 0]], pts[:, tri[:, 1]], pts[:, tri[:, 2]]
+
+        def cross(o, u, v):
+            return (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1]) - (u[..., 1] - o[..., 1]) * (v[..., 0] - o[..., 0])
+
+        q = p[:, None]
+        c1, c2, c3 = cross(A, B, q), cross(B, Cc, q), cross(Cc, A, q)
+        area = cross(A, B, Cc)
+        ok = valid[:, tri[:, 0]] & valid[:, tri[:, 1]] & valid[:, tri[:, 2]] & (np.abs(area) > 1e-12)
+        inside = ok & (((c1 >= -1e-12) & (c2 >= -1e-12) & (c3 >= -1e-12)) | ((c1 <= 1e-12) & (c2 <= 1e-12) & (c3 <= 1e-12)))
+        dist = np.where(inside.any(axis=1), 0.0, dist)
+    return dist
 
 
 def filter_table(clips: list[MotionClip], eps_stab: float = 0.1) -> str:

@@ -21,7 +21,7 @@ from robodreamer import keys
 from robodreamer.training.checkpoint import load_checkpoint, save_checkpoint
 from robodreamer.training.config import StudentConfig
 from robodreamer.training.logger import RunLogger
-from robodreamer.training.teacher import make_env_config, run_stage_loop, stage_summary, teacher_in_keys
+from robodreamer.training.teacher import env_statistics, make_env_config, run_stage_loop, stage_summary, teacher_in_keys
 
 
 def make_student_policy(cfg: StudentConfig):
@@ -94,6 +94,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         stats.update({"beta": b,
                       "masked_fraction": float(mask.float().mean()) if mask is not None else 0.0,
                       "beta_executed": float(batch.get(keys.BETA_MASK).float().mean()) if keys.BETA_MASK in batch.keys() else 0.0})
+        stats.update(env_statistics(env))  # adaptive sampling, per-clip mass and failure rate with several clips
         return stats
 
     def save_latest(it, env_steps, elapsed):

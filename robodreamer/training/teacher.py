@@ -211,7 +211,9 @@ class EasyStartCurriculum:
 
 
 def env_statistics(env) -> dict[str, float]:
-    """The adaptive start sampler's entropy and top-1 bin probability (empty without an env here)."""
+    """The adaptive sampler's statistics (empty without an env here): bin entropy and top-1
+    probability; with several clips the clip-draw entropy and, per clip, ``sampling/clip_mass/<name>``
+    and ``sampling/clip_fail_rate/<name>``."""
     base = getattr(env, "base_env", env)
     sampler = getattr(base, "sampler", None)
     if sampler is None or sampler.cfg.mode != "adaptive":

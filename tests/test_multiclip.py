@@ -1,0 +1,148 @@
+"""One policy for many clips: failure-weighted clip sampling across a library, its metrics,
+clip specs reaching the env, and a smoke-sized multi-clip teacher + student run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
+
+
+def _sampler(mode="adaptive", weights=(0.5, 0.25, 0.25), **kw) -> AdaptiveStartSampler:
+    return AdaptiveStartSampler(SamplingConfig(mode=mode, **kw), torch.tensor([300, 500, 400]), fps=50.0,
+                                clip_weights=torch.tensor(weights), names=("a", "b", "hard"))
+
+
+def _run(s: AdaptiveStartSampler, steps: int, fail_clip: int | None, fail_frame: int, gen) -> None:
+    """Each step: 8 episode starts drawn by the sampler; every start on ``fail_clip`` fails at ``fail_frame``."""
+    for _ in range(steps):
+        ids = s.sample_clips(8, gen)
+        if fail_clip is not None:
+            hit = ids[ids == fail_clip]
+            s.record_failures(hit, torch.full_like(hit, fail_frame))
+        s.update()
+
+
+def test_failures_on_one_clip_raise_its_sampling_mass_and_its_failed_bin():
+    s, gen = _sampler(), torch.Generator().manual_seed(0)
+    np.testing.assert_allclose(s.clip_probabilities().numpy(), [0.5, 0.25, 0.25])  # nothing failed yet
+    _run(s, 300, fail_clip=2, fail_frame=160, gen=gen)
+    rates = s.clip_failure_rates()
+    assert rates[0] == 0 and rates[1] == 0 and rates[2] == pytest.approx(1.0, rel=1e-4)  # every start failed
+    p = s.clip_probabilities()
+    # only 'hard' fails: p = u w + (1 - u) * 1 for it, u w for the others (u = 0.3)
+    np.testing.assert_allclose(p.numpy(), [0.3 * 0.5, 0.3 * 0.25, 0.3 * 0.25 + 0.7], rtol=1e-5)
+    # the draws follow p
+    counts = torch.bincount(s.sample_clips(40000, gen), minlength=3).float() / 40000
+    np.testing.assert_allclose(counts.numpy(), p.numpy(), atol=0.01)
+    # within the clip, the failed segment (frame 160 of 400: bin 3 of 9) is drawn most
+    bins = s.probabilities(2)
+    assert int(bins.argmax()) == s.bin_of(torch.tensor([2]), torch.tensor([160])).item() == 3
+    assert float(bins[3]) > 0.5
+    stats = s.stats()
+    assert stats["clip_mass/hard"] == pytest.approx(float(p[2])) and stats["clip_fail_rate/hard"] == pytest.approx(1.0, rel=1e-4)
+    assert stats["clip_mass/a"] == pytest.approx(0.15, rel=1e-5) and stats["clip_fail_rate/a"] == 0.0
+    assert 0 < stats["clip_entropy"] < 1 and stats["clip_top1_prob"] == pytest.approx(float(p.max()))
+
+
+def test_clip_weights_use_failure_rates_not_counts():
+    s = _sampler(weights=(0.5, 0.5, 0.0))
+    # clip 0 is started 4x as often as clip 1, both fail half of their starts
+    s._current_starts[:] = torch.tensor([400.0, 100.0, 0.0])
+    s.record_failures(torch.zeros(200, dtype=torch.long), torch.zeros(200, dtype=torch.long))
+    s.record_failures(torch.ones(50, dtype=torch.long), torch.zeros(50, dtype=torch.long))
+    s.update()
+    np.testing.assert_allclose(s.clip_failure_rates()[:2].numpy(), [0.5, 0.5], rtol=1e-5)
+    np.testing.assert_allclose(s.clip_probabilities().numpy(), [0.5, 0.5, 0.0], atol=1e-6)  # equally hard: unchanged
+
+
+def test_non_adaptive_modes_keep_the_library_weights():
+    for mode, extra in (("uniform", {}), ("start", {}), ("adaptive", {"clip_adaptive": False})):
+        s, gen = _sampler(mode=mode, **extra), torch.Generator().manual_seed(1)
+        _run(s, 50, fail_clip=2, fail_frame=10, gen=gen)
+        np.testing.assert_allclose(s.clip_probabilities().numpy(), [0.5, 0.25, 0.25])
+    with pytest.raises(ValueError, match="clip_uniform_ratio"):
+        SamplingConfig(clip_uniform_ratio=1.5)
+
+
+def test_one_clip_draws_are_unchanged():
+    """A one-clip library draws exactly as MotionLibrary.sample_clips did (same RNG stream)."""
+    from robodreamer.motion import MotionLibrary
+
+    lib = MotionLibrary(["stand"])
+    s = AdaptiveStartSampler.for_library(SamplingConfig(), lib)
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    assert torch.equal(s.sample_clips(16, g1), lib.sample_clips(16, g2))
+    assert torch.equal(torch.rand(4, generator=g1), torch.rand(4, generator=g2))
+    assert "clip_mass/stand" not in s.stats()
+
+
+def _floating_stand():
+    """'stand' whose reference pelvis rises 0.6 m within the first second: the robot cannot follow."""
+    from robodreamer.motion import builtin_clip, clip_from_qpos
+
+    q = builtin_clip("stand").qpos()
+    t = np.arange(len(q)) / 50.0
+    q[:, 2] += 0.6 * np.clip(t, 0.0, 1.0)
+    return clip_from_qpos(q, 50.0, "floating")
+
+
+def test_env_samples_an_artificially_hard_clip_more():
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.modules.baseline_policies import PDReplayPolicy
+    from robodreamer.motion import MotionLibrary
+
+    cfg = G1TrackingConfig(num_envs=8, seed=0)
+    cfg.events.push.enabled = False  # easy starts: PD replay keeps standing on 'stand'
+    cfg.events.reset_noise.enabled = False
+    cfg.events.domain_randomization.enabled = False
+    cfg.terminations.end_effector = False
+    cfg.sampling.alpha = 0.01
+    env = G1TrackingEnv(cfg, MotionLibrary(["stand", _floating_stand()]))
+    try:
+        assert env.sampler.names == ("stand", "floating")
+        env.rollout(100, PDReplayPolicy(), break_when_any_done=False)
+        rates = env.sampler.clip_failure_rates()
+        p = env.sampler.clip_probabilities()
+        assert float(rates[1]) > 0.5 and float(rates[0]) < 0.5 * float(rates[1])
+        assert float(p[1]) > 0.65  # from 0.5: the hard clip is drawn more
+        stats = env.sampler.stats()
+        assert stats["clip_mass/floating"] == pytest.approx(float(p[1]))
+    finally:
+        env.close()
+
+
+def test_clip_specs_reach_the_env(tmp_path):
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.motion import builtin_clip, save_motion
+
+    for name in ("squat", "arm_wave"):
+        save_motion(builtin_clip(name), tmp_path / "clips" / f"{name}.npz")
+    cfg = G1TrackingConfig(num_envs=2, seed=0)
+    for spec, names in (("stand,walk", ("stand", "walk")), (str(tmp_path / "clips"), ("arm_wave", "squat")),
+                        (str(tmp_path / "clips" / "*.npz"), ("arm_wave", "squat"))):
+        env = G1TrackingEnv(cfg, spec)
+        assert env.motion.names == names and env.sampler.names == names
+        env.close()
+
+
+@pytest.mark.slow
+def test_multi_clip_teacher_and_student_smoke_run(tmp_path):
+    from robodreamer.training.config import preset
+    from robodreamer.training.student import distill_student
+    from robodreamer.training.teacher import train_teacher
+
+    cfg = preset("teacher", "smoke", clip="stand,arm_wave", d_model=16, iterations=2, wandb="disabled")
+    train_teacher(cfg, tmp_path / "t")
+    rows = [json.loads(x) for x in (tmp_path / "t" / "metrics.jsonl").read_text().splitlines()]
+    masses = [rows[-1][f"sampling/clip_mass/{n}"] for n in ("stand", "arm_wave")]
+    assert sum(masses) == pytest.approx(1.0, abs=1e-5) and all(m >= 0.3 * 0.5 - 1e-6 for m in masses)
+    assert "sampling/clip_fail_rate/arm_wave" in rows[-1]
+    scfg = preset("student", "smoke", clip="stand,arm_wave", iterations=1, wandb="disabled")
+    distill_student(scfg, tmp_path / "t" / "teacher.pt", tmp_path / "s")
+    srows = [json.loads(x) for x in (tmp_path / "s" / "metrics.jsonl").read_text().splitlines()]
+    assert "sampling/clip_mass/stand" in srows[-1]
