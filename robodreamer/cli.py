@@ -1,6 +1,7 @@
 """The ``robodreamer`` command: one entry point, one subcommand per job.
 
     robodreamer main [--run-dir D] [--preset cpu|paper|smoke] [--resume]  # teacher -> students -> evaluation
+    (every --clip / --clips takes a built-in name, a file, a folder, a glob, a motions.json or a comma list)
     robodreamer train-teacher [--preset cpu|paper|smoke] [--set k=v ...]  # stage I: PPO + consistency
     robodreamer distill --teacher T.pt [--preset ...] [--no-masking]       # stage II: DAgger under masking
     robodreamer evaluate CKPT [CKPT ...] [--protocols clean mask ...] [--clips A B] [--out DIR]  # report + plots
@@ -65,17 +66,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     if not args.checkpoints and not args.baselines:
         raise ValueError("give at least one checkpoint or --baselines")
+    from robodreamer.motion.library import expand_clip_items
+
     protocols = [parse_protocol(p).label for p in args.protocols]  # fail fast on a typo
     entries = load_entries(args.checkpoints, args.names, args.baselines or [])
-    clips = args.clips or [entries[0].clip or DEFAULT_CLIP]
-    cfg = EvalConfig(clip=clips[0], num_envs=args.episodes, seed=args.seed, episode_s=args.seconds,
+    clips = args.clips or [entries[0].clip or DEFAULT_CLIP]  # clip specs; the suite expands them
+    first = expand_clip_items(clips)[0][1]  # fail fast on a bad spec; the masking-event figure's clip
+    cfg = EvalConfig(clip=first, num_envs=args.episodes, seed=args.seed, episode_s=args.seconds,
                      mask_prob=args.mask_prob, mask_len=args.mask_len, blackout_len=args.blackout_len,
                      blackout_prob=args.blackout_prob)
-    print(f"evaluate: {len(entries)} policies x {len(protocols)} protocols x {len(clips)} clips, "
+    print(f"evaluate: {len(entries)} policies x {len(protocols)} protocols x {len(expand_clip_items(clips))} clips, "
           f"{cfg.num_envs} episodes each (<= {cfg.episode_s:g} s)")
     suite = run_suite(entries, protocols, clips, cfg)
     if not args.no_event:
-        suite["event"] = masking_event_traces(entries, clips[0], cfg, start=args.event_start, length=args.event_len)
+        suite["event"] = masking_event_traces(entries, first, cfg, start=args.event_start, length=args.event_len)
     paths = write_report(suite, args.out, plots=not args.no_plots)
     if args.video:
         from robodreamer.evaluation.video import render_rollout
@@ -97,11 +101,25 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
             raise ValueError(f"--teacher takes CLIP=PATH, got {item!r}")
         teachers[clip] = path
     clips = args.clips or ["arm_wave", "squat"]
+    for spec in clips:  # fail fast on a bad clip spec (each item trains one policy)
+        _check_clip_spec(spec)
     out = args.out or f"runs/experiments/{args.name}"
     run_experiment(args.name, out, clips, scale=args.scale, teachers=teachers, variants=args.variants,
                    set_student=args.set_student or [], set_teacher=args.set_teacher or [], episodes=args.episodes,
                    train_only=args.train_only)
     return 0
+
+
+CLIP_HELP = ("built-in clip name, motion file, folder, glob (quoted), motions.json index or comma list of these; "
+             "several clips train one policy (default: the built-in default clip)")
+
+
+def _check_clip_spec(spec: str | None) -> None:
+    """Raise one clear error now (not after minutes of start-up) when ``spec`` names no clips."""
+    if spec:
+        from robodreamer.motion.library import resolve_motion_spec
+
+        resolve_motion_spec(spec)
 
 
 def _stage_config(kind: str, args: argparse.Namespace):
@@ -111,6 +129,7 @@ def _stage_config(kind: str, args: argparse.Namespace):
     if getattr(args, "backbone", None):
         extra["backbone"] = args.backbone
     if getattr(args, "clip", None):
+        _check_clip_spec(args.clip)
         extra["clip"] = args.clip
     cfg = preset(kind, args.preset, **extra)
     return apply_overrides(cfg, args.set or [])
@@ -141,6 +160,7 @@ def _cmd_main(args: argparse.Namespace) -> int:
     from robodreamer.training.config import apply_overrides, preset
     from robodreamer.training.pipeline import run_main_job
 
+    _check_clip_spec(args.clip)
     extra = {"clip": args.clip} if args.clip else {}
     seed = {"seed": args.seed} if args.seed is not None else {}
     tcfg = apply_overrides(preset("teacher", args.preset, **extra, **seed), args.set_teacher or [])
@@ -184,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("main", help="the whole pipeline on a built-in clip: teacher, students, evaluation, report")
     p.add_argument("--run-dir", default="runs/main")
     p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "smoke"], help=presets)
-    p.add_argument("--clip", default=None, help="built-in clip name or motion file (default: the built-in default clip)")
+    p.add_argument("--clip", default=None, help=CLIP_HELP)
     p.add_argument("--resume", action="store_true", help="skip finished phases, continue an interrupted one")
     p.add_argument("--seed", type=int, default=None, help="seed of the teacher and both students (default: the preset's, 0)")
     p.add_argument("--set-teacher", nargs="*", metavar="KEY=VALUE", help="teacher config overrides, e.g. ppo.lr=3e-4")
@@ -196,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "smoke"], help=presets)
         p.add_argument("--run-dir", default=f"runs/{kind}")
         p.add_argument("--backbone", default=None, choices=["mamba", "mlp", "transformer", "gru", "lstm"])
-        p.add_argument("--clip", default=None)
+        p.add_argument("--clip", default=None, help=CLIP_HELP)
         p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/latest.pt")
         p.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="config overrides (nested: ppo.lr=3e-4)")
         if kind == "student":
@@ -213,7 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hand-built policies to add")
     p.add_argument("--protocols", nargs="+", default=list(DEFAULT_PROTOCOLS),
                    help="clean | mask[:C[:M]] | blackout[:M[@S,..]] | chunk:K | refine | sim2sim")
-    p.add_argument("--clips", nargs="*", default=None, help="built-in clips or motion files (default: the training clip)")
+    p.add_argument("--clips", nargs="*", default=None,
+                   help="clip specs (built-in names, files, folders, globs, motions.json, comma lists); every clip "
+                        "is reported on its own and pooled (default: the training clip spec)")
     p.add_argument("--episodes", type=int, default=32, help="episodes per policy, protocol and clip")
     p.add_argument("--seconds", type=float, default=10.0, help="episode length (s)")
     p.add_argument("--seed", type=int, default=1234)
@@ -236,7 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", choices=sorted(EXPERIMENTS))
     p.add_argument("--scale", default="cpu", choices=["cpu", "paper", "smoke"],
                    help="cpu: shared teacher per clip, 40-iteration students; paper: the paper's budgets")
-    p.add_argument("--clips", nargs="*", default=None, help="default: arm_wave squat")
+    p.add_argument("--clips", nargs="*", default=None,
+                   help="one training unit per item, each a clip spec (a folder / glob / comma list / motions.json "
+                        "trains one policy on all its clips); default: arm_wave squat")
     p.add_argument("--teacher", nargs="*", metavar="CLIP=PATH", help="reuse a trained teacher for a clip")
     p.add_argument("--variants", nargs="*", default=None, help="only these rows")
     p.add_argument("--episodes", type=int, default=None, help="evaluation episodes per variant, protocol and clip")

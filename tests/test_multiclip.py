@@ -146,3 +146,43 @@ def test_multi_clip_teacher_and_student_smoke_run(tmp_path):
     distill_student(scfg, tmp_path / "t" / "teacher.pt", tmp_path / "s")
     srows = [json.loads(x) for x in (tmp_path / "s" / "metrics.jsonl").read_text().splitlines()]
     assert "sampling/clip_mass/stand" in srows[-1]
+
+
+def test_suite_expands_clip_specs_reports_per_clip_and_pooled(tmp_path):
+    from robodreamer.evaluation.protocols import EvalConfig
+    from robodreamer.evaluation.rollout import EpisodeStats
+    from robodreamer.evaluation.suite import PolicyEntry, run_suite, write_report
+
+    cfg = EvalConfig(num_envs=2, episode_s=0.2)
+    suite = run_suite([PolicyEntry("pd", "pd_replay")], ["clean"], ["stand,squat", "walk"], cfg, progress=False)
+    assert suite["clips"] == ["stand", "squat", "walk"] and suite["clip_sources"]["walk"] == "walk"
+    rec = suite["results"]["pd"]["clean"]
+    assert set(rec["per_clip"]) == {"stand", "squat", "walk"}
+    lengths = [rec["per_clip"][c]["episode_length"] for c in suite["clips"]]
+    assert rec["overall"]["episode_length"] == pytest.approx(sum(lengths) / 3)  # pooled over equal episode counts
+    md = (write_report(suite, tmp_path, plots=False)["markdown"]).read_text()
+    assert "## Clip `squat`" in md
+    # dozens of clips: one compact per-clip table instead of a section each
+    many = dict(suite, clips=[f"c{i}" for i in range(12)])
+    many["results"] = {"pd": {"clean": {"overall": rec["overall"],
+                                        "per_clip": {f"c{i}": rec["per_clip"]["stand"] for i in range(12)}}}}
+    md = (write_report(many, tmp_path / "many", plots=False)["markdown"]).read_text()
+    assert "## Per clip (12 clips)" in md and "## Clip `c3`" not in md
+    assert md.count("| pd | clean |") == 1 + 12
+
+
+def test_cli_rejects_a_bad_clip_spec_at_once(capsys):
+    from robodreamer.cli import main
+
+    assert main(["train-teacher", "--preset", "smoke", "--clip", "no_such_clip,stand"]) == 2
+    err = capsys.readouterr().err
+    assert "no_such_clip" in err and "not a motion file, folder, glob" in err and "\n" == err[-1] and err.count("\n") == 1
+
+
+def test_clip_spec_labels_and_items(tmp_path):
+    from robodreamer.motion.library import clip_spec_label, expand_clip_items
+
+    assert clip_spec_label("stand,walk") == "stand+walk"
+    assert clip_spec_label(tmp_path / "data" / "motions.json") == "data"
+    assert clip_spec_label("arm_wave") == "arm_wave"
+    assert expand_clip_items(["stand", "stand"]) == [("stand", "stand"), ("stand", "stand")]

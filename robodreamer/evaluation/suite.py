@@ -70,9 +70,19 @@ def load_entries(checkpoints: list[str], names: list[str] | None = None, baselin
 
 def run_suite(entries: list[PolicyEntry], protocols=DEFAULT_PROTOCOLS, clips: list[str] | None = None,
               cfg: EvalConfig | None = None, progress: bool = True) -> dict:
-    """Evaluate every entry under every protocol on every clip (see the module docstring)."""
+    """Evaluate every entry under every protocol on every clip (see the module docstring).
+
+    ``clips`` are clip specs (built-in names, files, folders, globs, index files, comma
+    lists); each is expanded into its clips, which are evaluated one by one and pooled
+    (``"overall"``). Per-clip reports are keyed by the clip's label (see
+    :func:`~robodreamer.motion.library.expand_clip_items`); ``"clip_sources"`` maps labels to files.
+    """
+    from robodreamer.motion.library import expand_clip_items
+
     cfg = cfg or EvalConfig()
-    clips = list(clips or [cfg.clip])
+    items = expand_clip_items(list(clips or [cfg.clip]))
+    sources = dict(items)
+    clips = [label for label, _ in items]
     parsed = [parse_protocol(p) for p in protocols]
     results: dict = {}
     t0 = time.perf_counter()
@@ -86,7 +96,7 @@ def run_suite(entries: list[PolicyEntry], protocols=DEFAULT_PROTOCOLS, clips: li
                 continue
             per_clip, stats = {}, []
             for clip in clips:
-                s = evaluate(e.kind, e.policy, p, dataclasses.replace(cfg, clip=clip), history=e.history)
+                s = evaluate(e.kind, e.policy, p, dataclasses.replace(cfg, clip=sources[clip]), history=e.history)
                 stats.append(s)
                 per_clip[clip] = s.to_report()
                 done += 1
@@ -99,6 +109,7 @@ def run_suite(entries: list[PolicyEntry], protocols=DEFAULT_PROTOCOLS, clips: li
     return {
         "config": dataclasses.asdict(cfg),
         "clips": clips,
+        "clip_sources": sources,
         "protocols": [p.label for p in parsed],
         "policies": {e.name: {"kind": e.kind, "history": e.history, "source": e.source} for e in entries},
         "results": results,
@@ -160,6 +171,26 @@ def markdown_table(results: dict, which: str = "overall", clip: str | None = Non
     return "\n".join(lines)
 
 
+#: above this many clips the report has one compact per-clip table instead of a section per clip
+MAX_CLIP_SECTIONS = 8
+PER_CLIP_COLUMNS = (("success_rate", "success", "{:.2f}"), ("episode_length", "length (steps)", "{:.1f}"),
+                    ("mpkpe_mm", "E_mpkpe (mm)", "{:.1f}"))
+
+
+def per_clip_table(results: dict, clips: list[str]) -> str:
+    """Markdown table with one row per (clip, policy, protocol), clips in the given order:
+    success rate, episode length and E_mpkpe with their 95 % CI half-widths."""
+    head = "| clip | policy | protocol | " + " | ".join(c[1] for c in PER_CLIP_COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (len(PER_CLIP_COLUMNS) + 3)]
+    for clip in clips:
+        for name, by_proto in results.items():
+            for proto, rec in by_proto.items():
+                rep = rec["per_clip"].get(clip)
+                if rep is not None:
+                    lines.append(f"| {clip} | {name} | {proto} | " + " | ".join(_cell(rep, k, f) for k, _, f in PER_CLIP_COLUMNS) + " |")
+    return "\n".join(lines)
+
+
 def write_report(suite: dict, out_dir: str | Path, title: str = "RoboDreamer evaluation", plots: bool = True) -> dict:
     """Write ``results.json``, ``report.md`` and (with matplotlib) the plots; returns the paths."""
     out = Path(out_dir)
@@ -177,9 +208,11 @@ def write_report(suite: dict, out_dir: str | Path, title: str = "RoboDreamer eva
           "Protocols: " + ", ".join(suite["protocols"]) + f" (mask: c = {cfg['mask_prob']}, m <= {cfg['mask_len']}; "
           f"blackout: {cfg['blackout_len']} steps, start probability {cfg['blackout_prob']} per step; sim2sim: "
           f"{_sim2sim_text(cfg['sim2sim'])}).", "", "## All clips", "", markdown_table(suite["results"]), ""]
-    if len(suite["clips"]) > 1:
+    if 1 < len(suite["clips"]) <= MAX_CLIP_SECTIONS:
         for clip in suite["clips"]:
             md += [f"## Clip `{clip}`", "", markdown_table(suite["results"], "per_clip", clip), ""]
+    elif len(suite["clips"]) > MAX_CLIP_SECTIONS:
+        md += [f"## Per clip ({len(suite['clips'])} clips)", "", per_clip_table(suite["results"], suite["clips"]), ""]
     if plots:
         from robodreamer.evaluation import plots as P
 

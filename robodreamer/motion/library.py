@@ -264,6 +264,48 @@ def expand_clip_spec(spec: str | Path) -> list[str]:
     return [str(src) for src, _, _ in resolve_motion_spec(spec)]
 
 
+def expand_clip_items(specs: Sequence[str | Path]) -> list[tuple[str, str]]:
+    """``(label, spec)`` per clip of a list of clip specs, for per-clip loops (evaluation).
+
+    The spec of each clip is its file path or built-in name; its label is its index /
+    folder name (``sub/walk1``), else the file stem or built-in name, else (when two
+    clips would share a label) the full spec.
+    """
+    items = []
+    for spec in specs:
+        for src, name, _ in resolve_motion_spec(spec):
+            label = name or (src if isinstance(src, str) else Path(src).stem)
+            items.append((label, str(src)))
+    counts: dict[str, int] = {}
+    for label, _ in items:
+        counts[label] = counts.get(label, 0) + 1
+    return [(label if counts[label] == 1 else spec, spec) for label, spec in items]
+
+
+def clip_spec_label(spec: str | Path) -> str:
+    """A short file-name-safe label of a clip spec (run folders of experiments): the built-in
+    name, the file stem, the folder name (an index: its folder's), globs and comma lists
+    joined with ``+``."""
+    import re
+
+    from robodreamer.motion.dataset import is_glob
+
+    text = str(spec).strip()
+    path = Path(text)
+    if "," in text and not path.exists():
+        return "+".join(clip_spec_label(part) for part in text.split(",") if part.strip())
+    if is_glob(text) and not path.exists():
+        label = "_".join(part for part in path.parts[-2:] if part not in ("/", ""))
+        label = label.replace("**", "all").replace("*", "x").replace("?", "x")
+    elif path.suffix.lower() == ".json":
+        label = path.resolve().parent.name or "index"
+    elif path.is_dir():
+        label = path.resolve().name
+    else:
+        label = path.stem if path.suffix else text
+    return re.sub(r"[^A-Za-z0-9_.+-]", "_", label) or "clips"
+
+
 def _collect(src) -> _Resolved:
     if isinstance(src, MotionClip):
         return [(src, f"clip:{src.name}", None)]

@@ -6,8 +6,8 @@ trains what is missing (resumable: a finished ``teacher.pt`` / ``student.pt`` is
 evaluates every variant on every clip, and writes ``results.json``, ``table.md`` and plots
 into the experiment's folder::
 
-    OUT/<clip>/teacher[_<variant>]/teacher.pt
-    OUT/<clip>/<variant>/student.pt
+    OUT/<clip label>/teacher[_<variant>]/teacher.pt   (clip label: clip_spec_label of the clip spec)
+    OUT/<clip label>/<variant>/student.pt
     OUT/results.json, OUT/table.md, OUT/*.png
 
 Scales (``preset``):
@@ -34,6 +34,7 @@ import torch
 
 from robodreamer.evaluation.protocols import EvalConfig, evaluate, parse_protocol
 from robodreamer.evaluation.rollout import EpisodeStats
+from robodreamer.motion.library import clip_spec_label
 from robodreamer.training.config import apply_overrides, preset
 
 
@@ -175,7 +176,7 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
         key = f"teacher_{variant.name}" if per_variant_teacher and variant.teacher else "teacher"
         if key == "teacher" and clip in teachers:
             return Path(teachers[clip])
-        path = out / clip / key / "teacher.pt"
+        path = out / clip_spec_label(clip) / key / "teacher.pt"
         if not path.is_file():
             tcfg = teacher_config(variant if key != "teacher" else None, scale, clip, set_teacher)
             print(f"== [{name}] teacher for clip '{clip}' ({key}: {tcfg.backbone}, h={tcfg.history}) ==", flush=True)
@@ -188,7 +189,7 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
     for clip in clips:
         for v in chosen:
             tpath = teacher_for(clip, v)
-            path = out / clip / v.name / "student.pt"
+            path = out / clip_spec_label(clip) / v.name / "student.pt"
             if not path.is_file():
                 scfg = student_config(v, scale, clip, set_student)
                 print(f"== [{name}] student '{v.name}' on '{clip}' ({scfg.backbone}, h={scfg.history}, "
