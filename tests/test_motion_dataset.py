@@ -172,3 +172,16 @@ def test_vectorised_support_distance_equals_the_per_frame_hull():
     fin = np.isfinite(ref)
     np.testing.assert_allclose(new[fin], ref[fin], atol=1e-12)
     assert 0.05 < np.mean(ref == 0) < 0.5 and np.all(new[ref == 0] == 0)
+
+
+def test_index_with_a_stale_frame_count_raises(tmp_path):
+    from robodreamer.motion import save_motion
+
+    save_motion(builtin_clip("stand"), tmp_path / "d" / "stand.npz")
+    rep = convert_dataset(tmp_path / "d", tmp_path / "out", workers=1, progress=False)
+    assert not rep.failed
+    data = json.loads((tmp_path / "out" / INDEX_NAME).read_text())
+    data["clips"][0]["frames"] = 250
+    (tmp_path / "out" / INDEX_NAME).write_text(json.dumps(data))
+    with pytest.raises(MotionFormatError, match="the index says 250 frames, the file holds 301"):
+        MotionLibrary(tmp_path / "out" / INDEX_NAME)

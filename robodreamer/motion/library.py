@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -109,46 +109,61 @@ class MotionLibrary:
         weights: Sequence[float] | np.ndarray | torch.Tensor | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
-        resolved = _collect(clips_or_folder)
-        if not resolved:
+        entries = _collect(clips_or_folder)
+        if not entries:
             raise MotionFormatError(f"MotionLibrary: no motion clips given ({clips_or_folder!r})")
-        clips = [c for c, _, _ in resolved]
-        for clip in clips:
-            clip.validate()
-            if abs(float(clip.fps) - CANONICAL_FPS) > 1e-9:
-                raise MotionFormatError(
-                    f"motion '{clip.name}': fps is {clip.fps:g}, the library needs {CANONICAL_FPS:g} Hz clips "
-                    "(convert with clip_from_qpos or load_motion, which resample)"
-                )
-        if weights is None and any(w is not None for _, _, w in resolved):
-            weights = [1.0 if w is None else w for _, _, w in resolved]
+        # clips whose length an index states are loaded one at a time straight into the
+        # concatenated tensors (peak ~1x the frames); the others are loaded first
+        for e in entries:
+            if e.clip is None and e.frames is None:
+                e.clip = _load_item(e.item, e.name)
+        if weights is None and any(e.weight is not None for e in entries):
+            weights = [1.0 if e.weight is None else e.weight for e in entries]
         self.device = torch.device(device)
-        self.sources: tuple[str, ...] = tuple(s for _, s, _ in resolved)
-        del resolved
-        self.names: tuple[str, ...] = tuple(c.name for c in clips)
-        self.num_clips = len(clips)
+        self.sources: tuple[str, ...] = tuple(e.source for e in entries)
+        self.names: tuple[str, ...] = tuple(e.clip.name if e.clip is not None else e.name for e in entries)
+        self.num_clips = len(entries)
         self.fps = CANONICAL_FPS
-        lengths = np.array([c.num_frames for c in clips], dtype=np.int64)
+        lengths = np.array([e.clip.num_frames if e.clip is not None else e.frames for e in entries], dtype=np.int64)
         self.lengths = torch.as_tensor(lengths, device=self.device)
         starts = np.concatenate(([0], np.cumsum(lengths)[:-1]))
         self.starts = torch.as_tensor(starts, device=self.device)
         self.total_frames = int(lengths.sum())
         self.weights = _normalised_weights(weights, self.num_clips).to(self.device)
-        # one quantity at a time: fill the concatenated tensor, then point the clips at their
-        # rows, so the per-clip copies are freed as we go (peak ~1.3x, steady 1x the frames)
-        clips = [dataclasses.replace(c) for c in clips]  # shallow copies: cached built-ins stay untouched
-        self._data: dict[str, torch.Tensor] = {}
-        for key, trailing in CLIP_ARRAYS.items():
-            big = torch.empty((self.total_frames, *trailing), dtype=torch.float32)
-            rows = big.numpy()
-            for c, s0, n in zip(clips, starts.tolist(), lengths.tolist()):
-                rows[s0 : s0 + n] = getattr(c, key)
+        big = {key: torch.empty((self.total_frames, *trailing), dtype=torch.float32) for key, trailing in CLIP_ARRAYS.items()}
+        rows = {key: t.numpy() for key, t in big.items()}
+        clips = []
+        for e, s0, n in zip(entries, starts.tolist(), lengths.tolist()):
+            clip = e.clip if e.clip is not None else _load_item(e.item, e.name)
+            e.clip = None  # drop the per-clip arrays once copied
+            if e.source.startswith("clip:"):  # built in code: files and built-ins were validated on load
+                clip.validate()
+            if abs(float(clip.fps) - CANONICAL_FPS) > 1e-9:
+                raise MotionFormatError(
+                    f"motion '{clip.name}': fps is {clip.fps:g}, the library needs {CANONICAL_FPS:g} Hz clips "
+                    "(convert with clip_from_qpos or load_motion, which resample)"
+                )
+            if clip.num_frames != n:
+                raise MotionFormatError(
+                    f"{e.source}: the index says {n} frames, the file holds {clip.num_frames}; "
+                    "rerun convert-motion to refresh motions.json"
+                )
+            views = {}
+            for key, r in rows.items():
+                r[s0 : s0 + n] = getattr(clip, key)
                 if self.device.type == "cpu":
-                    view = rows[s0 : s0 + n]
+                    view = r[s0 : s0 + n]
                     view.flags.writeable = False  # the library's own rows
-                    setattr(c, key, view)
-            self._data[key] = big.to(self.device)
+                    views[key] = view
+            # a CPU library's clips are read-only views of its rows (shallow copies otherwise:
+            # the cached built-ins stay untouched)
+            clips.append(dataclasses.replace(clip, **views))
+            del clip
+        self._data: dict[str, torch.Tensor] = {key: t.to(self.device) for key, t in big.items()}
         self.clips: tuple[MotionClip, ...] = tuple(clips)
+        del clips, entries
+        if self.total_frames >= 10_000:  # over ~3 min of motion: hand the freed per-clip arrays back to the OS
+            _release_freed_heap()
 
     @property
     def nbytes(self) -> int:
@@ -219,12 +234,29 @@ class MotionLibrary:
         return lib
 
 
-# (clip, source, weight or None) triples
-_Resolved = list[tuple[MotionClip, str, float | None]]
+class MotionSource(NamedTuple):
+    """One clip a spec names: ``item`` (file path or built-in name), ``name`` (from an
+    index or a folder; None: the file stem / built-in name), ``weight`` and ``frames`` (from
+    an index; None when not stated)."""
+
+    item: Path | str
+    name: str | None
+    weight: float | None
+    frames: int | None = None
 
 
-def resolve_motion_spec(spec: str | Path) -> list[tuple[Path | str, str | None, float | None]]:
-    """What a clip spec names: ``(file path or built-in name, clip name or None, weight or None)``.
+@dataclass
+class _Entry:
+    clip: MotionClip | None
+    item: Path | str | None
+    name: str | None
+    weight: float | None
+    frames: int | None
+    source: str
+
+
+def resolve_motion_spec(spec: str | Path) -> list[MotionSource]:
+    """What a clip spec names: one :class:`MotionSource` per clip (nothing is loaded).
 
     ``spec`` is tried in this order: an existing folder (every motion file inside,
     recursively, sorted; names = relative paths without extension), an existing ``.json``
@@ -240,16 +272,17 @@ def resolve_motion_spec(spec: str | Path) -> list[tuple[Path | str, str | None, 
     text = str(spec).strip()
     path = Path(text)
     if path.is_dir() or (is_glob(text) and not path.exists()):
-        return [(f, name, None) for f, name in expand_inputs(text)]
+        return [MotionSource(f, name, None) for f, name in expand_inputs(text)]
     if path.is_file() and path.suffix.lower() == ".json":
         data = read_index(path)
         if not data["clips"]:
             raise MotionFormatError(f"{path}: the motion index lists no clips")
-        return [(path.parent / e["file"], e["name"], float(e.get("weight", 1.0))) for e in data["clips"]]
+        return [MotionSource(path.parent / e["file"], e["name"], float(e.get("weight", 1.0)),
+                             int(e["frames"]) if isinstance(e.get("frames"), int) else None) for e in data["clips"]]
     if path.is_file():
-        return [(path, None, None)]
+        return [MotionSource(path, None, None)]
     if text in BUILTIN_CLIPS:
-        return [(text, None, None)]
+        return [MotionSource(text, None, None)]
     if "," in text:
         return [item for part in text.split(",") if part.strip() for item in resolve_motion_spec(part)]
     raise MotionFormatError(
@@ -261,7 +294,7 @@ def resolve_motion_spec(spec: str | Path) -> list[tuple[Path | str, str | None, 
 def expand_clip_spec(spec: str | Path) -> list[str]:
     """One spec string per clip of ``spec`` (files and built-in names), for per-clip loops
     such as the evaluation suite. Names from an index are not kept (the file stem is used)."""
-    return [str(src) for src, _, _ in resolve_motion_spec(spec)]
+    return [str(src.item) for src in resolve_motion_spec(spec)]
 
 
 def expand_clip_items(specs: Sequence[str | Path]) -> list[tuple[str, str]]:
@@ -273,9 +306,9 @@ def expand_clip_items(specs: Sequence[str | Path]) -> list[tuple[str, str]]:
     """
     items = []
     for spec in specs:
-        for src, name, _ in resolve_motion_spec(spec):
-            label = name or (src if isinstance(src, str) else Path(src).stem)
-            items.append((label, str(src)))
+        for src in resolve_motion_spec(spec):
+            label = src.name or (src.item if isinstance(src.item, str) else Path(src.item).stem)
+            items.append((label, str(src.item)))
     counts: dict[str, int] = {}
     for label, _ in items:
         counts[label] = counts.get(label, 0) + 1
@@ -306,16 +339,13 @@ def clip_spec_label(spec: str | Path) -> str:
     return re.sub(r"[^A-Za-z0-9_.+-]", "_", label) or "clips"
 
 
-def _collect(src) -> _Resolved:
+def _collect(src) -> list[_Entry]:
     if isinstance(src, MotionClip):
-        return [(src, f"clip:{src.name}", None)]
+        return [_Entry(src, None, src.name, None, None, f"clip:{src.name}")]
     if isinstance(src, (str, Path)):
-        out = []
-        for item, name, weight in resolve_motion_spec(src):
-            out.append((_load_item(item, name), str(item), weight))
-        return out
+        return [_Entry(None, m.item, m.name, m.weight, m.frames, str(m.item)) for m in resolve_motion_spec(src)]
     if isinstance(src, Iterable):
-        return [r for item in src for r in _collect(item)]
+        return [e for item in src for e in _collect(item)]
     raise TypeError(f"MotionLibrary: expected clips, paths or a folder, got {type(src).__name__}")
 
 
@@ -325,6 +355,17 @@ def _load_item(item: Path | str, name: str | None) -> MotionClip:
 
         return builtin_clip(item)
     return load_motion(item, name=name)
+
+
+def _release_freed_heap() -> None:
+    """glibc keeps freed medium-sized blocks (the per-clip arrays of a big library) in its
+    heap, counted in RSS; ``malloc_trim(0)`` returns them to the OS. A no-op elsewhere."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _normalised_weights(weights, num_clips: int) -> torch.Tensor:
