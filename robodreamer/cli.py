@@ -200,10 +200,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="robodreamer", description="RoboDreamer: robust humanoid motion tracking (TorchRL + MuJoCo).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    presets = "cpu (default: learns on a 2-core CPU), paper (4096 envs, paper hyper-parameters), smoke (seconds, for tests)"
+    presets = ("cpu (default: learns on a 2-core CPU), cpu-multi (one policy for all built-in clips, a 2-hour main job), "
+               "paper (4096 envs, paper hyper-parameters), smoke (seconds, for tests)")
     p = sub.add_parser("main", help="the whole pipeline on a built-in clip: teacher, students, evaluation, report")
     p.add_argument("--run-dir", default="runs/main")
-    p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "smoke"], help=presets)
+    p.add_argument("--preset", default="cpu", choices=["cpu", "cpu-multi", "paper", "smoke"], help=presets)
     p.add_argument("--clip", default=None, help=CLIP_HELP)
     p.add_argument("--resume", action="store_true", help="skip finished phases, continue an interrupted one")
     p.add_argument("--seed", type=int, default=None, help="seed of the teacher and both students (default: the preset's, 0)")
@@ -213,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, kind, fn in (("train-teacher", "teacher", _cmd_train_teacher), ("distill", "student", _cmd_distill)):
         p = sub.add_parser(name, help=f"stage {'I: PPO + consistency teacher' if kind == 'teacher' else 'II: DAgger student under masking'}")
-        p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "smoke"], help=presets)
+        p.add_argument("--preset", default="cpu", choices=["cpu", "cpu-multi", "paper", "smoke"], help=presets)
         p.add_argument("--run-dir", default=f"runs/{kind}")
         p.add_argument("--backbone", default=None, choices=["mamba", "mlp", "transformer", "gru", "lstm"])
         p.add_argument("--clip", default=None, help=CLIP_HELP)

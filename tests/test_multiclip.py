@@ -186,3 +186,14 @@ def test_clip_spec_labels_and_items(tmp_path):
     assert clip_spec_label(tmp_path / "data" / "motions.json") == "data"
     assert clip_spec_label("arm_wave") == "arm_wave"
     assert expand_clip_items(["stand", "stand"]) == [("stand", "stand"), ("stand", "stand")]
+
+
+def test_cpu_multi_preset_trains_on_every_builtin_clip():
+    from robodreamer.motion import BUILTIN_CLIPS, MotionLibrary
+    from robodreamer.training.config import preset
+
+    t, s = preset("teacher", "cpu-multi"), preset("student", "cpu-multi")
+    assert t.clip == s.clip and MotionLibrary(t.clip).names == tuple(BUILTIN_CLIPS)
+    cpu = preset("teacher", "cpu")
+    assert (t.history, t.d_model, t.ppo, t.easy_fraction) == (cpu.history, cpu.d_model, cpu.ppo, cpu.easy_fraction)
+    assert t.max_minutes + 2 * s.max_minutes == 116.0  # of the 2-hour main job; evaluation takes the rest

@@ -184,6 +184,9 @@ def _check_common(cfg) -> None:
         raise ValueError(f"wandb must be 'auto', 'disabled', 'offline' or 'online', got {cfg.wandb!r}")
 
 
+#: the clip spec of the ``cpu-multi`` presets: every built-in clip (robodreamer.motion.BUILTIN_CLIPS)
+MULTI_CLIP_SPEC = "stand,squat,arm_wave,step_in_place,walk"
+
 PRESETS = {
     "teacher": {
         # CPU (docs/training.md, "The CPU preset"): a Mamba teacher with privileged information, a
@@ -199,12 +202,21 @@ PRESETS = {
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
                   "ppo": {"entropy_coeff": 0.01}},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None},
+        # one teacher for all five built-in clips (46 s of motion; docs/motion.md, "One policy for
+        # many clips"): the CPU preset with the clip library and 96 of the main job's 2 hours
+        "cpu-multi": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False,
+                      "max_minutes": 96.0, "easy_fraction": 0.8, "eval_every": 50, "eval_episodes": 16,
+                      "clip": MULTI_CLIP_SPEC,
+                      "ppo": {"epochs": 5, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
+                              "normalizer_warmup": True}},
     },
     "student": {
         "cpu": {"pushes": False, "max_minutes": 3.5},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
+        # the two students of the 2-hour main job share the remaining time: 10 min each
+        "cpu-multi": {"pushes": False, "max_minutes": 10.0, "clip": MULTI_CLIP_SPEC},
     },
 }
 
