@@ -176,8 +176,8 @@ def support_distances(p: np.ndarray, points: np.ndarray, valid: np.ndarray) -> n
     on a hull edge, which is a segment between two of the points, and no segment between
     two points is nearer than the hull (it lies inside it), so the distance is the minimum
     over all point pairs (i <= j; i = j covers a single point) of the point-segment
-    distance. Inside (distance 0) iff p lies in a triangle of three of the points
-    (Carathéodory). Equal to :func:`_distance_to_hull` per frame; inf where no point is valid.
+    distance. Inside (distance 0) iff the directions from p to the points leave no angular
+    gap wider than pi. Equal to :func:`_distance_to_hull` per frame; inf where no point is valid.
     """
     p = np.asarray(p, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64)
@@ -190,19 +190,16 @@ def support_distances(p: np.ndarray, points: np.ndarray, valid: np.ndarray) -> n
     t = np.clip(np.einsum("tkd,tkd->tk", ap, ab) / np.maximum(np.einsum("tkd,tkd->tk", ab, ab), 1e-18), 0.0, 1.0)
     dist = np.linalg.norm(ap - t[..., None] * ab, axis=-1)
     dist = np.where(valid[:, i] & valid[:, j], dist, np.inf).min(axis=1)
-    if P >= 3:
-        tri = np.array([(x, y, z) for x in range(P) for y in range(x + 1, P) for z in range(y + 1, P)])
-        A, B, Cc = pts[:, tri[:, 0]], pts[:, tri[:, 1]], pts[:, tri[:, 2]]
-
-        def cross(o, u, v):
-            return (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1]) - (u[..., 1] - o[..., 1]) * (v[..., 0] - o[..., 0])
-
-        q = p[:, None]
-        c1, c2, c3 = cross(A, B, q), cross(B, Cc, q), cross(Cc, A, q)
-        area = cross(A, B, Cc)
-        ok = valid[:, tri[:, 0]] & valid[:, tri[:, 1]] & valid[:, tri[:, 2]] & (np.abs(area) > 1e-12)
-        inside = ok & (((c1 >= -1e-12) & (c2 >= -1e-12) & (c3 >= -1e-12)) | ((c1 <= 1e-12) & (c2 <= 1e-12) & (c3 <= 1e-12)))
-        dist = np.where(inside.any(axis=1), 0.0, dist)
+    # inside test: p lies in the hull iff the directions from p to the valid points leave no
+    # angular gap wider than pi (a wider gap is a line through p with every point on one side)
+    d = pts - p[:, None]
+    ang = np.arctan2(d[..., 1], d[..., 0])
+    first = np.argmax(valid, axis=1)
+    ang = np.where(valid, ang, np.take_along_axis(ang, first[:, None], axis=1))  # invalid: repeat a valid one
+    ang = np.sort(ang, axis=1)
+    gaps = np.concatenate((np.diff(ang, axis=1), (ang[:, :1] + 2 * np.pi) - ang[:, -1:]), axis=1)
+    inside = valid.any(axis=1) & (gaps.max(axis=1) <= np.pi + 1e-12)
+    dist = np.where(inside, 0.0, dist)
     return dist
 
 
