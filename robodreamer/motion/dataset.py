@@ -42,10 +42,12 @@ def is_glob(spec: str) -> bool:
 
 
 def motion_files(folder: str | Path) -> list[Path]:
-    """Every motion file under ``folder`` (recursively), sorted by relative path."""
+    """Every motion file under ``folder`` (recursively), sorted by relative path; the
+    ``*.partial.npz`` files of an interrupted conversion are left out."""
     folder = Path(folder)
     return sorted(
-        (p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MOTION_FILE_EXTENSIONS),
+        (p for p in folder.rglob("*")
+         if p.is_file() and p.suffix.lower() in MOTION_FILE_EXTENSIONS and not p.name.endswith(".partial.npz")),
         key=lambda p: p.relative_to(folder).as_posix(),
     )
 
