@@ -143,10 +143,10 @@ class DatasetReport:
         """One count line plus a markdown table of the failed files and why."""
         n = len(self.results)
         converted = self.count("converted")
-        rate = converted / self.wall_s if self.wall_s > 0 else float("nan")
+        rate = f" ({converted / self.wall_s:.2f} converted clips/s)" if converted and self.wall_s > 0 else ""
         lines = [f"{n} motion files: {converted} converted, {self.count('skipped')} up to date, "
-                 f"{len(self.failed)} failed; {self.wall_s:.1f} s with {self.workers} workers "
-                 f"({rate:.2f} converted clips/s); index: {self.index_path}"]
+                 f"{len(self.failed)} failed; {self.wall_s:.1f} s with {self.workers} "
+                 f"worker{'s' if self.workers > 1 else ''}{rate}; index: {self.index_path}"]
         rejected = [r for r in self.results if r.status != "failed" and r.filter and not r.filter["keep"]]
         if rejected:
             lines.append(f"{len(rejected)} converted clips are rejected by the motion filter: "
@@ -364,7 +364,9 @@ def index_table(entries: list[dict]) -> str:
         lines.append(f"| {e['name']} | {e.get('frames', '–')} | {e.get('duration_s', 0.0):.2f} | {verdict} | "
                      f"{f.get('reason', '–')} | {stable} | {e.get('weight', 1.0):g} | {e.get('source', '')} |")
     kept = sum(1 for e in entries if (e.get("filter") or {}).get("keep"))
-    lines.append(f"\n{len(entries)} clips, {total / 60:.1f} min in all; the motion filter keeps {kept}")
+    failed = sum(1 for e in entries if e.get("error"))
+    lines.append(f"\n{len(entries) - failed} clips, {total / 60:.1f} min in all; the motion filter keeps {kept}"
+                 + (f"; {failed} file{'s' if failed > 1 else ''} failed to convert" if failed else ""))
     return "\n".join(lines)
 
 
