@@ -95,9 +95,7 @@ def motion_filter(
     zmp_offset = np.where(denom > 1e-3, np.linalg.norm(shift, axis=1), np.inf)
 
     points, bottom = foot_points(clip.body_pos_w, clip.body_quat_w)
-    support = np.array(
-        [_distance_to_hull(com[k, :2], points[k, bottom[k] <= contact_height, :2]) for k in range(clip.num_frames)]
-    )
+    support = support_distances(com[:, :2], points[..., :2], bottom <= contact_height)
     stable = (zmp_offset <= eps_stab) & (support <= eps_stab)
     run = longest_false_run(stable)
     if not stable[0]:
@@ -169,6 +167,40 @@ def _distance_to_hull(p: np.ndarray, points: np.ndarray) -> float:
     t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0.0, 1.0)
     closest = a + t[:, None] * ab
     return float(np.min(np.linalg.norm(closest - p, axis=1)))
+
+
+def support_distances(p: np.ndarray, points: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per-frame distance from p[k] (T, 2) to the convex hull of the valid points[k] (T, P, 2).
+
+    Vectorised over frames (no hull is built): outside the hull, the nearest hull point lies
+    on a hull edge, which is a segment between two of the points, and no segment between
+    two points is nearer than the hull (it lies inside it), so the distance is the minimum
+    over all point pairs (i <= j; i = j covers a single point) of the point-segment
+    distance. Inside (distance 0) iff the directions from p to the points leave no angular
+    gap wider than pi. Equal to :func:`_distance_to_hull` per frame; inf where no point is valid.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    P = pts.shape[1]
+    i, j = np.triu_indices(P)
+    a, b = pts[:, i], pts[:, j]  # (T, pairs, 2)
+    ab = b - a
+    ap = p[:, None] - a
+    t = np.clip(np.einsum("tkd,tkd->tk", ap, ab) / np.maximum(np.einsum("tkd,tkd->tk", ab, ab), 1e-18), 0.0, 1.0)
+    dist = np.linalg.norm(ap - t[..., None] * ab, axis=-1)
+    dist = np.where(valid[:, i] & valid[:, j], dist, np.inf).min(axis=1)
+    # inside test: p lies in the hull iff the directions from p to the valid points leave no
+    # angular gap wider than pi (a wider gap is a line through p with every point on one side)
+    d = pts - p[:, None]
+    ang = np.arctan2(d[..., 1], d[..., 0])
+    first = np.argmax(valid, axis=1)
+    ang = np.where(valid, ang, np.take_along_axis(ang, first[:, None], axis=1))  # invalid: repeat a valid one
+    ang = np.sort(ang, axis=1)
+    gaps = np.concatenate((np.diff(ang, axis=1), (ang[:, :1] + 2 * np.pi) - ang[:, -1:]), axis=1)
+    inside = valid.any(axis=1) & (gaps.max(axis=1) <= np.pi + 1e-12)
+    dist = np.where(inside, 0.0, dist)
+    return dist
 
 
 def filter_table(clips: list[MotionClip], eps_stab: float = 0.1) -> str:
