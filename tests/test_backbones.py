@@ -108,16 +108,40 @@ def test_invalid_slot_contents_do_not_reach_valid_outputs(name):
         assert torch.allclose(b(x, v)[:, 4:], b(x2, v)[:, 4:], atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["mlp", "gru", "lstm", "transformer"])
+@pytest.mark.parametrize("name", ["mlp", "gru", "transformer"])
 def test_analytic_macs_match_counted(name):
     b = make_backbone(name, role="student", d_in=32, window=12)
     x = torch.randn(1, 12, 32)
     with FlopCounterMode(display=False) as fc:
         b(x)
     counted = fc.get_total_flops() / 2
-    if name == "lstm":  # the fused LSTM kernel is invisible to FlopCounterMode
-        return
     assert abs(counted / b.macs(12) - 1) < 0.02, (name, counted, b.macs(12))
+
+
+def _lstm_by_hand(rnn: torch.nn.LSTM, x: torch.Tensor) -> torch.Tensor:
+    """One-layer LSTM written out with the module's weights (gates i, f, g, o; zero state)."""
+    H = rnn.hidden_size
+    h = c = torch.zeros(x.shape[0], H)
+    out = []
+    for t in range(x.shape[1]):
+        gates = x[:, t] @ rnn.weight_ih_l0.T + rnn.bias_ih_l0 + h @ rnn.weight_hh_l0.T + rnn.bias_hh_l0
+        i, f, g, o = gates.split(H, dim=-1)
+        c = f.sigmoid() * c + i.sigmoid() * g.tanh()
+        h = o.sigmoid() * c.tanh()
+        out.append(h)
+    return torch.stack(out, 1)
+
+
+def test_lstm_macs_match_an_unrolled_lstm():
+    """The fused LSTM kernel is invisible to FlopCounterMode: count the same LSTM written out by
+    hand (checked to give the module's output) instead."""
+    torch.manual_seed(0)
+    b = make_backbone("lstm", role="student", d_in=32, window=12)
+    x = torch.randn(1, 12, 32)
+    with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        y = _lstm_by_hand(b.rnn, x)
+    torch.testing.assert_close(y, b(x).detach(), atol=1e-5, rtol=1e-5)
+    assert fc.get_total_flops() / 2 == b.macs(12)  # the matmuls, exactly: 4 gates x (d_in + H) x H per step
 
 
 def test_mamba_macs_formula():

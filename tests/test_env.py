@@ -17,7 +17,7 @@ from robodreamer.envs.mdp import observations as O
 from robodreamer.envs.mdp import rewards as R
 from robodreamer.envs.mdp.metrics import tracking_metrics
 from robodreamer.envs.mdp.terminations import compute_terminations
-from robodreamer.utils.quat import matrix_to_6d, quat_from_euler_xyz, quat_to_matrix
+from robodreamer.utils.quat import matrix_to_6d, quat_from_euler_xyz, quat_mul, quat_to_matrix
 
 TRACKING_TERMS = ("body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "anchor_pos", "anchor_ori")
 
@@ -60,7 +60,7 @@ def test_perfect_tracking_gives_unit_rewards_and_zero_errors(env):
     )
     for name in TRACKING_TERMS:
         torch.testing.assert_close(terms[name], torch.ones(4), atol=1e-5, rtol=0)
-    assert torch.all(terms["action_rate"] == 0)
+    assert torch.all(terms["action_rate"] == 0) and torch.all(terms["joint_limit"] == 0)
     metrics = tracking_metrics(robot, ref)
     for name, value in metrics.items():
         assert torch.all(value.abs() < 1e-4), (name, value)
@@ -68,6 +68,93 @@ def test_perfect_tracking_gives_unit_rewards_and_zero_errors(env):
     torch.testing.assert_close(O.motion_anchor_ori_b(robot, ref), torch.tensor([[1.0, 0, 0, 1, 0, 0]]).expand(4, 6), atol=1e-5, rtol=0)
     torch.testing.assert_close(O.motion_anchor_pos_b(robot, ref), torch.zeros(4, 3), atol=1e-5, rtol=0)
     assert not any(t.any() for t in compute_terminations(env.cfg.terminations, robot, ref).values())
+
+
+def _tracked_state(env):
+    """The robot put exactly on the reference, and that reference (frozen: later edits of the
+    robot do not re-anchor it)."""
+    env.reset()
+    env.set_robot_to_reference()
+    return env.robot_state(), env.reference_state()
+
+
+def _rotated(quat, angle):
+    """``quat`` turned by ``angle`` rad about the world z axis (error angle = ``angle``)."""
+    r = torch.tensor([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)]).expand_as(quat)
+    return quat_mul(r, quat)
+
+
+def test_each_tracking_reward_is_exp_minus_one_at_an_error_of_sigma(env):
+    """An error of exactly σ in one quantity gives exp(−1) in its term and leaves the others at 1."""
+    cfg = env.cfg.rewards
+    robot, ref = _tracked_state(env)
+    x = torch.tensor([1.0, 0.0, 0.0])
+    edits = {  # term -> the robot state with that term's error set to sigma
+        "body_pos": {"body_pos_w": robot.body_pos_w + cfg.body_pos_sigma * x},
+        "body_ori": {"body_quat_w": _rotated(robot.body_quat_w, cfg.body_ori_sigma)},
+        "body_lin_vel": {"body_lin_vel_w": robot.body_lin_vel_w + cfg.body_lin_vel_sigma * x},
+        "body_ang_vel": {"body_ang_vel_w": robot.body_ang_vel_w + cfg.body_ang_vel_sigma * x},
+    }
+    for term, edit in edits.items():
+        terms = R.compute_rewards(cfg, dataclasses.replace(robot, **edit), ref, torch.zeros(4, 29), torch.zeros(4, 29),
+                                  env.soft_limits, torch.zeros(4, dtype=torch.long))
+        torch.testing.assert_close(terms[term], torch.full((4,), math.exp(-1)), atol=1e-5, rtol=0)
+        for other in ("body_lin_vel", "body_ang_vel") if term in ("body_pos", "body_ori") else ("body_pos", "body_ori"):
+            torch.testing.assert_close(terms[other], torch.ones(4), atol=1e-5, rtol=0)
+    # the anchor terms see only the torso: move / turn it alone by sigma
+    pos, quat = robot.body_pos_w.clone(), robot.body_quat_w.clone()
+    pos[:, C.ANCHOR_BODY_ID] += cfg.anchor_pos_sigma * x
+    quat[:, C.ANCHOR_BODY_ID] = _rotated(quat[:, C.ANCHOR_BODY_ID], cfg.anchor_ori_sigma)
+    moved = dataclasses.replace(robot, body_pos_w=pos, body_quat_w=quat)
+    torch.testing.assert_close(R.anchor_pos(moved, ref, cfg.anchor_pos_sigma), torch.full((4,), math.exp(-1)), atol=1e-5, rtol=0)
+    torch.testing.assert_close(R.anchor_ori(moved, ref, cfg.anchor_ori_sigma), torch.full((4,), math.exp(-1)), atol=1e-5, rtol=0)
+    # twice sigma in position gives exp(-4): the error is squared
+    far = dataclasses.replace(robot, body_pos_w=robot.body_pos_w + 2 * cfg.body_pos_sigma * x)
+    torch.testing.assert_close(R.body_pos(far, ref, cfg.body_pos_sigma), torch.full((4,), math.exp(-4)), atol=1e-5, rtol=0)
+
+
+def test_penalty_terms_at_known_errors():
+    a = torch.zeros(2, 29)
+    a[0, :2] = torch.tensor([1.0, 2.0])  # ||a - a_prev||^2 = 1 + 4
+    a[1, 5] = -0.5
+    torch.testing.assert_close(R.action_rate(a, torch.zeros(2, 29)), torch.tensor([5.0, 0.25]))
+    torch.testing.assert_close(R.action_rate(a, a), torch.zeros(2))
+    limits = torch.stack((torch.full((29,), -1.0), torch.full((29,), 1.0)), -1)
+    q = torch.zeros(3, 29)
+    q[0, 3] = 1.1  # 0.1 rad past the upper soft limit
+    q[1, 0], q[1, 7] = -1.2, 1.3  # 0.2 below + 0.3 above
+    q[2] = 0.99  # inside: no penalty
+    torch.testing.assert_close(R.joint_limit(q, limits), torch.tensor([0.1, 0.5, 0.0]))
+    torch.testing.assert_close(R.undesired_contacts(torch.tensor([0, 3])), torch.tensor([0.0, 3.0]))
+
+
+def test_tracking_metrics_are_in_metres_and_radians(env):
+    """A 5 cm body offset reads 0.05 (m, not 50 mm); a 0.1 rad joint offset reads 0.1 (rad)."""
+    robot, ref = _tracked_state(env)
+    off = dataclasses.replace(robot, body_pos_w=robot.body_pos_w + torch.tensor([0.03, 0.0, 0.04]),
+                              joint_pos=robot.joint_pos + 0.1, body_lin_vel_w=robot.body_lin_vel_w + torch.tensor([0.3, 0.4, 7.0]))
+    m = tracking_metrics(off, ref)
+    for name, expected in (("mpkpe", 0.05), ("r_mpkpe", 0.05), ("anchor_pos", 0.05), ("mpjpe", 0.1), ("vel", 0.5)):
+        torch.testing.assert_close(m[name], torch.full((4,), expected), atol=1e-5, rtol=0, msg=name)
+    torch.testing.assert_close(tracking_metrics(dataclasses.replace(robot, body_quat_w=_rotated(robot.body_quat_w, 0.25)), ref)["anchor_ori"],
+                               torch.full((4,), 0.25), atol=1e-5, rtol=0)
+
+
+def test_forced_self_contact_is_counted_and_penalised(env):
+    """Legs crossed in the air (left hip rolled inward by 0.5 rad): thighs and shins touch each other."""
+    td = env.reset()
+    env.set_robot_to_reference()
+    env.physics.qpos[:, 2] += 0.5  # feet off the floor: only self-contact can fire
+    env.physics.qpos[0, 7 + C.JOINT_NAMES.index("left_hip_roll_joint")] = -0.5
+    env.physics.qpos[0, 7 + C.JOINT_NAMES.index("right_hip_roll_joint")] = 0.5
+    env.mark_state_edited()
+    nxt = env.step(td.set("action", torch.zeros(4, 29)))["next"]
+    count = nxt[keys.REWARD_TERMS, "undesired_contacts"].squeeze(-1)
+    assert count[0] >= 2 and torch.all(count[1:] == 0), count
+    terms = {k: nxt[keys.REWARD_TERMS, k].squeeze(-1) for k in env.cfg.rewards.weights()}
+    no_contact = dict(terms, undesired_contacts=torch.zeros(4))
+    penalty = R.total_reward(env.cfg.rewards, terms, env.cfg.step_dt) - R.total_reward(env.cfg.rewards, no_contact, env.cfg.step_dt)
+    torch.testing.assert_close(penalty, env.cfg.rewards.undesired_contacts_weight * env.cfg.step_dt * count)
 
 
 def test_total_reward_is_weighted_sum_times_dt():
