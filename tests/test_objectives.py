@@ -256,9 +256,13 @@ def test_teacher_loss_terms_and_shapes():
     loss, actor, critic, policy, _ = make_teacher_loss(entropy_coeff=0.005)
     batch = make_batch(actor)
     assert batch[keys.ACTION_LOG_PROB].shape == (8, 6)
+    raw = compute_advantages(loss, batch.clone(), normalize=False)["advantage"]
     compute_advantages(loss, batch)
     adv = batch["advantage"]
     assert abs(adv.mean().item()) < 1e-5 and abs(adv.std().item() - 1) < 1e-4
+    # normalisation is the affine map of the raw GAE (checked by hand in test_gae_time_out_...)
+    torch.testing.assert_close(adv, (raw - raw.mean()) / raw.std(), atol=1e-5, rtol=1e-5)
+    assert raw.std() > 0.1 and not torch.allclose(adv, raw, atol=1e-2)
     assert batch[keys.STATE_VALUE].shape == (8, 6, 1)
     flat = batch.reshape(-1)
     log_prob, _, _ = loss._get_cur_log_prob(flat)
