@@ -268,10 +268,23 @@ def test_qpos_npz_is_rebuilt_by_fk_and_resampled(tmp_path, wave):
     np.savez(path, qpos=q10, qvel=np.full((len(q10), 35), 99.0), fps=np.array(10.0),
              body_pos_w=np.zeros((len(q10), 14, 3)))  # fmt: skip
     clip = load_motion(path)
-    ref = clip_from_qpos(q10, 10.0, "other_tool")
-    for key, arr in ref.arrays().items():
-        np.testing.assert_array_equal(getattr(clip, key), arr)
     assert clip.fps == 50.0 and clip.num_frames == 5 * (len(q10) - 1)
+    # 50 Hz frame 5k is 10 fps frame k; frame 5k + 2 lies 40 % of the way to frame k + 1
+    np.testing.assert_allclose(clip.joint_pos[::5], q10[: len(q10) - 1, 7:], atol=1e-6)
+    np.testing.assert_allclose(clip.joint_pos[2::5], 0.6 * q10[:-1, 7:] + 0.4 * q10[1:, 7:], atol=1e-6)
+    np.testing.assert_allclose(clip.body_pos_w[::5, 0], q10[: len(q10) - 1, :3], atol=1e-6)
+    # body poses are MuJoCo's FK of the resampled qpos (an independent path: mj_forward)
+    model, _ = fk_model()
+    data = mujoco.MjData(model)
+    for k in (0, 7, 2 * clip.num_frames // 3, clip.num_frames - 1):
+        data.qpos[:] = clip.qpos()[k]
+        mujoco.mj_forward(model, data)
+        np.testing.assert_allclose(clip.body_pos_w[k], data.xpos[1:], atol=2e-6)
+        np.testing.assert_allclose(clip.body_quat_w[k], data.xquat[1:], atol=2e-6)
+    # joint velocities are central differences on the 50 Hz grid, not the stored 99s
+    central = (clip.joint_pos[2:].astype(np.float64) - clip.joint_pos[:-2]) / (2 * DT)
+    np.testing.assert_allclose(clip.joint_vel[1:-1], central, atol=1e-4)
+    np.testing.assert_allclose(clip.body_lin_vel_w[1:-1, 0], (clip.body_pos_w[2:, 0] - clip.body_pos_w[:-2, 0]) / (2 * DT), atol=1e-4)
     # joint trajectory still close to the 50 Hz original (10 fps lerp of a 0.5 Hz wave)
     assert np.abs(clip.joint_pos - wave.joint_pos[: clip.num_frames]).max() < 0.05
     # regenerated body data is the FK of the joint data, never the stored zeros / qvel
