@@ -97,20 +97,43 @@ def make_env(num_envs=2, seed=0):
 # --------------------------------------------------------------------------------------
 # checks on a collected batch [..., T]
 # --------------------------------------------------------------------------------------
-def check_batch(batch, student, relabel, expect_swap_mix=True):
+def teacher_net(teacher) -> nn.Module:
+    """The network inside the teacher actor: (window, valid) -> (action sequence, prediction)."""
+    return next(m for m in teacher.modules() if type(m).__name__ in ("TinyTemporal", "TemporalPolicy"))
+
+
+def teacher_mean(teacher, window, valid) -> torch.Tensor:
+    """The teacher's mean action by hand: its network's last-slot action on ``window``."""
+    with torch.no_grad():
+        return teacher_net(teacher)(window, valid)[0][..., -1, :]
+
+
+def check_swap_rate(swap, beta):
+    """The share of executed teacher actions is beta within 4 binomial standard deviations."""
+    n = swap.numel()
+    rate = swap.float().mean().item()
+    assert abs(rate - beta) <= 4 * (beta * (1 - beta) / n) ** 0.5 + 1e-9, (rate, beta, n)
+
+
+def check_batch(batch, student, teacher, beta):
     T = batch.shape[-1]
     assert batch.names[-1] == "time"  # what compute_advantages / GAE need
     label = batch[keys.TEACHER_ACTION]
-    # labels = the teacher's deterministic actions recomputed offline on the stored teacher windows
-    assert torch.allclose(relabel.label(batch), label, atol=1e-6)
+    # label = the frozen teacher's mean on the clean teacher window, by hand
+    clean = teacher_mean(teacher, batch[keys.TEACHER_WINDOW], batch[keys.TEACHER_WINDOW_VALID])
+    torch.testing.assert_close(label, clean, atol=1e-6, rtol=1e-6)
+    # ... and not its mean on the student's view: the noisy policy window with masked slots zeroed
+    pol, mask = batch[keys.POLICY_WINDOW], batch[keys.POLICY_WINDOW_MASK]
+    assert mask.any() and not torch.allclose(pol, batch[keys.TEACHER_WINDOW][..., :D_POL], atol=1e-3)
+    noisy = torch.cat((pol * ~mask.unsqueeze(-1), batch[keys.TEACHER_WINDOW][..., D_POL:]), -1)
+    assert not torch.allclose(teacher_mean(teacher, noisy, batch[keys.POLICY_WINDOW_VALID]), label, atol=1e-3)
     # executed action = label exactly where beta_mask, the student's own sample elsewhere
     swap = batch[keys.BETA_MASK]
     assert swap.shape == (*batch.shape, 1) and swap.dtype == torch.bool
     act = batch[keys.ACTION]
     assert torch.equal(act[swap.expand_as(act)], label[swap.expand_as(label)])
     assert (act != label).any(-1)[~swap.squeeze(-1)].all()
-    if expect_swap_mix:
-        assert swap.any() and not swap.all()
+    check_swap_rate(swap, beta)
     # the student's stored outputs match a recomputation with the current weights
     with torch.no_grad():
         rec = student(batch.select(*STUDENT_IN).clone())
@@ -182,6 +205,13 @@ def test_teacher_relabel_unit():
     assert torch.equal(a[keys.BETA_MASK], b[keys.BETA_MASK])
     m = a[keys.BETA_MASK].squeeze(-1)
     assert 0 < m.sum() < m.numel()
+    # the swap rate is beta, and the swapped rows are spread over the batch
+    for beta in (0.2, 0.5, 0.9):
+        big = TeacherRelabel(teacher, beta, seed=4)(student(fake_td(4000)))
+        check_swap_rate(big[keys.BETA_MASK], beta)
+    first, second = big[keys.BETA_MASK][:2000], big[keys.BETA_MASK][2000:]
+    check_swap_rate(first, 0.9)
+    check_swap_rate(second, 0.9)
     with pytest.raises(ValueError):
         relabel.beta = 1.5
     with pytest.raises(KeyError, match="TeacherLabelHistory"):
@@ -253,12 +283,12 @@ def test_collector_dagger(real):
         it = iter(col)
         b1 = next(it)
         assert b1.batch_size == (2, 20)
-        check_batch(b1, student, policy[-1])
+        check_batch(b1, student, teacher, 0.5)
         old = b1.select(*STUDENT_IN).clone()
         perturb_(student)
         col.update_policy_weights_()
         b2 = next(it)
-        check_batch(b2, student, policy[-1])
+        check_batch(b2, student, teacher, 0.5)
         # the distillation loss runs on the collected batch and trains the student
         loss = DistillationLoss(student)
         out = loss(b2.reshape(-1))
@@ -292,15 +322,15 @@ def test_multisync_collector_dagger():
         it = iter(col)
         b1 = next(it)
         assert b1.batch_size == (2, 2, 12)
-        check_batch(b1, student, policy[-1])
+        check_batch(b1, student, teacher, 0.5)
         perturb_(student)
         policy[-1].beta = 1.0
         b2 = next(it)  # no sync yet: the old weights and the old beta
-        check_batch(b2, frozen, policy[-1])
+        check_batch(b2, frozen, teacher, 0.5)
         # new student weights and beta = 1 reach the workers with update_policy_weights_()
         col.update_policy_weights_()
         b3 = next(it)
-        check_batch(b3, student, policy[-1], expect_swap_mix=False)
+        check_batch(b3, student, teacher, 1.0)
         assert b3[keys.BETA_MASK].all()
     finally:
         col.shutdown()
