@@ -276,6 +276,61 @@ def test_masking_statistics():
     assert (freq - 0.2).abs().max() < 0.04
 
 
+KS_CRIT_001 = 1.949  # sqrt(-ln(0.001 / 2) / 2): asymptotic Kolmogorov-Smirnov critical value, alpha = 0.001
+CHI2_CRIT_001 = {1: 10.83, 2: 13.82, 3: 16.27, 4: 18.47, 5: 20.52}  # chi-square quantile 0.999 by degrees of freedom
+
+
+def ks_uniform(x: torch.Tensor, c: float) -> float:
+    """One-sample Kolmogorov-Smirnov statistic of ``x`` against U(0, c)."""
+    u = (x.double().flatten() / c).sort().values
+    n = u.numel()
+    i = torch.arange(1, n + 1, dtype=torch.float64)
+    return max((i / n - u).max().item(), (u - (i - 1) / n).max().item())
+
+
+def chi2_uniform(values: torch.Tensor, lo: int, hi: int) -> float:
+    """Pearson chi-square statistic of integer ``values`` against U{lo..hi}."""
+    assert values.min() >= lo and values.max() <= hi, (values.min(), values.max())
+    counts = torch.bincount(values.flatten() - lo, minlength=hi - lo + 1).double()
+    expected = values.numel() / (hi - lo + 1)
+    return ((counts - expected).square() / expected).sum().item()
+
+
+def test_ks_and_chi2_helpers_reject_wrong_distributions():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2000, generator=g) * 0.5
+    assert ks_uniform(x, 0.5) < KS_CRIT_001 / 2000**0.5
+    assert ks_uniform(0.1 + 0.6 * x, 0.5) > KS_CRIT_001 / 2000**0.5  # U(0.1, 0.4) has the right mean, not the law
+    k = torch.randint(1, 6, (2000,), generator=g)
+    assert chi2_uniform(k, 1, 5) < CHI2_CRIT_001[4]
+    assert chi2_uniform(torch.where(k == 5, torch.full_like(k, 3), k), 1, 5) > CHI2_CRIT_001[4]
+
+
+@pytest.mark.parametrize("max_prob, max_len", [(0.5, 5), (0.9, 2)])
+def test_masking_rate_and_length_distributions(max_prob, max_len):
+    """rho ~ U(0, c) per episode (KS test) and the masked block length m ~ U{1..m_max} (chi-square)."""
+    n = 2000
+    env = make_env((n,), None, h=6, max_prob=max_prob, max_len=max_len, seed=3)
+    r = env.rollout(6, break_when_any_done=False)
+    rho = r["hist_mask_rho"][:, 0].squeeze(-1)  # one draw per env (no resets in this rollout)
+    assert ks_uniform(rho, max_prob) < KS_CRIT_001 / n**0.5, ks_uniform(rho, max_prob)
+    mask = r["next", "hist_mask"]
+    check_trailing(mask, max_len)
+    lengths = mask.sum(-1)[mask.any(-1)]
+    assert lengths.numel() > 1000 and chi2_uniform(lengths, 1, max_len) < CHI2_CRIT_001[max_len - 1]
+
+
+@pytest.mark.parametrize("length", [(1, 4), (2, 3)])
+def test_blackout_length_is_uniform(length):
+    lo, hi = length
+    env = make_env((1000,), None, h=4, max_prob=0.0, max_len=1, blackout=dict(prob=0.2, length=length, seed=5))
+    r = env.rollout(12, break_when_any_done=False)
+    prev_left = r["hist_mask_blackout_left"].squeeze(-1)
+    start = r["next", "hist_mask_dropped"][..., -1] & (prev_left == 0)
+    lengths = r["next", "hist_mask_blackout_left"].squeeze(-1)[start] + 1
+    assert lengths.numel() > 500 and chi2_uniform(lengths, lo, hi) < CHI2_CRIT_001[hi - lo]
+
+
 def test_seed_determinism_and_switch():
     sched = schedules((4,), 20, 0.2)
 
@@ -380,10 +435,8 @@ def test_g1_noise_ranges():
     assert hw.shape == (154,) and sum(d for _, d, _ in G1_POLICY_NOISE_TERMS) == 154
     assert (hw[:58] == 0).all() and (hw[58:64] == 0.05).all() and (hw[64:67] == 0.2).all()
     assert (hw[67:96] == 0.01).all() and (hw[96:125] == 0.5).all() and (hw[125:] == 0).all()
-    try:  # cross-check with the env's own table when that module is importable
-        from robodreamer.envs.g1_tracking import policy_noise_scale
-    except ImportError:
-        return
+    from robodreamer.envs.g1_tracking import policy_noise_scale  # the env's own table agrees
+
     assert torch.equal(policy_noise_scale().float(), hw)
 
 
