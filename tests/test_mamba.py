@@ -118,13 +118,24 @@ def test_warm_start_from_window_state():
     assert _rel(cont, full[:, 7:]) < 1e-5
 
 
-def test_state_shapes():
-    m = M.Mamba(32, n_layers=3, d_state=8, d_conv=4)
+def test_state_shapes_and_values_with_leading_dims():
+    m = _model(32, layers=3, d_state=8, d_conv=4)
     st = m.init_state((2, 5))
     assert len(st) == 3
     assert st[0].conv_state.shape == (2, 5, 32, 3) and st[0].ssm_state.shape == (2, 5, 32, 8)
-    y, st2 = m.step(torch.randn(2, 5, 32), st)
-    assert y.shape == (2, 5, 32) and st2[2].ssm_state.shape == (2, 5, 32, 8)
+    assert all(not s.conv_state.any() and not s.ssm_state.any() for s in st)  # zero state
+    x = torch.randn(2, 5, 32)
+    with torch.no_grad():
+        y, st2 = m.step(x, st)
+        # one step from the zero state = a length-1 sequence through the reference scan
+        torch.testing.assert_close(y, m(x.unsqueeze(-2), scan="reference")[..., 0, :], atol=1e-5, rtol=1e-5)
+        # leading dims (2, 5) are the flat batch of 10, state included
+        y_flat, st_flat = m.step(x.reshape(10, 32), m.init_state(10))
+    torch.testing.assert_close(y, y_flat.reshape(2, 5, 32))
+    for a, b in zip(st2, st_flat):
+        assert a.ssm_state.shape == (2, 5, 32, 8) and a.ssm_state.abs().sum() > 0
+        torch.testing.assert_close(a.ssm_state, b.ssm_state.reshape(2, 5, 32, 8))
+        torch.testing.assert_close(a.conv_state, b.conv_state.reshape(2, 5, 32, 3))
 
 
 @pytest.mark.parametrize("scan", ["fast", "reference"])

@@ -212,7 +212,12 @@ def test_deterministic_module_keys():
     tmod = make_policy_module(t, in_keys=[K.TEACHER_WINDOW, K.TEACHER_WINDOW_VALID])
     ttd = TensorDict({K.TEACHER_WINDOW: torch.randn(4, L, 440), K.TEACHER_WINDOW_VALID: torch.ones(4, L, dtype=bool)},
                      batch_size=[4])
-    assert tmod(ttd)[K.ACTION].shape == (4, 29)
+    out = tmod(ttd)
+    assert out[K.ACTION].shape == (4, 29)
+    with torch.no_grad():  # the unmasked teacher: its last-slot action mean on the clean window
+        seq, pred = t(ttd[K.TEACHER_WINDOW], ttd[K.TEACHER_WINDOW_VALID])
+    torch.testing.assert_close(out[K.ACTION], seq[..., -1, :])
+    torch.testing.assert_close(out[K.PRED_NEXT_OBS], pred)
 
 
 def test_ppo_actor_log_prob_shape_and_recompute():
@@ -264,7 +269,8 @@ def test_critic():
 
 
 def test_benchmark_quick_smoke(tmp_path):
-    from robodreamer.benchmarks.policy_bench import run
+    from robodreamer.benchmarks.policy_bench import policy_macs, run
+    from robodreamer.modules.backbones import param_count
 
     path = tmp_path / "b.json"
     recs = run(str(path), quick=True, backbones=("mamba", "gru"), roles=("student",), include_fallback=False,
@@ -277,7 +283,18 @@ def test_benchmark_quick_smoke(tmp_path):
             for k in ("name", "params", "flops", "latency_b1_ms", "throughput_b256", "fwd_bwd_s"):
                 assert k in r
             assert r["latency_b1_ms"] > 0 and r["throughput_b256"] > 0 and r["flops"] > 0
-    assert any(r["kind"] == "target" for r in recs)
+    by_name = {r["name"]: r for r in recs}
+    # the known sizes: the backbone table of docs/mamba_performance.md and 2 x the analytic MACs
+    assert by_name["mamba_student"]["backbone_params"] == 116_864 and by_name["gru_student"]["backbone_params"] == 117_117
+    for bb in ("mamba", "gru"):
+        pol = TemporalPolicy(154, 29, backbone=bb, role="student", window=35)
+        assert by_name[f"{bb}_student"]["params"] == param_count(pol)
+        assert by_name[f"{bb}_student"]["flops"] == 2 * policy_macs(pol)
+    # the recurrent step is the same model on one token: same parameters, 1/35 of the window's FLOPs
+    step, full = by_name["mamba_student_step"], by_name["mamba_student"]
+    assert step["params"] == full["params"] and step["flops"] * 35 == full["flops"]
+    targets = [r for r in recs if r["kind"] == "target"]
+    assert targets and all(isinstance(r["passed"], bool) and r["value"] > 0 for r in targets)
 
 
 def test_training_update_benchmark_uses_the_cpu_preset_sizes():
