@@ -33,7 +33,7 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     clip = args.clip or DEFAULT_CLIP
     policies = {"pd_replay": PDReplayPolicy, "zero": ZeroPolicy}
     names = list(policies) if args.policy == "all" else [args.policy]
-    print(f"G1 tracking rollout: clip '{clip}', {args.num_envs} envs x 1 episode (<= {args.seconds:.0f} s), evaluation preset")
+    print(f"G1 tracking rollout: clip '{clip}', {args.num_envs} envs x 1 episode (<= {args.seconds:g} s), evaluation preset")
     results = {}
     for name in names:
         cfg = G1TrackingConfig.evaluation(num_envs=args.num_envs, seed=args.seed)

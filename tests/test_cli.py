@@ -14,11 +14,16 @@ def test_rollout_prints_metrics_and_writes_json(tmp_path, capsys):
     out = tmp_path / "r.json"
     assert main(["rollout", "--clip", "stand", "--num-envs", "2", "--seconds", "0.4", "--json", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "pd_replay" in text and "E_mpkpe" in text
+    assert "pd_replay" in text and "E_mpkpe" in text and "(<= 0.4 s)" in text
     res = json.loads(out.read_text())["results"]
     assert set(res) == {"pd_replay", "zero"}
-    for r in res.values():
-        assert 0 < r["episode_length"] <= 20 and np.isfinite(r["mpkpe_mm"])
+    for name, r in res.items():
+        # 0.4 s at 50 Hz = 20 steps; standing still does not fall in that time
+        assert r["episode_length"] == 20.0 and r["success_rate"] == 1.0 and r["num_episodes"] == 2
+        assert 1.0 < r["mpkpe_mm"] < 100.0  # millimetres: a settling stand is off by centimetres, not metres
+        assert f"E_mpkpe {r['mpkpe_mm']:7.1f} mm" in text
+    # the stand reference is the default pose, so replaying it commands zero actions: the same rollout
+    assert res["pd_replay"]["mpkpe_mm"] == res["zero"]["mpkpe_mm"]
 
 
 def test_convert_and_inspect_motion(tmp_path, capsys):
@@ -27,9 +32,17 @@ def test_convert_and_inspect_motion(tmp_path, capsys):
     npz = tmp_path / "clip.npz"
     assert main(["convert-motion", str(csv), str(npz)]) == 0
     clip = load_motion(npz)
+    src = builtin_clip("squat")
     assert clip.fps == 50.0 and clip.joint_pos.shape[1] == 29
+    # 501 frames (10 s) at 50 Hz -> 300 at 30 fps (9.967 s) -> 499 on the 50 Hz grid, within the
+    # 30 fps interpolation error of the squat
+    assert src.num_frames == 501 and clip.num_frames == 499
+    np.testing.assert_allclose(clip.joint_pos, src.joint_pos[:499], atol=5e-3)
+    capsys.readouterr()
     assert main(["inspect-motion", str(npz)]) == 0
-    assert "fps" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "fps: 50   frames: 499   duration: 9.96 s" in out
+    assert "left_knee_joint             +0.669 .. +1.369" in out
 
 
 def test_bad_motion_file_gives_exit_code_2_and_one_line(tmp_path, capsys):
@@ -37,7 +50,7 @@ def test_bad_motion_file_gives_exit_code_2_and_one_line(tmp_path, capsys):
     np.savez(bad, joint_pos=np.zeros((10, 12)))
     assert main(["inspect-motion", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err and "Traceback" not in err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err and "bad.npz" in err
 
 
 def test_console_script_help_lists_subcommands():

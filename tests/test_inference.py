@@ -140,6 +140,18 @@ def test_refined_policy_matches_manual():
     env = make_env((2, 2), h=h)
     r = env.rollout(6, RefinedPolicy(pol, "hist", "hist_valid"), break_when_any_done=False)
     assert r["action"].shape == (2, 2, 6, 2)
+    # every executed action is the mean of a_{t-1}, a_t, a_{t+1} over the valid ones of the shifted window
+    w, v = r["hist"].reshape(-1, h, 3), r["hist_valid"].reshape(-1, h)
+    w2 = torch.cat([w[:, 1:], torch.zeros(len(w), 1, 3)], 1)
+    v2 = torch.cat([v[:, 1:], torch.ones(len(w), 1, dtype=torch.bool)], 1)
+    m2 = torch.zeros_like(v2)
+    m2[:, -1] = True
+    with torch.no_grad():
+        a = pol(w2, v2, m2)[0][:, -3:]
+    keep = v2[:, -3:].unsqueeze(-1).float()
+    expected = (a * keep).sum(1) / keep.sum(1)
+    torch.testing.assert_close(r["action"].reshape(-1, 2), expected, rtol=0, atol=1e-6)
+    assert (v2[:, -3:].sum(-1) < 3).any() and (v2[:, -3:].sum(-1) == 3).any()  # both cases occur
     with pytest.raises(ValueError):
         RefinedPolicy(pol, "hist", "hist_valid")(TensorDict(hist=window[:, :2], hist_valid=valid[:, :2], batch_size=[4]))
 

@@ -214,8 +214,20 @@ def test_chunk_and_refine_modes_run_open_loop(student_ckpt):
     with torch.no_grad():
         expect = policy(win, valid, mask)[0][0, -3:].numpy()
     np.testing.assert_allclose(chunk[3:6], expect, atol=1e-5)
-    refine = _record(student_ckpt, "refine", states=states, seconds=12 * DT)
-    assert len(refine.records) == 12 and np.isfinite(np.stack([r.action for r in refine.records])).all()
+    refine = np.stack([r.action for r in _record(student_ckpt, "refine", states=states, seconds=12 * DT).records])
+    assert refine.shape == (12, 29)
+    # refine at step 3: the mean of a_2, a_3, a_4 read off [o_0 .. o_3, M] (the window shifted by one)
+    win = torch.zeros(1, H, 154)
+    valid = torch.zeros(1, H, dtype=torch.bool)
+    for j, s in enumerate(states[:4]):
+        win[0, H - 5 + j] = torch.from_numpy(s.policy_obs)
+    valid[0, H - 5:] = True
+    mask = torch.zeros(1, H, dtype=torch.bool)
+    mask[0, -1] = True
+    with torch.no_grad():
+        expect = policy(win, valid, mask)[0][0, -3:].mean(0).numpy()
+    np.testing.assert_allclose(refine[3], expect, atol=1e-5)
+    assert np.abs(refine[3] - chunk[3]).max() > 1e-4  # a different rule from chunking
 
 
 def test_bridge_stub_names_the_extra(monkeypatch):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import importlib.util
+import json
 
 import pytest
 import torch
@@ -68,6 +69,10 @@ def test_ray_collector_trains_and_ships_weights(local_ray, monkeypatch):
         assert b1.batch_size == (2, 2, cfg.steps_per_env)
         torch.testing.assert_close(b1[keys.LOC], loc(old, b1), atol=1e-5, rtol=1e-5)
         assert not torch.allclose(b1[keys.TEACHER_OBS][0, :, 0], b1[keys.TEACHER_OBS][1, :, 0])  # seeded apart
+        # each remote collector returns consecutive steps: obs_{t+1} = next obs_t unless the episode ended
+        cont = ~b1["next", keys.DONE][..., :-1, :].expand(-1, -1, -1, b1[keys.TEACHER_OBS].shape[-1])
+        torch.testing.assert_close(b1[keys.TEACHER_OBS][..., 1:, :][cont], b1["next", keys.TEACHER_OBS][..., :-1, :][cont])
+        assert cont.any()
         # one training step (PPO + consistency) and the normaliser update, as train_teacher does
         compute_advantages(loss, b1)
         stats = ppo_update(loss, optim, b1, epochs=1, minibatches=2)
@@ -93,4 +98,7 @@ def test_train_teacher_with_ray_collector(local_ray, tmp_path, monkeypatch):
     summary = train_teacher(cfg, tmp_path)
     assert summary["iterations"] == 2 and summary["env_steps"] == 2 * cfg.num_envs * cfg.steps_per_env
     assert (tmp_path / "teacher.pt").is_file()
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]  # one log row per iteration, as the local collector gives
+    assert summary["collect_s"] == pytest.approx(sum(r["collect_s"] for r in rows))
     assert local_ray.is_initialized()  # a cluster the loop did not start is left running
