@@ -184,3 +184,33 @@ def test_cli_evaluate_rejects_bad_input(tmp_path, capsys):
     assert main(["evaluate", str(tmp_path / "missing.pt"), "--out", str(tmp_path)]) == 2
     assert "no checkpoint" in capsys.readouterr().err
     assert main(["evaluate", "--out", str(tmp_path)]) == 2
+
+
+def test_success_rate_on_an_episode_scripted_to_fall():
+    """Env 0 is laid flat on the floor before its 6th step (a fall: the anchor terms fire), the
+    others stand still through the 20-step episode: success rate 2/3, lengths 6, 20, 20."""
+    from robodreamer import keys
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.envs.mdp.terminations import TerminationConfig
+    from robodreamer.evaluation.rollout import evaluate_policy
+
+    env = G1TrackingEnv(G1TrackingConfig(num_envs=3, terminations=TerminationConfig(episode_length_s=0.4)), "stand")
+    calls = []
+
+    def policy(td):
+        calls.append(1)
+        if len(calls) == 6:  # script the fall of env 0
+            env.physics.qpos[0, 2] = 0.15
+            env.physics.qpos[0, 3:7] = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]
+            env.mark_state_edited()
+        return td.set(keys.ACTION, torch.zeros(3, 29))
+
+    try:
+        assert env.cfg.max_episode_steps == 20
+        stats = evaluate_policy(env, policy)
+    finally:
+        env.close()
+    assert stats.per_episode["success"] == [0.0, 1.0, 1.0]
+    assert stats.per_episode["episode_length"] == [6.0, 20.0, 20.0]
+    assert stats.success_rate == pytest.approx(2 / 3)
+    assert stats.episode_length == pytest.approx(46 / 3)
