@@ -4,6 +4,7 @@ Each ONNX export takes a few seconds (torch.export + ONNX translation), so every
 exported once per module (``_exported``) and shared by the tests that need it.
 """
 
+import importlib
 import json
 import math
 
@@ -20,7 +21,18 @@ from robodreamer.training.config import StudentConfig, TeacherConfig
 from robodreamer.training.student import make_student_policy
 from robodreamer.training.teacher import make_teacher_policy
 
-ort = pytest.importorskip("onnxruntime")
+def _missing(name: str) -> bool:
+    try:
+        importlib.import_module(name)
+    except ImportError:
+        return True
+    return False
+
+
+ONNX_MISSING = [m for m in ("onnx", "onnxruntime", "onnxscript") if _missing(m)]
+needs_onnx = pytest.mark.skipif(bool(ONNX_MISSING), reason=f"{', '.join(ONNX_MISSING)} not installed: pip install 'robodreamer[export]'")
+FORMATS = [pytest.param("onnx", marks=needs_onnx), "torchscript"]  # TorchScript needs no extra: it always runs
+ort = None if "onnxruntime" in ONNX_MISSING else importlib.import_module("onnxruntime")
 H = 8
 
 
@@ -59,6 +71,9 @@ def ckpts(tmp_path_factory):
         "student_mamba": _save(d / "student_mamba.pt", "student", "mamba", 1),
         "student_mlp": _save(d / "student_mlp.pt", "student", "mlp", 2),
         "teacher_mamba": _save(d / "teacher_mamba.pt", "teacher", "mamba", 3),
+        "student_gru": _save(d / "student_gru.pt", "student", "gru", 4),
+        "student_lstm": _save(d / "student_lstm.pt", "student", "lstm", 5),
+        "student_transformer": _save(d / "student_transformer.pt", "student", "transformer", 6),
     }
 
 
@@ -112,8 +127,9 @@ def _run_windowed(path, fmt, window, valid, mask):
         return module(window, valid.float(), mask.float()).numpy()
 
 
-@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
-@pytest.mark.parametrize("name", ["student_mamba", "student_mlp", "teacher_mamba"])
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("name", ["student_mamba", "student_mlp", "teacher_mamba", "student_gru", "student_lstm",
+                                  "student_transformer"])
 def test_windowed_export_matches_pytorch(ckpts, exported, name, fmt):
     path = exported(name, fmt)
     D = 154 if name.startswith("student") else 440
@@ -129,6 +145,7 @@ def test_windowed_export_matches_pytorch(ckpts, exported, name, fmt):
         np.testing.assert_allclose(_run_windowed(path, fmt, w, v, m), _reference(ckpts[name], w, v, m), atol=1e-5, rtol=1e-5)
 
 
+@needs_onnx
 def test_masks_and_validity_change_the_exported_output(exported):
     """The [M] token and the validity mask are really inside the ONNX graph."""
     path = exported("student_mamba", "onnx")
@@ -141,7 +158,7 @@ def test_masks_and_validity_change_the_exported_output(exported):
     assert np.abs(all_valid[2, -1] - base[2, -1]).max() > 1e-3  # row 2 had only its last slot valid
 
 
-@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+@pytest.mark.parametrize("fmt", FORMATS)
 def test_recurrent_export_carries_state_like_pytorch(ckpts, exported, fmt):
     path = exported("student_mamba", fmt, "recurrent")
     meta = read_metadata(path)
@@ -175,8 +192,10 @@ def test_recurrent_export_carries_state_like_pytorch(ckpts, exported, fmt):
     np.testing.assert_allclose(flat_out, flat_ref, atol=1e-5, rtol=1e-5)
 
 
+@needs_onnx
 def test_metadata_sidecar_and_embedded(ckpts, exported):
-    onnx = pytest.importorskip("onnx")
+    import onnx
+
     path = exported("student_mamba", "onnx")
     side = json.loads((path.parent / (path.name + ".json")).read_text())
     model = onnx.load(str(path))
@@ -200,6 +219,7 @@ def test_metadata_sidecar_and_embedded(ckpts, exported):
     assert sum(t["dim"] for t in meta["observation"]["terms"]) == 440
 
 
+@needs_onnx
 def test_runner_on_exported_models_matches_checkpoint(ckpts, exported):
     """The runner's inference modes give the same actions on an ONNX export as on the checkpoint."""
     g = np.random.default_rng(0)
