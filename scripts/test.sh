@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Quick start, command 2: set up a venv with the test extras and run the test suite.
+# -rs lists every skipped test with its reason; ROBODREAMER_REQUIRE_ALL_TESTS=1 (set by .ci/run)
+# turns a skip into a failure (tests/conftest.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup_venv.sh "${VENV_DIR:-.venv}" test
 set +e
-python -m pytest -q "$@"
+python -m pytest -q -rs "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then echo "pytest collected no tests"; exit 1; fi

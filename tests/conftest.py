@@ -1,0 +1,41 @@
+"""Suite-wide pytest hooks.
+
+``ROBODREAMER_REQUIRE_ALL_TESTS=1`` (set by ``.ci/run``, where every test extra is installed)
+turns every skipped test into a failure that names the skip's reason: a missing test
+dependency must not hide tests in CI. Locally, skips stay skips and ``scripts/test.sh``
+lists their reasons (``-rs``).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+REQUIRE_ALL_ENV = "ROBODREAMER_REQUIRE_ALL_TESTS"
+
+
+def _skip_reason(report) -> str:
+    if isinstance(report.longrepr, tuple):  # (path, line, "Skipped: reason")
+        return str(report.longrepr[2]).removeprefix("Skipped: ")
+    return str(report.longrepr)
+
+
+def _fail_if_required(report) -> None:
+    if os.environ.get(REQUIRE_ALL_ENV) == "1" and report.skipped and not hasattr(report, "wasxfail"):
+        reason = _skip_reason(report)
+        report.outcome = "failed"
+        report.longrepr = f"skipped although {REQUIRE_ALL_ENV}=1 (every test extra should be installed): {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_if_required(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    """A whole module skipped at import (``pytest.importorskip`` at module level) too."""
+    outcome = yield
+    _fail_if_required(outcome.get_result())
