@@ -36,6 +36,29 @@ def _rel(a, b):
 def test_native_kernel_builds_here():
     # this machine has a compiler and ninja: the fast path must be the native kernel
     assert NATIVE, M.native_status()
+    assert M._get_native() is torch.ops.robodreamer_ssm
+    # ... and no-grad inference of the stack goes through it (one native call), not the fallback
+    m = _model(16, layers=1, d_state=4)
+    with torch.no_grad():
+        assert m._use_stack("fast", torch.zeros(1, 3, 16))
+        x = torch.randn(2, 7, 16)
+        assert _rel(m(x), m(x, scan="reference")) < 1e-5
+
+
+def test_kernel_source_is_a_packaged_file():
+    """The C++ lives in its own file (compiler errors point at its lines) that the wheel ships."""
+    import fnmatch
+    from pathlib import Path
+
+    tomllib = pytest.importorskip("tomllib", reason="tomllib needs Python >= 3.11")
+    src = Path(M._NATIVE_SOURCE)
+    assert src.is_file() and src.suffix == ".cpp" and "TORCH_LIBRARY(robodreamer_ssm, m)" in src.read_text()
+    pkg_dir = Path(M.__file__).parent
+    root = pkg_dir.parent.parent
+    data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    rel = src.relative_to(pkg_dir).as_posix()
+    assert any(fnmatch.fnmatch(rel, pattern) for pattern in data["robodreamer.modules"]), (rel, data)
+    assert "_NATIVE_SRC" not in vars(M)  # no second copy inside the Python module
 
 
 @pytest.mark.parametrize("scan", FAST_SCANS)
