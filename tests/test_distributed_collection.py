@@ -139,3 +139,20 @@ def test_cli_dispatches_collector_benchmark(monkeypatch):
     monkeypatch.setattr(bench, "run", lambda **kw: seen.update(kw))
     assert main(["benchmark", "collector", "--workers", "4", "--num-envs", "32", "--batch-steps", "12", "--repeats", "2"]) == 0
     assert (seen["workers"], seen["num_envs"], seen["steps"], seen["repeats"]) == (4, 32, 12, 2)
+
+
+def test_weight_sync_uses_schemes_and_no_updater_subclass_of_ours():
+    """The filtered TorchRL deprecation warnings are about TorchRL's own classes only: no
+    RoboDreamer class subclasses WeightUpdaterBase (its warning would not be filtered)."""
+    import robodreamer.collectors  # noqa: F401  (imports torchrl.collectors and our collector code)
+    import robodreamer.collectors.distributed  # noqa: F401
+    from torchrl.collectors.weight_update import WeightUpdaterBase
+
+    def subclasses(cls):
+        for sub in cls.__subclasses__():
+            yield sub
+            yield from subclasses(sub)
+
+    found = list(subclasses(WeightUpdaterBase))
+    assert {c.__name__ for c in found} >= {"VanillaWeightUpdater", "MultiProcessedWeightUpdater"}
+    assert all(c.__module__.startswith("torchrl.") for c in found), [f"{c.__module__}.{c.__name__}" for c in found]
