@@ -304,8 +304,11 @@ def test_consistency_gradient_and_single_backbone_pass():
     policy.calls = 0
     out2 = other(flat)
     assert policy.calls == 2 and torch.allclose(out2["loss_consistency"], out["loss_consistency"].detach(), atol=1e-6)
-    # lambda = 0: no term
+    # lambda = 0: no term; lambda_cons set later is the consistency module's coefficient
     assert TeacherLoss(actor, critic, lambda_cons=0.0)(flat)["loss_consistency"].item() == 0.0
+    loss.lambda_cons = 3.0
+    assert loss.consistency.coeff == 3.0
+    torch.testing.assert_close(loss(flat)["loss_consistency"], 3.0 * out["consistency"], atol=1e-6, rtol=1e-5)
 
 
 def test_compute_advantages_before_flattening():
@@ -427,6 +430,13 @@ def test_distillation_consistency_and_gradients():
     exp = consistency_loss(pred, td[keys.TEACHER_WINDOW], td[keys.TEACHER_WINDOW_VALID], td["next", keys.TEACHER_OBS],
                            ~td["next", keys.DONE])
     assert torch.allclose(out["consistency"], exp) and torch.allclose(out["loss_consistency"], 0.5 * exp)
+    # lambda_cons is the consistency module's coefficient: setting it rescales the term
+    assert loss.lambda_cons == 0.5 == loss.consistency.coeff
+    loss.lambda_cons = 2
+    assert loss.consistency.coeff == 2.0 and isinstance(loss.lambda_cons, float)
+    with torch.no_grad():
+        torch.testing.assert_close(loss(td.clone())["loss_consistency"], 2.0 * exp)
+    loss.lambda_cons = 0.5
     total_loss(out).backward()
     assert policy.action_head.weight.grad.abs().sum() > 0 and policy.obs_head.weight.grad.abs().sum() > 0
     assert policy.mask_token.grad.abs().sum() > 0  # the masked last slot is supervised

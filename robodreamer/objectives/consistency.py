@@ -252,3 +252,18 @@ class ConsistencyLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         value = self.value(tensordict, self.predict(tensordict))
         return TensorDict({"loss_consistency": self.coeff * value, "consistency": value.detach()})
+
+
+def _get_lambda_cons(loss) -> float:
+    return loss.consistency.coeff
+
+
+def _set_lambda_cons(loss, value: float) -> None:
+    loss.consistency.coeff = float(value)
+
+
+#: The ``lambda_cons`` attribute of the losses that own a ``consistency`` ConsistencyLoss
+#: (TeacherLoss, DistillationLoss): the weight is that module's ``coeff``, so setting it (e.g.
+#: from a schedule) changes the term that uses it, and there is one number to keep.
+lambda_cons_property = property(_get_lambda_cons, _set_lambda_cons,
+                                doc="Weight of the consistency term (the ``consistency`` module's ``coeff``).")

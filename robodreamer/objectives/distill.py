@@ -28,7 +28,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from robodreamer import keys
-from robodreamer.objectives.consistency import ConsistencyLoss, masked_mean
+from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property, masked_mean
 
 __all__ = ["DistillationLoss", "TEACHER_ACTION_WINDOW", "TEACHER_ACTION_WINDOW_VALID"]
 
@@ -92,13 +92,7 @@ class DistillationLoss(LossModule):
         consistency.coeff = float(lambda_cons)
         self.consistency = consistency
 
-    @property
-    def lambda_cons(self) -> float:
-        return self.consistency.coeff
-
-    @lambda_cons.setter
-    def lambda_cons(self, value: float) -> None:
-        self.consistency.coeff = float(value)
+    lambda_cons = lambda_cons_property
 
     @property
     def in_keys(self):

@@ -26,7 +26,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.utils import ValueEstimators
 
 from robodreamer import keys
-from robodreamer.objectives.consistency import ConsistencyLoss
+from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property
 from robodreamer.objectives.lr_schedule import KLAdaptiveLR, gaussian_kl
 
 __all__ = ["TeacherLoss", "compute_advantages", "ppo_update", "minibatch_update", "policy_kl", "total_loss"]
@@ -117,13 +117,7 @@ class TeacherLoss(ClipPPOLoss):
         self.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
         self.__dict__["_actor_outputs"] = None
 
-    @property
-    def lambda_cons(self) -> float:
-        return self.consistency.coeff
-
-    @lambda_cons.setter
-    def lambda_cons(self, value: float) -> None:
-        self.consistency.coeff = float(value)
+    lambda_cons = lambda_cons_property
 
     def _set_in_keys(self):
         super()._set_in_keys()

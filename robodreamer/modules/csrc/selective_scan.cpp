@@ -408,6 +408,32 @@ inline const T* conv_src(CView<T> x, const T* srow, int64_t b, int64_t idx, int6
   return idx >= 0 ? x.row(b, idx) : (srow ? srow + (K1 + idx) * D : nullptr);
 }
 
+// Row b of `state` (B, D, K-1) transposed into sbuf (K-1, D), the layout conv_src reads;
+// nullptr without a state.
+template <typename T>
+inline const T* conv_state_rows(const T* state, int64_t b, int64_t D, int64_t K1, std::vector<T>& sbuf) {
+  if (!state) return nullptr;
+  for (int64_t d = 0; d < D; ++d)
+    for (int64_t i = 0; i < K1; ++i) sbuf[i * D + d] = state[(b * D + d) * K1 + i];
+  return sbuf.data();
+}
+
+// pre[d] for one (b, t), before SiLU and mask: the forward writes it, the backward recomputes
+// it (instead of storing (B, L, D) pre-activations). wT is the weight transposed to (K, D).
+template <typename T>
+RD_INLINE void conv_pre(CView<T> x, const T* srow, const T* wT, const T* bias, int64_t b, int64_t t,
+                        int64_t D, int64_t K, T* __restrict o) {
+  const int64_t K1 = K - 1;
+  for (int64_t d = 0; d < D; ++d) o[d] = bias[d];
+  for (int64_t k = 0; k < K; ++k) {
+    const T* __restrict src = conv_src(x, srow, b, t - K1 + k, D, K1);
+    if (!src) continue;
+    const T* __restrict wk = wT + k * D;
+#pragma omp simd
+    for (int64_t d = 0; d < D; ++d) o[d] += wk[d] * src[d];
+  }
+}
+
 template <typename T>
 void conv_fwd_kernel(int64_t Bsz, int64_t L, int64_t D, int64_t K, CView<T> x, const T* w,
                      const T* bias, const T* mask, const T* state, T* out, T* new_state) {
@@ -419,22 +445,10 @@ void conv_fwd_kernel(int64_t Bsz, int64_t L, int64_t D, int64_t K, CView<T> x, c
   at::parallel_for(0, Bsz, grain, [&](int64_t beg, int64_t end) {
     std::vector<T> sbuf(state ? K1 * D : 0);
     for (int64_t b = beg; b < end; ++b) {
-      const T* srow = nullptr;
-      if (state) {  // (D, K-1) -> (K-1, D)
-        for (int64_t d = 0; d < D; ++d)
-          for (int64_t i = 0; i < K1; ++i) sbuf[i * D + d] = state[(b * D + d) * K1 + i];
-        srow = sbuf.data();
-      }
+      const T* srow = conv_state_rows(state, b, D, K1, sbuf);
       for (int64_t t = 0; t < L; ++t) {
         T* __restrict o = out + (b * L + t) * D;
-        for (int64_t d = 0; d < D; ++d) o[d] = bias[d];
-        for (int64_t k = 0; k < K; ++k) {
-          const T* __restrict src = conv_src(x, srow, b, t - K1 + k, D, K1);
-          if (!src) continue;
-          const T* __restrict wk = wT.data() + k * D;
-#pragma omp simd
-          for (int64_t d = 0; d < D; ++d) o[d] += wk[d] * src[d];
-        }
+        conv_pre(x, srow, wT.data(), bias, b, t, D, K, o);
         const T m = mask ? mask[b * L + t] : T(1);
 #pragma omp simd
         for (int64_t d = 0; d < D; ++d) { T p = o[d]; o[d] = p * rd_sigmoid(p) * m; }
@@ -467,22 +481,10 @@ void conv_bwd_kernel(int64_t Bsz, int64_t L, int64_t D, int64_t K, CView<T> x, c
       T* gb_acc = gw_acc + K * D;
       const int64_t b_beg = Bsz * c / nchunks, b_end = Bsz * (c + 1) / nchunks;
       for (int64_t b = b_beg; b < b_end; ++b) {
-        const T* srow = nullptr;
-        if (state) {
-          for (int64_t d = 0; d < D; ++d)
-            for (int64_t i = 0; i < K1; ++i) sbuf[i * D + d] = state[(b * D + d) * K1 + i];
-          srow = sbuf.data();
-        }
+        const T* srow = conv_state_rows(state, b, D, K1, sbuf);
         for (int64_t t = 0; t < L; ++t) {
           T* __restrict g = gp.data() + t * D;
-          for (int64_t d = 0; d < D; ++d) g[d] = bias[d];
-          for (int64_t k = 0; k < K; ++k) {
-            const T* __restrict src = conv_src(x, srow, b, t - K1 + k, D, K1);
-            if (!src) continue;
-            const T* __restrict wk = wT.data() + k * D;
-#pragma omp simd
-            for (int64_t d = 0; d < D; ++d) g[d] += wk[d] * src[d];
-          }
+          conv_pre(x, srow, wT.data(), bias, b, t, D, K, g);
           const T m = mask ? mask[b * L + t] : T(1);
           const T* __restrict go = gout + (b * L + t) * D;
 #pragma omp simd
