@@ -256,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verbose", action="store_true")
     p.set_defaults(func=_cmd_rollout)
 
+    # Each subpackage registers its own subcommands (motion: convert/inspect-motion, deploy:
+    # export/play) so that `python -m robodreamer.motion` can reuse them; the two add_commands
+    # share argparse's shape, not logic: their arguments and handlers differ.
     from robodreamer.motion.cli import add_commands as add_motion_commands
     from robodreamer.deploy.cli import add_commands as add_deploy_commands
 

@@ -20,7 +20,7 @@ from torchrl.envs import TransformedEnv, check_env_specs
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from helpers import LastLocScale
+from helpers import LastLocScale, TinyTemporal
 
 from robodreamer import keys
 from robodreamer.collectors import (
@@ -41,30 +41,8 @@ STUDENT_IN = [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_M
 TEACHER_IN = [keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID]
 
 
-class TinyTemporal(nn.Module):
-    """Causal stand-in for TemporalPolicy: [M] substitution + GRU + action / observation heads."""
-
-    def __init__(self, obs_dim, act_dim=A, pred_dim=D_POL, hidden=16):
-        super().__init__()
-        self.inp = nn.Linear(obs_dim, hidden)
-        self.mask_token = nn.Parameter(torch.zeros(hidden))
-        self.gru = nn.GRU(hidden, hidden, batch_first=True)
-        self.action_head = nn.Linear(hidden, act_dim)
-        self.obs_head = nn.Linear(hidden, pred_dim)
-
-    def forward(self, window, valid, mask=None):
-        lead, (n, d) = window.shape[:-2], window.shape[-2:]
-        x = window.reshape(-1, n, d)
-        tok = self.inp(x)
-        if mask is not None:
-            m = mask.reshape(-1, n, 1)
-            tok = torch.where(m, self.mask_token.expand_as(tok), self.inp(x * ~m))
-        h, _ = self.gru(tok * valid.reshape(-1, n, 1).to(tok.dtype))
-        return 0.1 * self.action_head(h).reshape(*lead, n, -1), self.obs_head(h).reshape(*lead, n, -1)
-
-
 def make_actor(obs_dim, in_keys):
-    backbone = TensorDictModule(TinyTemporal(obs_dim), in_keys=in_keys, out_keys=[keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS])
+    backbone = TensorDictModule(TinyTemporal(obs_dim, A, D_POL, action_scale=0.1), in_keys=in_keys, out_keys=[keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS])
     head = TensorDictModule(LastLocScale(A, 0.1), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
     return ProbabilisticActor(
         TensorDictSequential(backbone, head), in_keys=[keys.LOC, keys.SCALE],

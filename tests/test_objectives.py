@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-from helpers import LastLocScale
+from helpers import LastLocScale, TinyTemporal
 
 from robodreamer import keys
 from robodreamer.objectives import (
@@ -39,29 +39,9 @@ D_TOK, P, A, D_PRIV, L = 12, 5, 3, 7, 4  # teacher token, prediction, action, pr
 # --------------------------------------------------------------------------------------
 # stand-in modules
 # --------------------------------------------------------------------------------------
-class TinyTemporal(nn.Module):
-    """Causal stand-in for TemporalPolicy: [M] substitution + GRU + two heads."""
-
-    def __init__(self, obs_dim=D_TOK, act_dim=A, pred_dim=P, hidden=16):
-        super().__init__()
-        self.inp = nn.Linear(obs_dim, hidden)
-        self.mask_token = nn.Parameter(torch.zeros(hidden))
-        self.gru = nn.GRU(hidden, hidden, batch_first=True)
-        self.action_head = nn.Linear(hidden, act_dim)
-        self.obs_head = nn.Linear(hidden, pred_dim)
-        self.calls = 0
-
-    def forward(self, window, valid, mask=None):
-        self.calls += 1
-        lead, (n, d) = window.shape[:-2], window.shape[-2:]
-        x = window.reshape(-1, n, d)
-        v = valid.reshape(-1, n, 1).to(x.dtype)
-        tok = self.inp(x)
-        if mask is not None:
-            m = mask.reshape(-1, n, 1)
-            tok = torch.where(m, self.mask_token.expand_as(tok), self.inp(x * ~m))
-        h, _ = self.gru(tok * v)
-        return self.action_head(h).reshape(*lead, n, -1), self.obs_head(h).reshape(*lead, n, -1)
+def tiny_temporal() -> TinyTemporal:
+    """The causal stand-in at this file's sizes (teacher tokens in, A actions and P predictions out)."""
+    return TinyTemporal(D_TOK, A, P)
 
 
 def make_actor(policy, in_keys=(keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID)):
@@ -180,9 +160,9 @@ def test_consistency_zero_when_perfect_and_alignment():
 
 
 def test_consistency_loss_module():
-    policy = TinyTemporal()
+    policy = tiny_temporal()
     module = TensorDictModule(policy, [keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID], [keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS])
-    actor, _ = make_actor(TinyTemporal())
+    actor, _ = make_actor(tiny_temporal())
     td = make_batch(actor).reshape(-1)
     loss = ConsistencyLoss(module, coeff=2.0)
     out = loss(td)
@@ -246,7 +226,7 @@ def test_kl_adaptive_lr_rule():
 # --------------------------------------------------------------------------------------
 def make_teacher_loss(**kw):
     torch.manual_seed(0)
-    policy = TinyTemporal()
+    policy = tiny_temporal()
     actor, backbone = make_actor(policy)
     critic = make_critic()
     return TeacherLoss(actor, critic, **kw), actor, critic, policy, backbone
@@ -417,7 +397,7 @@ def test_distillation_zero_when_student_equals_teacher():
 
 def test_distillation_consistency_and_gradients():
     torch.manual_seed(0)
-    policy = TinyTemporal()
+    policy = tiny_temporal()
     student = TensorDictModule(
         policy, [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK],
         [keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS],
@@ -524,7 +504,7 @@ def three_step_batch(last_terminated: bool):
 
 
 def test_gae_time_out_bootstraps_and_termination_does_not():
-    actor, _ = make_actor(TinyTemporal())
+    actor, _ = make_actor(tiny_temporal())
     gamma, lmbda = 0.9, 0.8
     loss = TeacherLoss(actor, first_feature_critic(), gamma=gamma, lmbda=lmbda, advantage_normalization="none")
     timeout = compute_advantages(loss, three_step_batch(last_terminated=False), normalize=False)

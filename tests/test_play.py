@@ -198,34 +198,34 @@ def test_recurrent_equals_windowed_over_the_first_h_steps(student_ckpt, tmp_path
             np.testing.assert_allclose(other, plain, atol=1e-5, rtol=1e-5)
 
 
+def _shifted_window(states, masked: int):
+    """The h = 8 window of ``states`` (o_0 .. o_k, all valid) followed by ``masked`` valid [M]
+    slots: what chunking (k slots ahead) and refine (one slot ahead) feed the policy."""
+    win = torch.zeros(1, H, 154)
+    valid = torch.zeros(1, H, dtype=torch.bool)
+    first = H - masked - len(states)
+    for j, s in enumerate(states):
+        win[0, first + j] = torch.from_numpy(s.policy_obs)
+    valid[0, first:] = True
+    mask = torch.zeros(1, H, dtype=torch.bool)
+    mask[0, H - masked:] = True
+    return win, valid, mask
+
+
 def test_chunk_and_refine_modes_run_open_loop(student_ckpt):
     ep = _record(student_ckpt, "plain", seconds=12 * DT, seed=6)
     states = [r.state for r in ep.records] + [ep.final_state]
     chunk = np.stack([r.action for r in _record(student_ckpt, "chunk:3", states=states, seconds=12 * DT).records])
     policy, _, _ = load_policy(student_ckpt)
-    # step 3 starts a new chunk: its actions are the last 3 outputs of [o_1 .. o_3, M, M] (h = 8)
-    win = torch.zeros(1, H, 154)
-    valid = torch.zeros(1, H, dtype=torch.bool)
-    for j, s in enumerate(states[:4]):
-        win[0, H - 6 + j] = torch.from_numpy(s.policy_obs)
-    valid[0, H - 6:] = True
-    mask = torch.zeros(1, H, dtype=torch.bool)
-    mask[0, -2:] = True
+    # step 3 starts a new chunk: its actions are the last 3 outputs of [o_0 .. o_3, M, M]
     with torch.no_grad():
-        expect = policy(win, valid, mask)[0][0, -3:].numpy()
+        expect = policy(*_shifted_window(states[:4], masked=2))[0][0, -3:].numpy()
     np.testing.assert_allclose(chunk[3:6], expect, atol=1e-5)
     refine = np.stack([r.action for r in _record(student_ckpt, "refine", states=states, seconds=12 * DT).records])
     assert refine.shape == (12, 29)
     # refine at step 3: the mean of a_2, a_3, a_4 read off [o_0 .. o_3, M] (the window shifted by one)
-    win = torch.zeros(1, H, 154)
-    valid = torch.zeros(1, H, dtype=torch.bool)
-    for j, s in enumerate(states[:4]):
-        win[0, H - 5 + j] = torch.from_numpy(s.policy_obs)
-    valid[0, H - 5:] = True
-    mask = torch.zeros(1, H, dtype=torch.bool)
-    mask[0, -1] = True
     with torch.no_grad():
-        expect = policy(win, valid, mask)[0][0, -3:].mean(0).numpy()
+        expect = policy(*_shifted_window(states[:4], masked=1))[0][0, -3:].mean(0).numpy()
     np.testing.assert_allclose(refine[3], expect, atol=1e-5)
     assert np.abs(refine[3] - chunk[3]).max() > 1e-4  # a different rule from chunking
 

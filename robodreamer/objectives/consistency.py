@@ -254,6 +254,15 @@ class ConsistencyLoss(LossModule):
         return TensorDict({"loss_consistency": self.coeff * value, "consistency": value.detach()})
 
 
+def zero_consistency(td_out: TensorDictBase, device) -> TensorDictBase:
+    """Write the zero ``loss_consistency`` / ``consistency`` entries of a loss whose
+    ``lambda_cons`` is 0 (the prediction is then neither needed nor computed)."""
+    zero = torch.zeros((), device=device)
+    td_out.set("loss_consistency", zero)
+    td_out.set("consistency", zero)
+    return td_out
+
+
 def _get_lambda_cons(loss) -> float:
     return loss.consistency.coeff
 

@@ -28,7 +28,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from robodreamer import keys
-from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property, masked_mean
+from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property, masked_mean, zero_consistency
 
 __all__ = ["DistillationLoss", "TEACHER_ACTION_WINDOW", "TEACHER_ACTION_WINDOW_VALID"]
 
@@ -140,10 +140,7 @@ class DistillationLoss(LossModule):
         td_out = TensorDict({"loss_distill": masked_mean(err, weight)})
         coeff = self.consistency.coeff
         if coeff == 0.0:
-            zero = torch.zeros((), device=seq.device)
-            td_out.set("loss_consistency", zero)
-            td_out.set("consistency", zero)
-            return td_out
+            return zero_consistency(td_out, seq.device)
         pred = out.get(pred_key, None)
         if pred is None:
             raise KeyError(f"DistillationLoss: the student did not write {pred_key!r} (needed for lambda_cons > 0)")

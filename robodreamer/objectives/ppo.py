@@ -26,7 +26,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.utils import ValueEstimators
 
 from robodreamer import keys
-from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property
+from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property, zero_consistency
 from robodreamer.objectives.lr_schedule import KLAdaptiveLR, gaussian_kl
 
 __all__ = ["TeacherLoss", "compute_advantages", "ppo_update", "minibatch_update", "policy_kl", "total_loss"]
@@ -156,10 +156,7 @@ class TeacherLoss(ClipPPOLoss):
             td_out.set("kl_exact", _exact_kl(tensordict, actor_td))
         coeff = self.consistency.coeff
         if coeff == 0.0:
-            zero = torch.zeros((), device=td_out.device)
-            td_out.set("loss_consistency", zero)
-            td_out.set("consistency", zero)
-            return td_out
+            return zero_consistency(td_out, td_out.device)
         pred = None
         if self.share_actor_forward and actor_td is not None:
             pred = actor_td.get(pred_key, None)

@@ -150,6 +150,28 @@ template <typename T> struct ScanParams {
   }
 };
 
+// ---------------------------------------------------------------- selective scan, shared steps
+// The (N x wp) state block of channels d0 .. d0+w-1 of row b, read from h0 (B, D, N) and
+// zero-padded to wp lanes; all zeros without h0.
+template <typename T>
+RD_INLINE void load_state_block(const T* h0, int64_t b, int64_t D, int64_t N, int64_t d0, int64_t w, int64_t wp,
+                                T* __restrict h) {
+  for (int64_t n = 0; n < N; ++n)
+    for (int64_t j = 0; j < wp; ++j) h[n * wp + j] = (h0 && j < w) ? h0[(b * D + d0 + j) * N + n] : T(0);
+}
+
+// One time step of a channel block, before the state update: dt <- softplus(dt_pre),
+// du = dt u (the input of the state update) and y = D u (the skip term the C h sum adds to).
+template <typename T>
+RD_INLINE void step_inputs(const T* __restrict uu, const T* __restrict Dq, int64_t wp, T* __restrict dt,
+                           T* __restrict du, T* __restrict y) {
+#pragma omp simd
+  for (int64_t j = 0; j < wp; ++j) {
+    T s = rd_softplus(dt[j]);
+    dt[j] = s; du[j] = s * uu[j]; y[j] = Dq[j] * uu[j];
+  }
+}
+
 // ---------------------------------------------------------------- selective scan, forward
 // out[b,t,d] = (sum_n C[b,t,n] h[b,t,d,n] + D[d] u[b,t,d]) * silu(z[b,t,d]),
 // h[t] = exp(dt A) h[t-1] + dt B[t] u[t], dt = softplus(dt_low[b,t,:] . Wdt[d,:] + bias[d]).
@@ -170,9 +192,7 @@ void scan_fwd_kernel(int64_t Bsz, int64_t L, const ScanParams<T>& P, CView<T> u,
     T* __restrict zz = y + CH;
     for (int64_t task = beg; task < end; ++task) {
       const int64_t b = task / nch, d0 = (task % nch) * CH, w = std::min(CH, D - d0), wp = round16(w);
-      for (int64_t n = 0; n < N; ++n)
-        for (int64_t j = 0; j < wp; ++j)
-          h[n * wp + j] = (h0 && j < w) ? h0[(b * D + d0 + j) * N + n] : T(0);
+      load_state_block(h0, b, D, N, d0, w, wp, h);
       const T* __restrict Dq = P.Dv + d0;
       for (int64_t t = 0; t < L; ++t) {
         const T* up = u.row(b, t) + d0;
@@ -180,11 +200,7 @@ void scan_fwd_kernel(int64_t Bsz, int64_t L, const ScanParams<T>& P, CView<T> u,
         for (int64_t j = 0; j < w; ++j) { uu[j] = up[j]; zz[j] = zp[j]; }
         for (int64_t j = w; j < wp; ++j) { uu[j] = T(0); zz[j] = T(0); }
         P.delta_pre(low.row(b, t), d0, wp, dt);
-#pragma omp simd
-        for (int64_t j = 0; j < wp; ++j) {
-          T s = rd_softplus(dt[j]);
-          dt[j] = s; du[j] = s * uu[j]; y[j] = Dq[j] * uu[j];
-        }
+        step_inputs(uu, Dq, wp, dt, du, y);
         const T* Bt = Bm.row(b, t);
         const T* Ct = Cm.row(b, t);
         for (int64_t n = 0; n < N; ++n) {
@@ -243,15 +259,16 @@ void scan_bwd_kernel(int64_t Bsz, int64_t L, const ScanParams<T>& P, CView<T> u,
         }
         for (int64_t ci = 0; ci < nch; ++ci) {
           const int64_t d0 = ci * CH, w = std::min(CH, D - d0), wp = round16(w);
-          for (int64_t n = 0; n < N; ++n)
-            for (int64_t j = 0; j < wp; ++j)
-              h0l[n * wp + j] = (h0 && j < w) ? h0[(b * D + d0 + j) * N + n] : T(0);
+          load_state_block(h0, b, D, N, d0, w, wp, h0l.data());
           const T* __restrict Dq = P.Dv + d0;
           T* ubuf = tb.data();         // u
           T* dtbuf = ubuf + L * wp;    // softplus(pre)
           T* sgbuf = dtbuf + L * wp;   // sigmoid(pre)
           T* ybuf = sgbuf + L * wp;    // pre-gate output (with D u)
-          // forward recompute
+          // forward recompute: the arithmetic of scan_fwd_kernel (step_inputs, then the same
+          // state update), but it keeps sigmoid(dt_pre) (the softplus derivative), exp(dt A)
+          // and every h_t of the chunk for the reverse sweep, where the forward keeps only the
+          // running state: so the state-update loops stay two.
           for (int64_t t = 0; t < L; ++t) {
             T* __restrict uu = ubuf + t * wp;
             T* __restrict dt = dtbuf + t * wp;
@@ -264,11 +281,7 @@ void scan_bwd_kernel(int64_t Bsz, int64_t L, const ScanParams<T>& P, CView<T> u,
             P.delta_pre(low.row(b, t), d0, wp, dt);
 #pragma omp simd
             for (int64_t j = 0; j < wp; ++j) sg[j] = rd_sigmoid(dt[j]);
-#pragma omp simd
-            for (int64_t j = 0; j < wp; ++j) {
-              T s = rd_softplus(dt[j]);
-              dt[j] = s; du[j] = s * uu[j]; y[j] = Dq[j] * uu[j];
-            }
+            step_inputs(uu, Dq, wp, dt, du, y);
             const T* Bt = Bm.row(b, t);
             const T* Ct = Cm.row(b, t);
             const T* __restrict hp = t > 0 ? hbuf.data() + (t - 1) * N * wp : h0l.data();
