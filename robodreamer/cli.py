@@ -35,7 +35,7 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     clip = args.clip or DEFAULT_CLIP
     policies = {"pd_replay": PDReplayPolicy, "zero": ZeroPolicy}
     names = list(policies) if args.policy == "all" else [args.policy]
-    print(f"G1 tracking rollout: clip '{clip}', {args.num_envs} envs x 1 episode (<= {args.seconds:.0f} s), evaluation preset")
+    print(f"G1 tracking rollout: clip '{clip}', {args.num_envs} envs x 1 episode (<= {args.seconds:g} s), evaluation preset")
     results = {}
     for name in names:
         cfg = G1TrackingConfig.evaluation(num_envs=args.num_envs, seed=args.seed)
@@ -299,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trust", action="store_true", help="required: OLD is loaded once with weights_only=False")
     p.set_defaults(func=_cmd_convert_checkpoint)
 
+    # Each subpackage registers its own subcommands (motion: convert/inspect-motion, deploy:
+    # export/play) so that `python -m robodreamer.motion` can reuse them; the two add_commands
+    # share argparse's shape, not logic: their arguments and handlers differ.
     from robodreamer.motion.cli import add_commands as add_motion_commands
     from robodreamer.deploy.cli import add_commands as add_deploy_commands
 

@@ -36,6 +36,29 @@ def _rel(a, b):
 def test_native_kernel_builds_here():
     # this machine has a compiler and ninja: the fast path must be the native kernel
     assert NATIVE, M.native_status()
+    assert M._get_native() is torch.ops.robodreamer_ssm
+    # ... and no-grad inference of the stack goes through it (one native call), not the fallback
+    m = _model(16, layers=1, d_state=4)
+    with torch.no_grad():
+        assert m._use_stack("fast", torch.zeros(1, 3, 16))
+        x = torch.randn(2, 7, 16)
+        assert _rel(m(x), m(x, scan="reference")) < 1e-5
+
+
+def test_kernel_source_is_a_packaged_file():
+    """The C++ lives in its own file (compiler errors point at its lines) that the wheel ships."""
+    import fnmatch
+    from pathlib import Path
+
+    tomllib = pytest.importorskip("tomllib", reason="tomllib needs Python >= 3.11")
+    src = Path(M._NATIVE_SOURCE)
+    assert src.is_file() and src.suffix == ".cpp" and "TORCH_LIBRARY(robodreamer_ssm, m)" in src.read_text()
+    pkg_dir = Path(M.__file__).parent
+    root = pkg_dir.parent.parent
+    data = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    rel = src.relative_to(pkg_dir).as_posix()
+    assert any(fnmatch.fnmatch(rel, pattern) for pattern in data["robodreamer.modules"]), (rel, data)
+    assert "_NATIVE_SRC" not in vars(M)  # no second copy inside the Python module
 
 
 @pytest.mark.parametrize("scan", FAST_SCANS)
@@ -118,13 +141,24 @@ def test_warm_start_from_window_state():
     assert _rel(cont, full[:, 7:]) < 1e-5
 
 
-def test_state_shapes():
-    m = M.Mamba(32, n_layers=3, d_state=8, d_conv=4)
+def test_state_shapes_and_values_with_leading_dims():
+    m = _model(32, layers=3, d_state=8, d_conv=4)
     st = m.init_state((2, 5))
     assert len(st) == 3
     assert st[0].conv_state.shape == (2, 5, 32, 3) and st[0].ssm_state.shape == (2, 5, 32, 8)
-    y, st2 = m.step(torch.randn(2, 5, 32), st)
-    assert y.shape == (2, 5, 32) and st2[2].ssm_state.shape == (2, 5, 32, 8)
+    assert all(not s.conv_state.any() and not s.ssm_state.any() for s in st)  # zero state
+    x = torch.randn(2, 5, 32)
+    with torch.no_grad():
+        y, st2 = m.step(x, st)
+        # one step from the zero state = a length-1 sequence through the reference scan
+        torch.testing.assert_close(y, m(x.unsqueeze(-2), scan="reference")[..., 0, :], atol=1e-5, rtol=1e-5)
+        # leading dims (2, 5) are the flat batch of 10, state included
+        y_flat, st_flat = m.step(x.reshape(10, 32), m.init_state(10))
+    torch.testing.assert_close(y, y_flat.reshape(2, 5, 32))
+    for a, b in zip(st2, st_flat):
+        assert a.ssm_state.shape == (2, 5, 32, 8) and a.ssm_state.abs().sum() > 0
+        torch.testing.assert_close(a.ssm_state, b.ssm_state.reshape(2, 5, 32, 8))
+        torch.testing.assert_close(a.conv_state, b.conv_state.reshape(2, 5, 32, 3))
 
 
 @pytest.mark.parametrize("scan", ["fast", "reference"])

@@ -252,3 +252,27 @@ class ConsistencyLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         value = self.value(tensordict, self.predict(tensordict))
         return TensorDict({"loss_consistency": self.coeff * value, "consistency": value.detach()})
+
+
+def zero_consistency(td_out: TensorDictBase, device) -> TensorDictBase:
+    """Write the zero ``loss_consistency`` / ``consistency`` entries of a loss whose
+    ``lambda_cons`` is 0 (the prediction is then neither needed nor computed)."""
+    zero = torch.zeros((), device=device)
+    td_out.set("loss_consistency", zero)
+    td_out.set("consistency", zero)
+    return td_out
+
+
+def _get_lambda_cons(loss) -> float:
+    return loss.consistency.coeff
+
+
+def _set_lambda_cons(loss, value: float) -> None:
+    loss.consistency.coeff = float(value)
+
+
+#: The ``lambda_cons`` attribute of the losses that own a ``consistency`` ConsistencyLoss
+#: (TeacherLoss, DistillationLoss): the weight is that module's ``coeff``, so setting it (e.g.
+#: from a schedule) changes the term that uses it, and there is one number to keep.
+lambda_cons_property = property(_get_lambda_cons, _set_lambda_cons,
+                                doc="Weight of the consistency term (the ``consistency`` module's ``coeff``).")
