@@ -85,3 +85,27 @@ if __name__ == "__main__":
         record()
     else:
         print("usage: python tests/test_env_reference.py --record   (only for an intended change of the env's values)")
+
+
+def test_profile_timers_are_exclusive_of_nested_sections():
+    """The env profile's timers (robodreamer.benchmarks.env_profile) charge a nested call to
+    its own section only: outer = 30 ms of its own + a 20 ms inner call."""
+    import time
+
+    from robodreamer.benchmarks.env_profile import _Timers
+
+    class Work:
+        def inner(self):
+            time.sleep(0.02)
+
+        def outer(self):
+            time.sleep(0.03)
+            self.inner()
+
+    w, timers = Work(), _Timers()
+    timers.wrap(w, "inner", "inner")
+    timers.wrap(w, "outer", "outer")
+    w.outer()
+    ex = timers.exclusive()
+    assert 0.02 <= ex["inner"] < 0.028
+    assert 0.03 <= ex["outer"] < 0.038

@@ -6,7 +6,15 @@ import torch
 
 from robodreamer.assets import G1ModelConfig, load_g1_model
 from robodreamer.envs.kinematics import BodyKinematics
-from robodreamer.utils.quat import matrix_to_quat, quat_apply, quat_error_angle, quat_mul, quat_to_matrix
+from robodreamer.utils.quat import (
+    matrix_to_quat,
+    projected_gravity,
+    quat_apply,
+    quat_apply_inverse,
+    quat_error_angle,
+    quat_mul,
+    quat_to_matrix,
+)
 
 
 def _random_states(n, rng):
@@ -55,6 +63,18 @@ def test_quaternion_helpers_match_mujoco():
         r = np.zeros(3)
         mujoco.mju_rotVecQuat(r, v[i], q[i])
         np.testing.assert_allclose(quat_apply(tq, torch.tensor(v))[i].numpy(), r, atol=1e-12)
+        m = np.zeros(9)
+        mujoco.mju_quat2Mat(m, q[i])
+        np.testing.assert_allclose(quat_to_matrix(tq)[i].numpy(), m.reshape(3, 3), atol=1e-12)
+    # gravity in the body frame: the written-out last row of R(q) equals rotating (0, 0, -1) back
+    down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).expand(20, 3)
+    torch.testing.assert_close(projected_gravity(tq), quat_apply_inverse(tq, down), rtol=0, atol=1e-12)
+    # the rotation angle against an independent formula, including tiny angles where acos fails
+    for angle in (1e-4, 0.3, 3.0):
+        axis = torch.tensor(v[:5] / np.linalg.norm(v[:5], axis=1, keepdims=True))
+        dq = torch.cat((torch.full((5, 1), np.cos(angle / 2), dtype=torch.float64), np.sin(angle / 2) * axis), dim=-1)
+        torch.testing.assert_close(quat_error_angle(quat_mul(dq, tq[:5]), tq[:5]), torch.full((5,), angle, dtype=torch.float64),
+                                   rtol=1e-9, atol=1e-12)
     back = matrix_to_quat(quat_to_matrix(tq))
     sign = torch.sign((back * tq).sum(-1, keepdim=True))
     torch.testing.assert_close(back * sign, tq)

@@ -191,24 +191,23 @@ PRESETS = {
     "teacher": {
         # CPU (docs/training.md, "The CPU preset"): a Mamba teacher with privileged information, a
         # short history and a narrower width (the PPO update of a 35-token d256 window costs ~20x
-        # that of 4 tokens at d128 here), easy starts for the first 80 % of the budget, then the
-        # paper's starts and terminations; the first batch only fills the normalisers; the critic
-        # at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no pushes;
-        # BeyondMimic's entropy weight; a periodic 16-episode evaluation.
+        # that of 4 tokens at d128 here), easy starts (no reset noise, no end-effector
+        # termination) for the whole budget: at this budget the switch to the paper's starts and
+        # terminations cost more than it taught (docs/training.md); 3 epochs (learned as fast per
+        # env step as 5, at 65 % of the update time); the first batch only fills the normalisers;
+        # the critic at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no
+        # pushes; BeyondMimic's entropy weight; a periodic 16-episode evaluation.
         "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 22.0,
-                "easy_fraction": 0.8, "eval_every": 50, "eval_episodes": 16,
-                "ppo": {"epochs": 5, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
+                "easy_fraction": 1.0, "eval_every": 50, "eval_episodes": 16,
+                "ppo": {"epochs": 3, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
                         "normalizer_warmup": True}},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
                   "ppo": {"entropy_coeff": 0.01}},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None},
         # one teacher for all five built-in clips (46 s of motion; docs/motion.md, "One policy for
         # many clips"): the CPU preset with the clip library and 96 of the main job's 2 hours
-        "cpu-multi": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False,
-                      "max_minutes": 96.0, "easy_fraction": 0.8, "eval_every": 50, "eval_episodes": 16,
-                      "clip": MULTI_CLIP_SPEC,
-                      "ppo": {"epochs": 5, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
-                              "normalizer_warmup": True}},
+        # (filled in from "cpu" below, so the two cannot drift apart)
+        "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC},
     },
     "student": {
         "cpu": {"pushes": False, "max_minutes": 3.5},
@@ -216,9 +215,11 @@ PRESETS = {
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
         # the two students of the 2-hour main job share the remaining time: 10 min each
-        "cpu-multi": {"pushes": False, "max_minutes": 10.0, "clip": MULTI_CLIP_SPEC},
+        "cpu-multi": {"max_minutes": 10.0, "clip": MULTI_CLIP_SPEC},
     },
 }
+for _kind in ("teacher", "student"):
+    PRESETS[_kind]["cpu-multi"] = {**PRESETS[_kind]["cpu"], **PRESETS[_kind]["cpu-multi"]}
 
 
 def backbone_kwargs(cfg) -> dict:
