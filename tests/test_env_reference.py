@@ -109,3 +109,26 @@ def test_profile_timers_are_exclusive_of_nested_sections():
     ex = timers.exclusive()
     assert 0.02 <= ex["inner"] < 0.028
     assert 0.03 <= ex["outer"] < 0.038
+
+
+def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
+    """``robodreamer benchmark env --json`` writes the env and ceiling rates, their ratio, both
+    collection rates against the env, and one row per width (tiny sizes: a smoke run)."""
+    import json
+
+    from robodreamer.cli import main
+
+    path = tmp_path / "env.json"
+    assert main(["benchmark", "env", "--num-envs", "4", "--steps", "6", "--repeats", "1", "--scaling", "2", "4",
+                 "--collection-batches", "1", "--json", str(path)]) == 0
+    rec = json.loads(path.read_text())
+    assert rec["num_envs"] == 4
+    assert rec["ratio"] == rec["env_steps_per_s"] / rec["ceiling_steps_per_s"]
+    for prefix in ("collection", "student_collection"):
+        assert rec[f"{prefix}_steps_per_s"] > 0
+        assert rec[f"{prefix}_ratio"] == rec[f"{prefix}_steps_per_s"] / rec["env_steps_per_s"]
+    assert [r["num_envs"] for r in rec["scaling"]] == [2, 4]
+    for r in rec["scaling"]:
+        assert abs(r["env_us_per_env_step"] - 1e6 / r["env_steps_per_s"]) < 1e-6
+        assert abs(r["overhead_us_per_env_step"] - (r["env_us_per_env_step"] - r["ceiling_us_per_env_step"])) < 1e-6
+    assert rec["scaling"][1]["env_steps_per_s"] == rec["env_steps_per_s"]  # the headline width is not measured twice

@@ -214,3 +214,7 @@ def test_success_rate_on_an_episode_scripted_to_fall():
     assert stats.per_episode["episode_length"] == [6.0, 20.0, 20.0]
     assert stats.success_rate == pytest.approx(2 / 3)
     assert stats.episode_length == pytest.approx(46 / 3)
+    # the fall is attributed to the anchor terms (height 0.15 m, lying on its side), the time-outs to none
+    assert stats.per_episode["ended_by_anchor_pos"] == [1.0, 0.0, 0.0]
+    assert stats.per_episode["ended_by_anchor_ori"] == [1.0, 0.0, 0.0]
+    assert stats.to_report()["ended_by_anchor_pos"] == pytest.approx(1 / 3)

@@ -19,6 +19,7 @@ import torch
 
 from robodreamer import keys
 from robodreamer.envs.mdp.metrics import METRIC_NAMES
+from robodreamer.envs.mdp.terminations import TERMINATION_TERMS
 
 #: Report fields in the paper's units, from the SI per-episode values (name -> (metric, factor)).
 PAPER_UNITS = {
@@ -57,7 +58,8 @@ class EpisodeStats:
     ``per_episode`` holds one value per episode for every metric (SI, averaged over the
     episode's alive steps) and for ``episode_length`` (steps), ``success`` (0/1),
     ``return`` and ``smoothness`` (mean ‖a_t − a_{t−1}‖₂ over the episode, in raw action
-    units). ``trace`` (when recorded) is ``{metric: (T, N) per-step values}`` with NaN
+    units), and, where the env reports it, ``ended_by_<term>`` (1 if that failure term ended
+    the episode; several can fire on the same step). ``trace`` (when recorded) is ``{metric: (T, N) per-step values}`` with NaN
     after an episode ended.
     """
 
@@ -90,6 +92,9 @@ class EpisodeStats:
             for name, src in (("success_rate", "success"), ("episode_length", "episode_length"),
                               ("return", "return"), ("smoothness", "smoothness")):
                 out[name + "_ci"] = mean_ci(pe[src])[1]
+            for name in pe:
+                if name.startswith("ended_by_"):  # share of episodes that this failure term ended
+                    out[name] = mean_ci(pe[name])[0]
         return out
 
     def as_dict(self) -> dict:
@@ -141,6 +146,9 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
         if name not in METRIC_NAMES:
             raise ValueError(f"unknown metric {name!r} to trace; choose from {METRIC_NAMES}")
     td = env.reset()
+    # which failure term ended each episode, where the env reports it (G1TrackingEnv's fail_<term>)
+    fail_keys = [k for k in TERMINATION_TERMS if (keys.METRICS, f"fail_{k}") in td.keys(True)]
+    ended_by = {k: torch.zeros(n, dtype=torch.bool) for k in fail_keys}
     alive = torch.ones(n, dtype=torch.bool)
     length = torch.zeros(n)
     success = torch.zeros(n, dtype=torch.bool)
@@ -170,6 +178,8 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
         term = nxt.get(keys.TERMINATED).reshape(n)
         done = nxt.get(keys.DONE).reshape(n)
         success |= alive & done & ~term & (length >= base.cfg.max_episode_steps)
+        for k in fail_keys:
+            ended_by[k] |= alive & done & nxt.get((keys.METRICS, f"fail_{k}")).reshape(n).bool()
         alive &= ~done
         if progress and t % 50 == 0:
             print(f"  step {t:4d}/{max_steps}: {int(alive.sum())}/{n} episodes running")
@@ -182,4 +192,6 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
     pe["success"] = success.float().tolist()
     pe["return"] = ret.tolist()
     pe["smoothness"] = (smooth_sum / smooth_count.clamp_min(1)).tolist()
+    for k in fail_keys:
+        pe[f"ended_by_{k}"] = ended_by[k].float().tolist()
     return stats_from_episodes(pe, trace=trace or None)

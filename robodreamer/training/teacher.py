@@ -224,7 +224,8 @@ def env_statistics(env) -> dict[str, float]:
 def periodic_evaluation(cfg: TeacherConfig, policy) -> dict[str, float]:
     """A cheap clean evaluation of the current teacher: ``cfg.eval_episodes`` episodes from
     frame 0 with every termination (the main job's evaluation, fewer episodes). Restores the
-    policy's training mode. Returns eval/{success_rate, episode_length, mpkpe_mm, seconds}."""
+    policy's training mode. Returns eval/{success_rate, episode_length, mpkpe_mm, ended_by_<term>}
+    and eval_s."""
     from robodreamer.evaluation.protocols import EvalConfig, evaluate
 
     t0 = time.time()
@@ -236,7 +237,8 @@ def periodic_evaluation(cfg: TeacherConfig, policy) -> dict[str, float]:
         policy.train(was_training)
     r = stats.to_report()
     return {"eval/success_rate": r["success_rate"], "eval/episode_length": r["episode_length"],
-            "eval/mpkpe_mm": r["mpkpe_mm"], "eval_s": time.time() - t0}
+            "eval/mpkpe_mm": r["mpkpe_mm"], "eval_s": time.time() - t0,
+            **{f"eval/{k}": v for k, v in r.items() if k.startswith("ended_by_")}}
 
 
 def make_teacher_optimizer(loss, critic, p):
