@@ -2,9 +2,9 @@
 
 The physics backend hands back only (qpos, qvel) per world; this module turns them into
 the world poses and origin velocities of all 30 robot bodies. Per world it runs MuJoCo's
-own kinematics (``mj_kinematics``, ``mj_comPos``, ``mj_comVel``) on one scratch ``MjData``
-and converts the com-based spatial velocities to body-origin velocities in one numpy pass
-for all worlds. Measured (``docs/env_design.md``, profile table): 1.7 ms for 64 worlds,
+own kinematics on one scratch ``MjData`` through the motion library's
+:func:`robodreamer.motion.kinematics.forward_kinematics` (``mj_kinematics``, ``mj_comPos``,
+``mj_comVel``, then the com-based velocities moved to the body origins in one numpy pass). Measured (``docs/env_design.md``, profile table): 1.7 ms for 64 worlds,
 against 10.3 ms for the batched torch tree pass it replaced, ~26 µs per world at any N.
 
 Conventions: qpos = [root pos (3), root quat wxyz (4), 29 hinge angles], qvel = [root
@@ -23,30 +23,22 @@ import mujoco
 import numpy as np
 import torch
 
+from robodreamer.motion.kinematics import forward_kinematics
+
 
 class BodyKinematics:
     """Body poses and origin velocities of a floating-base model, batched over worlds.
 
     Args:
         model: a compiled MjModel whose robot bodies are 1..nbody-1 (body 0 = world) and
-            hang from one root (true for the G1 scene).
+            hang from body 1 (true for the G1 scene; ``forward_kinematics`` checks it).
         dtype: dtype of the returned tensors.
     """
 
     def __init__(self, model: mujoco.MjModel, dtype: torch.dtype = torch.float32):
-        if model.nbody < 2 or np.any(model.body_rootid[1:] != 1):
-            raise ValueError("BodyKinematics needs every robot body to hang from body 1")
         self.model = model
         self.data = mujoco.MjData(model)
-        self.num_bodies = model.nbody - 1
         self.dtype = dtype
-        self._buffers: dict[int, tuple[np.ndarray, ...]] = {}
-
-    def _buffer(self, n: int) -> tuple[np.ndarray, ...]:
-        if n not in self._buffers:
-            B = self.num_bodies
-            self._buffers[n] = (np.empty((n, B, 3)), np.empty((n, B, 4)), np.empty((n, B, 6)), np.empty((n, 1, 3)))
-        return self._buffers[n]
 
     def forward(self, qpos, qvel) -> tuple[torch.Tensor, ...]:
         """Body poses and origin velocities.
@@ -56,26 +48,8 @@ class BodyKinematics:
 
         Returns:
             xpos (N, B, 3) m, xquat (N, B, 4) wxyz, lin_vel (N, B, 3) m/s, ang_vel (N, B, 3)
-            rad/s, world frame, as new tensors of ``dtype``.
+            rad/s, world frame, as tensors of ``dtype``.
         """
-        qpos = np.asarray(qpos, dtype=np.float64)
-        qvel = np.asarray(qvel, dtype=np.float64)
-        n = qpos.shape[0]
-        xpos, xquat, cvel, com = self._buffer(n)
-        m, d = self.model, self.data
-        for i in range(n):
-            d.qpos[:] = qpos[i]
-            d.qvel[:] = qvel[i]
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            mujoco.mj_comVel(m, d)
-            xpos[i] = d.xpos[1:]
-            xquat[i] = d.xquat[1:]
-            cvel[i] = d.cvel[1:]
-            com[i, 0] = d.subtree_com[1]
-        ang = cvel[..., :3]
-        # cvel holds the velocity of the point at the root's subtree com, moving with the body:
-        # the origin moves with v_com + ω × (x_origin − com)
-        lin = cvel[..., 3:] + np.cross(ang, xpos - com)
-        t = lambda a: torch.from_numpy(a).to(self.dtype, copy=True)  # noqa: E731  (the buffers are reused)
-        return t(xpos), t(xquat), t(lin), t(ang)
+        kin = forward_kinematics(np.asarray(qpos), np.asarray(qvel), model=self.model, data=self.data)
+        t = lambda a: torch.from_numpy(a).to(self.dtype)  # noqa: E731
+        return t(kin.body_pos_w), t(kin.body_quat_w), t(kin.body_lin_vel_w), t(kin.body_ang_vel_w)

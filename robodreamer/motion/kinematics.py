@@ -61,8 +61,10 @@ class BodyKinematics:
     com_w: np.ndarray
 
 
-def forward_kinematics(qpos: np.ndarray, qvel: np.ndarray | None = None) -> BodyKinematics:
-    """Run MuJoCo FK frame by frame.
+def forward_kinematics(qpos: np.ndarray, qvel: np.ndarray | None = None, *,
+                       model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> BodyKinematics:
+    """Run MuJoCo FK frame by frame (also the env's per-step body kinematics,
+    ``robodreamer.envs.kinematics``).
 
     Args:
         qpos: (T, 36) root position (m), root quaternion wxyz, 29 joint angles (rad).
@@ -70,19 +72,23 @@ def forward_kinematics(qpos: np.ndarray, qvel: np.ndarray | None = None) -> Body
             frame**, rad/s, MuJoCo's free-joint convention), 29 joint velocities (rad/s).
             None gives zero velocities.
 
+        model, data: the model to run FK on and a scratch ``MjData`` of it (default: the
+            cached :func:`fk_model`).
+
     Returns:
         :class:`BodyKinematics` for the 30 robot bodies.
     """
-    model, data = fk_model()
+    if model is None or data is None:
+        model, data = fk_model()
     qpos = np.asarray(qpos, dtype=np.float64)
     num = qpos.shape[0]
     qvel = np.zeros((num, model.nv)) if qvel is None else np.asarray(qvel, dtype=np.float64)
     pos = np.empty((num, C.NUM_BODIES, 3))
     quat = np.empty((num, C.NUM_BODIES, 4))
     cvel = np.empty((num, C.NUM_BODIES, 6))
-    cvel_point = np.empty((num, C.NUM_BODIES, 3))
     com = np.empty((num, 3))
-    root_ids = model.body_rootid[BODY_IDS]
+    if np.any(model.body_rootid[BODY_IDS] != 1):
+        raise ValueError("forward_kinematics needs every robot body to hang from body 1 (the pelvis)")
     for k in range(num):
         data.qpos[:] = qpos[k]
         data.qvel[:] = qvel[k]
@@ -92,10 +98,10 @@ def forward_kinematics(qpos: np.ndarray, qvel: np.ndarray | None = None) -> Body
         pos[k] = data.xpos[1:]
         quat[k] = data.xquat[1:]
         cvel[k] = data.cvel[1:]
-        cvel_point[k] = data.subtree_com[root_ids]
         com[k] = data.subtree_com[1]
     ang = cvel[..., :3]
-    lin = cvel[..., 3:] - np.cross(ang, cvel_point - pos)
+    # every body's cvel is expressed at the tree root's subtree com (one tree: the pelvis's)
+    lin = cvel[..., 3:] - np.cross(ang, com[:, None] - pos)
     return BodyKinematics(pos, quat, lin, ang, com)
 
 
