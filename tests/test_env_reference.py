@@ -32,6 +32,7 @@ def _rollout() -> dict[str, np.ndarray]:
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
 
     cfg = G1TrackingConfig(num_envs=NUM_ENVS, seed=3, observation_noise=True, num_threads=1)
+    cfg.events.domain_randomization.restitution = (0.0, 0.5)  # the range the reference was recorded with
     env = G1TrackingEnv(cfg, "arm_wave")
     g = torch.Generator().manual_seed(5)
 

@@ -43,7 +43,12 @@ class DomainRandomizationConfig:
     #: MuJoCo has one sliding friction; the paper's static U[0.3, 1.6] / dynamic U[0.3, 1.2]
     #: become one foot friction drawn from the dynamic range (mjlab's choice).
     foot_friction: tuple[float, float] = (0.3, 1.2)
-    restitution: tuple[float, float] = (0.0, 0.5)
+    #: restitution e, mapped to the damping ratio of every robot contact (physics.restitution_to_dampratio).
+    #: Off by default, as in mjlab's MuJoCo port (tracking_spec §4.6): PhysX's restitution acts on
+    #: impacts only, while a MuJoCo damping ratio below 1 makes every resting contact springy. With
+    #: the paper's (0, 0.5) a teacher trained in the nominal model kept 0.25 of its success under the
+    #: other terms and 0.12 with this one added (docs/training.md, "Which randomisation term").
+    restitution: tuple[float, float] = (0.0, 0.0)
     encoder_bias: tuple[float, float] = (-0.01, 0.01)  # rad, "default joint offset"
     torso_com_x: tuple[float, float] = (-0.025, 0.025)  # m
     torso_com_yz: tuple[float, float] = (-0.05, 0.05)
