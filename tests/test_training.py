@@ -338,6 +338,42 @@ def test_easy_start_curriculum_switches_the_env_at_the_stated_progress():
     assert EasyStartCurriculum(preset("teacher", "cpu", easy_fraction=0.0), env).update(0, 0.0) == {}
 
 
+def test_randomization_curriculum_switches_the_worlds():
+    """Nominal worlds before ``dr_start``, then every env gets drawn friction / COM / encoder
+    bias (the models the physics steps change, not only a flag); no switch without DR."""
+    import numpy as np
+
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.training.teacher import RandomizationCurriculum
+
+    env = G1TrackingEnv(G1TrackingConfig(num_envs=3, num_threads=1), "stand")
+    physics = env.physics
+    assert physics.params is not None  # the env starts randomised (DR on by default)
+    cfg = preset("teacher", "cpu", iterations=100, max_minutes=None, dr_start=0.3)
+    cur = RandomizationCurriculum(cfg, env)
+    assert cur.update(0, 0.0) == {"curriculum/dr": 0.0}
+    assert physics.params is None and all(m is physics.model for m in physics._models)
+    assert float(env.encoder_bias.abs().max()) == 0.0
+    assert cur.update(29, 0.0) == {"curriculum/dr": 0.0}
+    assert cur.update(30, 0.0) == {"curriculum/dr": 1.0}
+    friction = np.array([m.geom_friction[physics._foot_geoms[0], 0] for m in physics._models])
+    nominal = physics.model.geom_friction[physics._foot_geoms[0], 0]
+    assert np.all((friction >= 0.3) & (friction <= 1.2)) and not np.allclose(friction, nominal)
+    com = np.array([m.body_ipos[physics._torso_body] for m in physics._models]) - physics._base_ipos
+    assert np.all(np.abs(com[:, 0]) <= 0.025 + 1e-12) and np.abs(com).max() > 0
+    assert 0 < float(env.encoder_bias.abs().max()) <= 0.01
+    td = env.rollout(3, break_when_any_done=False)  # the switched worlds step
+    assert torch.isfinite(td["next", "reward"]).all()
+    env.close()
+    assert RandomizationCurriculum(preset("teacher", "cpu", dr_start=0.0), env).update(0, 0.0) == {}
+    no_dr = preset("teacher", "cpu", dr_start=0.5, domain_randomization=False)
+    assert RandomizationCurriculum(no_dr, env).update(0, 0.0) == {}
+    with pytest.raises(ValueError, match="dr_start"):
+        preset("teacher", "cpu", dr_start=1.5)
+    with pytest.raises(ValueError, match="dr_start"):
+        preset("teacher", "cpu", dr_start=0.5, easy_fraction=0.0, collector="multisync", num_workers=2)
+
+
 def test_teacher_optimizer_gives_the_critic_a_fixed_rate():
     from robodreamer.modules import make_critic, make_ppo_actor
     from robodreamer.objectives import TeacherLoss

@@ -93,6 +93,9 @@ class TeacherConfig(StageConfig):
     # iterations) trains with easy starts: no reset noise and no end-effector termination; the
     # rest with the task as configured (reset_noise, end_effector_termination)
     easy_fraction: float = 0.0
+    # curriculum: with domain_randomization, the first ``dr_start`` of the budget trains in the
+    # nominal model and the rest with start-up randomisation (0: randomised from the start)
+    dr_start: float = 0.0
     # a cheap clean evaluation (frame-0 starts, every termination, eval_episodes episodes) every
     # eval_every iterations, logged as eval/success_rate, eval/episode_length, eval/mpkpe_mm (0: off)
     eval_every: int = 0
@@ -107,6 +110,11 @@ class TeacherConfig(StageConfig):
             raise ValueError(f"TeacherConfig.easy_fraction must be in [0, 1], got {self.easy_fraction}")
         if self.easy_fraction > 0 and self.collector != "single":
             raise ValueError("TeacherConfig.easy_fraction (the easy-start curriculum) switches the env in this process; "
+                             f"it needs collector='single', got {self.collector!r}")
+        if not 0.0 <= self.dr_start <= 1.0:
+            raise ValueError(f"TeacherConfig.dr_start must be in [0, 1], got {self.dr_start}")
+        if self.dr_start > 0 and self.collector != "single":
+            raise ValueError("TeacherConfig.dr_start (the randomisation curriculum) switches the env in this process; "
                              f"it needs collector='single', got {self.collector!r}")
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
@@ -210,7 +218,10 @@ PRESETS = {
         "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC},
     },
     "student": {
-        "cpu": {"pushes": False, "max_minutes": 3.5},
+        # the teacher's training starts (no reset noise, no end-effector termination): the CPU
+        # teacher never met the paper's starts, so under them its DAgger labels come from a
+        # falling teacher (the main job's students lived ~50 steps in training with them)
+        "cpu": {"pushes": False, "max_minutes": 3.5, "reset_noise": False, "end_effector_termination": False},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},

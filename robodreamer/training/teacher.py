@@ -172,6 +172,15 @@ def init_action_mean(policy, init_action: str) -> None:
         policy.action_head.bias.copy_(torch.as_tensor(gravity_compensation_action(), dtype=policy.action_head.bias.dtype))
 
 
+def budget_progress(cfg: TeacherConfig, it: int, elapsed_s: float) -> float:
+    """The fraction of the stage's budget spent: the larger of ``it / iterations`` and
+    ``elapsed_s / max_minutes`` (the latter only when ``max_minutes`` is set)."""
+    frac = it / cfg.iterations
+    if cfg.max_minutes is not None:
+        frac = max(frac, elapsed_s / (60.0 * cfg.max_minutes))
+    return frac
+
+
 class EasyStartCurriculum:
     """Easy starts for the first ``cfg.easy_fraction`` of the budget, then the configured task.
 
@@ -189,11 +198,7 @@ class EasyStartCurriculum:
         self.base = getattr(env, "base_env", env)
 
     def progress(self, it: int, elapsed_s: float) -> float:
-        cfg = self.cfg
-        frac = it / cfg.iterations
-        if cfg.max_minutes is not None:
-            frac = max(frac, elapsed_s / (60.0 * cfg.max_minutes))
-        return frac
+        return budget_progress(self.cfg, it, elapsed_s)
 
     def update(self, it: int, elapsed_s: float) -> dict[str, float]:
         """Set the env's task for the coming iteration; returns ``{"curriculum/easy": 0 or 1}``."""
@@ -208,6 +213,31 @@ class EasyStartCurriculum:
                 print(f"[teacher] curriculum: easy starts end at iteration {it}; training on the configured task from now on")
             self.easy = easy
         return {"curriculum/easy": float(easy)}
+
+
+class RandomizationCurriculum:
+    """The nominal model for the first ``cfg.dr_start`` of the budget, then start-up domain
+    randomisation (when ``cfg.domain_randomization``): new world parameters for every env at
+    the switch (``G1TrackingEnv.set_domain_randomization``). Progress as in
+    :class:`EasyStartCurriculum`. Measured in docs/training.md ("Domain randomisation").
+    """
+
+    def __init__(self, cfg: TeacherConfig, env):
+        self.cfg, self.randomized = cfg, None
+        self.base = getattr(env, "base_env", env)
+
+    def update(self, it: int, elapsed_s: float) -> dict[str, float]:
+        """Set the env's worlds for the coming iteration; returns ``{"curriculum/dr": 0 or 1}``."""
+        cfg = self.cfg
+        if self.base is None or cfg.dr_start <= 0 or not cfg.domain_randomization:
+            return {}
+        on = budget_progress(cfg, it, elapsed_s) >= cfg.dr_start
+        if on != self.randomized:
+            self.base.set_domain_randomization(on)
+            if on and self.randomized is not None:
+                print(f"[teacher] curriculum: domain randomisation starts at iteration {it}")
+            self.randomized = on
+        return {"curriculum/dr": float(on)}
 
 
 def env_statistics(env) -> dict[str, float]:
@@ -292,6 +322,8 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         print(f"[teacher] resumed from {latest} at iteration {start_it}")
     curriculum = EasyStartCurriculum(cfg, env)
     curriculum.update(start_it, elapsed0)
+    dr_curriculum = RandomizationCurriculum(cfg, env)
+    dr_curriculum.update(start_it, elapsed0)
     collector, env = make_collector(cfg, make_teacher_env, actor, env=env)
     logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s",
@@ -312,7 +344,10 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         stats["action_std"] = float(policy.log_std.detach().exp().mean())
         if curriculum.easy is not None:
             stats["curriculum/easy"] = float(curriculum.easy)  # the task this batch was collected on
+        if dr_curriculum.randomized is not None:
+            stats["curriculum/dr"] = float(dr_curriculum.randomized)  # the worlds this batch was collected in
         curriculum.update(it, elapsed0 + time.time() - t_run)  # the task of the next batch
+        dr_curriculum.update(it, elapsed0 + time.time() - t_run)
         stats.update(env_statistics(env))
         if cfg.eval_every and it % cfg.eval_every == 0:
             stats.update(periodic_evaluation(cfg, policy))
