@@ -36,6 +36,8 @@ TOL = {"qpos": 5e-5, "qvel": 5e-3, "policy": 5e-3, "privileged": 5e-3, "reward":
 def make_env(backend: str) -> G1TrackingEnv:
     cfg = G1TrackingConfig(num_envs=N, seed=3, num_threads=1, physics_backend=backend)
     cfg.events.push.enabled = False
+    # the paper's restitution range (off by default): every randomised field must reach Warp's batched model
+    cfg.events.domain_randomization.restitution = (0.0, 0.5)
     return G1TrackingEnv(cfg, "arm_wave")
 
 

@@ -204,9 +204,12 @@ PRESETS = {
         # terminations cost more than it taught (docs/training.md); 3 epochs (learned as fast per
         # env step as 5, at 65 % of the update time); the first batch only fills the normalisers;
         # the critic at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no
-        # pushes; BeyondMimic's entropy weight; a periodic 16-episode evaluation.
+        # pushes; BeyondMimic's entropy weight; the nominal model for the first 70 % of the budget,
+        # then start-up randomisation (a teacher trained in the nominal model learns 2x faster per
+        # env step and became robust to the randomisation within 110 iterations of it); a periodic
+        # 16-episode evaluation every 100 iterations (a successful one costs ~10 s).
         "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 22.0,
-                "easy_fraction": 1.0, "eval_every": 50, "eval_episodes": 16,
+                "easy_fraction": 1.0, "dr_start": 0.7, "eval_every": 100, "eval_episodes": 16,
                 "ppo": {"epochs": 3, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
                         "normalizer_warmup": True}},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
@@ -221,7 +224,9 @@ PRESETS = {
         # the teacher's training starts (no reset noise, no end-effector termination): the CPU
         # teacher never met the paper's starts, so under them its DAgger labels come from a
         # falling teacher (the main job's students lived ~50 steps in training with them)
-        "cpu": {"pushes": False, "max_minutes": 3.5, "reset_noise": False, "end_effector_termination": False},
+        # history 16 instead of the paper's 35: at 44 DAgger iterations from the same teacher both
+        # reached clean success 0.31 (136 vs 210 mm), and the update costs 1.7x less
+        "cpu": {"history": 16, "pushes": False, "max_minutes": 3.5, "reset_noise": False, "end_effector_termination": False},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
