@@ -374,6 +374,26 @@ def test_randomization_curriculum_switches_the_worlds():
         preset("teacher", "cpu", dr_start=0.5, easy_fraction=0.0, collector="multisync", num_workers=2)
 
 
+def test_static_curriculum_ends_build_the_worker_env():
+    """easy_fraction=1 / dr_start=1 never switch, so they work with multi-process collectors:
+    the env every worker builds has easy starts / the nominal model; 0 is the configured task."""
+    from robodreamer.training.teacher import make_env_config
+
+    multi = dict(collector="multisync", num_workers=2)
+    cfg = preset("teacher", "cpu", easy_fraction=1.0, dr_start=1.0, **multi)
+    env_cfg = make_env_config(cfg, 4, 0)
+    assert not env_cfg.events.reset_noise.enabled and not env_cfg.terminations.end_effector
+    assert not env_cfg.events.domain_randomization.enabled
+    ev = make_env_config(cfg, 4, 0, evaluation=True)  # evaluation keeps its own starts and DR
+    assert ev.events.domain_randomization.enabled and ev.terminations.end_effector
+    cfg0 = preset("teacher", "cpu", easy_fraction=0.0, dr_start=0.0, **multi)
+    env_cfg0 = make_env_config(cfg0, 4, 0)
+    assert env_cfg0.events.reset_noise.enabled and env_cfg0.terminations.end_effector
+    assert env_cfg0.events.domain_randomization.enabled
+    with pytest.raises(ValueError, match=r"dr_start=0: randomised from the start"):
+        preset("teacher", "cpu", **multi)  # the CPU preset switches DR at 70 %
+
+
 def test_teacher_optimizer_gives_the_critic_a_fixed_rate():
     from robodreamer.modules import make_critic, make_ppo_actor
     from robodreamer.objectives import TeacherLoss

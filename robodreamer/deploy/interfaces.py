@@ -205,8 +205,8 @@ class MujocoRobot(RobotInterface):
         episode_s: episode time limit (s): reaching it is ``truncated``.
         observation_noise: the actor's uniform observation noise on ``policy_obs`` (on in the
             evaluation protocol; ``teacher_obs`` is always clean).
-        domain_randomization: start-up randomisation (friction, restitution, torso CoM,
-            encoder bias) as in evaluation.
+        domain_randomization: start-up randomisation (foot friction, torso CoM, encoder
+            bias; restitution when its range is set) as in evaluation.
         viewer: open ``mujoco.viewer`` (needs a display) and sync it every step.
         video_path: record an offscreen video (``.gif`` via Pillow, ``.mp4`` via imageio)
             rendered at ``video_fps``; needs an OpenGL backend (``MUJOCO_GL=egl`` here).

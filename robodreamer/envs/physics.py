@@ -11,7 +11,7 @@ releases the GIL, but the per-world Python work (ctrl writes, kinematics calls, 
 serialises on it; a threaded loop took ~2x the time of the same rollout call.
 
 Domain randomisation gives every world its own small ``MjModel`` copy (foot friction,
-contact restitution, torso COM offset); physics models carry no visual meshes (<0.1 MB).
+torso COM offset, contact restitution when its range is set); physics models carry no visual meshes (<0.1 MB).
 ``mujoco.rollout`` does not return the solver warm start, so each call starts cold, like
 a fresh ``MjData``; perf_anchors.md measured this to cost ~0-13 % against one long rollout.
 """

@@ -41,13 +41,14 @@ def make_env_config(clip_cfg, num_envs: int, seed: int, *, noise: bool = False, 
 
     cfg.events.action_delay = ActionDelayConfig(*getattr(clip_cfg, "action_delay_substeps", (0, 0)))  # validates
     cfg.__post_init__()  # validates the backend name
-    if not getattr(clip_cfg, "domain_randomization", True):
+    if not getattr(clip_cfg, "domain_randomization", True) or (not evaluation and getattr(clip_cfg, "dr_start", 0.0) >= 1.0):
         cfg.events.domain_randomization.enabled = False
     if not getattr(clip_cfg, "pushes", True):
         cfg.events.push.enabled = False
     if not evaluation:  # evaluation keeps its own starts (frame 0, no perturbation) and every termination
-        cfg.events.reset_noise.enabled = getattr(clip_cfg, "reset_noise", True)
-        cfg.terminations.end_effector = getattr(clip_cfg, "end_effector_termination", True)
+        easy = getattr(clip_cfg, "easy_fraction", 0.0) >= 1.0  # easy starts for the whole budget
+        cfg.events.reset_noise.enabled = getattr(clip_cfg, "reset_noise", True) and not easy
+        cfg.terminations.end_effector = getattr(clip_cfg, "end_effector_termination", True) and not easy
         cfg.sampling.mode = getattr(clip_cfg, "start_sampling", "adaptive")
     return cfg
 
