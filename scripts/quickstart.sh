@@ -4,5 +4,5 @@
 # Extra arguments go to `robodreamer main` (e.g. --preset smoke for a one-minute check).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-source scripts/setup_venv.sh .venv
+source scripts/setup_venv.sh .venv plots  # matplotlib: the job writes learning_curves.png
 robodreamer main --run-dir runs/main "$@"
