@@ -366,6 +366,8 @@ def test_randomization_curriculum_switches_the_worlds():
     assert torch.isfinite(td["next", "reward"]).all()
     env.close()
     assert RandomizationCurriculum(preset("teacher", "cpu", dr_start=0.0), env).update(0, 0.0) == {}
+    # 1 is static (make_env_config builds the nominal env): no switch even once the budget is spent
+    assert RandomizationCurriculum(preset("teacher", "cpu", dr_start=1.0, iterations=10), env).update(10, 0.0) == {}
     no_dr = preset("teacher", "cpu", dr_start=0.5, domain_randomization=False)
     assert RandomizationCurriculum(no_dr, env).update(0, 0.0) == {}
     with pytest.raises(ValueError, match="dr_start"):

@@ -245,8 +245,8 @@ class G1TrackingEnv(EnvBase):
     def set_domain_randomization(self, enabled: bool) -> None:
         """Switch the start-up randomisation on or off from now on: draws new world parameters
         (friction, torso COM, encoder bias) for every env, or restores the nominal model. The
-        episodes in progress continue in the new worlds (a training curriculum switches between
-        iterations, where that is one step of each episode)."""
+        episodes in progress continue in the new worlds from their next step (a training
+        curriculum switches between iterations)."""
         self.cfg.events.domain_randomization.enabled = bool(enabled)
         self._sample_world_params()
 

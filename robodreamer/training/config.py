@@ -106,19 +106,9 @@ class TeacherConfig(StageConfig):
         self.ppo.__post_init__()
         if self.init_action not in ("zero", "gravity"):
             raise ValueError(f"TeacherConfig.init_action must be 'zero' or 'gravity', got {self.init_action!r}")
-        if not 0.0 <= self.easy_fraction <= 1.0:
-            raise ValueError(f"TeacherConfig.easy_fraction must be in [0, 1], got {self.easy_fraction}")
-        # 0 and 1 are static (the worker envs are built that way); a switch inside the budget
-        # changes the env of this process, which only the single collector has
-        if 0 < self.easy_fraction < 1 and self.collector != "single":
-            raise ValueError("TeacherConfig.easy_fraction (the easy-start curriculum) switches the env in this process; "
-                             f"it needs collector='single', got {self.collector!r} (or easy_fraction 0 or 1: no switch)")
-        if not 0.0 <= self.dr_start <= 1.0:
-            raise ValueError(f"TeacherConfig.dr_start must be in [0, 1], got {self.dr_start}")
-        if 0 < self.dr_start < 1 and self.collector != "single":
-            raise ValueError("TeacherConfig.dr_start (the randomisation curriculum) switches the env in this process; "
-                             f"it needs collector='single', got {self.collector!r} (or dr_start=0: randomised from the "
-                             "start, 1: the nominal model throughout)")
+        _check_switch_fraction(self, "easy_fraction", "the easy-start curriculum", "easy_fraction 0 or 1: no switch")
+        _check_switch_fraction(self, "dr_start", "the randomisation curriculum",
+                               "dr_start=0: randomised from the start, 1: the nominal model throughout")
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
 
@@ -155,6 +145,18 @@ class StudentConfig(StageConfig):
 
 
 COLLECTORS = ("single", "multisync", "multiasync", "ray")
+
+
+def _check_switch_fraction(cfg, name: str, what: str, static_hint: str) -> None:
+    """A curriculum's switch point ``cfg.<name>`` must be in [0, 1]. 0 and 1 are static (the
+    worker envs are built that way); a switch inside the budget changes the env of this
+    process, which only the single collector has."""
+    value = getattr(cfg, name)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{type(cfg).__name__}.{name} must be in [0, 1], got {value}")
+    if 0 < value < 1 and cfg.collector != "single":
+        raise ValueError(f"{type(cfg).__name__}.{name} ({what}) switches the env in this process; "
+                         f"it needs collector='single', got {cfg.collector!r} (or {static_hint})")
 
 
 def envs_per_worker(cfg) -> int:

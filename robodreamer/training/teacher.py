@@ -220,7 +220,9 @@ class RandomizationCurriculum:
     """The nominal model for the first ``cfg.dr_start`` of the budget, then start-up domain
     randomisation (when ``cfg.domain_randomization``): new world parameters for every env at
     the switch (``G1TrackingEnv.set_domain_randomization``). Progress as in
-    :class:`EasyStartCurriculum`. Measured in docs/training.md ("Domain randomisation").
+    :class:`EasyStartCurriculum`. ``dr_start`` 0 and 1 never switch: ``make_env_config``
+    builds those envs randomised / nominal. Measured in docs/training.md ("Which
+    randomisation term holds the teacher back").
     """
 
     def __init__(self, cfg: TeacherConfig, env):
@@ -230,7 +232,7 @@ class RandomizationCurriculum:
     def update(self, it: int, elapsed_s: float) -> dict[str, float]:
         """Set the env's worlds for the coming iteration; returns ``{"curriculum/dr": 0 or 1}``."""
         cfg = self.cfg
-        if self.base is None or cfg.dr_start <= 0 or not cfg.domain_randomization:
+        if self.base is None or not 0 < cfg.dr_start < 1 or not cfg.domain_randomization:
             return {}
         on = budget_progress(cfg, it, elapsed_s) >= cfg.dr_start
         if on != self.randomized:
