@@ -44,6 +44,13 @@ def test_config_presets_and_overrides_validate():
         preset("teacher", "cpu", backbone="rnn")
     with pytest.raises(ValueError, match="preset"):
         preset("teacher", "huge")
+    assert preset("student", "cpu").minibatches == 16
+    with pytest.raises(ValueError, match=r"minibatches=16 is more than the 8 samples of an iteration \(num_envs=4 x steps_per_env=2\)"):
+        preset("student", "cpu", num_envs=4, steps_per_env=2)
+    with pytest.raises(ValueError, match=r"ppo.minibatches=4 is more than the 2 samples"):
+        preset("teacher", "cpu", num_envs=1, steps_per_env=2)
+    with pytest.raises(ValueError, match="epochs and minibatches must be >= 1"):
+        preset("student", "cpu", epochs=0)
 
 
 @pytest.mark.slow
@@ -319,7 +326,7 @@ def test_easy_start_curriculum_switches_the_env_at_the_stated_progress():
 
     env_cfg = G1TrackingConfig(num_envs=2)
     env = SimpleNamespace(base_env=SimpleNamespace(cfg=env_cfg))
-    cfg = preset("teacher", "cpu", iterations=100, max_minutes=10.0, easy_fraction=0.6)
+    cfg = preset("teacher", "cpu", iterations=100, max_minutes=10.0, easy_fraction=0.6, reset_noise=True)
     cur = EasyStartCurriculum(cfg, env)
     assert cur.update(0, 0.0) == {"curriculum/easy": 1.0}
     assert not env_cfg.events.reset_noise.enabled and not env_cfg.terminations.end_effector
@@ -388,12 +395,16 @@ def test_static_curriculum_ends_build_the_worker_env():
     assert not env_cfg.events.domain_randomization.enabled
     ev = make_env_config(cfg, 4, 0, evaluation=True)  # evaluation keeps its own starts and DR
     assert ev.events.domain_randomization.enabled and ev.terminations.end_effector
-    cfg0 = preset("teacher", "cpu", easy_fraction=0.0, dr_start=0.0, **multi)
+    cpu_task = make_env_config(preset("teacher", "cpu", easy_fraction=0.0, dr_start=0.0, **multi), 4, 0)
+    assert not cpu_task.events.reset_noise.enabled and cpu_task.terminations.end_effector  # the CPU preset's task
+    cfg0 = preset("teacher", "cpu", easy_fraction=0.0, dr_start=0.0, reset_noise=True, **multi)
     env_cfg0 = make_env_config(cfg0, 4, 0)
     assert env_cfg0.events.reset_noise.enabled and env_cfg0.terminations.end_effector
     assert env_cfg0.events.domain_randomization.enabled
+    with pytest.raises(ValueError, match=r"easy_fraction 0 or 1: no switch"):
+        preset("teacher", "cpu", **multi)  # the CPU preset switches to the end-effector termination at 75 %
     with pytest.raises(ValueError, match=r"dr_start=0: randomised from the start"):
-        preset("teacher", "cpu", **multi)  # the CPU preset switches DR at 70 %
+        preset("teacher", "cpu", easy_fraction=0.0, **multi)  # and DR at 70 %
 
 
 def test_teacher_optimizer_gives_the_critic_a_fixed_rate():
@@ -417,6 +428,26 @@ def test_teacher_optimizer_gives_the_critic_a_fixed_rate():
     schedule.step(1.0)
     assert optim.param_groups[0]["lr"] == pytest.approx(3e-4 / 1.5)
 
+
+def test_make_adam_is_fused_on_cpu_and_steps_like_the_per_tensor_adam():
+    from robodreamer.training.teacher import make_adam
+
+    torch.manual_seed(0)
+    a, b = torch.nn.Linear(5, 3), torch.nn.Linear(5, 3)
+    b.load_state_dict(a.state_dict())
+    w0 = a.weight.detach().clone()
+    fused = make_adam([{"params": a.parameters(), "lr": 1e-2}])
+    loop = torch.optim.Adam(b.parameters(), lr=1e-2, foreach=False)
+    assert fused.defaults["fused"] is True
+    x = torch.randn(7, 5)
+    for _ in range(3):
+        for net, opt in ((a, fused), (b, loop)):
+            opt.zero_grad()
+            net(x).square().sum().backward()
+            opt.step()
+    assert not torch.allclose(a.weight, w0)  # it moved
+    torch.testing.assert_close(a.weight, b.weight, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(a.bias, b.bias, rtol=1e-5, atol=1e-6)
 
 @pytest.mark.slow
 def test_teacher_warmup_curriculum_and_periodic_evaluation_run(tmp_path):

@@ -109,6 +109,7 @@ class TeacherConfig(StageConfig):
         _check_switch_fraction(self, "easy_fraction", "the easy-start curriculum", "easy_fraction 0 or 1: no switch")
         _check_switch_fraction(self, "dr_start", "the randomisation curriculum",
                                "dr_start=0: randomised from the start, 1: the nominal model throughout")
+        _check_minibatches(self, self.ppo.minibatches, "ppo.minibatches")
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
 
@@ -134,6 +135,9 @@ class StudentConfig(StageConfig):
 
     def __post_init__(self) -> None:
         _check_common(self)
+        if self.epochs < 1 or self.minibatches < 1:
+            raise ValueError(f"StudentConfig.epochs and minibatches must be >= 1, got {self.epochs}, {self.minibatches}")
+        _check_minibatches(self, self.minibatches, "minibatches")
         if not 0.0 <= self.mask_prob <= 1.0:
             raise ValueError(f"mask_prob (c) must be in [0, 1], got {self.mask_prob}")
         if not 1 <= self.mask_len <= self.history:
@@ -157,6 +161,14 @@ def _check_switch_fraction(cfg, name: str, what: str, static_hint: str) -> None:
     if 0 < value < 1 and cfg.collector != "single":
         raise ValueError(f"{type(cfg).__name__}.{name} ({what}) switches the env in this process; "
                          f"it needs collector='single', got {cfg.collector!r} (or {static_hint})")
+
+
+def _check_minibatches(cfg, minibatches: int, name: str) -> None:
+    """Each iteration's batch (num_envs x steps_per_env samples) must split into ``minibatches``."""
+    samples = cfg.num_envs * cfg.steps_per_env
+    if minibatches > samples:
+        raise ValueError(f"{type(cfg).__name__}.{name}={minibatches} is more than the {samples} samples of an iteration "
+                         f"(num_envs={cfg.num_envs} x steps_per_env={cfg.steps_per_env})")
 
 
 def envs_per_worker(cfg) -> int:
@@ -205,8 +217,10 @@ PRESETS = {
         # CPU (docs/training.md, "The CPU preset"): a Mamba teacher with privileged information, a
         # short history and a narrower width (the PPO update of a 35-token d256 window costs ~20x
         # that of 4 tokens at d128 here), easy starts (no reset noise, no end-effector
-        # termination) for the whole budget: at this budget the switch to the paper's starts and
-        # terminations cost more than it taught (docs/training.md); 3 epochs (learned as fast per
+        # termination) for the first 75 % of the budget, then the evaluation's task (frame-aligned
+        # starts without reset noise, every termination: continuing a main-job teacher 100
+        # iterations with the end-effector termination gave evaluation success 0.97 against 0.72
+        # without it; docs/training.md, "The end-effector termination late in the budget"); 3 epochs (learned as fast per
         # env step as 5, at 65 % of the update time); the first batch only fills the normalisers;
         # the critic at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no
         # pushes; BeyondMimic's entropy weight; the nominal model for the first 70 % of the budget,
@@ -214,7 +228,7 @@ PRESETS = {
         # env step and became robust to the randomisation within 110 iterations of it); a periodic
         # 16-episode evaluation every 100 iterations (a successful one costs ~10 s).
         "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 22.0,
-                "easy_fraction": 1.0, "dr_start": 0.7, "eval_every": 100, "eval_episodes": 16,
+                "easy_fraction": 0.75, "reset_noise": False, "dr_start": 0.7, "eval_every": 100, "eval_episodes": 16,
                 "ppo": {"epochs": 3, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
                         "normalizer_warmup": True}},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
@@ -230,8 +244,12 @@ PRESETS = {
         # teacher never met the paper's starts, so under them its DAgger labels come from a
         # falling teacher (the main job's students lived ~50 steps in training with them)
         # history 16 instead of the paper's 35: at 44 DAgger iterations from the same teacher both
-        # reached clean success 0.31 (136 vs 210 mm), and the update costs 1.7x less
-        "cpu": {"history": 16, "pushes": False, "max_minutes": 3.5, "reset_noise": False, "end_effector_termination": False},
+        # reached clean success 0.31 (136 vs 210 mm), and the update costs 1.7x less;
+        # 16 minibatches of 96 instead of 4 of 384 (the same epochs, 6 % more update time): the
+        # student is short of optimiser steps, not of data: at 44 iterations clean success 0.78
+        # instead of 0.31, 98.8 instead of 136.1 mm (docs/training.md, "The student on a CPU budget")
+        "cpu": {"history": 16, "pushes": False, "max_minutes": 3.5, "reset_noise": False, "end_effector_termination": False,
+                "minibatches": 16},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},

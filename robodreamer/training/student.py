@@ -54,7 +54,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.modules import make_policy_module
     from robodreamer.objectives import DistillationLoss, minibatch_update
-    from robodreamer.training.teacher import load_teacher
+    from robodreamer.training.teacher import load_teacher, make_adam
 
     run_dir = Path(run_dir)
     torch.manual_seed(cfg.seed)
@@ -70,7 +70,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     if tcfg.history != cfg.history:
         loss.consistency.set_keys(target_window=keys.CLEAN_WINDOW, target_valid=keys.CLEAN_WINDOW_VALID)
     loss.consistency.target_transform = lambda x: student.obs_norm(x[..., :154])
-    optim = torch.optim.Adam(student.parameters(), lr=cfg.lr)
+    optim = make_adam(student.parameters(), lr=cfg.lr)
     beta = BetaSchedule(cfg.beta0, cfg.beta_iterations, kind="linear")
     start_it, env_steps, elapsed0 = 0, 0, 0.0
     latest = run_dir / "latest.pt"

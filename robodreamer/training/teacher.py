@@ -274,6 +274,16 @@ def periodic_evaluation(cfg: TeacherConfig, policy) -> dict[str, float]:
             **{f"eval/{k}": v for k, v in r.items() if k.startswith("ended_by_")}}
 
 
+def make_adam(params, **kwargs) -> torch.optim.Adam:
+    """Adam with the fused (one kernel for every tensor) step where torch has one for the
+    parameters' device: 3x cheaper than the per-tensor loop for the CPU teacher's 37 tensors
+    (40 vs 123 ms per 12-step iteration, docs/training.md); the same update otherwise."""
+    params = [{**g, "params": list(g["params"])} if isinstance(g, dict) else g for g in params]
+    tensors = [q for g in params for q in (g["params"] if isinstance(g, dict) else [g])]
+    fused = bool(tensors) and all(q.is_floating_point() and q.device.type in ("cpu", "cuda") for q in tensors)
+    return torch.optim.Adam(params, fused=fused or None, **kwargs)
+
+
 def make_teacher_optimizer(loss, critic, p):
     """Adam over the loss's parameters and the KL-adaptive rate of the actor.
 
@@ -283,12 +293,12 @@ def make_teacher_optimizer(loss, critic, p):
     from robodreamer.objectives import KLAdaptiveLR
 
     if p.critic_lr is None:
-        optim = torch.optim.Adam(loss.parameters(), lr=p.lr)
+        optim = make_adam(loss.parameters(), lr=p.lr)
         return optim, KLAdaptiveLR(optim, desired_kl=p.desired_kl)
     critic_ids = {id(q) for q in critic.parameters()}
     actor_params = [q for q in loss.parameters() if id(q) not in critic_ids]
     critic_params = [q for q in loss.parameters() if id(q) in critic_ids]
-    optim = torch.optim.Adam([{"params": actor_params, "lr": p.lr}, {"params": critic_params, "lr": p.critic_lr}])
+    optim = make_adam([{"params": actor_params, "lr": p.lr}, {"params": critic_params, "lr": p.critic_lr}])
     return optim, KLAdaptiveLR(optim, desired_kl=p.desired_kl, groups=[0])
 
 
