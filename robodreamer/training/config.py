@@ -220,8 +220,8 @@ PRESETS = {
         # termination) for the first 75 % of the budget, then the evaluation's task (frame-aligned
         # starts without reset noise, every termination: continuing a main-job teacher 100
         # iterations with the end-effector termination gave evaluation success 0.97 against 0.72
-        # without it; docs/training.md, "The end-effector termination late in the budget"); 3 epochs (learned as fast per
-        # env step as 5, at 65 % of the update time); the first batch only fills the normalisers;
+        # without it; docs/training.md, "Session 6"); 3 epochs (learned as fast per env step as
+        # 5, at 65 % of the update time); the first batch only fills the normalisers;
         # the critic at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no
         # pushes; BeyondMimic's entropy weight; the nominal model for the first 70 % of the budget,
         # then start-up randomisation (a teacher trained in the nominal model learns 2x faster per
