@@ -449,6 +449,7 @@ def test_make_adam_is_fused_on_cpu_and_steps_like_the_per_tensor_adam():
     torch.testing.assert_close(a.weight, b.weight, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(a.bias, b.bias, rtol=1e-5, atol=1e-6)
 
+
 @pytest.mark.slow
 def test_teacher_warmup_curriculum_and_periodic_evaluation_run(tmp_path):
     from robodreamer.training.teacher import make_teacher_policy, train_teacher

@@ -217,8 +217,8 @@ PRESETS = {
         # CPU (docs/training.md, "The CPU preset"): a Mamba teacher with privileged information, a
         # short history and a narrower width (the PPO update of a 35-token d256 window costs ~20x
         # that of 4 tokens at d128 here), easy starts (no reset noise, no end-effector
-        # termination) for the first 75 % of the budget, then the evaluation's task (frame-aligned
-        # starts without reset noise, every termination: continuing a main-job teacher 100
+        # termination) for the first 75 % of the budget, then the evaluation's terminations (starts
+        # still without reset noise, every termination on: continuing a main-job teacher 100
         # iterations with the end-effector termination gave evaluation success 0.97 against 0.72
         # without it; docs/training.md, "Session 6"); 3 epochs (learned as fast per env step as
         # 5, at 65 % of the update time); the first batch only fills the normalisers;
@@ -245,9 +245,9 @@ PRESETS = {
         # falling teacher (the main job's students lived ~50 steps in training with them)
         # history 16 instead of the paper's 35: at 44 DAgger iterations from the same teacher both
         # reached clean success 0.31 (136 vs 210 mm), and the update costs 1.7x less;
-        # 16 minibatches of 96 instead of 4 of 384 (the same epochs, 6 % more update time): the
+        # 16 minibatches of 96 instead of 4 of 384 (the same epochs, 1.06-1.24x the update time): the
         # student is short of optimiser steps, not of data: at 44 iterations clean success 0.78
-        # instead of 0.31, 98.8 instead of 136.1 mm (docs/training.md, "The student on a CPU budget")
+        # instead of 0.31, 98.8 instead of 136.1 mm (docs/training.md, "Session 6")
         "cpu": {"history": 16, "pushes": False, "max_minutes": 3.5, "reset_noise": False, "end_effector_termination": False,
                 "minibatches": 16},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,

@@ -276,8 +276,8 @@ def periodic_evaluation(cfg: TeacherConfig, policy) -> dict[str, float]:
 
 def make_adam(params, **kwargs) -> torch.optim.Adam:
     """Adam with the fused (one kernel for every tensor) step where torch has one for the
-    parameters' device: 3x cheaper than the per-tensor loop for the CPU teacher's 37 tensors
-    (40 vs 123 ms per 12-step iteration, docs/training.md); the same update otherwise."""
+    parameters' device, else torch's default; the same update either way. A few per cent of
+    the CPU update time (docs/training.md, "Session 6")."""
     params = [{**g, "params": list(g["params"])} if isinstance(g, dict) else g for g in params]
     tensors = [q for g in params for q in (g["params"] if isinstance(g, dict) else [g])]
     fused = bool(tensors) and all(q.is_floating_point() and q.device.type in ("cpu", "cuda") for q in tensors)
