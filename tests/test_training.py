@@ -292,6 +292,9 @@ def test_plot_curves_without_periodic_evaluation(tmp_path):
     (kl_line,) = seen["KL (collecting || updated)"].get_lines()
     assert list(kl_line.get_xdata()) == [500_000, 750_000, 1_000_000]
     assert list(kl_line.get_ydata()) == pytest.approx([0.02, 0.03, 0.04])
+    # the log panels' legends state the last value (a log axis rarely has a tick there)
+    assert kl_line.get_label() == "teacher (last 0.04)"
+    assert seen["E_mpkpe (mm)"].get_lines()[0].get_label() == "teacher"
     assert (tmp_path / "learning_curves.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -477,3 +480,50 @@ def test_teacher_warmup_curriculum_and_periodic_evaluation_run(tmp_path):
     assert "eval/success_rate" in rows[1] and "eval/success_rate" not in rows[2]
     assert 0.0 <= rows[1]["eval/success_rate"] <= 1.0 and rows[1]["eval/episode_length"] > 0
     assert 0.0 <= rows[1]["sampling/sampling_entropy"] <= 1.0 + 1e-6
+
+
+def test_policy_average_is_the_exponential_average_of_the_iterates():
+    from robodreamer.training.teacher import PolicyAverage
+
+    net = torch.nn.Linear(3, 2)
+    net.register_buffer("stat", torch.zeros(2))
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+        net.bias.fill_(0.0)
+    avg = PolicyAverage(net, decay=0.75)
+    assert not any(q.requires_grad for q in avg.average.parameters())
+    for value in (5.0, 9.0):
+        with torch.no_grad():
+            net.weight.fill_(value)
+            net.stat.fill_(value)
+        avg.update(net)
+    # 0.75 * (0.75 * 1 + 0.25 * 5) + 0.25 * 9 = 3.75; buffers are the last iterate's
+    assert torch.allclose(avg.average.weight, torch.full((2, 3), 3.75))
+    assert torch.equal(avg.average.stat, torch.full((2,), 9.0))
+    assert net.weight.requires_grad and net.weight.detach()[0, 0].item() == 9.0  # the policy itself is untouched
+    avg.reset(net)
+    assert torch.equal(avg.average.weight, net.weight)
+    with pytest.raises(ValueError, match="decay must be in"):
+        PolicyAverage(net, decay=1.0)
+    with pytest.raises(ValueError, match="policy_average must be in"):
+        preset("teacher", "smoke", policy_average=1.0)
+
+
+def test_teacher_with_policy_average_deploys_the_average_and_resumes_it(tmp_path):
+    from robodreamer.training.teacher import train_teacher
+
+    cfg = preset("teacher", "smoke", iterations=2, d_model=16, policy_average=0.5)
+    train_teacher(cfg, tmp_path)
+    latest = torch.load(tmp_path / "latest.pt", weights_only=True)["modules"]
+    deployed = torch.load(tmp_path / "teacher.pt", weights_only=True)["modules"]["policy"]
+    assert set(latest) == {"policy", "critic", "policy_average"}
+    for name, value in deployed.items():
+        assert torch.equal(value, latest["policy_average"][name]), name
+    # the average lags the iterate: after two updates of a trained layer they differ
+    assert not torch.equal(deployed["action_head.weight"], latest["policy"]["action_head.weight"])
+    cfg.iterations = 3
+    train_teacher(cfg, tmp_path, resume=True)
+    again = torch.load(tmp_path / "latest.pt", weights_only=True)["modules"]
+    # resumed: avg3 = 0.5 * avg2 + 0.5 * policy3 (the average was restored, not restarted)
+    w = "action_head.weight"
+    assert torch.allclose(again["policy_average"][w], 0.5 * latest["policy_average"][w] + 0.5 * again["policy"][w], atol=1e-7)

@@ -100,6 +100,11 @@ class TeacherConfig(StageConfig):
     # eval_every iterations, logged as eval/success_rate, eval/episode_length, eval/mpkpe_mm (0: off)
     eval_every: int = 0
     eval_episodes: int = 16
+    # the deployed teacher: 0 the last iterate; d in (0, 1) an exponential moving average of the
+    # policy's parameters, updated after every iteration with weight 1 - d on the new iterate
+    # (time constant 1 / (1 - d) iterations), which the periodic evaluation scores and
+    # teacher.pt holds (the normaliser statistics are the last iterate's)
+    policy_average: float = 0.0
 
     def __post_init__(self) -> None:
         _check_common(self)
@@ -110,6 +115,8 @@ class TeacherConfig(StageConfig):
         _check_switch_fraction(self, "dr_start", "the randomisation curriculum",
                                "dr_start=0: randomised from the start, 1: the nominal model throughout")
         _check_minibatches(self, self.ppo.minibatches, "ppo.minibatches")
+        if not 0.0 <= self.policy_average < 1.0:
+            raise ValueError(f"TeacherConfig.policy_average must be in [0, 1) (0: the last iterate), got {self.policy_average}")
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
 
@@ -226,9 +233,14 @@ PRESETS = {
         # pushes; BeyondMimic's entropy weight; the nominal model for the first 70 % of the budget,
         # then start-up randomisation (a teacher trained in the nominal model learns 2x faster per
         # env step and became robust to the randomisation within 110 iterations of it); a periodic
-        # 16-episode evaluation every 100 iterations (a successful one costs ~10 s).
-        "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 22.0,
+        # 16-episode evaluation every 100 iterations (a successful one costs ~10 s); the deployed
+        # teacher is the exponential average of the last ~20 iterates (policy_average=0.95: two
+        # main-job teachers continued 150 iterations, evaluated every 25 on 32 episodes, read
+        # 0.62 mean success for the average against 0.53 for the last iterate, with a narrower
+        # spread; docs/training.md, "Session 7"); 23 of the main job's 35 minutes.
+        "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 23.0,
                 "easy_fraction": 0.75, "reset_noise": False, "dr_start": 0.7, "eval_every": 100, "eval_episodes": 16,
+                "policy_average": 0.95,
                 "ppo": {"epochs": 3, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
                         "normalizer_warmup": True}},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,

@@ -270,7 +270,9 @@ def _plot_curves(run_dir: Path) -> dict[str, list[str]]:
             if not pts:
                 continue
             style = {"marker": "o", "markersize": 4} if key == "eval/success_rate" else {}
-            ax.plot(*zip(*pts), label=phase, **style)
+            # a log axis rarely has a tick at the settled value: the legend states the last one
+            label = f"{phase} (last {pts[-1][1]:.2g})" if log else phase
+            ax.plot(*zip(*pts), label=label, **style)
             plotted[title].append(phase)
         ax.set_title(title)
         ax.set_xlabel("env steps (M)")

@@ -13,6 +13,7 @@ collector's weights.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from pathlib import Path
@@ -274,6 +275,35 @@ def periodic_evaluation(cfg: TeacherConfig, policy) -> dict[str, float]:
             **{f"eval/{k}": v for k, v in r.items() if k.startswith("ended_by_")}}
 
 
+class PolicyAverage:
+    """An exponential moving average of a policy's parameters (Polyak averaging).
+
+    ``update(policy)`` moves every parameter of ``average`` (a frozen copy of the policy)
+    towards the policy's: ``avg <- decay * avg + (1 - decay) * param``, and copies the
+    buffers (the observation normaliser's statistics) as they are. With ``decay`` d the
+    average spans about ``1 / (1 - d)`` iterations, which smooths the iterate-to-iterate
+    wander of a PPO policy trained on small batches (docs/training.md, "Session 7").
+    """
+
+    def __init__(self, policy: torch.nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"PolicyAverage decay must be in (0, 1), got {decay}")
+        self.decay = decay
+        self.average = copy.deepcopy(policy).requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, policy: torch.nn.Module) -> None:
+        for avg, param in zip(self.average.parameters(), policy.parameters(), strict=True):
+            avg.lerp_(param.detach(), 1.0 - self.decay)
+        for avg, buf in zip(self.average.buffers(), policy.buffers(), strict=True):
+            avg.copy_(buf)
+
+    @torch.no_grad()
+    def reset(self, policy: torch.nn.Module) -> None:
+        """Restart the average at ``policy``."""
+        self.average.load_state_dict(policy.state_dict())
+
+
 def make_adam(params, **kwargs) -> torch.optim.Adam:
     """Adam with the fused (one kernel for every tensor) step where torch has one for the
     parameters' device, else torch's default; the same update either way. A few per cent of
@@ -327,12 +357,21 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     start_it, env_steps, elapsed0 = 0, 0, 0.0
     latest = run_dir / "latest.pt"
     modules = {"policy": policy, "critic": critic}
+    average = PolicyAverage(policy, cfg.policy_average) if cfg.policy_average > 0 else None
     if resume and latest.is_file():
         payload = load_checkpoint(latest, modules=modules, optimizer=optim)
         start_it, env_steps = payload["step"], payload["extra"]["env_steps"]
         elapsed0 = payload["extra"].get("elapsed_s", 0.0)
         schedule.load_state_dict(payload["extra"]["lr_schedule"])
+        if average is not None:
+            if "policy_average" in payload["modules"]:
+                load_checkpoint(latest, modules={"policy_average": average.average}, restore_rng=False)
+            else:  # a run that turns the average on when resumed: it starts at the resumed policy
+                average.reset(policy)
         print(f"[teacher] resumed from {latest} at iteration {start_it}")
+    if average is not None:
+        modules["policy_average"] = average.average
+    deployed = policy if average is None else average.average  # what is evaluated and written to teacher.pt
     curriculum = EasyStartCurriculum(cfg, env)
     curriculum.update(start_it, elapsed0)
     dr_curriculum = RandomizationCurriculum(cfg, env)
@@ -354,6 +393,8 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         policy.update_normalizer(batch.get(keys.TEACHER_OBS))
         critic.module.update_normalizer(batch.get(keys.PRIVILEGED_OBS), batch.get(keys.POLICY_OBS))
         collector.update_policy_weights_()
+        if average is not None:
+            average.update(policy)
         stats["action_std"] = float(policy.log_std.detach().exp().mean())
         if curriculum.easy is not None:
             stats["curriculum/easy"] = float(curriculum.easy)  # the task this batch was collected on
@@ -363,7 +404,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         dr_curriculum.update(it, elapsed0 + time.time() - t_run)
         stats.update(env_statistics(env))
         if cfg.eval_every and it % cfg.eval_every == 0:
-            stats.update(periodic_evaluation(cfg, policy))
+            stats.update(periodic_evaluation(cfg, deployed))
         return stats
 
     def save_latest(it, env_steps, elapsed):
@@ -372,7 +413,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
 
     it, env_steps, elapsed = run_stage_loop(cfg, "teacher", collector, env, logger, update, save_latest,
                                             start_it, env_steps, elapsed0)
-    save_checkpoint(run_dir / "teacher.pt", modules={"policy": policy}, optimizer=None, config=cfg, step=it,
+    save_checkpoint(run_dir / "teacher.pt", modules={"policy": deployed}, optimizer=None, config=cfg, step=it,
                     extra={"env_steps": env_steps, "kind": "teacher"})
     return stage_summary(logger.rows, it, env_steps, elapsed)
 
