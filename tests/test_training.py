@@ -505,8 +505,9 @@ def test_policy_average_is_the_exponential_average_of_the_iterates():
     assert torch.equal(avg.average.weight, net.weight)
     with pytest.raises(ValueError, match="decay must be in"):
         PolicyAverage(net, decay=1.0)
-    with pytest.raises(ValueError, match="policy_average must be in"):
-        preset("teacher", "smoke", policy_average=1.0)
+    for kind in ("teacher", "student"):
+        with pytest.raises(ValueError, match="policy_average must be in"):
+            preset(kind, "smoke", policy_average=1.0)
 
 
 def test_teacher_with_policy_average_deploys_the_average_and_resumes_it(tmp_path):
@@ -527,3 +528,15 @@ def test_teacher_with_policy_average_deploys_the_average_and_resumes_it(tmp_path
     # resumed: avg3 = 0.5 * avg2 + 0.5 * policy3 (the average was restored, not restarted)
     w = "action_head.weight"
     assert torch.allclose(again["policy_average"][w], 0.5 * latest["policy_average"][w] + 0.5 * again["policy"][w], atol=1e-7)
+
+    # the student stage deploys its average the same way
+    from robodreamer.training.student import distill_student
+
+    student_dir = tmp_path / "student"
+    distill_student(preset("student", "smoke", iterations=2, policy_average=0.5), tmp_path / "teacher.pt", student_dir)
+    s_latest = torch.load(student_dir / "latest.pt", weights_only=True)["modules"]
+    s_deployed = torch.load(student_dir / "student.pt", weights_only=True)["modules"]["policy"]
+    assert set(s_latest) == {"policy", "policy_average"}
+    for name, value in s_deployed.items():
+        assert torch.equal(value, s_latest["policy_average"][name]), name
+    assert not torch.equal(s_deployed["action_head.weight"], s_latest["policy"]["action_head.weight"])

@@ -75,6 +75,11 @@ class StageConfig:
     collector: str = "single"
     num_workers: int = 1
     ray_address: str | None = None
+    # the deployed policy: 0 the last iterate; d in (0, 1) an exponential moving average of the
+    # policy's parameters, updated after every iteration with weight 1 - d on the new iterate
+    # (time constant 1 / (1 - d) iterations), which the teacher's periodic evaluation scores
+    # and teacher.pt / student.pt hold (the normaliser statistics are the last iterate's)
+    policy_average: float = 0.0
 
 
 @dataclass
@@ -100,11 +105,6 @@ class TeacherConfig(StageConfig):
     # eval_every iterations, logged as eval/success_rate, eval/episode_length, eval/mpkpe_mm (0: off)
     eval_every: int = 0
     eval_episodes: int = 16
-    # the deployed teacher: 0 the last iterate; d in (0, 1) an exponential moving average of the
-    # policy's parameters, updated after every iteration with weight 1 - d on the new iterate
-    # (time constant 1 / (1 - d) iterations), which the periodic evaluation scores and
-    # teacher.pt holds (the normaliser statistics are the last iterate's)
-    policy_average: float = 0.0
 
     def __post_init__(self) -> None:
         _check_common(self)
@@ -115,8 +115,6 @@ class TeacherConfig(StageConfig):
         _check_switch_fraction(self, "dr_start", "the randomisation curriculum",
                                "dr_start=0: randomised from the start, 1: the nominal model throughout")
         _check_minibatches(self, self.ppo.minibatches, "ppo.minibatches")
-        if not 0.0 <= self.policy_average < 1.0:
-            raise ValueError(f"TeacherConfig.policy_average must be in [0, 1) (0: the last iterate), got {self.policy_average}")
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
 
@@ -200,6 +198,8 @@ def _check_common(cfg) -> None:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{type(cfg).__name__}.{name} must be >= 1, got {getattr(cfg, name)}")
     envs_per_worker(cfg)
+    if not 0.0 <= cfg.policy_average < 1.0:
+        raise ValueError(f"{type(cfg).__name__}.policy_average must be in [0, 1) (0: the last iterate), got {cfg.policy_average}")
     if cfg.start_sampling not in ("adaptive", "uniform", "start"):
         raise ValueError(f"{type(cfg).__name__}.start_sampling must be 'adaptive', 'uniform' or 'start', got {cfg.start_sampling!r}")
     if cfg.physics_backend not in ("mujoco", "warp"):

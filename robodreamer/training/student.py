@@ -54,7 +54,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.modules import make_policy_module
     from robodreamer.objectives import DistillationLoss, minibatch_update
-    from robodreamer.training.teacher import load_teacher, make_adam
+    from robodreamer.training.teacher import PolicyAverage, load_teacher, make_adam
 
     run_dir = Path(run_dir)
     torch.manual_seed(cfg.seed)
@@ -74,11 +74,21 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     beta = BetaSchedule(cfg.beta0, cfg.beta_iterations, kind="linear")
     start_it, env_steps, elapsed0 = 0, 0, 0.0
     latest = run_dir / "latest.pt"
+    modules = {"policy": student}
+    average = PolicyAverage(student, cfg.policy_average) if cfg.policy_average > 0 else None
     if resume and latest.is_file():
-        payload = load_checkpoint(latest, modules={"policy": student}, optimizer=optim)
+        payload = load_checkpoint(latest, modules=modules, optimizer=optim)
         start_it, env_steps = payload["step"], payload["extra"]["env_steps"]
         elapsed0 = payload["extra"].get("elapsed_s", 0.0)
+        if average is not None:
+            if "policy_average" in payload["modules"]:
+                load_checkpoint(latest, modules={"policy_average": average.average}, restore_rng=False)
+            else:  # averaging turned on when resumed: it starts at the resumed student
+                average.reset(student)
         print(f"[student] resumed from {latest} at iteration {start_it}")
+    if average is not None:
+        modules["policy_average"] = average.average
+    deployed = student if average is None else average.average  # what student.pt holds
     relabel.beta = beta.value(start_it)
     collector, env = make_collector(cfg, make_env, policy, env=env)
     logger = RunLogger(run_dir, "student", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
@@ -91,6 +101,8 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         b = beta.value(it)
         relabel.beta = b
         collector.update_policy_weights_()
+        if average is not None:
+            average.update(student)
         mask = batch.get(keys.POLICY_WINDOW_MASK, None)
         stats.update({"beta": b,
                       "masked_fraction": float(mask.float().mean()) if mask is not None else 0.0,
@@ -99,12 +111,12 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         return stats
 
     def save_latest(it, env_steps, elapsed):
-        save_checkpoint(latest, modules={"policy": student}, optimizer=optim, config=cfg, step=it,
+        save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
                         extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
 
     it, env_steps, elapsed = run_stage_loop(cfg, "student", collector, env, logger, update, save_latest,
                                             start_it, env_steps, elapsed0)
-    save_checkpoint(run_dir / "student.pt", modules={"policy": student}, optimizer=None, config=cfg, step=it,
+    save_checkpoint(run_dir / "student.pt", modules={"policy": deployed}, optimizer=None, config=cfg, step=it,
                     extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)})
     return stage_summary(logger.rows, it, env_steps, elapsed)
 
