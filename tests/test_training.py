@@ -540,3 +540,43 @@ def test_teacher_with_policy_average_deploys_the_average_and_resumes_it(tmp_path
     for name, value in s_deployed.items():
         assert torch.equal(value, s_latest["policy_average"][name]), name
     assert not torch.equal(s_deployed["action_head.weight"], s_latest["policy"]["action_head.weight"])
+
+
+def test_action_std_curriculum_sets_the_std_once_at_the_switch(tmp_path):
+    import math
+
+    from robodreamer.training.teacher import ActionStdCurriculum, make_teacher_policy, train_teacher
+
+    cfg = preset("teacher", "smoke", iterations=4, d_model=16, final_std=0.3, final_std_start=0.5)
+    policy = make_teacher_policy(cfg)
+    start = policy.log_std.detach().clone()
+    cur = ActionStdCurriculum(cfg, policy)
+    assert cur.update(1, 0.0) == {"curriculum/final_std": 0.0} and torch.equal(policy.log_std, start)
+    assert cur.update(2, 0.0) == {"curriculum/final_std": 1.0} and cur.applied
+    assert torch.allclose(policy.log_std, torch.full_like(start, math.log(0.3)))
+    with torch.no_grad():
+        policy.log_std.add_(0.1)  # learning moves it on: a later call must not reset it
+    cur.update(3, 0.0)
+    assert torch.allclose(policy.log_std, torch.full_like(start, math.log(0.3) + 0.1))
+    assert ActionStdCurriculum(preset("teacher", "smoke"), policy).update(4, 0.0) == {}  # final_std None: off
+    with pytest.raises(ValueError, match="final_std must be in"):
+        preset("teacher", "smoke", final_std=0.0)
+    with pytest.raises(ValueError, match="final_std_start must be in"):
+        preset("teacher", "smoke", final_std_start=1.5)
+
+    # in training: set after iteration 1 of 2 (progress 1/2), saved as applied, not re-set on resume
+    cfg = preset("teacher", "smoke", iterations=2, d_model=16, final_std=0.3, final_std_start=0.5)
+    train_teacher(cfg, tmp_path)
+    payload = torch.load(tmp_path / "latest.pt", weights_only=True)
+    assert payload["extra"]["final_std_applied"] is True
+    log_std = payload["modules"]["policy"]["log_std"]
+    assert float((log_std - math.log(0.3)).abs().max()) < 0.1  # one update of learning since the switch
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["curriculum/final_std"] for r in rows] == [1.0, 1.0]
+    # a std far from 0.3 in the checkpoint: the resumed run learns on from it instead of re-setting it
+    payload["modules"]["policy"]["log_std"] = torch.full_like(log_std, math.log(0.6))
+    torch.save(payload, tmp_path / "latest.pt")
+    cfg.iterations = 3
+    train_teacher(cfg, tmp_path, resume=True)
+    again = torch.load(tmp_path / "latest.pt", weights_only=True)["modules"]["policy"]["log_std"]
+    assert float((again - math.log(0.6)).abs().max()) < 0.1

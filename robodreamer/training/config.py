@@ -101,6 +101,11 @@ class TeacherConfig(StageConfig):
     # curriculum: with domain_randomization, the first ``dr_start`` of the budget trains in the
     # nominal model and the rest with start-up randomisation (0: randomised from the start)
     dr_start: float = 0.0
+    # curriculum: once ``final_std_start`` of the budget is spent, the action std (the PPO
+    # exploration noise, every action dim) is set to ``final_std`` and learned on from there
+    # (None: the learned std throughout); works with every collector (it travels with the weights)
+    final_std: float | None = None
+    final_std_start: float = 0.85
     # a cheap clean evaluation (frame-0 starts, every termination, eval_episodes episodes) every
     # eval_every iterations, logged as eval/success_rate, eval/episode_length, eval/mpkpe_mm (0: off)
     eval_every: int = 0
@@ -115,6 +120,10 @@ class TeacherConfig(StageConfig):
         _check_switch_fraction(self, "dr_start", "the randomisation curriculum",
                                "dr_start=0: randomised from the start, 1: the nominal model throughout")
         _check_minibatches(self, self.ppo.minibatches, "ppo.minibatches")
+        if self.final_std is not None and not 0.0 < self.final_std < 10.0:
+            raise ValueError(f"TeacherConfig.final_std must be in (0, 10) (or None: the learned std), got {self.final_std}")
+        if not 0.0 <= self.final_std_start <= 1.0:
+            raise ValueError(f"TeacherConfig.final_std_start must be in [0, 1], got {self.final_std_start}")
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
 
@@ -237,10 +246,13 @@ PRESETS = {
         # teacher is the exponential average of the last ~20 iterates (policy_average=0.95: two
         # main-job teachers continued 150 iterations, evaluated every 25 on 32 episodes, read
         # 0.62 mean success for the average against 0.53 for the last iterate, with a narrower
-        # spread; docs/training.md, "Session 7"); 23 of the main job's 35 minutes.
+        # spread; docs/training.md, "Session 7"); the action std set from its learned ~0.47 to 0.3
+        # for the last 15 % of the budget (the same two teachers continued with std 0.3 read
+        # 0.94-1.00 at every evaluation within 20-40 iterations, against 0.19-0.72 with the
+        # learned std; "Session 7"); 23 of the main job's 35 minutes.
         "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 23.0,
                 "easy_fraction": 0.75, "reset_noise": False, "dr_start": 0.7, "eval_every": 100, "eval_episodes": 16,
-                "policy_average": 0.95,
+                "policy_average": 0.95, "final_std": 0.3, "final_std_start": 0.85,
                 "ppo": {"epochs": 3, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
                         "normalizer_warmup": True}},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -244,6 +245,33 @@ class RandomizationCurriculum:
         return {"curriculum/dr": float(on)}
 
 
+class ActionStdCurriculum:
+    """The exploration std set to ``cfg.final_std`` once ``cfg.final_std_start`` of the budget
+    is spent (progress as in :class:`EasyStartCurriculum`), once per run: every entry of the
+    policy's ``log_std`` becomes ``log(final_std)``, and PPO learns it on from there.
+
+    The CPU teacher's learned std stays near its initial 0.5 (0.47 after 530 iterations);
+    setting it to 0.3 at the end of a main-job teacher took its clean evaluation from
+    0.19-0.72 to 0.94-1.00 within 20-40 iterations (docs/training.md, "Session 7").
+    ``applied`` is saved in ``latest.pt``, so a resumed run does not set it twice.
+    """
+
+    def __init__(self, cfg: TeacherConfig, policy, applied: bool = False):
+        self.cfg, self.policy, self.applied = cfg, policy, applied
+
+    def update(self, it: int, elapsed_s: float) -> dict[str, float]:
+        """Set the std if the switch point is reached; returns ``{"curriculum/final_std": 0 or 1}``."""
+        cfg = self.cfg
+        if cfg.final_std is None:
+            return {}
+        if not self.applied and budget_progress(cfg, it, elapsed_s) >= cfg.final_std_start:
+            with torch.no_grad():
+                self.policy.log_std.fill_(math.log(cfg.final_std))
+            print(f"[teacher] curriculum: action std set to {cfg.final_std} at iteration {it}")
+            self.applied = True
+        return {"curriculum/final_std": float(self.applied)}
+
+
 def env_statistics(env) -> dict[str, float]:
     """The adaptive sampler's statistics (empty without an env here): bin entropy and top-1
     probability; with several clips the clip-draw entropy and, per clip, ``sampling/clip_mass/<name>``
@@ -355,6 +383,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     loss.consistency.target_transform = lambda x: policy.obs_norm(x)  # Psi predicts normalised observations
     optim, schedule = make_teacher_optimizer(loss, critic, p)
     start_it, env_steps, elapsed0 = 0, 0, 0.0
+    std_applied = False
     latest = run_dir / "latest.pt"
     modules = {"policy": policy, "critic": critic}
     average = PolicyAverage(policy, cfg.policy_average) if cfg.policy_average > 0 else None
@@ -363,6 +392,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         start_it, env_steps = payload["step"], payload["extra"]["env_steps"]
         elapsed0 = payload["extra"].get("elapsed_s", 0.0)
         schedule.load_state_dict(payload["extra"]["lr_schedule"])
+        std_applied = bool(payload["extra"].get("final_std_applied", False))
         if average is not None:
             if "policy_average" in payload["modules"]:
                 load_checkpoint(latest, modules={"policy_average": average.average}, restore_rng=False)
@@ -376,6 +406,8 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     curriculum.update(start_it, elapsed0)
     dr_curriculum = RandomizationCurriculum(cfg, env)
     dr_curriculum.update(start_it, elapsed0)
+    std_curriculum = ActionStdCurriculum(cfg, policy, applied=std_applied)
+    std_curriculum.update(start_it, elapsed0)
     collector, env = make_collector(cfg, make_teacher_env, actor, env=env)
     logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s",
@@ -392,10 +424,12 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
             stats = ppo_update(loss, optim, batch, p.epochs, p.minibatches, p.max_grad_norm, schedule, kl_adapt=p.kl_adapt)
         policy.update_normalizer(batch.get(keys.TEACHER_OBS))
         critic.module.update_normalizer(batch.get(keys.PRIVILEGED_OBS), batch.get(keys.POLICY_OBS))
+        std_stats = std_curriculum.update(it, elapsed0 + time.time() - t_run)  # the std of the next batch
         collector.update_policy_weights_()
         if average is not None:
             average.update(policy)
         stats["action_std"] = float(policy.log_std.detach().exp().mean())
+        stats.update(std_stats)
         if curriculum.easy is not None:
             stats["curriculum/easy"] = float(curriculum.easy)  # the task this batch was collected on
         if dr_curriculum.randomized is not None:
@@ -409,7 +443,8 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
 
     def save_latest(it, env_steps, elapsed):
         save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
-                        extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed})
+                        extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed,
+                               "final_std_applied": std_curriculum.applied})
 
     it, env_steps, elapsed = run_stage_loop(cfg, "teacher", collector, env, logger, update, save_latest,
                                             start_it, env_steps, elapsed0)
