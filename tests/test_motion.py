@@ -438,7 +438,7 @@ def test_walk_moves_forward_straight(walk):
     np.testing.assert_allclose(walk.body_quat_w[:, 0], np.tile([1, 0, 0, 0], (walk.num_frames, 1)), atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["walk", "step_in_place"])
+@pytest.mark.parametrize("name", ["walk", "step_in_place", "turn_in_place"])
 def test_feet_on_the_floor_do_not_slide(name):
     """A foot whose lowest point is within 1 mm of the floor in two consecutive frames
     moves < 2 cm/s horizontally, and < 5 mm in total over the clip (measured on walk:
@@ -454,6 +454,43 @@ def test_feet_on_the_floor_do_not_slide(name):
         assert step[both].max() / DT < 0.02
         assert step[both].sum() < 0.005
         assert bottom[:, sl].min(axis=1).max() > 0.04
+
+
+def _heading(quat_wxyz: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.moveaxis(quat_wxyz, -1, 0)
+    return np.unwrap(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def test_turn_in_place_turns_80_degrees_with_the_feet_along():
+    clip = builtin_clip("turn_in_place")
+    pelvis = _heading(clip.body_quat_w[:, 0])
+    assert pelvis[-1] - pelvis[0] == pytest.approx(1.4, abs=1e-3)  # 7 turning swings of 0.2 rad
+    assert (np.diff(pelvis) >= -1e-9).all()  # it only ever turns left
+    for foot in ("left_ankle_roll_link", "right_ankle_roll_link"):
+        heading = _heading(clip.body_quat_w[:, C.BODY_NAMES.index(foot)])
+        assert heading[-1] - heading[0] == pytest.approx(1.4, abs=1e-3)  # both feet end facing the new way
+
+
+def test_single_leg_stands_two_seconds_on_each_foot_over_its_support():
+    clip = builtin_clip("single_leg")
+    _, bottom = foot_points(clip.body_pos_w, clip.body_quat_w)
+    report = motion_filter(clip)
+    for sl in (slice(0, 6), slice(6, 12)):  # left, right foot capsule end points
+        up = bottom[:, sl].min(axis=1) > 0.02
+        runs = np.diff(np.concatenate(([0], up.astype(int), [0])))
+        starts, ends = np.flatnonzero(runs == 1), np.flatnonzero(runs == -1)
+        assert len(starts) == 1 and (ends - starts).max() * DT >= 2.0  # one lift of >= 2 s
+        assert bottom[:, sl].min(axis=1).max() > 0.08
+        # while on one foot the CoM projection stays within 3 cm of that foot's support polygon
+        assert report.support_distance[starts[0]:ends[0]].max() < 0.03
+
+
+def test_crouch_goes_deeper_than_squat():
+    crouch, squat = builtin_clip("crouch"), builtin_clip("squat")
+    assert crouch.body_pos_w[:, 0, 2].min() < squat.body_pos_w[:, 0, 2].min() - 0.1
+    knee = C.JOINT_NAMES.index("left_knee_joint")
+    held = np.abs(crouch.joint_pos[:, knee] - crouch.joint_pos[:, knee].max()) < 1e-3
+    assert held.sum() * DT >= 1.0  # held at the bottom
 
 
 def test_default_clip_is_builtin():

@@ -14,7 +14,14 @@ and ends at rest in the default pose) and places the root kinematically:
   relative motions, and the stride amplitude only ramps during single support (a time
   warp), so ramping does not slide a foot either. Measured on walk: stance feet move
   < 4 mm/s, about 2 mm in total over the clip.
-- **orientation**: pelvis upright, yaw 0 (walk heads along +x).
+- **orientation**: pelvis upright, yaw 0 (walk heads along +x), except turn_in_place, whose
+  pelvis turns during each left single support while the left hip yaw turns the other way
+  (so the stance foot keeps its heading) and the swinging right foot turns with the pelvis.
+
+What each clip exercises: stand (quiet stance), squat (repeated knee bends), crouch (a deep,
+held crouch with the torso leaning forward), arm_wave (upper body on a still stance),
+single_leg (weight shift and ~2.5 s on one foot, each side), step_in_place and walk
+(alternating single support, forward travel), turn_in_place (stepping while turning 80°).
 
 Feet stay flat because each ankle pitch/roll cancels the hip + knee pitch / hip roll
 offsets of its leg (the legs' pitch axes are parallel while hip roll/yaw stay small).
@@ -34,7 +41,8 @@ from robodreamer.motion.convert import clip_from_qpos
 from robodreamer.motion.kinematics import foot_capsules, foot_points, forward_kinematics
 from robodreamer.motion.rotations import quat_from_yaw
 
-BUILTIN_CLIPS: tuple[str, ...] = ("stand", "squat", "arm_wave", "step_in_place", "walk")
+BUILTIN_CLIPS: tuple[str, ...] = ("stand", "squat", "arm_wave", "step_in_place", "walk", "crouch", "single_leg",
+                                   "turn_in_place")
 #: Clip used by the main training job: slow arm swinging on a still, two-footed stance.
 DEFAULT_CLIP = "arm_wave"
 
@@ -55,8 +63,8 @@ def builtin_clip(name: str) -> MotionClip:
 
 @functools.lru_cache(maxsize=None)
 def _cached(name: str) -> MotionClip:
-    joints, stance = _GENERATORS[name]()
-    clip = clip_from_qpos(place_root(joints, stance), CANONICAL_FPS, name, source=f"built-in '{name}'")
+    joints, stance, *yaw = _GENERATORS[name]()
+    clip = clip_from_qpos(place_root(joints, stance, *yaw), CANONICAL_FPS, name, source=f"built-in '{name}'")
     for arr in clip.arrays().values():
         arr.flags.writeable = False
     return clip
@@ -296,11 +304,97 @@ def _walk() -> tuple[np.ndarray, np.ndarray]:
     return _gait(12.0, stride_amp=0.24, lift=0.5, sway=0.06, arm=1.0)
 
 
+def _crouch() -> tuple[np.ndarray, np.ndarray]:
+    """8 s: down over 2 s into a deep crouch (knee +1.1 rad, hip -0.8 rad: the torso leans
+    0.25 rad forward, so the flat feet need 0.3 rad less ankle flexion than an upright
+    squat of that depth), held 2 s with the arms reaching forward, back up over 2 s."""
+    duration, depth, lean = 8.0, 0.55, 0.25
+    t = _time(duration)
+    s = _envelope(t, duration, 1.0, 2.0)
+    q = _default(len(t))
+    for side in ("left", "right"):
+        q[:, _J[f"{side}_hip_pitch"]] -= (depth + lean) * s
+        q[:, _J[f"{side}_knee"]] += 2 * depth * s
+        q[:, _J[f"{side}_shoulder_pitch"]] -= 0.8 * s
+    _flat_feet(q)
+    return q, _both(len(t))
+
+
+def _single_leg() -> tuple[np.ndarray, np.ndarray]:
+    """10 s: weight onto the left foot (both hip rolls -0.17 rad shift the pelvis over it),
+    the right foot lifted (knee +0.7 rad) for ~2.5 s, back to both feet; then the mirror
+    image on the right foot. Each side takes 4.5 s; the arms spread for balance."""
+    duration, roll, lift = 10.0, 0.17, 0.7
+    t = _time(duration)
+    q = _default(len(t))
+    stance = _both(len(t))
+    for k, (start, stance_side, lifted_side, sign) in enumerate(((0.5, "left", "right", -1.0), (5.0, "right", "left", 1.0))):
+        shift = _window(t, start, start + 4.5, 1.0)  # weight over the stance foot
+        raise_ = _window(t, start + 1.0, start + 3.5, 0.5)  # the other foot in the air
+        for side in ("left", "right"):
+            q[:, _J[f"{side}_hip_roll"]] += sign * roll * shift
+        q[:, _J[f"{lifted_side}_knee"]] += lift * raise_
+        q[:, _J[f"{lifted_side}_hip_pitch"]] -= 0.5 * lift * raise_
+        q[:, _J["left_shoulder_roll"]] += 0.3 * shift
+        q[:, _J["right_shoulder_roll"]] -= 0.3 * shift
+        stance[raise_ > 1e-9, 1 if lifted_side == "right" else 0] = 0.0
+    _flat_feet(q)
+    return q, stance
+
+
+def _turn_in_place() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """10 s: step_in_place's gait turning left by 0.2 rad per cycle (1.4 rad, 80°, in all).
+
+    The pelvis yaws only while the right foot swings (left single support), and the left
+    hip yaw turns by the opposite angle, so the left stance foot keeps its heading; the
+    swinging right foot turns with the pelvis. During the next left swing the left hip yaw
+    returns to 0, turning that foot in the air; the last right swing does not turn, so the
+    clip ends in the default pose. Turns happen over the middle 70 % of a swing, when the
+    foot is clear of the floor. Returns the yaw too.
+    """
+    duration, per_cycle = 10.0, 0.2
+    q, stance = _gait(duration, stride_amp=0.0, lift=0.5, sway=0.06, arm=0.0)
+    tc = _time(duration) - 0.6
+
+    def airborne_progress(offset):  # 0 -> 1 over the middle 70 % of a swing, when the foot is clear
+        u = np.clip((_leg_phase(tc, offset) - _DUTY) / (1.0 - _DUTY), 0.0, 1.0)
+        return np.clip((u - 0.15) / 0.7, 0.0, 1.0)
+
+    u_right, u_left = airborne_progress(_RIGHT_OFFSET), airborne_progress(_LEFT_OFFSET)
+    yaw = np.zeros(len(tc))
+    hip_yaw = np.zeros(len(tc))
+    turned = 0.0  # yaw at the start of the current right swing
+    anchor = 0.0  # pelvis yaw when the left foot was last put down
+    left_offset = 0.0  # left hip yaw when the left foot lifted off
+    left_lifts = np.flatnonzero(np.diff((stance[:, 0] == 0.0).astype(int)) == 1) + 1
+    last_left_lift = left_lifts[-1]  # no turn after it: its swing is the left hip yaw's last way back to 0
+    for i in range(len(tc)):
+        right_up, left_up = stance[i, 1] == 0.0 and i < last_left_lift, stance[i, 0] == 0.0
+        if right_up:
+            yaw[i] = turned + per_cycle * _smoothstep(u_right[i])
+        else:
+            if i > 0 and stance[i - 1, 1] == 0.0 and i <= last_left_lift:  # the right foot has just landed
+                turned = yaw[i - 1]
+            yaw[i] = turned
+        if left_up:
+            hip_yaw[i] = left_offset * (1.0 - _smoothstep(u_left[i]))
+        else:
+            if i > 0 and stance[i - 1, 0] == 0.0:  # the left foot has just landed
+                anchor = yaw[i]
+            hip_yaw[i] = -(yaw[i] - anchor)
+            left_offset = hip_yaw[i]
+    q[:, _J["left_hip_yaw"]] += hip_yaw
+    return q, stance, yaw
+
+
 _GENERATORS = {
     "stand": _stand,
     "squat": _squat,
     "arm_wave": _arm_wave,
     "step_in_place": _step_in_place,
     "walk": _walk,
+    "crouch": _crouch,
+    "single_leg": _single_leg,
+    "turn_in_place": _turn_in_place,
 }
 assert tuple(_GENERATORS) == BUILTIN_CLIPS

@@ -226,7 +226,7 @@ def _check_common(cfg) -> None:
 
 
 #: the clip spec of the ``cpu-multi`` presets: every built-in clip (robodreamer.motion.BUILTIN_CLIPS)
-MULTI_CLIP_SPEC = "stand,squat,arm_wave,step_in_place,walk"
+MULTI_CLIP_SPEC = "stand,squat,arm_wave,step_in_place,walk,crouch,single_leg,turn_in_place"
 
 PRESETS = {
     "teacher": {
@@ -258,7 +258,7 @@ PRESETS = {
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
                   "ppo": {"entropy_coeff": 0.01}},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None},
-        # one teacher for all five built-in clips (46 s of motion; docs/motion.md, "One policy for
+        # one teacher for all eight built-in clips (74 s of motion; docs/motion.md, "One policy for
         # many clips"): the CPU preset with the clip library and 96 of the main job's 2 hours
         # (filled in from "cpu" below, so the two cannot drift apart)
         "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC},
