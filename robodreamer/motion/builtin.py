@@ -20,7 +20,7 @@ and ends at rest in the default pose) and places the root kinematically:
 
 What each clip exercises: stand (quiet stance), squat (repeated knee bends), crouch (a deep,
 held crouch with the torso leaning forward), arm_wave (upper body on a still stance),
-single_leg (weight shift and ~2.5 s on one foot, each side), step_in_place and walk
+single_leg (weight shift and 2.2 s on one foot, each side), step_in_place and walk
 (alternating single support, forward travel), turn_in_place (stepping while turning 80°).
 
 Feet stay flat because each ankle pitch/roll cancels the hip + knee pitch / hip roll
@@ -322,13 +322,13 @@ def _crouch() -> tuple[np.ndarray, np.ndarray]:
 
 def _single_leg() -> tuple[np.ndarray, np.ndarray]:
     """10 s: weight onto the left foot (both hip rolls -0.17 rad shift the pelvis over it),
-    the right foot lifted (knee +0.7 rad) for ~2.5 s, back to both feet; then the mirror
+    the right foot lifted (knee +0.7 rad, 10 cm clear) for 2.2 s, back to both feet; then the mirror
     image on the right foot. Each side takes 4.5 s; the arms spread for balance."""
     duration, roll, lift = 10.0, 0.17, 0.7
     t = _time(duration)
     q = _default(len(t))
     stance = _both(len(t))
-    for k, (start, stance_side, lifted_side, sign) in enumerate(((0.5, "left", "right", -1.0), (5.0, "right", "left", 1.0))):
+    for start, lifted_side, sign in ((0.5, "right", -1.0), (5.0, "left", 1.0)):  # left stance first, then right
         shift = _window(t, start, start + 4.5, 1.0)  # weight over the stance foot
         raise_ = _window(t, start + 1.0, start + 3.5, 0.5)  # the other foot in the air
         for side in ("left", "right"):

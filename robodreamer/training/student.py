@@ -81,10 +81,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         start_it, env_steps = payload["step"], payload["extra"]["env_steps"]
         elapsed0 = payload["extra"].get("elapsed_s", 0.0)
         if average is not None:
-            if "policy_average" in payload["modules"]:
-                load_checkpoint(latest, modules={"policy_average": average.average}, restore_rng=False)
-            else:  # averaging turned on when resumed: it starts at the resumed student
-                average.reset(student)
+            average.resume(payload, latest, student)
         print(f"[student] resumed from {latest} at iteration {start_it}")
     if average is not None:
         modules["policy_average"] = average.average

@@ -331,6 +331,17 @@ class PolicyAverage:
         """Restart the average at ``policy``."""
         self.average.load_state_dict(policy.state_dict())
 
+    def resume(self, payload: dict, path: str | Path, policy: torch.nn.Module) -> None:
+        """Restore the average from a loaded ``latest.pt`` payload (its ``policy_average``
+        module); a checkpoint without one (averaging turned on when resumed) restarts it at
+        the resumed ``policy``."""
+        from robodreamer.training.checkpoint import load_module_state
+
+        if "policy_average" in payload["modules"]:
+            load_module_state(self.average, payload, "policy_average", path)
+        else:
+            self.reset(policy)
+
 
 def make_adam(params, **kwargs) -> torch.optim.Adam:
     """Adam with the fused (one kernel for every tensor) step where torch has one for the
@@ -394,10 +405,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         schedule.load_state_dict(payload["extra"]["lr_schedule"])
         std_applied = bool(payload["extra"].get("final_std_applied", False))
         if average is not None:
-            if "policy_average" in payload["modules"]:
-                load_checkpoint(latest, modules={"policy_average": average.average}, restore_rng=False)
-            else:  # a run that turns the average on when resumed: it starts at the resumed policy
-                average.reset(policy)
+            average.resume(payload, latest, policy)
         print(f"[teacher] resumed from {latest} at iteration {start_it}")
     if average is not None:
         modules["policy_average"] = average.average
