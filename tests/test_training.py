@@ -82,12 +82,13 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeyp
     main = tmp_path / "main"
     monkeypatch.setattr(pipeline, "distill_student", killed)
     with pytest.raises(KeyboardInterrupt):
-        run_main_job(main, preset("teacher", "smoke"), preset("student", "smoke"), EvalConfig(num_envs=2, episode_s=0.4, mask_len=3))
+        run_main_job(main, preset("teacher", "smoke"), preset("student", "smoke"), EvalConfig(num_envs=2, episode_s=0.4, mask_len=3),
+                     parallel_students=False)
     monkeypatch.undo()
     teacher_bytes, teacher_log = (main / "teacher" / "teacher.pt").read_bytes(), (main / "teacher" / "metrics.jsonl").read_text()
     assert json.loads((main / "summary.json").read_text())["teacher_training"]["iterations"] == 2
     summary = run_main_job(main, preset("teacher", "smoke"), preset("student", "smoke"),
-                           EvalConfig(num_envs=2, episode_s=0.4, mask_len=3), resume=True)
+                           EvalConfig(num_envs=2, episode_s=0.4, mask_len=3), resume=True, parallel_students=True)
     # the resumed job kept the finished teacher (not retrained) and its phase summary
     assert (main / "teacher" / "teacher.pt").read_bytes() == teacher_bytes
     assert (main / "teacher" / "metrics.jsonl").read_text() == teacher_log
@@ -101,6 +102,42 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeyp
     assert (main / "report.md").is_file() and (main / "summary.json").is_file()
     saved = json.loads((main / "summary.json").read_text())
     assert saved["teacher"]["clean"]["mpkpe_mm"] == summary["teacher"]["clean"]["mpkpe_mm"]
+
+
+@pytest.mark.slow
+def test_students_side_by_side_equal_the_students_one_after_the_other(tmp_path):
+    """The main job's parallel students (one process each) train exactly the students that
+    distill_student trains in this process with the same threads; a failing one is named."""
+    from robodreamer.training.pipeline import distill_in_parallel
+    from robodreamer.training.student import distill_student
+    from robodreamer.training.teacher import train_teacher
+
+    train_teacher(preset("teacher", "smoke", iterations=1), tmp_path / "teacher")
+    teacher = tmp_path / "teacher" / "teacher.pt"
+    students = {"masked": preset("student", "smoke", num_threads=1),
+                "unmasked": preset("student", "smoke", num_threads=1, masking=False)}
+    out = distill_in_parallel(students, teacher, tmp_path / "parallel", threads=1)
+    assert set(out) == {"masked", "unmasked"}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for name, cfg in students.items():
+            summary, wall = out[name]
+            serial = distill_student(cfg, teacher, tmp_path / "serial" / name)
+            assert (summary["iterations"], summary["env_steps"]) == (serial["iterations"], serial["env_steps"]) == (
+                cfg.iterations, cfg.iterations * cfg.num_envs * cfg.steps_per_env)
+            assert wall >= summary["wall_clock_s"] > 0
+            rows = [[json.loads(x)["loss_distill"] for x in (tmp_path / run / name / "metrics.jsonl").read_text().splitlines()]
+                    for run in ("parallel", "serial")]
+            assert rows[0] == rows[1] and len(rows[0]) == cfg.iterations
+            side = torch.load(tmp_path / "parallel" / name / "student.pt", weights_only=True)["modules"]["policy"]
+            one = torch.load(tmp_path / "serial" / name / "student.pt", weights_only=True)["modules"]["policy"]
+            assert side.keys() == one.keys() and all(torch.equal(side[k], one[k]) for k in side)
+    finally:
+        torch.set_num_threads(threads)
+    assert not (tmp_path / "parallel" / "masked" / "worker_result.json").exists()  # the hand-over files are removed
+    with pytest.raises(RuntimeError, match=r"failed in its worker process: masked \(exit code 1\)"):
+        distill_in_parallel({"masked": students["masked"]}, tmp_path / "missing.pt", tmp_path / "failed", threads=1)
 
 
 def test_stage_configs_select_the_physics_backend():

@@ -271,14 +271,18 @@ PRESETS = {
         # reached clean success 0.31 (136 vs 210 mm), and the update costs 1.7x less;
         # 16 minibatches of 96 instead of 4 of 384 (the same epochs, 1.06-1.24x the update time): the
         # student is short of optimiser steps, not of data: at 44 iterations clean success 0.78
-        # instead of 0.31, 98.8 instead of 136.1 mm (docs/training.md, "Session 6")
-        "cpu": {"history": 16, "pushes": False, "max_minutes": 3.5, "reset_noise": False, "end_effector_termination": False,
+        # instead of 0.31, 98.8 instead of 136.1 mm (docs/training.md, "Session 6");
+        # 7 minutes: the main job trains its two students side by side (one core each, 1.42x
+        # the iterations of one after the other), ~110 DAgger iterations each here: a student
+        # of the session-7 teacher met every student target from 100 iterations on, and was a
+        # draw at 60 ("Session 7", "Session 8")
+        "cpu": {"history": 16, "pushes": False, "max_minutes": 7.0, "reset_noise": False, "end_effector_termination": False,
                 "minibatches": 16},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
-        # the two students of the 2-hour main job share the remaining time: 10 min each
-        "cpu-multi": {"max_minutes": 10.0, "clip": MULTI_CLIP_SPEC},
+        # the two students of the 2-hour main job, side by side: 16 min each
+        "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC},
     },
 }
 for _kind in ("teacher", "student"):

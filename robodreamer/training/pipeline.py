@@ -1,4 +1,4 @@
-"""The main job: teacher -> masked student -> unmasked student -> evaluation -> report.
+"""The main job: teacher -> masked and unmasked student (side by side) -> evaluation -> report.
 
 ``run_main_job(run_dir)`` writes::
 
@@ -35,6 +35,7 @@ from robodreamer.training.teacher import load_teacher, train_teacher
 
 POLICIES = ("untrained", "pd_replay", "teacher", "student_masked", "student_unmasked")
 PHASES = ("teacher", "student_masked", "student_unmasked")
+STUDENTS = (("student_masked", True), ("student_unmasked", False))  # (phase, masking)
 # below this clean success rate the teacher is reported as not tracking: the students
 # distilled from it then inherit a falling teacher
 TEACHER_SUCCESS_THRESHOLD = 0.5
@@ -48,8 +49,59 @@ def _phase(summary: dict, name: str, fn) -> dict:
     return out
 
 
+def distill_in_parallel(students: dict, teacher_path: str | Path, run_dir: str | Path, resume: bool = False,
+                        threads: int | None = None) -> dict:
+    """Distil ``{name: StudentConfig}`` from ``teacher_path`` side by side, one process each
+    (``robodreamer.training.student_worker``) with ``threads`` torch and physics threads
+    (default: the cores split evenly), into ``run_dir/<name>``. On 2 cores two 1-thread
+    students make 1.42x the DAgger iterations of one after the other at 2 threads
+    (docs/training.md, "Session 8"). Returns ``{name: (stage summary, wall-clock s)}``; a
+    student whose process fails raises a RuntimeError naming it (its traceback is printed
+    above; ``resume=True`` continues from its ``latest.pt``)."""
+    import subprocess
+    import sys
+
+    run_dir = Path(run_dir)
+    threads = threads or max(1, (os.cpu_count() or 2) // len(students))
+    procs, outs, t0 = {}, {}, time.time()
+    try:
+        for name, cfg in students.items():
+            out_dir = run_dir / name
+            out_dir.mkdir(parents=True, exist_ok=True)
+            spec, outs[name] = out_dir / "worker_spec.json", out_dir / "worker_result.json"
+            outs[name].unlink(missing_ok=True)
+            spec.write_text(json.dumps({"config": dataclasses.asdict(cfg), "teacher": str(teacher_path), "run_dir": str(out_dir),
+                                        "resume": resume, "name": name, "threads": threads}, indent=1))
+            procs[name] = subprocess.Popen([sys.executable, "-m", "robodreamer.training.student_worker", str(spec), str(outs[name])])
+        codes, walls = {}, {}
+        while len(codes) < len(procs):  # each student's wall clock, start-up included
+            for name, proc in procs.items():
+                if name not in codes and proc.poll() is not None:
+                    codes[name], walls[name] = proc.returncode, time.time() - t0
+            time.sleep(0.1)
+    except BaseException:  # Ctrl-C or a failed start: stop every student (each keeps its latest.pt)
+        for proc in procs.values():
+            proc.terminate()
+        for proc in procs.values():
+            proc.wait()
+        raise
+    failed = [f"{name} (exit code {code})" for name, code in codes.items() if code != 0 or not outs[name].is_file()]
+    if failed:
+        raise RuntimeError(f"student training failed in its worker process: {', '.join(failed)}; its traceback is printed "
+                           "above (resume continues a student from its latest.pt)")
+    results = {}
+    for name, path in outs.items():
+        results[name] = (json.loads(path.read_text())["summary"], walls[name])
+        path.unlink()
+        (path.parent / "worker_spec.json").unlink()
+    return results
+
+
 def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, student_cfg: StudentConfig | None = None,
-                 eval_cfg: EvalConfig | None = None, resume: bool = False) -> dict:
+                 eval_cfg: EvalConfig | None = None, resume: bool = False, parallel_students: bool | None = None) -> dict:
+    """Teacher, then the masked and the unmasked student, then the evaluation (module docstring).
+    ``parallel_students``: train the two students side by side in two processes (None: when
+    the machine has >= 2 cores; each then gets half the cores for its ``max_minutes``)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     tcfg = teacher_cfg or preset("teacher", "cpu")
@@ -71,14 +123,24 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
         print(f"== phase 1/4: teacher ({tcfg.backbone}, history {tcfg.history}, {tcfg.num_envs} envs) ==")
         summary["teacher_training"] = _phase(summary, "teacher", lambda: train_teacher(tcfg, run_dir / "teacher", resume=resume))
         save()
-    for name, masking in (("student_masked", True), ("student_unmasked", False)):
-        path = run_dir / name / "student.pt"
-        if resume and path.is_file():
-            continue
-        cfg = dataclasses.replace(scfg, masking=masking)
-        print(f"== phase {2 if masking else 3}/4: {name} ({cfg.backbone}, masking {'c=%.2f m<=%d' % (cfg.mask_prob, cfg.mask_len) if masking else 'off'}) ==")
-        summary[f"{name}_training"] = _phase(summary, name, lambda cfg=cfg, name=name: distill_student(cfg, teacher_path, run_dir / name, resume=resume))
+    students = {name: dataclasses.replace(scfg, masking=masking) for name, masking in STUDENTS
+                if not (resume and (run_dir / name / "student.pt").is_file())}
+    for name, cfg in students.items():
+        print(f"== phase {2 if cfg.masking else 3}/4: {name} ({cfg.backbone}, masking "
+              f"{'c=%.2f m<=%d' % (cfg.mask_prob, cfg.mask_len) if cfg.masking else 'off'}) ==")
+    if parallel_students is None:
+        parallel_students = len(students) > 1 and (os.cpu_count() or 1) >= 2
+    if parallel_students and len(students) > 1:
+        threads = max(1, (os.cpu_count() or 2) // len(students))
+        print(f"   the {len(students)} students train side by side, {threads} thread(s) each", flush=True)
+        for name, (out, wall) in distill_in_parallel(students, teacher_path, run_dir, resume, threads).items():
+            summary[f"{name}_training"], summary["wall_clock_s"][name] = out, wall
         save()
+    else:
+        for name, cfg in students.items():
+            summary[f"{name}_training"] = _phase(summary, name, lambda cfg=cfg, name=name: distill_student(
+                cfg, teacher_path, run_dir / name, resume=resume, name=name))
+            save()
 
     print("== phase 4/4: evaluation ==")
     t0 = time.time()

@@ -48,8 +48,11 @@ def make_student_env(cfg: StudentConfig, teacher_history: int):
     return TransformedEnv(base, t)
 
 
-def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str | Path, resume: bool = False) -> dict:
-    """Distil a student from ``teacher_path``; writes ``run_dir/{latest.pt, student.pt, metrics.*}``."""
+def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str | Path, resume: bool = False,
+                    name: str = "student") -> dict:
+    """Distil a student from ``teacher_path``; writes ``run_dir/{latest.pt, student.pt, metrics.*}``.
+    ``name`` is the progress prefix and the wandb run name (the main job's two students run
+    side by side as ``student_masked`` and ``student_unmasked``)."""
     from robodreamer.collectors import BetaSchedule, make_dagger_policy
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.modules import make_policy_module
@@ -82,13 +85,13 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         elapsed0 = payload["extra"].get("elapsed_s", 0.0)
         if average is not None:
             average.resume(payload, latest, student)
-        print(f"[student] resumed from {latest} at iteration {start_it}")
+        print(f"[{name}] resumed from {latest} at iteration {start_it}")
     if average is not None:
         modules["policy_average"] = average.average
     deployed = student if average is None else average.average  # what student.pt holds
     relabel.beta = beta.value(start_it)
     collector, env = make_collector(cfg, make_env, policy, env=env)
-    logger = RunLogger(run_dir, "student", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
+    logger = RunLogger(run_dir, name, cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"),
                        start_step=start_it)
 
@@ -111,7 +114,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
                         extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
 
-    it, env_steps, elapsed = run_stage_loop(cfg, "student", collector, env, logger, update, save_latest,
+    it, env_steps, elapsed = run_stage_loop(cfg, name, collector, env, logger, update, save_latest,
                                             start_it, env_steps, elapsed0)
     save_checkpoint(run_dir / "student.pt", modules={"policy": deployed}, optimizer=None, config=cfg, step=it,
                     extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)})

@@ -147,7 +147,7 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
             if it % cfg.save_every == 0:
                 save_latest(it, env_steps, elapsed)
             if out_of_time:
-                print(f"[{name}] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}")
+                print(f"[{name}] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}", flush=True)
             if out_of_time or it >= cfg.iterations:
                 break
             t_collect = time.time()
