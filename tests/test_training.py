@@ -578,6 +578,28 @@ def test_teacher_with_policy_average_deploys_the_average_and_resumes_it(tmp_path
         assert torch.equal(value, s_latest["policy_average"][name]), name
     assert not torch.equal(s_deployed["action_head.weight"], s_latest["policy"]["action_head.weight"])
 
+    # the student's learning rate falls linearly over the budget: the 2 updates of a 2-iteration
+    # run use lr at progress 0 and 1/2, and the optimiser's state holds the last one
+    decayed = tmp_path / "student_lr"
+    distill_student(preset("student", "smoke", iterations=2, lr=1e-3, lr_final=1e-4), tmp_path / "teacher.pt", decayed)
+    rates = [json.loads(x)["lr"] for x in (decayed / "metrics.jsonl").read_text().splitlines()]
+    assert rates == pytest.approx([1e-3, 5.5e-4], rel=1e-9)
+    groups = torch.load(decayed / "latest.pt", weights_only=True)["optimizer"]["param_groups"]
+    assert [g["lr"] for g in groups] == pytest.approx([5.5e-4] * len(groups), rel=1e-9)
+
+
+def test_student_lr_falls_linearly_to_lr_final_over_the_budget():
+    from robodreamer.training.student import student_lr
+
+    cfg = preset("student", "smoke", iterations=10, lr=1e-3, lr_final=1e-4, max_minutes=None)
+    assert [student_lr(cfg, it, 0.0) for it in (0, 5, 10, 20)] == pytest.approx([1e-3, 5.5e-4, 1e-4, 1e-4], rel=1e-9)
+    timed = preset("student", "smoke", iterations=1000, lr=1e-3, lr_final=1e-4, max_minutes=2.0)
+    assert student_lr(timed, 1, 60.0) == pytest.approx(5.5e-4, rel=1e-9)  # half the wall clock spent
+    assert student_lr(preset("student", "smoke", lr=1e-3), 7, 1e6) == 1e-3  # lr_final None: constant
+    assert preset("student", "cpu").lr_final == 1e-4 and preset("student", "cpu").policy_average == 0.9
+    with pytest.raises(ValueError, match=r"0 <= lr_final <= lr"):
+        preset("student", "smoke", lr=1e-3, lr_final=2e-3)
+
 
 def test_action_std_curriculum_sets_the_std_once_at_the_switch(tmp_path):
     import math

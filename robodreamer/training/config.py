@@ -144,11 +144,16 @@ class StudentConfig(StageConfig):
     epochs: int = 2
     minibatches: int = 4
     lr: float = 1e-3
+    # the learning rate falls linearly from ``lr`` to ``lr_final`` over the budget (progress =
+    # the larger of it / iterations and elapsed / max_minutes; None: ``lr`` throughout)
+    lr_final: float | None = None
     max_grad_norm: float = 1.0
     lambda_cons: float = 1.0
 
     def __post_init__(self) -> None:
         _check_common(self)
+        if not self.lr > 0 or (self.lr_final is not None and not 0 <= self.lr_final <= self.lr):
+            raise ValueError(f"StudentConfig needs lr > 0 and 0 <= lr_final <= lr (or lr_final None), got {self.lr}, {self.lr_final}")
         if self.epochs < 1 or self.minibatches < 1:
             raise ValueError(f"StudentConfig.epochs and minibatches must be >= 1, got {self.epochs}, {self.minibatches}")
         _check_minibatches(self, self.minibatches, "minibatches")
@@ -275,9 +280,14 @@ PRESETS = {
         # 7 minutes: the main job trains its two students side by side (one core each, 1.42x
         # the iterations of one after the other), ~110 DAgger iterations each here: a student
         # of the session-7 teacher met every student target from 100 iterations on, and was a
-        # draw at 60 ("Session 7", "Session 8")
+        # draw at 60 ("Session 7", "Session 8");
+        # the learning rate falling linearly from 1e-3 to 1e-4 over the budget and the deployed
+        # student the exponential average of the last ~10 iterates: at a constant rate the last
+        # iterate wanders (four students of one teacher at 90 / 105 iterations: clean success
+        # 0.88, 0.97 / 0.03, 0.88); with the decay and the average two students read clean
+        # 1.00 / 0.97 and under masking 0.97 / 0.94 at 31-36 mm ("Session 8")
         "cpu": {"history": 16, "pushes": False, "max_minutes": 7.0, "reset_noise": False, "end_effector_termination": False,
-                "minibatches": 16},
+                "minibatches": 16, "lr_final": 1e-4, "policy_average": 0.9},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from pathlib import Path
 
 import torch
@@ -46,6 +47,18 @@ def make_student_env(cfg: StudentConfig, teacher_history: int):
         t.append(HistoryWindow(keys.TEACHER_OBS, keys.CLEAN_WINDOW, cfg.history))
     t.append(StepCounter())
     return TransformedEnv(base, t)
+
+
+def student_lr(cfg: StudentConfig, it: int, elapsed_s: float) -> float:
+    """The student's learning rate after ``it`` iterations and ``elapsed_s`` seconds:
+    ``cfg.lr`` falling linearly to ``cfg.lr_final`` over the budget (``budget_progress``),
+    ``cfg.lr`` throughout when ``lr_final`` is None."""
+    from robodreamer.training.teacher import budget_progress
+
+    if cfg.lr_final is None:
+        return cfg.lr
+    frac = min(1.0, budget_progress(cfg, it, elapsed_s))
+    return cfg.lr + (cfg.lr_final - cfg.lr) * frac
 
 
 def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str | Path, resume: bool = False,
@@ -95,8 +108,14 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"),
                        start_step=start_it)
 
+    t_run = time.time()
+
     def update(batch, it):
+        lr = student_lr(cfg, it - 1, elapsed0 + time.time() - t_run)  # the rate of this update
+        for group in optim.param_groups:
+            group["lr"] = lr
         stats = minibatch_update(loss, optim, batch, cfg.epochs, cfg.minibatches, cfg.max_grad_norm)
+        stats["lr"] = lr
         student.update_normalizer(batch.get(keys.POLICY_OBS))
         b = beta.value(it)
         relabel.beta = b
