@@ -379,3 +379,32 @@ def test_push_changes_root_velocity_on_schedule():
     assert np.all(kick[1] == 0)
     assert 50 <= env.push_timer[0] <= 150  # next push in U(1, 3) s = 50..150 control steps
     env.close()
+
+
+def test_random_first_time_out_spreads_the_first_episode_and_keeps_the_rest():
+    """Without terminations every env times out after max_episode_steps; with
+    random_first_time_out the first time-outs fall on random steps in [1, max], and every
+    later episode lasts exactly max_episode_steps again."""
+    def time_outs(random_first: bool) -> list[list[int]]:
+        cfg = G1TrackingConfig(num_envs=8, seed=3)
+        cfg.terminations.enabled = False
+        cfg.terminations.episode_length_s = 0.2  # 10 control steps
+        cfg.terminations.random_first_time_out = random_first
+        e = G1TrackingEnv(cfg, "stand")
+        assert e.cfg.max_episode_steps == 10
+        ends = [[] for _ in range(8)]
+        td = e.reset()
+        for t in range(1, 31):
+            stepped, td = e.step_and_maybe_reset(td.set(keys.ACTION, torch.zeros(8, C.NUM_JOINTS)))  # resets the done envs
+            for i in stepped["next", keys.TRUNCATED].reshape(8).nonzero().flatten().tolist():
+                ends[i].append(t)
+        e.close()
+        return ends
+
+    fixed = time_outs(False)
+    assert fixed == [[10, 20, 30]] * 8
+    spread = time_outs(True)
+    firsts = [ends[0] for ends in spread]
+    assert all(1 <= f <= 10 for f in firsts) and len(set(firsts)) > 1
+    for ends in spread:  # after the first, every episode is the full 10 steps
+        assert all(b - a == 10 for a, b in zip(ends, ends[1:])) and len(ends) >= 2

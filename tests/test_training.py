@@ -149,6 +149,9 @@ def test_stage_configs_select_the_physics_backend():
     env_cfg = make_env_config(StudentConfig(physics_backend="warp", warp_device="cuda:1"), 8, 0)
     assert (env_cfg.physics_backend, env_cfg.warp_device) == ("warp", "cuda:1")
     assert make_env_config(TeacherConfig(), 8, 0).physics_backend == "mujoco"
+    assert make_env_config(StudentConfig(random_first_time_out=True), 8, 0).terminations.random_first_time_out
+    assert not make_env_config(StudentConfig(random_first_time_out=True), 8, 0, evaluation=True).terminations.random_first_time_out
+    assert not make_env_config(TeacherConfig(), 8, 0).terminations.random_first_time_out  # off by default
     delayed = make_env_config(StudentConfig(action_delay_substeps=(4, 6)), 8, 0).events.action_delay
     assert (delayed.min_substeps, delayed.max_substeps) == (4, 6)
     with pytest.raises(ValueError, match="min_substeps"):

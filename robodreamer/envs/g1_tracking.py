@@ -180,6 +180,7 @@ class G1TrackingEnv(EnvBase):
         self.clip_ids = torch.zeros(N, dtype=torch.long)
         self.frames = torch.zeros(N, dtype=torch.long)
         self.episode_steps = torch.zeros(N, dtype=torch.long)
+        self._first_time_out_pending = cfg.terminations.random_first_time_out
         self.last_action = torch.zeros(N, C.NUM_JOINTS, dtype=f32)
         # PD targets of the last steps, newest first (index 0 = previous step), for actuation
         # delays of up to max_substeps (longer than one control step included)
@@ -338,6 +339,9 @@ class G1TrackingEnv(EnvBase):
         ids = mask.nonzero().squeeze(-1)
         self._initialise(ids)
         self.episode_steps[ids] = 0
+        if self._first_time_out_pending:  # spread the first time-outs over the episode length
+            self.episode_steps[ids] = torch.randint(0, self.cfg.max_episode_steps, (ids.numel(),), generator=self._rng)
+            self._first_time_out_pending = False
         self.last_action[ids] = 0.0
         self.frames[ids] = self._advance(ids)
         if self._robot is None or ids.numel() == N:

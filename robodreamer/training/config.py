@@ -65,6 +65,9 @@ class StageConfig:
     reset_noise: bool = True  # perturb the reference state written at reset (tracking_spec §4.4)
     end_effector_termination: bool = True  # end an episode when a hand/foot height is off by > 0.25 m
     start_sampling: str = "adaptive"  # reset phase: "adaptive" (failure-weighted bins) | "uniform" | "start"
+    # each env's first training episode times out after a random 1..max steps, so that envs that
+    # survive do not all time out (and reset) at once every episode (TerminationConfig)
+    random_first_time_out: bool = False
     action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
     num_threads: int | None = None
     physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)

@@ -23,6 +23,11 @@ class TerminationConfig:
     episode_length_s: float = 10.0
     enabled: bool = True
     end_effector: bool = True  # False: only the anchor height / orientation terms end an episode
+    # the first episode of every env (after the env's first reset) times out after a uniform
+    # random 1..max_episode_steps steps instead of all at once (IsaacLab / rsl_rl's
+    # init_at_random_ep_len): envs that all survive otherwise reset together every episode
+    # length, and the batch after is all fresh windows (docs/training.md, "Session 8")
+    random_first_time_out: bool = False
 
 
 def anchor_pos(robot: RobotState, ref: ReferenceState, threshold: float) -> torch.Tensor:
