@@ -196,4 +196,8 @@ def test_cpu_multi_preset_trains_on_every_builtin_clip():
     assert t.clip == s.clip and MotionLibrary(t.clip).names == tuple(BUILTIN_CLIPS)
     cpu = preset("teacher", "cpu")
     assert (t.history, t.d_model, t.ppo, t.easy_fraction) == (cpu.history, cpu.d_model, cpu.ppo, cpu.easy_fraction)
-    assert t.max_minutes + 2 * s.max_minutes == 116.0  # of the 2-hour main job; evaluation takes the rest
+    # of the 2-hour main job: the two students train side by side; evaluation takes the rest
+    assert t.max_minutes + s.max_minutes == 112.0
+    student_cpu = preset("student", "cpu")
+    assert (s.history, s.minibatches, s.lr_final, s.policy_average) == (
+        student_cpu.history, student_cpu.minibatches, student_cpu.lr_final, student_cpu.policy_average)
