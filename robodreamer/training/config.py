@@ -280,7 +280,7 @@ PRESETS = {
         # 16 minibatches of 96 instead of 4 of 384 (the same epochs, 1.06-1.24x the update time): the
         # student is short of optimiser steps, not of data: at 44 iterations clean success 0.78
         # instead of 0.31, 98.8 instead of 136.1 mm (docs/training.md, "Session 6");
-        # 7 minutes: the main job trains its two students side by side (one core each, 1.42x
+        # 7 minutes: the main job trains its two students side by side (one core each, 1.40x
         # the iterations of one after the other), ~110 DAgger iterations each here: a student
         # of the session-7 teacher met every student target from 100 iterations on, and was a
         # draw at 60 ("Session 7", "Session 8");

@@ -49,12 +49,17 @@ def _phase(summary: dict, name: str, fn) -> dict:
     return out
 
 
+def threads_per_student(num_students: int) -> int:
+    """Torch and physics threads of each of ``num_students`` students side by side: the cores split evenly."""
+    return max(1, (os.cpu_count() or 2) // num_students)
+
+
 def distill_in_parallel(students: dict, teacher_path: str | Path, run_dir: str | Path, resume: bool = False,
                         threads: int | None = None) -> dict:
     """Distil ``{name: StudentConfig}`` from ``teacher_path`` side by side, one process each
     (``robodreamer.training.student_worker``) with ``threads`` torch and physics threads
-    (default: the cores split evenly), into ``run_dir/<name>``. On 2 cores two 1-thread
-    students make 1.42x the DAgger iterations of one after the other at 2 threads
+    (default: :func:`threads_per_student`), into ``run_dir/<name>``. On 2 cores two 1-thread
+    students make 1.40x the DAgger iterations of one after the other at 2 threads
     (docs/training.md, "Session 8"). Returns ``{name: (stage summary, wall-clock s)}``; a
     student whose process fails raises a RuntimeError naming it (its traceback is printed
     above; ``resume=True`` continues from its ``latest.pt``)."""
@@ -62,7 +67,7 @@ def distill_in_parallel(students: dict, teacher_path: str | Path, run_dir: str |
     import sys
 
     run_dir = Path(run_dir)
-    threads = threads or max(1, (os.cpu_count() or 2) // len(students))
+    threads = threads or threads_per_student(len(students))
     procs, outs, t0 = {}, {}, time.time()
     try:
         for name, cfg in students.items():
@@ -129,9 +134,9 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
         print(f"== phase {2 if cfg.masking else 3}/4: {name} ({cfg.backbone}, masking "
               f"{'c=%.2f m<=%d' % (cfg.mask_prob, cfg.mask_len) if cfg.masking else 'off'}) ==")
     if parallel_students is None:
-        parallel_students = len(students) > 1 and (os.cpu_count() or 1) >= 2
-    if parallel_students and len(students) > 1:
-        threads = max(1, (os.cpu_count() or 2) // len(students))
+        parallel_students = (os.cpu_count() or 1) >= 2
+    if parallel_students and len(students) > 1:  # a single student (one left after a resume) trains in this process
+        threads = threads_per_student(len(students))
         print(f"   the {len(students)} students train side by side, {threads} thread(s) each", flush=True)
         for name, (out, wall) in distill_in_parallel(students, teacher_path, run_dir, resume, threads).items():
             summary[f"{name}_training"], summary["wall_clock_s"][name] = out, wall
