@@ -312,3 +312,40 @@ def test_multisync_collector_dagger():
         assert b3[keys.BETA_MASK].all()
     finally:
         col.shutdown()
+
+
+def test_replay_of_batches_keeps_the_last_batches_and_what_the_loss_reads():
+    """DAgger's aggregation: the replay holds copies of the last ``size`` batches (only the
+    loss's inputs, in ring order), and the loss on a replayed batch equals the loss on it."""
+    from robodreamer.training.student import ReplayOfBatches
+
+    student, teacher = make_modules(real=True)
+    policy = make_dagger_policy(student, teacher, beta=0.5, seed=0)
+    col = Collector(make_env(), policy, frames_per_batch=2 * 10, total_frames=-1, auto_register_policy_transforms=False)
+    try:
+        it = iter(col)
+        batches = [next(it).clone() for _ in range(3)]
+    finally:
+        col.shutdown()
+    loss = DistillationLoss(student)
+    assert ReplayOfBatches(loss.in_keys, 1).add(batches[0]) is batches[0]  # size 1: the batch itself
+    replay = ReplayOfBatches(loss.in_keys, size=2)
+    assert replay.add(batches[0]).batch_size == (20,)
+    assert replay.add(batches[1]).batch_size == (40,)
+    data = replay.add(batches[2])
+    assert data.batch_size == (40,)  # the oldest batch overwritten: slot 0 holds the third, slot 1 the second
+    flat = [b.reshape(-1) for b in batches]
+    assert set(data.keys(True, True)) == set(loss.in_keys)  # only what the loss reads
+    for key in loss.in_keys:
+        assert torch.equal(data[:20][key], flat[2][key]) and torch.equal(data[20:][key], flat[1][key])
+    with torch.no_grad():
+        a, b = loss(data[:20]), loss(flat[2])
+    for k in ("loss_distill", "loss_consistency"):
+        assert torch.equal(a[k], b[k]) and a[k] > 0
+    before = data[:20].get(keys.POLICY_WINDOW).clone()
+    batches[2].get(keys.POLICY_WINDOW).add_(1.0)  # the replay holds copies
+    assert torch.equal(replay.buffer[:20].get(keys.POLICY_WINDOW), before)
+    with pytest.raises(ValueError, match="size >= 1"):
+        ReplayOfBatches(loss.in_keys, 0)
+    with pytest.raises(ValueError, match="holds batches of 20 samples, got 10"):
+        replay.add(batches[0][:, :5])

@@ -28,6 +28,7 @@ from robodreamer.objectives import (
     consistency_loss,
     consistency_targets,
     gaussian_kl,
+    minibatch_update,
     policy_kl,
     ppo_update,
     total_loss,
@@ -667,3 +668,35 @@ def test_ppo_update_adapts_the_rate_per_minibatch():
 
     with pytest.raises(ValueError, match="kl_adapt"):
         ppo_update(loss, opt, batch, epochs=1, minibatches=2, lr_schedule=sched, kl_adapt="bogus")
+
+
+def test_minibatch_update_samples_per_epoch_draws_that_many_distinct_samples():
+    """Each epoch takes ``samples_per_epoch`` distinct samples of its permutation, split into
+    the minibatches: the optimiser steps and their sizes are those of one batch of that size."""
+    seen = []
+
+    class Recorder(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = nn.Parameter(torch.ones(()))
+
+        def forward(self, td):
+            seen.append(td["i"].tolist())
+            return TensorDict({"loss_x": (self.w * td["x"]).pow(2).mean()}, [])
+
+    data = TensorDict({"i": torch.arange(40), "x": torch.randn(40)}, [40])
+    module = Recorder()
+    opt = torch.optim.SGD(module.parameters(), lr=1e-3)
+    stats = minibatch_update(module, opt, data, epochs=3, minibatches=2, samples_per_epoch=10,
+                             generator=torch.Generator().manual_seed(0))
+    assert [len(s) for s in seen] == [5] * 6  # 3 epochs x 2 minibatches of 10 / 2
+    for epoch in range(3):
+        drawn = seen[2 * epoch] + seen[2 * epoch + 1]
+        assert len(set(drawn)) == 10 and set(drawn) <= set(range(40))  # without replacement within an epoch
+    assert len({i for s in seen for i in s}) > 10  # the epochs draw different subsets of all 40
+    assert set(stats) >= {"loss_x", "loss", "grad_norm"}
+    seen.clear()
+    minibatch_update(module, opt, data, epochs=1, minibatches=4)  # default: every sample once
+    assert sorted(i for s in seen for i in s) == list(range(40))
+    with pytest.raises(ValueError, match="samples_per_epoch=3 cannot be split into 4 minibatches"):
+        minibatch_update(module, opt, data, epochs=1, minibatches=4, samples_per_epoch=3)

@@ -228,8 +228,14 @@ def minibatch_update(
     max_grad_norm: float | None = 1.0,
     generator: torch.Generator | None = None,
     minibatch_schedule: KLAdaptiveLR | None = None,
+    samples_per_epoch: int | None = None,
 ) -> dict[str, float]:
     """``epochs`` passes over a random split of the flattened batch into ``minibatches``.
+
+    ``samples_per_epoch``: each pass takes only the first ``samples_per_epoch`` samples of
+    its random permutation (without replacement; None: all of them). A DAgger student that
+    keeps a replay of recent batches uses it to take as many optimiser steps of the same
+    size as on one batch, drawn from all of them.
 
     Each minibatch: ``loss_module(mb)`` -> :func:`total_loss` -> backward -> clip the
     gradient norm of the optimiser's parameters to ``max_grad_norm`` (None: no clipping)
@@ -245,11 +251,17 @@ def minibatch_update(
     n = flat.numel()
     if minibatches > n:
         raise ValueError(f"cannot split {n} samples into {minibatches} minibatches")
+    if samples_per_epoch is not None:
+        if not minibatches <= samples_per_epoch:
+            raise ValueError(f"samples_per_epoch={samples_per_epoch} cannot be split into {minibatches} minibatches")
+        samples_per_epoch = min(int(samples_per_epoch), n)
     params = [p for group in optimizer.param_groups for p in group["params"] if p.requires_grad]
     sums: dict[str, float] = defaultdict(float)
     count = 0
     for _ in range(epochs):
         perm = torch.randperm(n, generator=generator).to(flat.device)
+        if samples_per_epoch is not None:
+            perm = perm[:samples_per_epoch]
         for idx in perm.tensor_split(minibatches):
             out = loss_module(flat[idx])
             loss = total_loss(out)

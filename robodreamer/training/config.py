@@ -152,9 +152,14 @@ class StudentConfig(StageConfig):
     lr_final: float | None = None
     max_grad_norm: float = 1.0
     lambda_cons: float = 1.0
+    # DAgger's data aggregation: the update draws its epochs x minibatches steps (of the same
+    # size as on one batch) from the last ``replay_batches`` batches (1: the newest batch only)
+    replay_batches: int = 1
 
     def __post_init__(self) -> None:
         _check_common(self)
+        if self.replay_batches < 1:
+            raise ValueError(f"StudentConfig.replay_batches must be >= 1 (1: the newest batch only), got {self.replay_batches}")
         if not self.lr > 0 or (self.lr_final is not None and not 0 <= self.lr_final <= self.lr):
             raise ValueError(f"StudentConfig needs lr > 0 and 0 <= lr_final <= lr (or lr_final None), got {self.lr}, {self.lr_final}")
         if self.epochs < 1 or self.minibatches < 1:

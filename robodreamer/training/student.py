@@ -10,6 +10,7 @@ MSE to the teacher's labels + λ·consistency (next clean observation).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import time
@@ -47,6 +48,39 @@ def make_student_env(cfg: StudentConfig, teacher_history: int):
         t.append(HistoryWindow(keys.TEACHER_OBS, keys.CLEAN_WINDOW, cfg.history))
     t.append(StepCounter())
     return TransformedEnv(base, t)
+
+
+class ReplayOfBatches:
+    """DAgger's data aggregation over the last ``size`` batches, in a ring buffer.
+
+    ``add(batch)`` copies the entries of ``batch`` that the loss reads (``in_keys``, flattened
+    to ``(num_envs * steps,)``) over the oldest batch held and returns the batches held as one
+    tensordict (at most ``size`` x the batch; slot ``k`` holds the ``k``-th batch added modulo
+    ``size``); with ``size=1`` it returns ``batch`` itself. The frozen teacher's labels never go
+    stale, so older batches stay valid targets. The replay is not checkpointed: a resumed run
+    starts with an empty one.
+    """
+
+    def __init__(self, in_keys, size: int = 1):
+        if size < 1:
+            raise ValueError(f"ReplayOfBatches needs size >= 1, got {size}")
+        self.in_keys, self.size = list(in_keys), int(size)
+        self.buffer = None
+        self.added = 0
+
+    def add(self, batch):
+        if self.size == 1:
+            return batch
+        flat = batch.select(*self.in_keys).reshape(-1)
+        n = flat.numel()
+        if self.buffer is None:
+            self.buffer = torch.cat([flat] * self.size).clone()  # allocated once
+        elif self.buffer.numel() != self.size * n:
+            raise ValueError(f"ReplayOfBatches holds batches of {self.buffer.numel() // self.size} samples, got {n}")
+        slot = self.added % self.size
+        self.buffer[slot * n:(slot + 1) * n] = flat
+        self.added += 1
+        return self.buffer[:min(self.added, self.size) * n]
 
 
 def student_lr(cfg: StudentConfig, it: int, elapsed_s: float) -> float:
@@ -109,13 +143,17 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
                        start_step=start_it)
 
     t_run = time.time()
+    replay = ReplayOfBatches(loss.in_keys, cfg.replay_batches)
 
     def update(batch, it):
         lr = student_lr(cfg, it - 1, elapsed0 + time.time() - t_run)  # the rate of this update
         for group in optim.param_groups:
             group["lr"] = lr
-        stats = minibatch_update(loss, optim, batch, cfg.epochs, cfg.minibatches, cfg.max_grad_norm)
+        data = replay.add(batch)
+        stats = minibatch_update(loss, optim, data, cfg.epochs, cfg.minibatches, cfg.max_grad_norm,
+                                 samples_per_epoch=batch.numel() if cfg.replay_batches > 1 else None)
         stats["lr"] = lr
+        stats["replay_samples"] = data.numel()
         student.update_normalizer(batch.get(keys.POLICY_OBS))
         b = beta.value(it)
         relabel.beta = b
