@@ -76,6 +76,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     cfg = EvalConfig(clip=first, num_envs=args.episodes, seed=args.seed, episode_s=args.seconds,
                      mask_prob=args.mask_prob, mask_len=args.mask_len, blackout_len=args.blackout_len,
                      blackout_prob=args.blackout_prob)
+    if args.set:
+        from robodreamer.training.config import apply_overrides
+
+        apply_overrides(cfg, args.set)  # e.g. sim2sim.kp_scale=0.8: a variant of the perturbed simulator
     print(f"evaluate: {len(entries)} policies x {len(protocols)} protocols x {len(expand_clip_items(clips))} clips, "
           f"{cfg.num_envs} episodes each (<= {cfg.episode_s:g} s)")
     suite = run_suite(entries, protocols, clips, cfg)
@@ -256,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mask-len", type=int, default=5, help="mask protocol: m_max")
     p.add_argument("--blackout-len", type=int, default=10, help="blackout protocol: m (control steps)")
     p.add_argument("--blackout-prob", type=float, default=0.02, help="blackout protocol: start probability per step")
+    p.add_argument("--set", nargs="*", default=None, metavar="KEY=VALUE",
+                   help="EvalConfig overrides, e.g. sim2sim.kp_scale=0.8 sim2sim.delay_substeps=(2,4) "
+                        "sim2sim.integrator=implicitfast observation_noise=False (docs/evaluation.md)")
     p.add_argument("--event-start", type=int, default=50, help="masking-event figure: blackout start step")
     p.add_argument("--event-len", type=int, default=10, help="masking-event figure: blackout length (steps)")
     p.add_argument("--no-event", action="store_true", help="skip the masking-event figure")

@@ -218,3 +218,23 @@ def test_success_rate_on_an_episode_scripted_to_fall():
     assert stats.per_episode["ended_by_anchor_pos"] == [1.0, 0.0, 0.0]
     assert stats.per_episode["ended_by_anchor_ori"] == [1.0, 0.0, 0.0]
     assert stats.to_report()["ended_by_anchor_pos"] == pytest.approx(1 / 3)
+
+
+def test_cli_evaluate_set_changes_the_perturbed_simulator(tmp_path, capsys):
+    """``--set sim2sim.<field>=...`` runs that variant of the sim2sim protocol, results.json
+    records it, and an unknown field is one clear error."""
+    from robodreamer.cli import main
+
+    common = ["evaluate", "--baselines", "pd_replay", "--protocols", "sim2sim", "--clips", "squat", "--episodes", "2",
+              "--seconds", "0.4", "--no-event", "--no-plots"]
+    assert main(common + ["--out", str(tmp_path / "default")]) == 0
+    assert main(common + ["--out", str(tmp_path / "soft"), "--set", "sim2sim.kp_scale=0.3", "sim2sim.delay_substeps=(0,0)"]) == 0
+    default, soft = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("default", "soft"))
+    assert default["config"]["sim2sim"]["kp_scale"] == 0.9 and soft["config"]["sim2sim"]["kp_scale"] == 0.3
+    assert soft["config"]["sim2sim"]["delay_substeps"] in ([0, 0], (0, 0))
+    a = default["results"]["pd_replay"]["sim2sim"]["overall"]["mpkpe_mm"]
+    b = soft["results"]["pd_replay"]["sim2sim"]["overall"]["mpkpe_mm"]
+    assert b > a  # 30 % of the stiffness tracks the squat worse than 90 %
+    capsys.readouterr()
+    assert main(common + ["--out", str(tmp_path / "bad"), "--set", "sim2sim.kp=0.5"]) == 2
+    assert "unknown config field 'sim2sim.kp'" in capsys.readouterr().err

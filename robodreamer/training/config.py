@@ -357,5 +357,7 @@ def apply_overrides(cfg, assignments: list[str]):
         if not hasattr(target, last):
             raise ValueError(f"unknown config field {key!r}; fields: {[f.name for f in dataclasses.fields(target)]}")
         setattr(target, last, value)
-    cfg.__post_init__()
+    post_init = getattr(cfg, "__post_init__", None)  # the stage configs validate themselves
+    if post_init is not None:
+        post_init()
     return cfg
