@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -642,3 +643,22 @@ def test_action_std_curriculum_sets_the_std_once_at_the_switch(tmp_path):
     train_teacher(cfg, tmp_path, resume=True)
     again = torch.load(tmp_path / "latest.pt", weights_only=True)["modules"]["policy"]["log_std"]
     assert float((again - math.log(0.6)).abs().max()) < 0.1
+
+
+def test_student_with_replay_trains_on_the_last_batches(tmp_path):
+    """``replay_batches=2``: the update draws from the newest batch, then from the last two
+    (``replay_samples`` logged), with one batch's worth of samples per epoch; the default
+    trains on the newest batch only."""
+    from robodreamer.training.student import distill_student
+    from robodreamer.training.teacher import train_teacher
+
+    train_teacher(preset("teacher", "smoke", iterations=1), tmp_path / "teacher")
+    cfg = preset("student", "smoke", iterations=3, replay_batches=2)
+    n = cfg.num_envs * cfg.steps_per_env
+    for name, c, expected in (("replay", cfg, [n, 2 * n, 2 * n]), ("newest", preset("student", "smoke", iterations=3), [n] * 3)):
+        distill_student(c, tmp_path / "teacher" / "teacher.pt", tmp_path / name)
+        rows = [json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+        assert [r["replay_samples"] for r in rows] == expected
+        assert all(math.isfinite(r["loss_distill"]) for r in rows)
+    with pytest.raises(ValueError, match="replay_batches must be >= 1"):
+        preset("student", "smoke", replay_batches=0)
