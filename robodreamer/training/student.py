@@ -10,7 +10,6 @@ MSE to the teacher's labels + λ·consistency (next clean observation).
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
 import time
@@ -74,7 +73,7 @@ class ReplayOfBatches:
         flat = batch.select(*self.in_keys).reshape(-1)
         n = flat.numel()
         if self.buffer is None:
-            self.buffer = torch.cat([flat] * self.size).clone()  # allocated once
+            self.buffer = torch.cat([flat] * self.size)  # a new buffer, allocated once
         elif self.buffer.numel() != self.size * n:
             raise ValueError(f"ReplayOfBatches holds batches of {self.buffer.numel() // self.size} samples, got {n}")
         slot = self.added % self.size
