@@ -606,8 +606,6 @@ def test_student_lr_falls_linearly_to_lr_final_over_the_budget():
 
 
 def test_action_std_curriculum_sets_the_std_once_at_the_switch(tmp_path):
-    import math
-
     from robodreamer.training.teacher import ActionStdCurriculum, make_teacher_policy, train_teacher
 
     cfg = preset("teacher", "smoke", iterations=4, d_model=16, final_std=0.3, final_std_start=0.5)

@@ -252,7 +252,7 @@ def minibatch_update(
     if minibatches > n:
         raise ValueError(f"cannot split {n} samples into {minibatches} minibatches")
     if samples_per_epoch is not None:
-        if not minibatches <= samples_per_epoch:
+        if samples_per_epoch < minibatches:
             raise ValueError(f"samples_per_epoch={samples_per_epoch} cannot be split into {minibatches} minibatches")
         samples_per_epoch = min(int(samples_per_epoch), n)
     params = [p for group in optimizer.param_groups for p in group["params"] if p.requires_grad]

@@ -150,7 +150,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
             group["lr"] = lr
         data = replay.add(batch)
         stats = minibatch_update(loss, optim, data, cfg.epochs, cfg.minibatches, cfg.max_grad_norm,
-                                 samples_per_epoch=batch.numel() if cfg.replay_batches > 1 else None)
+                                 samples_per_epoch=batch.numel())  # one batch's worth, whatever the replay holds
         stats["lr"] = lr
         stats["replay_samples"] = data.numel()
         student.update_normalizer(batch.get(keys.POLICY_OBS))
