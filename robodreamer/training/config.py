@@ -249,8 +249,9 @@ PRESETS = {
         # termination) for the first 75 % of the budget, then the evaluation's terminations (starts
         # still without reset noise, every termination on: continuing a main-job teacher 100
         # iterations with the end-effector termination gave evaluation success 0.97 against 0.72
-        # without it; docs/training.md, "Session 6"); 3 epochs (learned as fast per env step as
-        # 5, at 65 % of the update time); the first batch only fills the normalisers;
+        # without it; docs/training.md, "Session 6"); 2 epochs (at 650 iterations 27.5 mm against
+        # 38.1 mm for 3, at 0.72x the update time, which keeps the update under half of the
+        # teacher's time; "Session 9" and "Session 10"); the first batch only fills the normalisers;
         # the critic at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no
         # pushes; BeyondMimic's entropy weight; the nominal model for the first 70 % of the budget,
         # then start-up randomisation (a teacher trained in the nominal model learns 2x faster per
@@ -266,7 +267,7 @@ PRESETS = {
         "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 23.0,
                 "easy_fraction": 0.75, "reset_noise": False, "dr_start": 0.7, "eval_every": 100, "eval_episodes": 16,
                 "policy_average": 0.95, "final_std": 0.3, "final_std_start": 0.85,
-                "ppo": {"epochs": 3, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
+                "ppo": {"epochs": 2, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
                         "normalizer_warmup": True}},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
                   "ppo": {"entropy_coeff": 0.01}},
