@@ -8,7 +8,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from robodreamer import keys as K
-from robodreamer.modules import RunningNorm, TemporalPolicy, make_critic, make_policy_module, make_ppo_actor
+from robodreamer.modules import (RunningNorm, TemporalPolicy, make_acting_module, make_critic, make_policy_module,
+                                make_ppo_actor)
 
 L, OBS = 12, 154
 
@@ -218,6 +219,26 @@ def test_deterministic_module_keys():
         seq, pred = t(ttd[K.TEACHER_WINDOW], ttd[K.TEACHER_WINDOW_VALID])
     torch.testing.assert_close(out[K.ACTION], seq[..., -1, :])
     torch.testing.assert_close(out[K.PRED_NEXT_OBS], pred)
+
+
+@pytest.mark.parametrize("backbone", ["mamba", "mlp", "transformer", "gru"])
+def test_acting_module_writes_only_the_last_slot_action(backbone):
+    """make_acting_module (collection): the same action as make_policy_module's last slot,
+    masked slots and invalid slots included, and no other output key."""
+    p = _policy(backbone)
+    w, v, m = _batch(2, 3)
+    td = TensorDict({K.POLICY_WINDOW: w, K.POLICY_WINDOW_VALID: v, K.POLICY_WINDOW_MASK: m}, batch_size=[2, 3])
+    with torch.no_grad():
+        full = make_policy_module(p)(td.clone())
+        acted = make_acting_module(p)(td.clone())
+    assert set(acted.keys()) - set(td.keys()) == {K.ACTION}
+    assert acted[K.ACTION].shape == (2, 3, 29)
+    torch.testing.assert_close(acted[K.ACTION], full[K.ACTION], rtol=1e-5, atol=1e-6)
+    assert acted[K.ACTION].abs().max() > 1e-3  # non-trivial actions are compared
+    # the masked trailing slots matter: unmasking them changes the action
+    with torch.no_grad():
+        unmasked = make_acting_module(p)(td.clone().set(K.POLICY_WINDOW_MASK, torch.zeros_like(m)))
+    assert not torch.allclose(unmasked[K.ACTION], acted[K.ACTION])
 
 
 def test_ppo_actor_log_prob_shape_and_recompute():

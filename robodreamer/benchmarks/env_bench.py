@@ -98,7 +98,7 @@ def measure_collection(stage: str, num_envs: int, batches: int, motion: str, see
     import functools
 
     from robodreamer.collectors.distributed import make_collector
-    from robodreamer.modules import make_policy_module, make_ppo_actor
+    from robodreamer.modules import make_ppo_actor
     from robodreamer.training.config import preset
     from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
 
@@ -108,16 +108,12 @@ def measure_collection(stage: str, num_envs: int, batches: int, motion: str, see
         cfg, make_env = tcfg, make_teacher_env
         policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
     else:
-        from robodreamer import keys
-        from robodreamer.collectors import make_dagger_policy
-        from robodreamer.training.student import make_student_env, make_student_policy
+        from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
 
         cfg = preset("student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
         make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
         teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)
-        teacher_module = make_policy_module(teacher, in_keys=teacher_in_keys(),
-                                            out_keys=[keys.ACTION, keys.ACTION_SEQUENCE + "_teacher", keys.PRED_NEXT_OBS + "_teacher"])
-        policy = make_dagger_policy(make_policy_module(make_student_policy(cfg)), teacher_module, beta=cfg.beta0)
+        policy = make_dagger_collection_policy(make_student_policy(cfg), teacher, beta=cfg.beta0)
     collector, env = make_collector(cfg, make_env, policy, env=make_env(cfg))
     it = iter(collector)
     next(it)  # warm-up (first forward passes, kernel self-test)

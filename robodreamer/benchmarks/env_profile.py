@@ -1,13 +1,16 @@
-"""Where the time of one teacher training collection step goes, section by section.
+"""Where the time of one training collection step goes, section by section.
 
-``python -m robodreamer.benchmarks.env_profile [BATCHES]`` builds the teacher's training
-collection exactly as ``train_teacher`` does (CPU preset, single collector, 64 envs x 24
-steps) with one physics and one torch thread, so that timed sections do not overlap, wraps
-timers around the env's parts, the transforms and the policy, and prints milliseconds per
-control step. Each section is exclusive of the timed sections nested in it (kinematics and
-observations of reset rows count as kinematics and observations). ``other`` is what no timer
-covers: TorchRL's step / reset machinery and the collector. The table in
-``docs/env_design.md`` ("Where the time goes") was made with it.
+``python -m robodreamer.benchmarks.env_profile [BATCHES] [--student]`` builds the teacher's
+training collection exactly as ``train_teacher`` does (CPU preset, single collector, 64 envs
+x 24 steps), or with ``--student`` the student's DAgger collection as ``distill_student``
+builds it (student env with its windows, masking and label history; the student's acting
+module and the frozen teacher's label), with one physics and one torch thread, so that timed
+sections do not overlap, wraps timers around the env's parts, the transforms and the
+policies, and prints milliseconds per control step. Each section is exclusive of the timed
+sections nested in it (kinematics and observations of reset rows count as kinematics and
+observations). ``other`` is what no timer covers: TorchRL's step / reset machinery and the
+collector. The tables in ``docs/env_design.md`` ("Where the time goes") were made with it.
+Policies are freshly initialised: the cost of a forward pass does not depend on the weights.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import time
 import torch
 
 SECTIONS = ("physics", "kinematics", "observations", "rewards", "terminations", "metrics", "resets", "env_step",
-            "transforms", "policy")
+            "transforms", "policy", "teacher_label")
 
 
 class _Timers:
@@ -55,34 +58,56 @@ class _Timers:
         self.nested.clear()
 
 
-def run(batches: int = 8, clip: str | None = None) -> dict[str, float]:
-    """Profile ``batches`` collection batches; returns ms per control step by section."""
+def run(batches: int = 8, clip: str | None = None, stage: str = "teacher") -> dict[str, float]:
+    """Profile ``batches`` collection batches of ``stage`` ("teacher": PPO collection,
+    "student": DAgger collection); returns ms per control step by section ("teacher_label"
+    is the frozen teacher's forward inside DAgger's relabelling, 0 for the teacher stage)."""
+    import functools
+
     import robodreamer.envs.g1_tracking as env_module
+    from robodreamer.collectors.dagger import TeacherLabelHistory
     from robodreamer.collectors.distributed import make_collector
-    from robodreamer.envs.transforms import HistoryWindow
+    from robodreamer.envs.transforms import ContinuousMasking, HistoryWindow
     from robodreamer.modules import make_ppo_actor
     from robodreamer.motion import DEFAULT_CLIP
     from robodreamer.training.config import preset
     from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
 
+    if stage not in ("teacher", "student"):
+        raise ValueError(f"stage must be 'teacher' or 'student', got {stage!r}")
     torch.set_num_threads(1)
-    cfg = preset("teacher", "cpu", clip=clip or DEFAULT_CLIP, collector="single", wandb="disabled", num_threads=1)
-    actor = make_ppo_actor(make_teacher_policy(cfg), in_keys=teacher_in_keys())
-    env = make_teacher_env(cfg)
+    common = dict(clip=clip or DEFAULT_CLIP, collector="single", wandb="disabled", num_threads=1)
+    tcfg = preset("teacher", "cpu", **common)
+    if stage == "teacher":
+        cfg, make_env = tcfg, make_teacher_env
+        policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
+        acting, label = policy, None
+    else:
+        from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
+
+        cfg = preset("student", "cpu", **common)
+        make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
+        teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)
+        policy = make_dagger_collection_policy(make_student_policy(cfg), teacher, beta=cfg.beta0)
+        acting, label = policy[0], policy[-1].teacher
+    env = make_env(cfg)
     base = env.base_env
     timers = _Timers()
     timers.wrap(base.physics, "step", "physics")
     timers.wrap(base.kinematics, "forward", "kinematics")
     timers.wrap(base, "_observe", "observations")
-    for fn, label in (("compute_rewards", "rewards"), ("total_reward", "rewards"),
-                      ("compute_terminations", "terminations"), ("tracking_metrics", "metrics")):
-        timers.wrap(env_module, fn, label)  # the env module's own references, so the env's calls are timed
+    for fn, label_name in (("compute_rewards", "rewards"), ("total_reward", "rewards"),
+                           ("compute_terminations", "terminations"), ("tracking_metrics", "metrics")):
+        timers.wrap(env_module, fn, label_name)  # the env module's own references, so the env's calls are timed
     timers.wrap(base, "_reset", "resets")
     timers.wrap(base, "_step", "env_step")
-    timers.wrap(HistoryWindow, "_step", "transforms")
-    timers.wrap(HistoryWindow, "_reset", "transforms")
-    timers.wrap(actor, "forward", "policy")
-    collector, env = make_collector(cfg, make_teacher_env, actor, env=env)
+    for cls in (HistoryWindow, ContinuousMasking, TeacherLabelHistory):
+        timers.wrap(cls, "_step", "transforms")
+        timers.wrap(cls, "_reset", "transforms")
+    timers.wrap(acting, "forward", "policy")
+    if label is not None:
+        timers.wrap(label, "forward", "teacher_label")
+    collector, env = make_collector(cfg, make_env, policy, env=env)
     it = iter(collector)
     next(it), next(it)  # warm-up: first forward passes, kernel self-test, allocator
     timers.clear()
@@ -96,7 +121,8 @@ def run(batches: int = 8, clip: str | None = None) -> dict[str, float]:
     out = {k: 1e3 * timers.exclusive().get(k, 0.0) / steps for k in SECTIONS}
     out["other"] = 1e3 * wall / steps - sum(out.values())
     out["total"] = 1e3 * wall / steps
-    print(f"teacher collection, {cfg.num_envs} envs x {cfg.steps_per_env} steps, {batches} batches, 1 physics + 1 torch thread")
+    print(f"{stage} collection, {cfg.num_envs} envs x {cfg.steps_per_env} steps, {batches} batches, "
+          "1 physics + 1 torch thread")
     for k, v in out.items():
         print(f"  {k:13s} {v:7.2f} ms per control step")
     print(f"  env-steps/s   {cfg.num_envs * steps / wall:7.0f}")
@@ -104,4 +130,5 @@ def run(batches: int = 8, clip: str | None = None) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    run(int(sys.argv[1]) if len(sys.argv) > 1 else 8)
+    args = [a for a in sys.argv[1:] if a != "--student"]
+    run(int(args[0]) if args else 8, stage="student" if "--student" in sys.argv[1:] else "teacher")

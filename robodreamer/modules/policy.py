@@ -30,7 +30,7 @@ from robodreamer import keys as K
 from robodreamer.modules.backbones import ROLE_D_MODEL, make_backbone
 from robodreamer.modules.normalization import RunningNorm
 
-__all__ = ["TemporalPolicy", "make_policy_module", "make_ppo_actor", "DEFAULT_IN_KEYS"]
+__all__ = ["TemporalPolicy", "make_policy_module", "make_acting_module", "make_ppo_actor", "DEFAULT_IN_KEYS"]
 
 DEFAULT_IN_KEYS = (K.POLICY_WINDOW, K.POLICY_WINDOW_VALID, K.POLICY_WINDOW_MASK)
 
@@ -168,6 +168,24 @@ class _Deterministic(nn.Module):
         return seq[..., -1, :], seq, pred
 
 
+class _LastSlotAction(nn.Module):
+    """(window, valid[, mask]) -> the last slot's action mean (..., A) only.
+
+    The acting path of collection: the backbone still runs over the whole window, but the
+    action head sees only the last slot and the next-observation head does not run (the
+    losses recompute both heads from the stored inputs). Same values as the last slot of
+    :class:`_Deterministic`'s action sequence."""
+
+    def __init__(self, policy: TemporalPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, window, valid, mask=None):
+        p = self.policy
+        feats = p.backbone(p.tokens(window, valid, mask), valid)
+        return p.action_head(feats[..., -1, :])
+
+
 class _Gaussian(nn.Module):
     """(window, valid[, mask]) -> (loc, scale, action sequence, pred_next_obs)."""
 
@@ -188,6 +206,18 @@ def make_policy_module(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KE
     mean), ACTION_SEQUENCE, PRED_NEXT_OBS]. Two in_keys (e.g. the teacher's
     [TEACHER_WINDOW, TEACHER_WINDOW_VALID]) mean no masking."""
     return TensorDictModule(_Deterministic(policy), in_keys=list(in_keys), out_keys=list(out_keys))
+
+
+def make_acting_module(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
+                       action_key=K.ACTION) -> TensorDictModule:
+    """Deterministic TensorDictModule that writes only ``action_key`` (the last slot's action
+    mean, as :func:`make_policy_module`'s ACTION) from in_keys [window, valid(, mask)].
+
+    For collection, where only the executed action is needed (DAgger's student and its
+    frozen teacher label): it skips the other slots' action head, the next-observation head
+    and their per-step TensorDict entries (``docs/env_design.md``, "Session 10"). The losses
+    take :func:`make_policy_module` of the same policy, so the two share weights."""
+    return TensorDictModule(_LastSlotAction(policy), in_keys=list(in_keys), out_keys=[action_key])
 
 
 def make_ppo_actor(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,

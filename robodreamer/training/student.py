@@ -49,6 +49,20 @@ def make_student_env(cfg: StudentConfig, teacher_history: int):
     return TransformedEnv(base, t)
 
 
+def make_dagger_collection_policy(student, teacher, beta: float):
+    """The DAgger collector's policy: the student's acting module (the last slot's action only),
+    then :class:`~robodreamer.collectors.TeacherRelabel` with the frozen ``teacher``'s acting
+    module on its own window. The distillation loss recomputes the student's heads from the
+    stored inputs (``make_policy_module`` of the same ``student``), so collection writes
+    neither the action sequence nor the next-observation prediction; ``distill_student`` and
+    ``robodreamer benchmark env`` / ``env_profile --student`` build it here alike."""
+    from robodreamer.collectors import make_dagger_policy
+    from robodreamer.modules import make_acting_module
+
+    return make_dagger_policy(make_acting_module(student), make_acting_module(teacher, in_keys=teacher_in_keys()),
+                              beta=beta)
+
+
 class ReplayOfBatches:
     """DAgger's data aggregation over the last ``size`` batches, in a ring buffer.
 
@@ -99,7 +113,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     """Distil a student from ``teacher_path``; writes ``run_dir/{latest.pt, student.pt, metrics.*}``.
     ``name`` is the progress prefix and the wandb run name (the main job's two students run
     side by side as ``student_masked`` and ``student_unmasked``)."""
-    from robodreamer.collectors import BetaSchedule, make_dagger_policy
+    from robodreamer.collectors import BetaSchedule
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.modules import make_policy_module
     from robodreamer.objectives import DistillationLoss, minibatch_update
@@ -108,12 +122,11 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     run_dir = Path(run_dir)
     torch.manual_seed(cfg.seed)
     teacher, tcfg = load_teacher(teacher_path)
-    teacher_module = make_policy_module(teacher, in_keys=teacher_in_keys(), out_keys=[keys.ACTION, keys.ACTION_SEQUENCE + "_teacher", keys.PRED_NEXT_OBS + "_teacher"])
     make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
     env = make_env(cfg) if cfg.collector == "single" else None  # other collectors: envs in the workers
     student = make_student_policy(cfg)
-    student_module = make_policy_module(student)
-    policy = make_dagger_policy(student_module, teacher_module, beta=cfg.beta0)
+    student_module = make_policy_module(student)  # the loss's: every slot's action and next-observation prediction
+    policy = make_dagger_collection_policy(student, teacher, beta=cfg.beta0)
     relabel = policy[-1]
     loss = DistillationLoss(student_module, lambda_cons=cfg.lambda_cons)
     if tcfg.history != cfg.history:
