@@ -169,9 +169,10 @@ def _result(success, length, mpkpe, ci=None):
     return r
 
 
-def fake_summary(teacher_success, teacher_length=500.0, masked_mpkpe=60.0, unmasked_mpkpe=80.0):
+def fake_summary(teacher_success, teacher_length=500.0, masked_mpkpe=60.0, unmasked_mpkpe=80.0, teacher_mpkpe=45.0):
     results = {
-        "teacher": {"clean": _result(teacher_success, teacher_length, 45.0), "mask": _result(teacher_success, teacher_length, 50.0)},
+        "teacher": {"clean": _result(teacher_success, teacher_length, teacher_mpkpe),
+                    "mask": _result(teacher_success, teacher_length, teacher_mpkpe + 5.0)},
         "student_masked": {"clean": _result(0.8, 450.0, 55.0), "mask": _result(0.75, 430.0, masked_mpkpe, ci=4.2)},
         "student_unmasked": {"clean": _result(0.85, 460.0, 52.0), "mask": _result(0.6, 400.0, unmasked_mpkpe, ci=5.1)},
     }
@@ -209,7 +210,8 @@ def test_report_warns_when_the_teacher_did_not_learn(tmp_path):
     summary = fake_summary(teacher_success=0.0, teacher_length=37.5)
     write_report(tmp_path, summary, plots=False)
     report = (tmp_path / "report.md").read_text()
-    assert summary["verdict"] == {"teacher_tracks": False, "teacher_clean_success": 0.0, "threshold": 0.5}
+    assert summary["verdict"] == {"teacher_tracks": False, "teacher_clean_success": 0.0, "threshold": 0.5,
+                                  "teacher_clean_mpkpe_mm": 45.0, "mpkpe_threshold_mm": 100.0}
     lines = report.splitlines()
     warning = next(line for line in lines if line.startswith("WARNING: the teacher did not learn to track"))
     assert lines.index(warning) < lines.index(next(line for line in lines if line.startswith("| policy")))  # near the top
@@ -232,10 +234,37 @@ def test_report_says_the_teacher_tracks(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "The teacher tracks: clean success 0.95, E_mpkpe 45.0 mm." in report
     assert "WARNING" not in report and "did not learn" not in report
-    assert summary["verdict"] == {"teacher_tracks": True, "teacher_clean_success": 0.95, "threshold": 0.5}
+    assert summary["verdict"] == {"teacher_tracks": True, "teacher_clean_success": 0.95, "threshold": 0.5,
+                                  "teacher_clean_mpkpe_mm": 45.0, "mpkpe_threshold_mm": 100.0}
     assert verdict_line(summary) == "The teacher tracks: clean success 0.95, E_mpkpe 45.0 mm."
     # the table is still there, with the values
     assert "| teacher | clean | 0.95 | 500.0 | 45.0 |" in report
+
+
+def test_report_warns_when_the_teacher_survives_but_drifts(tmp_path):
+    """A teacher that survives every episode far from the reference (a walk clip's teacher
+    standing still at 1.3 m) is not tracking: the verdict reads E_mpkpe as well."""
+    from robodreamer.training.pipeline import TEACHER_MPKPE_THRESHOLD_MM, write_report
+
+    assert TEACHER_MPKPE_THRESHOLD_MM == 100.0
+    summary = fake_summary(teacher_success=1.0, teacher_mpkpe=1300.0)
+    write_report(tmp_path, summary, plots=False)
+    report = (tmp_path / "report.md").read_text()
+    assert summary["verdict"]["teacher_tracks"] is False
+    warning = next(line for line in report.splitlines() if line.startswith("WARNING: the teacher survives but does not track"))
+    assert "1.00" in warning and "1300.0 mm" in warning and "threshold 100 mm" in warning
+    assert "The teacher tracks" not in report and "did not learn" not in report
+    # at the threshold it tracks; just above, it does not
+    summary = fake_summary(teacher_success=1.0, teacher_mpkpe=100.0)
+    write_report(tmp_path, summary, plots=False)
+    assert summary["verdict"]["teacher_tracks"] is True
+    summary = fake_summary(teacher_success=1.0, teacher_mpkpe=100.5)
+    write_report(tmp_path, summary, plots=False)
+    assert summary["verdict"]["teacher_tracks"] is False
+    # a falling teacher keeps the falling warning, whatever its error
+    summary = fake_summary(teacher_success=0.2, teacher_mpkpe=1300.0)
+    write_report(tmp_path, summary, plots=False)
+    assert "did not learn to track" in (tmp_path / "report.md").read_text()
 
 
 def test_report_masking_sentence_direction_ci_and_success(tmp_path):

@@ -39,6 +39,11 @@ STUDENTS = (("student_masked", True), ("student_unmasked", False))  # (phase, ma
 # below this clean success rate the teacher is reported as not tracking: the students
 # distilled from it then inherit a falling teacher
 TEACHER_SUCCESS_THRESHOLD = 0.5
+# above this clean E_mpkpe (mm) a teacher that survives is reported as not tracking either: it
+# stays up while drifting from the reference (a `walk` teacher of the CPU preset survived every
+# episode at 1.3 m, standing while the clip walked 3 m away; docs/motion.md); the tracking
+# teachers of the main job read 15-18 mm, the falling policies ~125 mm
+TEACHER_MPKPE_THRESHOLD_MM = 100.0
 
 
 def _phase(summary: dict, name: str, fn) -> dict:
@@ -197,17 +202,22 @@ def _full_episode_steps(summary: dict) -> int:
     return cfg.max_episode_steps
 
 
-def teacher_verdict(summary: dict, threshold: float = TEACHER_SUCCESS_THRESHOLD) -> dict | None:
-    """``summary["verdict"]``: does the teacher track (clean success rate >= ``threshold``)?
+def teacher_verdict(summary: dict, threshold: float = TEACHER_SUCCESS_THRESHOLD,
+                    mpkpe_threshold_mm: float = TEACHER_MPKPE_THRESHOLD_MM) -> dict | None:
+    """``summary["verdict"]``: does the teacher track? Clean success rate >= ``threshold``
+    (it survives) and clean E_mpkpe <= ``mpkpe_threshold_mm`` (it stays on the reference).
 
-    Returns (and stores) ``{"teacher_tracks", "teacher_clean_success", "threshold"}``, or None
-    (nothing stored) when the summary holds no clean teacher result.
+    Returns (and stores) ``{"teacher_tracks", "teacher_clean_success", "threshold",
+    "teacher_clean_mpkpe_mm", "mpkpe_threshold_mm"}``, or None (nothing stored) when the
+    summary holds no clean teacher result.
     """
     clean = summary.get("results", {}).get("teacher", {}).get("clean")
     if clean is None:
         return None
-    success = float(clean["success_rate"])
-    verdict = {"teacher_tracks": bool(success >= threshold), "teacher_clean_success": success, "threshold": float(threshold)}
+    success, mpkpe = float(clean["success_rate"]), float(clean["mpkpe_mm"])
+    verdict = {"teacher_tracks": bool(success >= threshold and mpkpe <= mpkpe_threshold_mm),
+               "teacher_clean_success": success, "threshold": float(threshold),
+               "teacher_clean_mpkpe_mm": mpkpe, "mpkpe_threshold_mm": float(mpkpe_threshold_mm)}
     summary["verdict"] = verdict
     return verdict
 
@@ -220,6 +230,12 @@ def verdict_line(summary: dict) -> str:
     clean = summary["results"]["teacher"]["clean"]
     if verdict["teacher_tracks"]:
         return f"The teacher tracks: clean success {clean['success_rate']:.2f}, E_mpkpe {clean['mpkpe_mm']:.1f} mm."
+    if verdict["teacher_clean_success"] >= verdict["threshold"]:
+        return (f"WARNING: the teacher survives but does not track: clean success rate {clean['success_rate']:.2f}, "
+                f"but E_mpkpe {clean['mpkpe_mm']:.1f} mm (threshold {verdict['mpkpe_threshold_mm']:.0f} mm): it stays "
+                "up while drifting from the reference (on a locomotion clip, typically standing while the clip "
+                "walks away). The student results inherit a teacher that does not track and should not be read "
+                "as the method's.")
     return (f"WARNING: the teacher did not learn to track: clean success rate {clean['success_rate']:.2f} "
             f"(threshold {verdict['threshold']:.2f}), clean episode length {clean['episode_length']:.1f} of "
             f"{_full_episode_steps(summary)} steps. The student results inherit a falling teacher and should "
