@@ -115,11 +115,22 @@ class TemporalPolicy(nn.Module):
         forward builds it ([M] where ``mask`` (...) is True); used by recurrent deployment."""
         return self.tokens(obs, None, mask)
 
+    def features(self, window: torch.Tensor, valid: torch.Tensor | None = None,
+                 mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The backbone's output over the window: (..., L, obs_dim) -> (..., L, F)."""
+        return self.backbone(self.tokens(window, valid, mask), valid)
+
     def forward(self, window: torch.Tensor, valid: torch.Tensor | None = None,
                 mask: torch.Tensor | None = None):
         """-> (action_mean (..., L, action_dim), pred_next_obs (..., L, pred_obs_dim))."""
-        feats = self.backbone(self.tokens(window, valid, mask), valid)
-        return self.heads(feats)
+        return self.heads(self.features(window, valid, mask))
+
+    def act(self, window: torch.Tensor, valid: torch.Tensor | None = None,
+            mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The last slot's action mean only, (..., action_dim): the same value as
+        ``forward(...)[0][..., -1, :]`` without the other slots' action head and the
+        next-observation head (collection, where only the executed action is needed)."""
+        return self.action_head(self.features(window, valid, mask)[..., -1, :])
 
     def action_scale(self) -> torch.Tensor:
         return self.log_std.exp()
@@ -169,21 +180,15 @@ class _Deterministic(nn.Module):
 
 
 class _LastSlotAction(nn.Module):
-    """(window, valid[, mask]) -> the last slot's action mean (..., A) only.
-
-    The acting path of collection: the backbone still runs over the whole window, but the
-    action head sees only the last slot and the next-observation head does not run (the
-    losses recompute both heads from the stored inputs). Same values as the last slot of
-    :class:`_Deterministic`'s action sequence."""
+    """(window, valid[, mask]) -> :meth:`TemporalPolicy.act`, the last slot's action mean
+    (..., A) only (the losses recompute every head from the stored inputs)."""
 
     def __init__(self, policy: TemporalPolicy):
         super().__init__()
         self.policy = policy
 
     def forward(self, window, valid, mask=None):
-        p = self.policy
-        feats = p.backbone(p.tokens(window, valid, mask), valid)
-        return p.action_head(feats[..., -1, :])
+        return self.policy.act(window, valid, mask)
 
 
 class _Gaussian(nn.Module):
