@@ -187,6 +187,24 @@ def test_6d_layout_is_first_two_columns_row_major():
     np.testing.assert_allclose(Rm.numpy(), mat.reshape(3, 3), atol=1e-6)
 
 
+def test_anchor_xy_termination_fires_on_horizontal_drift_only_when_set(env):
+    env.reset()
+    env.set_robot_to_reference()
+    robot = env.robot_state()
+    # shift the whole robot 0.4 m along x and 0.4 m along y (0.566 m horizontally), heights kept
+    robot.body_pos_w = robot.body_pos_w + torch.tensor([0.4, 0.4, 0.0])
+    ref = env._reference(robot)
+    # the task's height-only check does not see it
+    assert not compute_terminations(env.cfg.terminations, robot, ref)["anchor_pos"].any()
+    # a 0.5 m drift threshold does, a 0.6 m one does not
+    tight = dataclasses.replace(env.cfg.terminations, anchor_xy_threshold=0.5)
+    loose = dataclasses.replace(env.cfg.terminations, anchor_xy_threshold=0.6)
+    assert compute_terminations(tight, robot, ref)["anchor_pos"].all()
+    assert not compute_terminations(loose, robot, ref)["anchor_pos"].any()
+    with pytest.raises(ValueError, match="anchor_xy_threshold must be > 0"):
+        dataclasses.replace(env.cfg.terminations, anchor_xy_threshold=0.0)
+
+
 def test_forced_fall_triggers_anchor_terminations(env):
     env.reset()
     env.set_robot_to_reference()

@@ -198,6 +198,8 @@ def test_cpu_multi_preset_trains_on_every_builtin_clip():
     assert (t.history, t.d_model, t.ppo, t.easy_fraction) == (cpu.history, cpu.d_model, cpu.ppo, cpu.easy_fraction)
     # of the 2-hour main job: the two students train side by side; evaluation takes the rest
     assert t.max_minutes + s.max_minutes == 112.0
+    # both stages end training episodes that drift > 0.5 m from the clip; the single-clip preset does not
+    assert t.anchor_xy_termination == s.anchor_xy_termination == 0.5 and cpu.anchor_xy_termination is None
     student_cpu = preset("student", "cpu")
     assert (s.history, s.minibatches, s.lr_final, s.policy_average) == (
         student_cpu.history, student_cpu.minibatches, student_cpu.lr_final, student_cpu.policy_average)

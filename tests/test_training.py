@@ -153,6 +153,12 @@ def test_stage_configs_select_the_physics_backend():
     assert make_env_config(StudentConfig(random_first_time_out=True), 8, 0).terminations.random_first_time_out
     assert not make_env_config(StudentConfig(random_first_time_out=True), 8, 0, evaluation=True).terminations.random_first_time_out
     assert not make_env_config(TeacherConfig(), 8, 0).terminations.random_first_time_out  # off by default
+    # the drift termination is training-only: evaluation keeps the task's height-only check
+    assert make_env_config(TeacherConfig(anchor_xy_termination=0.5), 8, 0).terminations.anchor_xy_threshold == 0.5
+    assert make_env_config(TeacherConfig(anchor_xy_termination=0.5), 8, 0, evaluation=True).terminations.anchor_xy_threshold is None
+    assert make_env_config(TeacherConfig(), 8, 0).terminations.anchor_xy_threshold is None  # off by default
+    with pytest.raises(ValueError, match="anchor_xy_termination must be > 0"):
+        StudentConfig(anchor_xy_termination=-1.0)
     delayed = make_env_config(StudentConfig(action_delay_substeps=(4, 6)), 8, 0).events.action_delay
     assert (delayed.min_substeps, delayed.max_substeps) == (4, 6)
     with pytest.raises(ValueError, match="min_substeps"):

@@ -64,6 +64,9 @@ class StageConfig:
     pushes: bool = True
     reset_noise: bool = True  # perturb the reference state written at reset (tracking_spec §4.4)
     end_effector_termination: bool = True  # end an episode when a hand/foot height is off by > 0.25 m
+    # training only: end an episode when the torso drifts this far (m) from the clip's horizontally
+    # (None: the task's height-only check; evaluation always keeps the task's terminations)
+    anchor_xy_termination: float | None = None
     start_sampling: str = "adaptive"  # reset phase: "adaptive" (failure-weighted bins) | "uniform" | "start"
     # each env's first training episode times out after a random 1..max steps, so that envs that
     # survive do not all time out (and reset) at once every episode (TerminationConfig)
@@ -224,6 +227,8 @@ def _check_common(cfg) -> None:
         raise ValueError(f"{type(cfg).__name__}.policy_average must be in [0, 1) (0: the last iterate), got {cfg.policy_average}")
     if cfg.start_sampling not in ("adaptive", "uniform", "start"):
         raise ValueError(f"{type(cfg).__name__}.start_sampling must be 'adaptive', 'uniform' or 'start', got {cfg.start_sampling!r}")
+    if cfg.anchor_xy_termination is not None and not cfg.anchor_xy_termination > 0:
+        raise ValueError(f"{type(cfg).__name__}.anchor_xy_termination must be > 0 m (or None: off), got {cfg.anchor_xy_termination}")
     if cfg.physics_backend not in ("mujoco", "warp"):
         raise ValueError(f"{type(cfg).__name__}.physics_backend must be 'mujoco' or 'warp', got {cfg.physics_backend!r}")
     from robodreamer.modules.backbones import BACKBONES
@@ -274,8 +279,11 @@ PRESETS = {
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None},
         # one teacher for all eight built-in clips (74 s of motion; docs/motion.md, "One policy for
         # many clips"): the CPU preset with the clip library and 96 of the main job's 2 hours
-        # (filled in from "cpu" below, so the two cannot drift apart)
-        "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC},
+        # (filled in from "cpu" below, so the two cannot drift apart), and a training-only end to
+        # episodes whose torso drifts > 0.5 m from the clip horizontally: with the task's
+        # height-only check a single-clip walk teacher survived every episode 1.35 m behind the
+        # clip (docs/motion.md, "A teacher that survives without tracking")
+        "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5},
     },
     "student": {
         # the teacher's training starts (no reset noise, no end-effector termination): the CPU
@@ -301,7 +309,7 @@ PRESETS = {
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
         # the two students of the 2-hour main job, side by side: 16 min each
-        "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC},
+        "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5},
     },
 }
 for _kind in ("teacher", "student"):

@@ -18,6 +18,10 @@ TERMINATION_TERMS = ("anchor_pos", "anchor_ori", "ee_body_pos")
 @dataclass
 class TerminationConfig:
     anchor_height_threshold: float = 0.25  # m
+    # horizontal torso drift that also ends an episode (m; None: off, the task's z-only check).
+    # Training-only option: with the z-only check a walk teacher learned to stay up while lagging
+    # the clip's travel by > 1 m (docs/motion.md, "A teacher that survives without tracking")
+    anchor_xy_threshold: float | None = None
     anchor_gravity_threshold: float = 0.8  # gap of the projected-gravity z component
     end_effector_height_threshold: float = 0.25  # m
     episode_length_s: float = 10.0
@@ -29,10 +33,18 @@ class TerminationConfig:
     # length, and the batch after is all fresh windows (docs/training.md, "Session 8")
     random_first_time_out: bool = False
 
+    def __post_init__(self):
+        if self.anchor_xy_threshold is not None and not self.anchor_xy_threshold > 0:
+            raise ValueError(f"TerminationConfig.anchor_xy_threshold must be > 0 m (or None: off), got {self.anchor_xy_threshold}")
 
-def anchor_pos(robot: RobotState, ref: ReferenceState, threshold: float) -> torch.Tensor:
-    """|p̂_A,z − p_A,z| > threshold."""
-    return (ref.anchor_pos_w[:, 2] - robot.anchor_pos_w[:, 2]).abs() > threshold
+
+def anchor_pos(robot: RobotState, ref: ReferenceState, threshold: float, xy_threshold: float | None = None) -> torch.Tensor:
+    """|p̂_A,z − p_A,z| > threshold, or (when ``xy_threshold`` is set) ‖p̂_A,xy − p_A,xy‖ > xy_threshold."""
+    gap = ref.anchor_pos_w - robot.anchor_pos_w
+    failed = gap[:, 2].abs() > threshold
+    if xy_threshold is not None:
+        failed = failed | (gap[:, :2].norm(dim=-1) > xy_threshold)
+    return failed
 
 
 def anchor_ori(robot: RobotState, ref: ReferenceState, threshold: float) -> torch.Tensor:
@@ -52,7 +64,7 @@ def end_effector_pos(robot: RobotState, ref: ReferenceState, threshold: float) -
 def compute_terminations(cfg: TerminationConfig, robot: RobotState, ref: ReferenceState) -> dict[str, torch.Tensor]:
     """Failure terms, name -> bool (N,). All False when ``cfg.enabled`` is False."""
     terms = {
-        "anchor_pos": anchor_pos(robot, ref, cfg.anchor_height_threshold),
+        "anchor_pos": anchor_pos(robot, ref, cfg.anchor_height_threshold, cfg.anchor_xy_threshold),
         "anchor_ori": anchor_ori(robot, ref, cfg.anchor_gravity_threshold),
         "ee_body_pos": end_effector_pos(robot, ref, cfg.end_effector_height_threshold),
     }
