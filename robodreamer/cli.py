@@ -320,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the records here")
     p.add_argument("--num-envs", type=int, default=64, help="env: number of worlds")
     p.add_argument("--steps", type=int, default=200, help="env: control steps per repeat")
-    p.add_argument("--repeats", type=int, default=3, help="env: repeats (median reported)")
+    p.add_argument("--repeats", type=int, default=3, help="env: paired rounds of env, ceiling and both collections (medians of the per-round ratios reported)")
     p.add_argument("--clip", default=None, help="env: motion clip")
     p.add_argument("--scaling", type=int, nargs="*", default=[16, 64, 256, 1024], help="env: widths of the per-N table (none: skip)")
     p.add_argument("--collection-batches", type=int, default=8, help="env: timed batches of each training collection (0: skip)")

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from robodreamer import keys
@@ -114,22 +115,38 @@ def test_profile_timers_are_exclusive_of_nested_sections():
 
 def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
     """``robodreamer benchmark env --json`` writes the env and ceiling rates, their ratio, both
-    collection rates against the env, and one row per width (tiny sizes: a smoke run)."""
+    collection rates against the env, and one row per width (tiny sizes: a smoke run). Every
+    ratio is taken within a round and the median over rounds is reported."""
     import json
+    import statistics
 
     from robodreamer.cli import main
 
     path = tmp_path / "env.json"
-    assert main(["benchmark", "env", "--num-envs", "4", "--steps", "6", "--repeats", "1", "--scaling", "2", "4",
+    assert main(["benchmark", "env", "--num-envs", "4", "--steps", "6", "--repeats", "3", "--scaling", "2", "4",
                  "--collection-batches", "1", "--json", str(path)]) == 0
     rec = json.loads(path.read_text())
-    assert rec["num_envs"] == 4
-    assert rec["ratio"] == rec["env_steps_per_s"] / rec["ceiling_steps_per_s"]
+    assert rec["num_envs"] == 4 and rec["repeats"] == 3
+    env_all, ceil_all = rec["env_steps_per_s_all"], rec["ceiling_steps_per_s_all"]
+    assert len(env_all) == len(ceil_all) == 3
+    assert rec["ratio_all"] == [e / c for e, c in zip(env_all, ceil_all)]
+    assert rec["ratio"] == statistics.median(rec["ratio_all"])
+    assert rec["env_steps_per_s"] == statistics.median(env_all)
     for prefix in ("collection", "student_collection"):
-        assert rec[f"{prefix}_steps_per_s"] > 0
-        assert rec[f"{prefix}_ratio"] == rec[f"{prefix}_steps_per_s"] / rec["env_steps_per_s"]
+        coll_all = rec[f"{prefix}_steps_per_s_all"]
+        assert len(coll_all) == 3 and min(coll_all) > 0
+        assert rec[f"{prefix}_steps_per_s"] == statistics.median(coll_all)
+        assert rec[f"{prefix}_ratio_all"] == [c / e for c, e in zip(coll_all, env_all)]  # paired within a round
+        assert rec[f"{prefix}_ratio"] == statistics.median(rec[f"{prefix}_ratio_all"])
     assert [r["num_envs"] for r in rec["scaling"]] == [2, 4]
     for r in rec["scaling"]:
         assert abs(r["env_us_per_env_step"] - 1e6 / r["env_steps_per_s"]) < 1e-6
         assert abs(r["overhead_us_per_env_step"] - (r["env_us_per_env_step"] - r["ceiling_us_per_env_step"])) < 1e-6
+        assert not any("collection" in k for k in r)
     assert rec["scaling"][1]["env_steps_per_s"] == rec["env_steps_per_s"]  # the headline width is not measured twice
+
+def test_env_benchmark_rejects_impossible_sizes(capsys):
+    from robodreamer.cli import main
+
+    assert main(["benchmark", "env", "--repeats", "0"]) == 2
+    assert "repeats >= 1" in capsys.readouterr().err

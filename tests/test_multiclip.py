@@ -200,6 +200,8 @@ def test_cpu_multi_preset_trains_on_every_builtin_clip():
     assert t.max_minutes + s.max_minutes == 112.0
     # both stages end training episodes that drift > 0.5 m from the clip; the single-clip preset does not
     assert t.anchor_xy_termination == s.anchor_xy_termination == 0.5 and cpu.anchor_xy_termination is None
+    # the wall clock is the budget: at even 0.1 s an iteration the cap would not end either stage early
+    assert t.iterations * 0.1 > 60 * t.max_minutes and s.iterations * 0.1 > 60 * s.max_minutes
     student_cpu = preset("student", "cpu")
     assert (s.history, s.minibatches, s.lr_final, s.policy_average) == (
         student_cpu.history, student_cpu.minibatches, student_cpu.lr_final, student_cpu.policy_average)

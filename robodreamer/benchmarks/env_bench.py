@@ -12,7 +12,10 @@ worlds:
   same run), each from fresh reference-state-initialised start states drawn by the env;
   only the ``mujoco.rollout`` calls are timed.
 
-The ratio env / ceiling is the share of the physics limit the env keeps. The record also holds
+The ratio env / ceiling is the share of the physics limit the env keeps. The parts are timed in
+paired rounds (env, ceiling, teacher collection, student collection, then again), each ratio is
+taken within a round and the median over rounds is reported, so a slow spell of a shared machine
+moves both sides of a ratio instead of one. The record also holds
 the same pair at other widths (``scaling``: microseconds per env-step of each, so a reader sees
 whether our per-env overhead grows with N) and the rate of both training collections
 (``collection_steps_per_s`` / ``collection_ratio`` = teacher collection / env, and the same
@@ -32,144 +35,222 @@ from robodreamer.assets import g1_constants as C
 from robodreamer.benchmarks import loadavg, write_record
 
 
-def measure_env(num_envs: int, steps: int, motion: str, repeats: int, seed: int = 0) -> tuple[list[float], object]:
-    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+class _EnvTimer:
+    """The full env under uniform random actions in [-1, 1]; ``time(steps)`` is one timed rollout
+    from a fresh reset (env-steps/s), and the episodes it ends are counted."""
 
-    env = G1TrackingEnv(G1TrackingConfig(num_envs=num_envs, seed=seed), motion)
-    env.reset()
-    g = torch.Generator().manual_seed(seed)
+    def __init__(self, num_envs: int, motion: str, seed: int = 0):
+        from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
 
-    def policy(td):
-        td.set("action", torch.rand(num_envs, C.NUM_JOINTS, generator=g) * 2 - 1)
+        self.env = G1TrackingEnv(G1TrackingConfig(num_envs=num_envs, seed=seed), motion)
+        self.env.reset()
+        self.num_envs, self.env_steps, self.dones = num_envs, 0, 0.0
+        self._gen = torch.Generator().manual_seed(seed)
+        self.env.rollout(10, self._policy, break_when_any_done=False)  # warm-up
+
+    def _policy(self, td):
+        td.set("action", torch.rand(self.num_envs, C.NUM_JOINTS, generator=self._gen) * 2 - 1)
         return td
 
-    env.rollout(10, policy, break_when_any_done=False)  # warm-up
-    rates, dones = [], 0.0
-    for _ in range(repeats):
+    def time(self, steps: int) -> float:
         t0 = time.perf_counter()
-        ro = env.rollout(steps, policy, break_when_any_done=False, tensordict=env.reset())
-        rates.append(num_envs * steps / (time.perf_counter() - t0))
-        dones += float(ro["next", "done"].float().sum())
-    episode_len = num_envs * steps * repeats / max(dones, 1.0)
-    return rates, env, episode_len
+        ro = self.env.rollout(steps, self._policy, break_when_any_done=False, tensordict=self.env.reset())
+        rate = self.num_envs * steps / (time.perf_counter() - t0)
+        self.env_steps += self.num_envs * steps
+        self.dones += float(ro["next", "done"].float().sum())
+        return rate
+
+    @property
+    def mean_episode_steps(self) -> float:
+        """Mean episode length (control steps) of the timed rollouts so far."""
+        return self.env_steps / max(self.dones, 1.0)
+
+
+class _CeilingTimer:
+    """The env's worlds (its own randomised models) through ``mujoco.rollout`` on the env's
+    physics threads, in segments of ``segment`` control steps from fresh RSI start states drawn
+    by the env, with the env's control distribution; only the rollout calls are timed."""
+
+    def __init__(self, env, segment: int, seed: int = 0):
+        self.env, self.models = env, env.physics._models
+        self.n, self.dec = env.cfg.num_envs, env.cfg.decimation
+        self.rng = np.random.default_rng(seed)
+        nthread = env.physics.num_threads
+        self.datas = [mujoco.MjData(env.model) for _ in range(nthread)]
+        self.runner = mujoco.rollout.Rollout(nthread=nthread)
+        self.segment = max(1, segment)
+        self.runner.rollout(self.models, self.datas, self._start_states(), self._controls())  # warm-up
+
+    def _start_states(self) -> np.ndarray:
+        self.env.reset()  # fresh RSI states, exactly as the env draws them
+        return self.env.physics.state.copy()
+
+    def _controls(self) -> np.ndarray:
+        a = self.rng.uniform(-1, 1, size=(self.n, self.segment, C.NUM_JOINTS))
+        return np.repeat(C.DEFAULT_JOINT_POS + C.ACTION_SCALE * a, self.dec, axis=1)  # held per substep
+
+    def time(self, steps: int) -> float:
+        elapsed, done = 0.0, 0
+        while done < steps:
+            init, ctrl = self._start_states(), self._controls()
+            t0 = time.perf_counter()
+            self.runner.rollout(self.models, self.datas, init, ctrl)
+            elapsed += time.perf_counter() - t0
+            done += self.segment
+        return self.n * done / elapsed
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+class _CollectionTimer:
+    """A training stage's collection, built as the training loop builds it (CPU preset, single
+    collector), without the update: ``"teacher"`` = env + ``HistoryWindow`` + the sampling Mamba
+    actor; ``"student"`` = env + noisy/masked/clean windows + the student + the frozen teacher
+    relabelling every step (DAgger). Policies are freshly initialised: the cost of a forward pass
+    does not depend on the weights. ``time(batches)``: env-steps/s over that many batches."""
+
+    def __init__(self, stage: str, num_envs: int, motion: str, seed: int = 0):
+        import functools
+
+        from robodreamer.collectors.distributed import make_collector
+        from robodreamer.modules import make_ppo_actor
+        from robodreamer.training.config import preset
+        from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
+
+        torch.manual_seed(seed)
+        tcfg = preset("teacher", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
+        if stage == "teacher":
+            cfg, make_env = tcfg, make_teacher_env
+            policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
+        else:
+            from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
+
+            cfg = preset("student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
+            make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
+            teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)
+            policy = make_dagger_collection_policy(make_student_policy(cfg), teacher, beta=cfg.beta0)
+        self.collector, self.env = make_collector(cfg, make_env, policy, env=make_env(cfg))
+        self._it = iter(self.collector)
+        next(self._it)  # warm-up (first forward passes, kernel self-test)
+
+    def time(self, batches: int) -> float:
+        frames, t0 = 0, time.perf_counter()
+        for _ in range(batches):
+            frames += next(self._it).numel()
+        return frames / (time.perf_counter() - t0)
+
+    def close(self) -> None:
+        self.collector.shutdown()
+        self.env.close()
+
+
+def measure_env(num_envs: int, steps: int, motion: str, repeats: int, seed: int = 0) -> tuple[list[float], object, float]:
+    """``repeats`` timed random-action rollouts of the full env: (rates, the env, its mean episode length)."""
+    timer = _EnvTimer(num_envs, motion, seed)
+    rates = [timer.time(steps) for _ in range(repeats)]
+    return rates, timer.env, timer.mean_episode_steps
 
 
 def measure_ceiling(env, steps: int, repeats: int, segment: int, seed: int = 0) -> list[float]:
     """Raw physics rate (control steps/s) of the env's worlds through ``mujoco.rollout``."""
-    model = env.model
-    models = env.physics._models  # the env's own (randomised) per-world models
-    n = env.cfg.num_envs
-    dec = env.cfg.decimation
-    nthread = env.physics.num_threads
-    rng = np.random.default_rng(seed)
-    datas = [mujoco.MjData(model) for _ in range(nthread)]
-    runner = mujoco.rollout.Rollout(nthread=nthread)
-    segment = max(1, min(segment, steps))
-
-    def start_states() -> np.ndarray:
-        env.reset()  # fresh RSI states, exactly as the env draws them
-        return env.physics.state.copy()
-
-    def controls() -> np.ndarray:
-        a = rng.uniform(-1, 1, size=(n, segment, C.NUM_JOINTS))
-        return np.repeat(C.DEFAULT_JOINT_POS + C.ACTION_SCALE * a, dec, axis=1)  # held per substep
-
-    runner.rollout(models, datas, start_states(), controls())  # warm-up
-    rates = []
-    for _ in range(repeats):
-        elapsed, done = 0.0, 0
-        while done < steps:
-            init, ctrl = start_states(), controls()
-            t0 = time.perf_counter()
-            runner.rollout(models, datas, init, ctrl)
-            elapsed += time.perf_counter() - t0
-            done += segment
-        rates.append(n * done / elapsed)
-    runner.close()
+    timer = _CeilingTimer(env, min(segment, steps), seed)
+    rates = [timer.time(steps) for _ in range(repeats)]
+    timer.close()
     return rates
 
 
 def measure_collection(stage: str, num_envs: int, batches: int, motion: str, seed: int = 0) -> float:
-    """Env-steps/s of a training stage's collection, built as the training loop builds it (CPU
-    preset, single collector), without the update: ``"teacher"`` = env + ``HistoryWindow`` +
-    the sampling Mamba actor; ``"student"`` = env + noisy/masked/clean windows + the student
-    + the frozen teacher relabelling every step (DAgger). Policies are freshly initialised:
-    the cost of a forward pass does not depend on the weights."""
-    import functools
-
-    from robodreamer.collectors.distributed import make_collector
-    from robodreamer.modules import make_ppo_actor
-    from robodreamer.training.config import preset
-    from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
-
-    torch.manual_seed(seed)
-    tcfg = preset("teacher", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
-    if stage == "teacher":
-        cfg, make_env = tcfg, make_teacher_env
-        policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
-    else:
-        from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
-
-        cfg = preset("student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
-        make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
-        teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)
-        policy = make_dagger_collection_policy(make_student_policy(cfg), teacher, beta=cfg.beta0)
-    collector, env = make_collector(cfg, make_env, policy, env=make_env(cfg))
-    it = iter(collector)
-    next(it)  # warm-up (first forward passes, kernel self-test)
-    frames, t0 = 0, time.perf_counter()
-    for _ in range(batches):
-        frames += next(it).numel()
-    rate = frames / (time.perf_counter() - t0)
-    collector.shutdown()
-    env.close()
+    """Env-steps/s of a training stage's collection over ``batches`` batches (:class:`_CollectionTimer`)."""
+    timer = _CollectionTimer(stage, num_envs, motion, seed)
+    rate = timer.time(batches)
+    timer.close()
     return rate
+
+
+def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collection_batches: int = 0) -> dict:
+    """``rounds`` rounds, each timing the env, then the ceiling, then (``collection_batches`` > 0)
+    the teacher's and the student's collection, one after the other: every ratio is taken within
+    a round (a slow spell of a shared machine hits both sides of it) and the median over rounds is
+    reported. The ceiling's segment is the env's mean episode in the first round."""
+    env_t = _EnvTimer(num_envs, motion)
+    colls = {stage: _CollectionTimer(stage, num_envs, motion) for stage in ("teacher", "student")} if collection_batches > 0 else {}
+    ceil_t, rows = None, []
+    for _ in range(rounds):
+        row = {"env": env_t.time(steps)}
+        if ceil_t is None:
+            ceil_t = _CeilingTimer(env_t.env, min(int(round(env_t.mean_episode_steps)), steps))
+        row["ceiling"] = ceil_t.time(steps)
+        for stage, timer in colls.items():
+            row[stage] = timer.time(collection_batches)
+        rows.append(row)
+    for timer in colls.values():
+        timer.close()
+    ceil_t.close()
+    threads = env_t.env.physics.num_threads
+    env_t.env.close()
+
+    def median(values):
+        return float(np.median(values))
+
+    env_all = [r["env"] for r in rows]
+    ceil_all = [r["ceiling"] for r in rows]
+    env_rate, ceil_rate = median(env_all), median(ceil_all)
+    rec = {"num_envs": num_envs, "steps": steps, "threads": threads, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
+           "ratio": median([e / c for e, c in zip(env_all, ceil_all)]),
+           "env_us_per_env_step": 1e6 / env_rate, "ceiling_us_per_env_step": 1e6 / ceil_rate,
+           "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": env_t.mean_episode_steps,
+           "env_steps_per_s_all": env_all, "ceiling_steps_per_s_all": ceil_all,
+           "ratio_all": [e / c for e, c in zip(env_all, ceil_all)]}
+    for stage in colls:
+        prefix = "collection" if stage == "teacher" else "student_collection"
+        coll_all = [r[stage] for r in rows]
+        rec[f"{prefix}_steps_per_s"] = median(coll_all)
+        rec[f"{prefix}_steps_per_s_all"] = coll_all
+        rec[f"{prefix}_ratio_all"] = [c / e for c, e in zip(coll_all, env_all)]
+        rec[f"{prefix}_ratio"] = median(rec[f"{prefix}_ratio_all"])
+    return rec
 
 
 def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | None = None, json_path: str | None = None,
         scaling: tuple[int, ...] = (16, 64, 256, 1024), collection_batches: int = 8) -> dict:
     """Measure and print; returns the record written to ``json_path``.
 
-    ``num_envs`` is the headline width (env, ceiling and both collections); ``scaling`` adds
-    env and ceiling at other widths (each with ``max(20, steps * 64 // N)`` control steps, so
-    every width costs about the same time); ``()`` / ``collection_batches=0`` skip those parts.
+    ``num_envs`` is the headline width (env, ceiling and both collections, in ``repeats``
+    paired rounds: :func:`measure_paired`); ``scaling`` adds env and ceiling at other widths
+    (each with ``max(20, steps * 64 // N)`` control steps, so every width costs about the same
+    time); ``()`` / ``collection_batches=0`` skip those parts.
     """
     from robodreamer.motion import DEFAULT_CLIP
 
+    if repeats < 1 or steps < 1 or num_envs < 1 or collection_batches < 0:
+        raise ValueError(f"benchmark env needs num_envs, steps and repeats >= 1 and collection_batches >= 0, "
+                         f"got {num_envs}, {steps}, {repeats}, {collection_batches}")
     motion = motion or DEFAULT_CLIP
     load_before = loadavg(1)
 
-    def env_and_ceiling(n: int, n_steps: int) -> dict:
-        env_rates, env, episode_len = measure_env(n, n_steps, motion, repeats)
-        ceil_rates = measure_ceiling(env, n_steps, repeats, segment=int(round(episode_len)))
-        threads = env.physics.num_threads
-        env.close()
-        env_rate, ceil_rate = float(np.median(env_rates)), float(np.median(ceil_rates))
-        return {"num_envs": n, "steps": n_steps, "threads": threads, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
-                "ratio": env_rate / ceil_rate, "env_us_per_env_step": 1e6 / env_rate, "ceiling_us_per_env_step": 1e6 / ceil_rate,
-                "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": episode_len,
-                "env_steps_per_s_all": env_rates, "ceiling_steps_per_s_all": ceil_rates}
+    def rounded(values):
+        return [round(v) for v in values]
 
-    head = env_and_ceiling(num_envs, steps)
+    head = measure_paired(num_envs, steps, motion, repeats, collection_batches)
     rec = {"steps": steps, "repeats": repeats, "motion": motion, "torch_threads": torch.get_num_threads(), **head}
-    print(f"G1TrackingEnv, {num_envs} envs, {steps} control steps x {repeats} repeats, motion '{motion}', "
-          f"{head['threads']} physics threads, {torch.get_num_threads()} torch threads")
-    print(f"  full env (obs, rewards, terminations, DR, pushes): {head['env_steps_per_s']:10.0f} env-steps/s   {[round(r) for r in head['env_steps_per_s_all']]}")
-    print(f"  physics ceiling (mujoco.rollout, all cores)      : {head['ceiling_steps_per_s']:10.0f} env-steps/s   {[round(r) for r in head['ceiling_steps_per_s_all']]}")
+    print(f"G1TrackingEnv, {num_envs} envs, {repeats} paired rounds (env {steps} control steps, ceiling, "
+          f"{collection_batches} batches of each collection), motion '{motion}', "
+          f"{head['threads']} physics threads, {torch.get_num_threads()} torch threads; medians over rounds, per round in brackets")
+    print(f"  full env (obs, rewards, terminations, DR, pushes): {head['env_steps_per_s']:10.0f} env-steps/s   {rounded(head['env_steps_per_s_all'])}")
+    print(f"  physics ceiling (mujoco.rollout, all cores)      : {head['ceiling_steps_per_s']:10.0f} env-steps/s   {rounded(head['ceiling_steps_per_s_all'])}")
     print(f"  (ceiling rolled in segments of {int(round(head['mean_episode_steps_random_actions']))} control steps = the env's mean episode under random actions)")
-    print(f"  ratio env / ceiling                              : {head['ratio']:10.2f}   (target >= 0.8)")
-    if collection_batches > 0:
-        for stage in ("teacher", "student"):
-            rate = measure_collection(stage, num_envs, collection_batches, motion)
-            prefix = "collection" if stage == "teacher" else "student_collection"
-            rec[f"{prefix}_steps_per_s"] = rate
-            rec[f"{prefix}_ratio"] = rate / head["env_steps_per_s"]
-            what = "teacher collection (env + window + Mamba actor)" if stage == "teacher" else "student DAgger collection (+ frozen teacher)"
-            print(f"  {what:49s}: {rate:10.0f} env-steps/s   ratio to the env {rate / head['env_steps_per_s']:.2f} (target >= 0.7)")
+    print(f"  ratio env / ceiling                              : {head['ratio']:10.2f}   (target >= 0.8)   "
+          f"{[round(r, 2) for r in head['ratio_all']]}")
+    for prefix, what in (("collection", "teacher collection (env + window + Mamba actor)"),
+                         ("student_collection", "student DAgger collection (+ frozen teacher)")):
+        if f"{prefix}_ratio" in head:
+            print(f"  {what:49s}: {head[f'{prefix}_steps_per_s']:10.0f} env-steps/s   ratio to the env "
+                  f"{head[f'{prefix}_ratio']:.2f} (target >= 0.7)   {[round(r, 2) for r in head[f'{prefix}_ratio_all']]}")
     rec["scaling"] = []
     for n in scaling:
-        row = head if n == num_envs else env_and_ceiling(n, max(20, steps * 64 // n))
-        rec["scaling"].append({k: v for k, v in row.items() if not k.endswith("_all")})
+        row = head if n == num_envs else measure_paired(n, max(20, steps * 64 // n), motion, repeats)
+        rec["scaling"].append({k: v for k, v in row.items() if not k.endswith("_all") and "collection" not in k})
     if rec["scaling"]:
         print("  width | env steps/s | ceiling steps/s | ratio | us per env-step: env / ceiling / overhead")
         for r in rec["scaling"]:

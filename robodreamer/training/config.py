@@ -282,8 +282,12 @@ PRESETS = {
         # (filled in from "cpu" below, so the two cannot drift apart), and a training-only end to
         # episodes whose torso drifts > 0.5 m from the clip horizontally: with the task's
         # height-only check a single-clip walk teacher survived every episode 1.35 m behind the
-        # clip (docs/motion.md, "A teacher that survives without tracking")
-        "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5},
+        # clip (docs/motion.md, "A teacher that survives without tracking"); the budget is the
+        # wall clock alone (the CPU preset's 1500 iterations take ~25 min here and would end the
+        # teacher after a quarter of its 96 min) and the periodic evaluation every 300 iterations
+        # (every 100 would cost ~10 % of the budget)
+        "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000,
+                      "eval_every": 300},
     },
     "student": {
         # the teacher's training starts (no reset noise, no end-effector termination): the CPU
@@ -309,7 +313,7 @@ PRESETS = {
                   "epochs": 5},
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
         # the two students of the 2-hour main job, side by side: 16 min each
-        "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5},
+        "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000},
     },
 }
 for _kind in ("teacher", "student"):
