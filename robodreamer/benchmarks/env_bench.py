@@ -152,22 +152,6 @@ def measure_env(num_envs: int, steps: int, motion: str, repeats: int, seed: int 
     return rates, timer.env, timer.mean_episode_steps
 
 
-def measure_ceiling(env, steps: int, repeats: int, segment: int, seed: int = 0) -> list[float]:
-    """Raw physics rate (control steps/s) of the env's worlds through ``mujoco.rollout``."""
-    timer = _CeilingTimer(env, min(segment, steps), seed)
-    rates = [timer.time(steps) for _ in range(repeats)]
-    timer.close()
-    return rates
-
-
-def measure_collection(stage: str, num_envs: int, batches: int, motion: str, seed: int = 0) -> float:
-    """Env-steps/s of a training stage's collection over ``batches`` batches (:class:`_CollectionTimer`)."""
-    timer = _CollectionTimer(stage, num_envs, motion, seed)
-    rate = timer.time(batches)
-    timer.close()
-    return rate
-
-
 def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collection_batches: int = 0) -> dict:
     """``rounds`` rounds, each timing the env, then the ceiling, then (``collection_batches`` > 0)
     the teacher's and the student's collection, one after the other: every ratio is taken within
@@ -196,12 +180,13 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     env_all = [r["env"] for r in rows]
     ceil_all = [r["ceiling"] for r in rows]
     env_rate, ceil_rate = median(env_all), median(ceil_all)
+    ratio_all = [e / c for e, c in zip(env_all, ceil_all)]
     rec = {"num_envs": num_envs, "steps": steps, "threads": threads, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
-           "ratio": median([e / c for e, c in zip(env_all, ceil_all)]),
+           "ratio": median(ratio_all),
            "env_us_per_env_step": 1e6 / env_rate, "ceiling_us_per_env_step": 1e6 / ceil_rate,
            "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": env_t.mean_episode_steps,
            "env_steps_per_s_all": env_all, "ceiling_steps_per_s_all": ceil_all,
-           "ratio_all": [e / c for e, c in zip(env_all, ceil_all)]}
+           "ratio_all": ratio_all}
     for stage in colls:
         prefix = "collection" if stage == "teacher" else "student_collection"
         coll_all = [r[stage] for r in rows]
