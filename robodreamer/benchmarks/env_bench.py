@@ -131,13 +131,20 @@ class _CollectionTimer:
             teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)
             policy = make_dagger_collection_policy(make_student_policy(cfg), teacher, beta=cfg.beta0)
         self.collector, self.env = make_collector(cfg, make_env, policy, env=make_env(cfg))
+        self.threads = cfg.collect_threads  # the torch intra-op threads the training loop collects with
         self._it = iter(self.collector)
-        next(self._it)  # warm-up (first forward passes, kernel self-test)
+        self._next()  # warm-up (first forward passes, kernel self-test)
+
+    def _next(self):
+        from robodreamer.utils.threads import torch_threads
+
+        with torch_threads(self.threads):
+            return next(self._it)
 
     def time(self, batches: int) -> float:
         frames, t0 = 0, time.perf_counter()
         for _ in range(batches):
-            frames += next(self._it).numel()
+            frames += self._next().numel()
         return frames / (time.perf_counter() - t0)
 
     def close(self) -> None:
@@ -171,7 +178,8 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     for timer in colls.values():
         timer.close()
     ceil_t.close()
-    threads = env_t.env.physics.num_threads
+    threads, env_torch_threads = env_t.env.physics.num_threads, env_t.env.cfg.torch_threads
+    collect_threads = next(iter(colls.values())).threads if colls else None
     env_t.env.close()
 
     def median(values):
@@ -181,7 +189,8 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     ceil_all = [r["ceiling"] for r in rows]
     env_rate, ceil_rate = median(env_all), median(ceil_all)
     ratio_all = [e / c for e, c in zip(env_all, ceil_all)]
-    rec = {"num_envs": num_envs, "steps": steps, "threads": threads, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
+    rec = {"num_envs": num_envs, "steps": steps, "threads": threads, "env_torch_threads": env_torch_threads,
+           "collect_threads": collect_threads, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
            "ratio": median(ratio_all),
            "env_us_per_env_step": 1e6 / env_rate, "ceiling_us_per_env_step": 1e6 / ceil_rate,
            "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": env_t.mean_episode_steps,
@@ -221,7 +230,8 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
     rec = {"steps": steps, "repeats": repeats, "motion": motion, "torch_threads": torch.get_num_threads(), **head}
     print(f"G1TrackingEnv, {num_envs} envs, {repeats} paired rounds (env {steps} control steps, ceiling, "
           f"{collection_batches} batches of each collection), motion '{motion}', "
-          f"{head['threads']} physics threads, {torch.get_num_threads()} torch threads; medians over rounds, per round in brackets")
+          f"{head['threads']} physics threads, torch threads: {head['env_torch_threads']} in the env, "
+          f"{head['collect_threads']} in the collections, {torch.get_num_threads()} in the process; medians over rounds, per round in brackets")
     print(f"  full env (obs, rewards, terminations, DR, pushes): {head['env_steps_per_s']:10.0f} env-steps/s   {rounded(head['env_steps_per_s_all'])}")
     print(f"  physics ceiling (mujoco.rollout, all cores)      : {head['ceiling_steps_per_s']:10.0f} env-steps/s   {rounded(head['ceiling_steps_per_s_all'])}")
     print(f"  (ceiling rolled in segments of {int(round(head['mean_episode_steps_random_actions']))} control steps = the env's mean episode under random actions)")

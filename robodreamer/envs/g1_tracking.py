@@ -44,6 +44,7 @@ from robodreamer.envs.mdp.terminations import TERMINATION_TERMS, TerminationConf
 from robodreamer.envs.kinematics import BodyKinematics
 from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_dampratio
 from robodreamer.utils.quat import quat_apply_inverse, quat_mul
+from robodreamer.utils.threads import with_cfg_torch_threads
 
 
 #: Every ``("metrics", name)`` entry: the tracking metrics, ``diverged`` and, per failure term,
@@ -73,6 +74,10 @@ class G1TrackingConfig:
         seed: seed of every random draw (RSI, noise, randomisation, pushes).
         decimation: physics substeps per control step (control dt = decimation × timestep).
         num_threads: physics threads (None = all cores).
+        torch_threads: torch intra-op threads while the env steps and resets (restored after;
+            None = whatever the caller set). 1 by default: the post-physics tensors are far below
+            torch's parallel grain, and a second OpenMP team's spin-waiting workers take the
+            cores the physics threads need (docs/env_design.md, "Session 13").
         observation_noise: add the actor's uniform noise (tracking_spec §3) to ``"policy"``;
             ``"teacher_obs"`` and ``"privileged"`` stay clean.
         emit_teacher_obs: also output ``"teacher_obs"`` = clean policy obs ++ privileged obs.
@@ -87,6 +92,7 @@ class G1TrackingConfig:
     device: str = "cpu"
     decimation: int = 4
     num_threads: int | None = None
+    torch_threads: int | None = 1
     model: G1ModelConfig = field(default_factory=G1ModelConfig)
     rewards: RewardConfig = field(default_factory=RewardConfig)
     terminations: TerminationConfig = field(default_factory=TerminationConfig)
@@ -104,6 +110,8 @@ class G1TrackingConfig:
             raise ValueError(f"G1TrackingConfig.num_envs must be >= 1, got {self.num_envs}")
         if self.decimation < 1:
             raise ValueError(f"G1TrackingConfig.decimation must be >= 1, got {self.decimation}")
+        if self.torch_threads is not None and self.torch_threads < 1:
+            raise ValueError(f"G1TrackingConfig.torch_threads must be >= 1 (or None: the caller's count), got {self.torch_threads}")
         if self.terminations.episode_length_s <= 0:
             raise ValueError("G1TrackingConfig.terminations.episode_length_s must be > 0")
 
@@ -330,6 +338,7 @@ class G1TrackingEnv(EnvBase):
 
     # ------------------------------------------------------------------ TorchRL API
     @torch.no_grad()  # nothing here needs gradients; skipping autograd bookkeeping saves ~15 % of the non-physics time
+    @with_cfg_torch_threads
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         N = self.cfg.num_envs
         if tensordict is not None and "_reset" in tensordict.keys():
@@ -396,6 +405,7 @@ class G1TrackingEnv(EnvBase):
         return targets.double().numpy()
 
     @torch.no_grad()
+    @with_cfg_torch_threads
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         N = self.cfg.num_envs
         action = tensordict.get(keys.ACTION).to(torch.float32).reshape(N, C.NUM_JOINTS)

@@ -41,6 +41,7 @@ from torchrl.envs import Compose, TransformedEnv
 
 from robodreamer import keys
 from robodreamer.evaluation.rollout import EpisodeStats, evaluate_policy
+from robodreamer.utils.threads import torch_threads
 
 PROTOCOLS = ("clean", "mask", "blackout", "chunk", "refine", "sim2sim")
 
@@ -93,6 +94,10 @@ class EvalConfig:
     episode_s: float = 10.0
     observation_noise: bool = True
     sim2sim: Sim2SimConfig = field(default_factory=Sim2SimConfig)
+    # torch intra-op threads while evaluating (env and policy; None: the process's count): with
+    # another process on the 2 cores a 32-episode evaluation ran 4-5x faster at 1 than at 2,
+    # with the same values (docs/env_design.md, "Session 13")
+    torch_threads: int | None = 1
 
 
 @dataclass(frozen=True)
@@ -228,6 +233,7 @@ def evaluate(kind: str, policy, protocol: str | Protocol, cfg: EvalConfig, histo
     env, in_keys = make_eval_env(cfg, kind, protocol, history)
     module = make_eval_policy(kind, policy, protocol, in_keys)
     try:
-        return evaluate_policy(env, module, record_trace=record_trace)
+        with torch_threads(cfg.torch_threads):
+            return evaluate_policy(env, module, record_trace=record_trace)
     finally:
         env.close()

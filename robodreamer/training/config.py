@@ -73,6 +73,11 @@ class StageConfig:
     random_first_time_out: bool = False
     action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
     num_threads: int | None = None
+    # torch intra-op threads while collecting (env, window transforms, the acting policy; None: the
+    # process's count); the update keeps the process's count. 1: 2-core collection was 0.93-1.23x
+    # as fast with 1 as with 2 on a quiet machine and ~4x faster under load from another process
+    # (docs/env_design.md, "Session 13")
+    collect_threads: int | None = 1
     physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
     warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
     # collection (docs/scale_out.md): "single" (one process), "multisync" / "multiasync" (TorchRL
@@ -229,6 +234,8 @@ def _check_common(cfg) -> None:
         raise ValueError(f"{type(cfg).__name__}.start_sampling must be 'adaptive', 'uniform' or 'start', got {cfg.start_sampling!r}")
     if cfg.anchor_xy_termination is not None and not cfg.anchor_xy_termination > 0:
         raise ValueError(f"{type(cfg).__name__}.anchor_xy_termination must be > 0 m (or None: off), got {cfg.anchor_xy_termination}")
+    if cfg.collect_threads is not None and cfg.collect_threads < 1:
+        raise ValueError(f"{type(cfg).__name__}.collect_threads must be >= 1 (or None: the process's count), got {cfg.collect_threads}")
     if cfg.physics_backend not in ("mujoco", "warp"):
         raise ValueError(f"{type(cfg).__name__}.physics_backend must be 'mujoco' or 'warp', got {cfg.physics_backend!r}")
     from robodreamer.modules.backbones import BACKBONES

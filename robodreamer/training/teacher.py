@@ -26,6 +26,7 @@ from robodreamer import keys
 from robodreamer.training.checkpoint import load_checkpoint, save_checkpoint
 from robodreamer.training.config import TeacherConfig
 from robodreamer.training.logger import RunLogger
+from robodreamer.utils.threads import torch_threads
 
 TEACHER_OBS_DIM = 154 + 286
 
@@ -119,7 +120,8 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
                    elapsed0: float) -> tuple[int, int, float]:
     """The iteration loop both stages run, from ``start_it`` to ``cfg.iterations``.
 
-    Per batch: ``update(batch, it)`` (``it`` = the iteration being completed; it updates the
+    Each batch is collected with ``cfg.collect_threads`` torch intra-op threads. Per batch:
+    ``update(batch, it)`` (``it`` = the iteration being completed; it updates the
     modules, syncs the collector's weights and returns the stats to log), then one logged row
     (batch statistics, the stats, env steps, collection / update time and rates) and
     ``save_latest(it, env_steps, elapsed)`` every ``cfg.save_every`` iterations and at the end.
@@ -130,8 +132,13 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
     """
     t_start = t_collect = time.time()
     it = start_it
+    batches = iter(collector) if it < cfg.iterations else iter(())
     try:
-        for batch in collector if it < cfg.iterations else ():
+        while True:
+            with torch_threads(cfg.collect_threads):  # the update below runs at the process's count
+                batch = next(batches, None)
+            if batch is None:
+                break
             collect_s = time.time() - t_collect
             frames = batch.numel()  # num_envs x steps_per_env (multiasync: one worker's share)
             t_update = time.time()

@@ -1,1 +1,1 @@
-"""Small shared helpers (quaternion math)."""
+"""Small shared helpers (quaternion math, torch thread counts)."""

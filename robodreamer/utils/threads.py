@@ -1,0 +1,46 @@
+"""Torch intra-op thread counts for the small-tensor hot paths (docs/env_design.md, "Session 13").
+
+The env's post-physics step is ~900 torch ops on tensors of a few thousand elements. With
+two intra-op threads, each matmul opens an OpenMP team whose workers then spin-wait; those
+spinning workers take the cores that ``mujoco.rollout``'s physics threads need next. On this
+2-core machine the full env ran 1.13-1.32x faster with one torch thread on a quiet machine
+and 2.8-3.5x faster under load from another process (paired rounds, one process).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+
+import torch
+
+
+@contextlib.contextmanager
+def torch_threads(num_threads: int | None):
+    """Run the block with ``num_threads`` torch intra-op threads, then restore the previous
+    count (``None``: leave the count as it is). Switching costs ~0.3 us."""
+    if num_threads is None:
+        yield
+        return
+    if num_threads < 1:
+        raise ValueError(f"torch intra-op threads must be >= 1 (or None: unchanged), got {num_threads}")
+    previous = torch.get_num_threads()
+    if previous == num_threads:
+        yield
+        return
+    torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def with_cfg_torch_threads(method):
+    """Decorate an env method to run under ``torch_threads(self.cfg.torch_threads)``."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with torch_threads(self.cfg.torch_threads):
+            return method(self, *args, **kwargs)
+
+    return wrapper
