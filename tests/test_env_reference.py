@@ -127,6 +127,7 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
                  "--collection-batches", "1", "--json", str(path)]) == 0
     rec = json.loads(path.read_text())
     assert rec["num_envs"] == 4 and rec["repeats"] == 3
+    assert rec["env_torch_threads"] == 1 and rec["collect_threads"] == 1  # as the env and the training loop run
     env_all, ceil_all = rec["env_steps_per_s_all"], rec["ceiling_steps_per_s_all"]
     assert len(env_all) == len(ceil_all) == 3
     assert rec["ratio_all"] == [e / c for e, c in zip(env_all, ceil_all)]
