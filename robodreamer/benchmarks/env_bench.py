@@ -33,6 +33,7 @@ import torch
 
 from robodreamer.assets import g1_constants as C
 from robodreamer.benchmarks import loadavg, write_record
+from robodreamer.utils.threads import torch_threads
 
 
 class _EnvTimer:
@@ -136,8 +137,6 @@ class _CollectionTimer:
         self._next()  # warm-up (first forward passes, kernel self-test)
 
     def _next(self):
-        from robodreamer.utils.threads import torch_threads
-
         with torch_threads(self.threads):
             return next(self._it)
 

@@ -95,7 +95,7 @@ class EvalConfig:
     observation_noise: bool = True
     sim2sim: Sim2SimConfig = field(default_factory=Sim2SimConfig)
     # torch intra-op threads while evaluating (env and policy; None: the process's count): with
-    # another process on the 2 cores a 32-episode evaluation ran 4-5x faster at 1 than at 2,
+    # another process on the 2 cores a 32-episode evaluation ran 3.6-5x faster at 1 than at 2,
     # with the same values (docs/env_design.md, "Session 13")
     torch_threads: int | None = 1
 

@@ -74,8 +74,9 @@ class StageConfig:
     action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
     num_threads: int | None = None
     # torch intra-op threads while collecting (env, window transforms, the acting policy; None: the
-    # process's count); the update keeps the process's count. 1: 2-core collection was 0.93-1.23x
-    # as fast with 1 as with 2 on a quiet machine and ~4x faster under load from another process
+    # process's count); the update keeps the process's count. 1: on 2 cores the teacher's / the
+    # student's collection ran 1.10x / 0.95x as fast with 1 as with 2 on a quiet machine (medians of
+    # 5 paired rounds) and 2.6-6.2x as fast with another training process beside it
     # (docs/env_design.md, "Session 13")
     collect_threads: int | None = 1
     physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
