@@ -11,7 +11,9 @@ observation, reward, reward term, metric and done flag of the rollout is compare
 
 The rollout exercises everything the env does: observation noise, domain randomisation,
 pushes, reset noise, adaptive start sampling and partial resets (random actions make
-robots fall every few steps). Re-record only for an intended change of the task's values.
+robots fall every few steps). Both ways of computing the post-physics terms are held to it:
+the fused C++ kernel (``robodreamer.envs.fused``, the default) and the PyTorch terms.
+Re-record only for an intended change of the task's values.
 """
 
 from __future__ import annotations
@@ -29,12 +31,13 @@ REFERENCE = Path(__file__).parent / "data" / "env_reference_50.npz"
 NUM_ENVS, STEPS, NUM_PROJECTIONS = 8, 50, 16
 
 
-def _rollout() -> dict[str, np.ndarray]:
+def _rollout(fused: bool = False) -> dict[str, np.ndarray]:
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
 
-    cfg = G1TrackingConfig(num_envs=NUM_ENVS, seed=3, observation_noise=True, num_threads=1)
+    cfg = G1TrackingConfig(num_envs=NUM_ENVS, seed=3, observation_noise=True, num_threads=1, fused_terms=fused)
     cfg.events.domain_randomization.restitution = (0.0, 0.5)  # the range the reference was recorded with
     env = G1TrackingEnv(cfg, "arm_wave")
+    assert (env.fused is not None) == fused
     g = torch.Generator().manual_seed(5)
 
     def policy(td):
@@ -61,9 +64,15 @@ def _rollout() -> dict[str, np.ndarray]:
     return {k: v.double().numpy() for k, v in out.items()}
 
 
-def test_fixed_seed_rollout_equals_recorded_reference():
+@pytest.mark.parametrize("fused", [False, True], ids=["torch_terms", "fused_kernel"])
+def test_fixed_seed_rollout_equals_recorded_reference(fused):
+    if fused:
+        from robodreamer.envs.fused import fused_available, fused_status
+
+        if not fused_available():
+            pytest.skip(f"fused env kernel unavailable: {fused_status()}")
     ref = np.load(REFERENCE)
-    got = _rollout()
+    got = _rollout(fused)
     assert sorted(got) == sorted(ref.files), "the env's output keys changed"
     # the rollout must actually exercise falls and partial resets, or the check is weak
     assert ref["done"].sum() >= 5

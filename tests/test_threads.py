@@ -36,17 +36,17 @@ def test_env_steps_and_resets_at_its_torch_threads(two_threads, monkeypatch):
     import robodreamer.envs.g1_tracking as g1
 
     seen = []
-    real_rewards, real_observe = g1.compute_rewards, g1.G1TrackingEnv._observe
+    real_score, real_observe = g1.G1TrackingEnv._score, g1.G1TrackingEnv._observe
 
-    def rewards(*a, **k):
+    def score(self, *a, **k):
         seen.append(("step", torch.get_num_threads()))
-        return real_rewards(*a, **k)
+        return real_score(self, *a, **k)
 
     def observe(self, *a, **k):
         seen.append(("observe", torch.get_num_threads()))
         return real_observe(self, *a, **k)
 
-    monkeypatch.setattr(g1, "compute_rewards", rewards)
+    monkeypatch.setattr(g1.G1TrackingEnv, "_score", score)
     monkeypatch.setattr(g1.G1TrackingEnv, "_observe", observe)
     for threads, expected in ((1, 1), (None, 2)):
         env = g1.G1TrackingEnv(g1.G1TrackingConfig(num_envs=2, torch_threads=threads), "stand")

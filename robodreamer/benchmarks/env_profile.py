@@ -1,6 +1,6 @@
 """Where the time of one training collection step goes, section by section.
 
-``python -m robodreamer.benchmarks.env_profile [BATCHES] [--student]`` builds the teacher's
+``python -m robodreamer.benchmarks.env_profile [BATCHES] [--student] [--torch-terms]`` builds the teacher's
 training collection exactly as ``train_teacher`` does (CPU preset, single collector, 64 envs
 x 24 steps), or with ``--student`` the student's DAgger collection as ``distill_student``
 builds it (student env with its windows, masking and label history; the student's acting
@@ -8,7 +8,10 @@ module and the frozen teacher's label), with one physics and one torch thread, s
 sections do not overlap, wraps timers around the env's parts, the transforms and the
 policies, and prints milliseconds per control step. Each section is exclusive of the timed
 sections nested in it (kinematics and observations of reset rows count as kinematics and
-observations). ``other`` is what no timer covers: TorchRL's step / reset machinery and the
+observations). With the fused post-physics kernel (the default, ``robodreamer.envs.fused``)
+``kinematics`` is its ``read_robot``, ``observations`` includes its ``observe``, and ``rewards``
+is its ``score``, which computes rewards, terminations and metrics in one call (so those two
+read 0); ``--torch-terms`` profiles the PyTorch terms instead. ``other`` is what no timer covers: TorchRL's step / reset machinery and the
 collector. The tables in ``docs/env_design.md`` ("Where the time goes") were made with it.
 Policies are freshly initialised: the cost of a forward pass does not depend on the weights.
 """
@@ -58,10 +61,11 @@ class _Timers:
         self.nested.clear()
 
 
-def run(batches: int = 8, clip: str | None = None, stage: str = "teacher") -> dict[str, float]:
+def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused: bool = True) -> dict[str, float]:
     """Profile ``batches`` collection batches of ``stage`` ("teacher": PPO collection,
     "student": DAgger collection); returns ms per control step by section ("teacher_label"
-    is the frozen teacher's forward inside DAgger's relabelling, 0 for the teacher stage)."""
+    is the frozen teacher's forward inside DAgger's relabelling, 0 for the teacher stage).
+    ``fused`` False: the env computes its terms with PyTorch instead of the fused kernel."""
     import functools
 
     import robodreamer.envs.g1_tracking as env_module
@@ -92,9 +96,14 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher") -> di
         acting, label = policy[0], policy[-1].teacher
     env = make_env(cfg)
     base = env.base_env
+    if not fused:
+        base.fused = None
     timers = _Timers()
     timers.wrap(base.physics, "step", "physics")
     timers.wrap(base.kinematics, "forward", "kinematics")
+    if base.fused is not None:
+        timers.wrap(base.fused, "read_robot", "kinematics")
+        timers.wrap(base.fused, "score", "rewards")  # rewards, terminations and metrics in one call
     timers.wrap(base, "_observe", "observations")
     for fn, label_name in (("compute_rewards", "rewards"), ("total_reward", "rewards"),
                            ("compute_terminations", "terminations"), ("tracking_metrics", "metrics")):
@@ -121,8 +130,9 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher") -> di
     out = {k: 1e3 * timers.exclusive().get(k, 0.0) / steps for k in SECTIONS}
     out["other"] = 1e3 * wall / steps - sum(out.values())
     out["total"] = 1e3 * wall / steps
+    terms = "fused kernel" if base.fused is not None else "PyTorch terms"
     print(f"{stage} collection, {cfg.num_envs} envs x {cfg.steps_per_env} steps, {batches} batches, "
-          "1 physics + 1 torch thread")
+          f"1 physics + 1 torch thread, {terms}")
     for k, v in out.items():
         print(f"  {k:13s} {v:7.2f} ms per control step")
     print(f"  env-steps/s   {cfg.num_envs * steps / wall:7.0f}")
@@ -130,5 +140,6 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher") -> di
 
 
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if a != "--student"]
-    run(int(args[0]) if args else 8, stage="student" if "--student" in sys.argv[1:] else "teacher")
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    run(int(args[0]) if args else 8, stage="student" if "--student" in sys.argv[1:] else "teacher",
+        fused="--torch-terms" not in sys.argv[1:])

@@ -41,6 +41,7 @@ from robodreamer.envs.mdp.rewards import RewardConfig, compute_rewards, total_re
 from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
 from robodreamer.envs.mdp.state import RobotState, make_reference
 from robodreamer.envs.mdp.terminations import TERMINATION_TERMS, TerminationConfig, compute_terminations
+from robodreamer.envs.fused import FusedTerms, fused_available
 from robodreamer.envs.kinematics import BodyKinematics
 from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_dampratio
 from robodreamer.utils.quat import quat_apply_inverse, quat_mul
@@ -85,6 +86,11 @@ class G1TrackingConfig:
             ``"warp"`` (MuJoCo Warp, ``robodreamer.envs.physics_warp``; ``pip install
             'robodreamer[warp]'``). Observations, rewards and terminations are the same code.
         warp_device: the Warp device of the ``"warp"`` backend (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
+        fused_terms: compute body kinematics, observations, rewards, terminations and metrics
+            with the fused C++ kernel (``robodreamer.envs.fused``: the same values as the PyTorch
+            terms of ``robodreamer.envs.mdp``, to float32 rounding, in a fraction of the time).
+            When the kernel cannot be built (no C++ compiler) the env warns once and uses the
+            PyTorch terms; False always uses them.
     """
 
     num_envs: int = 64
@@ -102,6 +108,7 @@ class G1TrackingConfig:
     emit_teacher_obs: bool = True
     physics_backend: str = "mujoco"
     warp_device: str = "cpu"
+    fused_terms: bool = True
 
     def __post_init__(self) -> None:
         if self.physics_backend not in PHYSICS_BACKENDS:
@@ -183,6 +190,10 @@ class G1TrackingEnv(EnvBase):
         self.action_scale = torch.tensor(C.ACTION_SCALE, dtype=f32)
         self.soft_limits = torch.tensor(soft_joint_limits(self.model), dtype=f32)
         self.noise_scale = policy_noise_scale()
+        #: the fused post-physics kernel, or None: the PyTorch terms (``cfg.fused_terms``)
+        self.fused = None
+        if cfg.fused_terms and fused_available():
+            self.fused = FusedTerms(self.model, cfg.step_dt, self._imu_offset, self.default_joint_pos, self.soft_limits)
 
         # per-env state
         self.clip_ids = torch.zeros(N, dtype=torch.long)
@@ -276,6 +287,8 @@ class G1TrackingEnv(EnvBase):
         else:
             self._dirty[ids] = False
             qpos_np, qvel_np = self.physics.qpos[ids.numpy()], self.physics.qvel[ids.numpy()]
+        if self.fused is not None:
+            return self.fused.read_robot(qpos_np, qvel_np)
         xpos, xquat, lin, ang = self.kinematics.forward(qpos_np, qvel_np)
         qpos = torch.from_numpy(qpos_np).to(torch.float32)
         qvel = torch.from_numpy(qvel_np).to(torch.float32)
@@ -420,14 +433,9 @@ class G1TrackingEnv(EnvBase):
             self.num_diverged += int(div_ids.numel())
             self._initialise(div_ids)
         robot = self._read_robot()
-        ref = self._reference(robot)
-
         contacts = torch.from_numpy(self.physics.contact_count.copy())
-        terms = compute_rewards(self.cfg.rewards, robot, ref, action, self.last_action, self.soft_limits, contacts)
-        reward = total_reward(self.cfg.rewards, terms, self.cfg.step_dt)
-        fails = compute_terminations(self.cfg.terminations, robot, ref)
+        terms, reward, fails, metrics = self._score(robot, action, contacts)
         terminated = torch.stack(list(fails.values()), -1).any(-1) & ~diverged
-        metrics = tracking_metrics(robot, ref)
         metrics["diverged"] = diverged.float()
         for name, fired in fails.items():  # which failure term ended the episode (several may fire at once)
             metrics[f"fail_{name}"] = (fired & terminated).float()
@@ -459,6 +467,21 @@ class G1TrackingEnv(EnvBase):
         out.set(keys.REWARD_TERMS, TensorDict({k: v[:, None] for k, v in terms.items()}, batch_size=[N]))
         return out
 
+    def _score(self, robot: RobotState, action: torch.Tensor, contacts: torch.Tensor):
+        """Reward terms, reward (N,), failure terms and tracking metrics (name -> (N,) dicts) of
+        ``robot`` against the current frames: the fused kernel or the PyTorch terms."""
+        if self.fused is None:
+            ref = self._reference(robot)
+            terms = compute_rewards(self.cfg.rewards, robot, ref, action, self.last_action, self.soft_limits, contacts)
+            reward = total_reward(self.cfg.rewards, terms, self.cfg.step_dt)
+            return terms, reward, compute_terminations(self.cfg.terminations, robot, ref), tracking_metrics(robot, ref)
+        frames = self.motion.get_frames(self.clip_ids, self.frames)
+        t, reward, f, m = self.fused.score(robot, frames, action, self.last_action, contacts, self.cfg.rewards,
+                                           self.cfg.terminations)
+        terms = {name: t[:, i] for i, name in enumerate(self.fused.term_names)}
+        fails = {name: f[:, i] for i, name in enumerate(TERMINATION_TERMS)}
+        return terms, reward, fails, {name: m[:, i] for i, name in enumerate(METRIC_NAMES)}
+
     def _apply_pushes(self) -> None:
         p = self.cfg.events.push
         if not p.enabled:
@@ -479,11 +502,15 @@ class G1TrackingEnv(EnvBase):
         """Observations of envs ``ids`` (default all); ``robot`` holds exactly those rows."""
         sel = slice(None) if ids is None else ids
         N = robot.joint_pos.shape[0]
-        ref = self._reference(robot, ids)
         last_action = self.last_action[sel]
-        anchor_ori = obs_terms.motion_anchor_ori_b(robot, ref)  # in both groups: computed once
-        clean = obs_terms.policy_observation(robot, ref, last_action, self.default_joint_pos, self.encoder_bias[sel], anchor_ori)
-        priv = obs_terms.privileged_observation(robot, ref, last_action, self.default_joint_pos, anchor_ori)
+        if self.fused is not None:
+            frames = self.motion.get_frames(self.clip_ids[sel], self.frames[sel])
+            clean, priv = self.fused.observe(robot, frames, last_action, self.encoder_bias[sel])
+        else:
+            ref = self._reference(robot, ids)
+            anchor_ori = obs_terms.motion_anchor_ori_b(robot, ref)  # in both groups: computed once
+            clean = obs_terms.policy_observation(robot, ref, last_action, self.default_joint_pos, self.encoder_bias[sel], anchor_ori)
+            priv = obs_terms.privileged_observation(robot, ref, last_action, self.default_joint_pos, anchor_ori)
         policy = clean
         if self.cfg.observation_noise:
             u = torch.rand(clean.shape, generator=self._rng) * 2.0 - 1.0

@@ -1,0 +1,423 @@
+// Fused post-physics kernels of G1TrackingEnv, registered as the torch.ops.robodreamer_env
+// namespace. Built on first use by robodreamer.envs.fused with torch.utils.cpp_extension.load;
+// at load, a self-test compares every output with the pure-PyTorch terms of
+// robodreamer/envs/mdp/ (which stay the readable definition of the task), and any failure
+// falls back to them.
+//
+// Three ops, one per place the env evaluates its terms:
+//   read_robot : (qpos, qvel) of N worlds -> the RobotState tensors, with MuJoCo's own
+//                mj_kinematics / mj_comPos / mj_comVel per world on one scratch mjData (the
+//                functions and the mjData buffers are passed as addresses, so this file needs
+//                no MuJoCo header or link: the loaded mujoco module's library is the one used);
+//   score      : rewards (9 terms and the weighted sum), terminations (3 terms) and tracking
+//                metrics (8) of the robot against the reference frame;
+//   observe    : the 154-d policy and 286-d privileged observations.
+// Each replaces ~100-300 small tensor ops (~5-7 us each on this CPU) with one loop over the
+// worlds. Math is in double, outputs float32. Shapes and formulas: see the Python term each
+// block names. Bump _KERNEL_VERSION in fused.py when an op's schema changes.
+
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace rdenv {
+
+using at::Tensor;
+
+constexpr int NJ = 29;       // hinge joints
+constexpr int NB = 30;       // robot bodies (MuJoCo bodies 1..30)
+constexpr int NT = 14;       // tracked bodies
+constexpr int NTERMS = 9;    // reward terms, RewardConfig.weights() order
+constexpr int NFAILS = 3;    // TERMINATION_TERMS order
+constexpr int NMETRICS = 8;  // METRIC_NAMES order
+constexpr int POLICY_DIM = 154;
+constexpr int PRIV_DIM = 286;
+
+// ------------------------------------------------------------------ quaternion helpers
+// (w, x, y, z), Hamilton, as robodreamer/utils/quat.py.
+struct Q { double w, x, y, z; };
+struct V { double x, y, z; };
+
+static inline Q qload(const float* p) { return {p[0], p[1], p[2], p[3]}; }
+static inline V vload(const float* p) { return {p[0], p[1], p[2]}; }
+static inline V vsub(V a, V b) { return {a.x - b.x, a.y - b.y, a.z - b.z}; }
+static inline V vadd(V a, V b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
+static inline V vscale(V a, double s) { return {a.x * s, a.y * s, a.z * s}; }
+static inline double vdot(V a, V b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+static inline V vcross(V a, V b) { return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x}; }
+static inline Q qconj(Q q) { return {q.w, -q.x, -q.y, -q.z}; }
+static inline Q qmul(Q a, Q b) {
+  return {a.w * b.w - a.x * b.x - a.y * b.y - a.z * b.z, a.w * b.x + a.x * b.w + a.y * b.z - a.z * b.y,
+          a.w * b.y - a.x * b.z + a.y * b.w + a.z * b.x, a.w * b.z + a.x * b.y - a.y * b.x + a.z * b.w};
+}
+// quat_apply: v + w t + xyz x t, t = 2 xyz x v
+static inline V qapply(Q q, V v) {
+  V u{q.x, q.y, q.z};
+  V t = vscale(vcross(u, v), 2.0);
+  return vadd(vadd(v, vscale(t, q.w)), vcross(u, t));
+}
+static inline V qapply_inv(Q q, V v) { return qapply(qconj(q), v); }
+// quat_to_matrix (homogeneous form), row-major
+static inline void qmatrix(Q q, double R[9]) {
+  double w = q.w, x = q.x, y = q.y, z = q.z;
+  R[0] = w * w + x * x - y * y - z * z; R[1] = 2 * (x * y - w * z);         R[2] = 2 * (x * z + w * y);
+  R[3] = 2 * (x * y + w * z);         R[4] = w * w - x * x + y * y - z * z; R[5] = 2 * (y * z - w * x);
+  R[6] = 2 * (x * z - w * y);         R[7] = 2 * (y * z + w * x);         R[8] = w * w - x * x - y * y + z * z;
+}
+// matrix_to_6d(Aᵀ B): first two columns of Aᵀ B, row by row
+static inline void rel_6d(const double A[9], const double B[9], float* out) {
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 2; ++c)
+      out[2 * r + c] = (float)(A[r] * B[c] + A[3 + r] * B[3 + c] + A[6 + r] * B[6 + c]);
+}
+// quat_error_angle: 4 atan2(min(|a-b|, |a+b|), max(...))
+static inline double qangle(Q a, Q b) {
+  double d = std::sqrt((a.w - b.w) * (a.w - b.w) + (a.x - b.x) * (a.x - b.x) + (a.y - b.y) * (a.y - b.y) +
+                       (a.z - b.z) * (a.z - b.z));
+  double s = std::sqrt((a.w + b.w) * (a.w + b.w) + (a.x + b.x) * (a.x + b.x) + (a.y + b.y) * (a.y + b.y) +
+                       (a.z + b.z) * (a.z + b.z));
+  return 4.0 * std::atan2(std::min(d, s), std::max(d, s));
+}
+// yaw_quat
+static inline Q qyaw(Q q) {
+  double half = 0.5 * std::atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z));
+  return {std::cos(half), 0.0, 0.0, std::sin(half)};
+}
+
+// a per-world float32 input: (n, ...) with `last` values per world
+static void check_f32(const Tensor& t, const char* name, int64_t n, int64_t last) {
+  TORCH_CHECK(t.scalar_type() == at::kFloat, name, " must be float32");
+  TORCH_CHECK(t.dim() >= 1 && t.size(0) == n && t.numel() == n * last, name, " must hold ", last, " floats per world");
+}
+// a float32 constant of `count` values
+static void check_const(const Tensor& t, const char* name, int64_t count) {
+  TORCH_CHECK(t.scalar_type() == at::kFloat && t.numel() == count, name, " must be ", count, " float32 values");
+}
+
+// ------------------------------------------------------------------ read_robot
+typedef void (*mj_fn)(const void* m, void* d);
+
+// The RobotState of N worlds (robodreamer.envs.g1_tracking.G1TrackingEnv._read_robot):
+// joint_pos, joint_vel (N, 29); body_pos_w (N, 30, 3); body_quat_w (N, 30, 4); body_lin_vel_w,
+// body_ang_vel_w (N, 30, 3) (velocities of the body ORIGIN, world frame); root_ang_vel_b (N, 3)
+// (qvel[3:6]); root_lin_vel_b (N, 3) = R_pelvisᵀ v_pelvis + ω_b × imu_offset.
+// fns = [mj_kinematics, mj_comPos, mj_comVel]; bufs = addresses of the scratch mjData's qpos,
+// qvel, xpos, xquat, cvel, subtree_com (fixed for that mjData's lifetime).
+std::vector<Tensor> read_robot(std::vector<int64_t> fns, int64_t model, int64_t data, std::vector<int64_t> bufs,
+                               const Tensor& qpos_in, const Tensor& qvel_in, const Tensor& imu_offset_in) {
+  TORCH_CHECK(fns.size() == 3 && bufs.size() == 6, "read_robot: 3 function and 6 buffer addresses");
+  TORCH_CHECK(qpos_in.scalar_type() == at::kDouble && qvel_in.scalar_type() == at::kDouble, "qpos, qvel: float64");
+  Tensor qpos = qpos_in.contiguous(), qvel = qvel_in.contiguous(), imu = imu_offset_in.contiguous();
+  const int64_t N = qpos.size(0), nq = qpos.size(1), nv = qvel.size(1);
+  TORCH_CHECK(qvel.size(0) == N && nq == 7 + NJ && nv == 6 + NJ, "read_robot: qpos (N, 36), qvel (N, 35)");
+  check_const(imu, "imu_offset", 3);
+  auto f32 = qpos.options().dtype(at::kFloat);
+  Tensor jp = at::empty({N, NJ}, f32), jv = at::empty({N, NJ}, f32);
+  Tensor pos = at::empty({N, NB, 3}, f32), quat = at::empty({N, NB, 4}, f32);
+  Tensor lin = at::empty({N, NB, 3}, f32), ang = at::empty({N, NB, 3}, f32);
+  Tensor wb = at::empty({N, 3}, f32), vb = at::empty({N, 3}, f32);
+  mj_fn kin = (mj_fn)fns[0], compos = (mj_fn)fns[1], comvel = (mj_fn)fns[2];
+  const void* m = (const void*)model;
+  void* d = (void*)data;
+  double* d_qpos = (double*)bufs[0];
+  double* d_qvel = (double*)bufs[1];
+  const double* d_xpos = (const double*)bufs[2];
+  const double* d_xquat = (const double*)bufs[3];
+  const double* d_cvel = (const double*)bufs[4];
+  const double* d_com = (const double*)bufs[5];
+  const double* qp = qpos.data_ptr<double>();
+  const double* qv = qvel.data_ptr<double>();
+  const float* io = imu.data_ptr<float>();
+  V imu_off{io[0], io[1], io[2]};
+  float *pjp = jp.data_ptr<float>(), *pjv = jv.data_ptr<float>(), *ppos = pos.data_ptr<float>();
+  float *pq = quat.data_ptr<float>(), *plin = lin.data_ptr<float>(), *pang = ang.data_ptr<float>();
+  float *pwb = wb.data_ptr<float>(), *pvb = vb.data_ptr<float>();
+  for (int64_t k = 0; k < N; ++k) {
+    const double* q = qp + k * nq;
+    const double* v = qv + k * nv;
+    for (int64_t i = 0; i < nq; ++i) d_qpos[i] = q[i];
+    for (int64_t i = 0; i < nv; ++i) d_qvel[i] = v[i];
+    kin(m, d);
+    compos(m, d);
+    comvel(m, d);
+    // every body's cvel is expressed at the tree root's subtree com (body 1's)
+    V com{d_com[3], d_com[4], d_com[5]};
+    for (int b = 0; b < NB; ++b) {
+      const double* xp = d_xpos + 3 * (b + 1);
+      const double* xq = d_xquat + 4 * (b + 1);
+      const double* cv = d_cvel + 6 * (b + 1);
+      V p{xp[0], xp[1], xp[2]};
+      V w{cv[0], cv[1], cv[2]};
+      V l = vsub(V{cv[3], cv[4], cv[5]}, vcross(w, vsub(com, p)));
+      float* o = ppos + (k * NB + b) * 3;
+      o[0] = (float)p.x; o[1] = (float)p.y; o[2] = (float)p.z;
+      float* oq = pq + (k * NB + b) * 4;
+      for (int c = 0; c < 4; ++c) oq[c] = (float)xq[c];
+      float* ol = plin + (k * NB + b) * 3;
+      ol[0] = (float)l.x; ol[1] = (float)l.y; ol[2] = (float)l.z;
+      float* oa = pang + (k * NB + b) * 3;
+      oa[0] = (float)w.x; oa[1] = (float)w.y; oa[2] = (float)w.z;
+    }
+    for (int j = 0; j < NJ; ++j) {
+      pjp[k * NJ + j] = (float)q[7 + j];
+      pjv[k * NJ + j] = (float)v[6 + j];
+    }
+    // as the torch path: from the float32 pelvis quaternion, velocity and gyro
+    const float* q0 = pq + k * NB * 4;
+    const float* l0 = plin + k * NB * 3;
+    V w_b{(double)(float)v[3], (double)(float)v[4], (double)(float)v[5]};
+    V v_b = vadd(qapply_inv(qload(q0), vload(l0)), vcross(w_b, imu_off));
+    pwb[k * 3 + 0] = (float)w_b.x; pwb[k * 3 + 1] = (float)w_b.y; pwb[k * 3 + 2] = (float)w_b.z;
+    pvb[k * 3 + 0] = (float)v_b.x; pvb[k * 3 + 1] = (float)v_b.y; pvb[k * 3 + 2] = (float)v_b.z;
+  }
+  return {jp, jv, pos, quat, lin, ang, wb, vb};
+}
+
+// ------------------------------------------------------------------ reference alignment
+// make_reference (robodreamer/envs/mdp/state.py): the 14 tracked reference bodies moved so the
+// reference anchor sits at the robot anchor's xy and heading, keeping the reference heights.
+struct Aligned { V pos[NT]; Q quat[NT]; };
+
+static inline void align(const float* ref_pos, const float* ref_quat, const int64_t* tracked, int anchor,
+                         V robot_anchor_pos, Q robot_anchor_quat, Aligned& out) {
+  V ra_pos = vload(ref_pos + 3 * anchor);
+  Q ra_quat = qload(ref_quat + 4 * anchor);
+  Q dq = qyaw(qmul(robot_anchor_quat, qconj(ra_quat)));
+  V dp{robot_anchor_pos.x, robot_anchor_pos.y, ra_pos.z};
+  for (int i = 0; i < NT; ++i) {
+    int b = (int)tracked[i];
+    out.pos[i] = vadd(dp, qapply(dq, vsub(vload(ref_pos + 3 * b), ra_pos)));
+    out.quat[i] = qmul(dq, qload(ref_quat + 4 * b));
+  }
+}
+
+// ------------------------------------------------------------------ score
+// Rewards (robodreamer/envs/mdp/rewards.py: compute_rewards, total_reward), terminations
+// (terminations.py: compute_terminations) and metrics (metrics.py: tracking_metrics).
+// robot: [joint_pos, joint_vel, body_pos_w, body_quat_w, body_lin_vel_w, body_ang_vel_w] (the
+// first six RobotState fields); ref: the same six fields of the reference frames.
+// reward_params (float64, 15): sigmas of body_pos, body_ori, body_lin_vel, body_ang_vel,
+// anchor_pos, anchor_ori, then the 9 weights (already × dt when scaled).
+// term_params (float64, 6): anchor height, anchor xy (<= 0: off), gravity gap, end-effector
+// height thresholds, enabled, end_effector (0 / 1).
+// Returns terms (N, 9), reward (N,), fails (N, 3) bool, metrics (N, 8).
+std::vector<Tensor> score(std::vector<Tensor> robot, std::vector<Tensor> ref, const Tensor& action_in,
+                          const Tensor& last_action_in, const Tensor& soft_limits_in, const Tensor& contacts_in,
+                          const Tensor& reward_params_in, const Tensor& term_params_in, const Tensor& tracked_in,
+                          const Tensor& ee_in, int64_t anchor) {
+  TORCH_CHECK(robot.size() == 6 && ref.size() == 6, "score: 6 robot and 6 reference tensors");
+  const int64_t N = robot[0].size(0);
+  const int64_t last[6] = {NJ, NJ, NB * 3, NB * 4, NB * 3, NB * 3};
+  for (int i = 0; i < 6; ++i) {
+    robot[i] = robot[i].contiguous();
+    ref[i] = ref[i].contiguous();
+    check_f32(robot[i], "robot state", N, last[i]);
+    check_f32(ref[i], "reference state", N, last[i]);
+  }
+  Tensor action = action_in.contiguous(), last_action = last_action_in.contiguous();
+  Tensor limits = soft_limits_in.contiguous(), contacts = contacts_in.contiguous().to(at::kLong);
+  Tensor rp = reward_params_in.contiguous().to(at::kDouble), tp = term_params_in.contiguous().to(at::kDouble);
+  Tensor tracked = tracked_in.contiguous().to(at::kLong), ee = ee_in.contiguous().to(at::kLong);
+  check_f32(action, "action", N, NJ);
+  check_f32(last_action, "last_action", N, NJ);
+  check_const(limits, "soft_limits", NJ * 2);
+  TORCH_CHECK(contacts.numel() == N && rp.numel() == 6 + NTERMS && tp.numel() == 6 && tracked.numel() == NT,
+              "score: contacts (N,), reward_params (15,), term_params (6,), tracked (14,)");
+  const int64_t nee = ee.numel();
+  auto f32 = action.options();
+  Tensor terms = at::empty({N, NTERMS}, f32), reward = at::empty({N}, f32);
+  Tensor fails = at::zeros({N, NFAILS}, f32.dtype(at::kBool)), metrics = at::empty({N, NMETRICS}, f32);
+  const double* P = rp.data_ptr<double>();
+  const double* T = tp.data_ptr<double>();
+  const int64_t* trk = tracked.data_ptr<int64_t>();
+  const int64_t* eei = ee.data_ptr<int64_t>();
+  const float *r_jp = robot[0].data_ptr<float>(), *r_jv = robot[1].data_ptr<float>();
+  const float *r_pos = robot[2].data_ptr<float>(), *r_quat = robot[3].data_ptr<float>();
+  const float *r_lin = robot[4].data_ptr<float>(), *r_ang = robot[5].data_ptr<float>();
+  const float *f_jp = ref[0].data_ptr<float>(), *f_jv = ref[1].data_ptr<float>();
+  const float *f_pos = ref[2].data_ptr<float>(), *f_quat = ref[3].data_ptr<float>();
+  const float *f_lin = ref[4].data_ptr<float>(), *f_ang = ref[5].data_ptr<float>();
+  const float *act = action.data_ptr<float>(), *lact = last_action.data_ptr<float>(), *lim = limits.data_ptr<float>();
+  const int64_t* cnt = contacts.data_ptr<int64_t>();
+  float *o_terms = terms.data_ptr<float>(), *o_rew = reward.data_ptr<float>(), *o_met = metrics.data_ptr<float>();
+  bool* o_fail = fails.data_ptr<bool>();
+  for (int64_t k = 0; k < N; ++k) {
+    const float *rp3 = r_pos + k * NB * 3, *rq4 = r_quat + k * NB * 4, *rl3 = r_lin + k * NB * 3;
+    const float *ra3 = r_ang + k * NB * 3, *fp3 = f_pos + k * NB * 3, *fq4 = f_quat + k * NB * 4;
+    const float *fl3 = f_lin + k * NB * 3, *fa3 = f_ang + k * NB * 3;
+    V a_pos = vload(rp3 + 3 * anchor), fa_pos = vload(fp3 + 3 * anchor);
+    Q a_quat = qload(rq4 + 4 * anchor), fa_quat = qload(fq4 + 4 * anchor);
+    Aligned al;
+    align(fp3, fq4, trk, (int)anchor, a_pos, a_quat, al);
+    double e_pos = 0, e_ori = 0, e_lin = 0, e_ang = 0, mpkpe = 0, r_mpkpe = 0;
+    for (int i = 0; i < NT; ++i) {
+      int b = (int)trk[i];
+      V p = vload(rp3 + 3 * b), p_ref = vload(fp3 + 3 * b);
+      V d = vsub(al.pos[i], p);
+      e_pos += vdot(d, d);
+      double ang_err = qangle(al.quat[i], qload(rq4 + 4 * b));
+      e_ori += ang_err * ang_err;
+      V dl = vsub(vload(fl3 + 3 * b), vload(rl3 + 3 * b));
+      e_lin += vdot(dl, dl);
+      V da = vsub(vload(fa3 + 3 * b), vload(ra3 + 3 * b));
+      e_ang += vdot(da, da);
+      V dm = vsub(p, p_ref);
+      mpkpe += std::sqrt(vdot(dm, dm));
+      r_mpkpe += std::sqrt(vdot(d, d));
+    }
+    V gap = vsub(fa_pos, a_pos);
+    double anchor_err2 = vdot(gap, gap);
+    double anchor_ang = qangle(fa_quat, a_quat);
+    double rate = 0, limit = 0, mpjpe = 0, jv2 = 0;
+    for (int j = 0; j < NJ; ++j) {
+      double da = (double)act[k * NJ + j] - lact[k * NJ + j];
+      rate += da * da;
+      double q = r_jp[k * NJ + j];
+      limit += std::max(0.0, (double)lim[2 * j] - q) + std::max(0.0, q - (double)lim[2 * j + 1]);
+      mpjpe += std::fabs(q - (double)f_jp[k * NJ + j]);
+      double dv = (double)r_jv[k * NJ + j] - f_jv[k * NJ + j];
+      jv2 += dv * dv;
+    }
+    double v[NTERMS] = {
+        std::exp(-(e_pos / NT) / (P[0] * P[0])), std::exp(-(e_ori / NT) / (P[1] * P[1])),
+        std::exp(-(e_lin / NT) / (P[2] * P[2])), std::exp(-(e_ang / NT) / (P[3] * P[3])),
+        std::exp(-anchor_err2 / (P[4] * P[4])),  std::exp(-(anchor_ang * anchor_ang) / (P[5] * P[5])),
+        rate, limit, (double)cnt[k]};
+    double total = 0;
+    for (int t = 0; t < NTERMS; ++t) {
+      float vf = (float)v[t];
+      o_terms[k * NTERMS + t] = vf;
+      if (std::isfinite(vf)) total += P[6 + t] * vf;
+    }
+    o_rew[k] = (float)total;
+    if (T[4] != 0.0) {
+      bool f_anchor = std::fabs(gap.z) > T[0];
+      if (T[1] > 0.0) f_anchor = f_anchor || std::sqrt(gap.x * gap.x + gap.y * gap.y) > T[1];
+      // projected gravity z = 2 (x² + y²) − 1
+      double g_ref = 2.0 * (fa_quat.x * fa_quat.x + fa_quat.y * fa_quat.y) - 1.0;
+      double g_rob = 2.0 * (a_quat.x * a_quat.x + a_quat.y * a_quat.y) - 1.0;
+      bool f_ori = std::fabs(g_ref - g_rob) > T[2];
+      bool f_ee = false;
+      if (T[5] != 0.0)
+        for (int64_t e = 0; e < nee; ++e) {
+          int i = (int)eei[e];
+          f_ee = f_ee || std::fabs(al.pos[i].z - (double)rp3[3 * trk[i] + 2]) > T[3];
+        }
+      o_fail[k * NFAILS + 0] = f_anchor;
+      o_fail[k * NFAILS + 1] = f_ori;
+      o_fail[k * NFAILS + 2] = f_ee;
+    }
+    double vx = (double)rl3[0] - fl3[0], vy = (double)rl3[1] - fl3[1];
+    double met[NMETRICS] = {mpkpe / NT,
+                            r_mpkpe / NT,
+                            mpjpe / NJ,
+                            std::sqrt(vx * vx + vy * vy),
+                            std::fabs((double)ra3[2] - fa3[2]),
+                            std::sqrt(anchor_err2),
+                            anchor_ang,
+                            std::sqrt(jv2 / NJ)};
+    for (int t = 0; t < NMETRICS; ++t) o_met[k * NMETRICS + t] = (float)met[t];
+  }
+  return {terms, reward, fails, metrics};
+}
+
+// ------------------------------------------------------------------ observe
+// policy_observation and privileged_observation (robodreamer/envs/mdp/observations.py),
+// noise-free. robot: the eight RobotState fields in read_robot's order; ref: the six
+// reference fields as in score. Returns policy (N, 154), privileged (N, 286).
+std::vector<Tensor> observe(std::vector<Tensor> robot, std::vector<Tensor> ref, const Tensor& last_action_in,
+                            const Tensor& default_joint_pos_in, const Tensor& encoder_bias_in, const Tensor& tracked_in,
+                            int64_t anchor) {
+  TORCH_CHECK(robot.size() == 8 && ref.size() == 6, "observe: 8 robot and 6 reference tensors");
+  const int64_t N = robot[0].size(0);
+  const int64_t last[8] = {NJ, NJ, NB * 3, NB * 4, NB * 3, NB * 3, 3, 3};
+  for (int i = 0; i < 8; ++i) {
+    robot[i] = robot[i].contiguous();
+    check_f32(robot[i], "robot state", N, last[i]);
+  }
+  for (int i = 0; i < 6; ++i) {
+    ref[i] = ref[i].contiguous();
+    check_f32(ref[i], "reference state", N, last[i]);
+  }
+  Tensor last_action = last_action_in.contiguous(), q0 = default_joint_pos_in.contiguous();
+  Tensor bias = encoder_bias_in.contiguous(), tracked = tracked_in.contiguous().to(at::kLong);
+  check_f32(last_action, "last_action", N, NJ);
+  check_f32(bias, "encoder_bias", N, NJ);
+  check_const(q0, "default_joint_pos", NJ);
+  TORCH_CHECK(tracked.numel() == NT, "observe: tracked (14,)");
+  auto f32 = last_action.options();
+  Tensor pol = at::empty({N, POLICY_DIM}, f32), priv = at::empty({N, PRIV_DIM}, f32);
+  const int64_t* trk = tracked.data_ptr<int64_t>();
+  const float *r_jp = robot[0].data_ptr<float>(), *r_jv = robot[1].data_ptr<float>();
+  const float *r_pos = robot[2].data_ptr<float>(), *r_quat = robot[3].data_ptr<float>();
+  const float *r_wb = robot[6].data_ptr<float>(), *r_vb = robot[7].data_ptr<float>();
+  const float *f_jp = ref[0].data_ptr<float>(), *f_jv = ref[1].data_ptr<float>();
+  const float *f_pos = ref[2].data_ptr<float>(), *f_quat = ref[3].data_ptr<float>();
+  const float *lact = last_action.data_ptr<float>(), *dq0 = q0.data_ptr<float>(), *eb = bias.data_ptr<float>();
+  float *o_pol = pol.data_ptr<float>(), *o_priv = priv.data_ptr<float>();
+  for (int64_t k = 0; k < N; ++k) {
+    const float *rp3 = r_pos + k * NB * 3, *rq4 = r_quat + k * NB * 4;
+    const float *fp3 = f_pos + k * NB * 3, *fq4 = f_quat + k * NB * 4;
+    float* po = o_pol + k * POLICY_DIM;
+    float* pr = o_priv + k * PRIV_DIM;
+    V a_pos = vload(rp3 + 3 * anchor);
+    Q a_quat = qload(rq4 + 4 * anchor);
+    double Ra[9], Rf[9];
+    qmatrix(a_quat, Ra);
+    qmatrix(qload(fq4 + 4 * anchor), Rf);
+    float ori6[6];
+    rel_6d(Ra, Rf, ori6);
+    // command: reference joint positions then velocities (58)
+    for (int j = 0; j < NJ; ++j) {
+      po[j] = pr[j] = f_jp[k * NJ + j];
+      po[NJ + j] = pr[NJ + j] = f_jv[k * NJ + j];
+    }
+    // policy: anchor ori 6, gyro 3, (q + b) − q0 29, q̇ 29, last action 29
+    for (int c = 0; c < 6; ++c) po[58 + c] = ori6[c];
+    for (int c = 0; c < 3; ++c) po[64 + c] = r_wb[k * 3 + c];
+    for (int j = 0; j < NJ; ++j) {
+      po[67 + j] = (r_jp[k * NJ + j] + eb[k * NJ + j]) - dq0[j];
+      po[96 + j] = r_jv[k * NJ + j];
+      po[125 + j] = lact[k * NJ + j];
+    }
+    // privileged: anchor pos 3, anchor ori 6, body pos 42, body ori 84, velocimeter 3, gyro 3,
+    // q − q0 29, q̇ 29, last action 29
+    V apos_b = qapply_inv(a_quat, vsub(vload(fp3 + 3 * anchor), a_pos));
+    pr[58] = (float)apos_b.x; pr[59] = (float)apos_b.y; pr[60] = (float)apos_b.z;
+    for (int c = 0; c < 6; ++c) pr[61 + c] = ori6[c];
+    for (int i = 0; i < NT; ++i) {
+      int b = (int)trk[i];
+      V rel = qapply_inv(a_quat, vsub(vload(rp3 + 3 * b), a_pos));
+      pr[67 + 3 * i] = (float)rel.x; pr[68 + 3 * i] = (float)rel.y; pr[69 + 3 * i] = (float)rel.z;
+      double Ri[9];
+      qmatrix(qload(rq4 + 4 * b), Ri);
+      rel_6d(Ra, Ri, pr + 109 + 6 * i);
+    }
+    for (int c = 0; c < 3; ++c) {
+      pr[193 + c] = r_vb[k * 3 + c];
+      pr[196 + c] = r_wb[k * 3 + c];
+    }
+    for (int j = 0; j < NJ; ++j) {
+      pr[199 + j] = r_jp[k * NJ + j] - dq0[j];
+      pr[228 + j] = r_jv[k * NJ + j];
+      pr[257 + j] = lact[k * NJ + j];
+    }
+  }
+  return {pol, priv};
+}
+
+}  // namespace rdenv
+
+TORCH_LIBRARY(robodreamer_env, m) {
+  m.def("read_robot(int[] fns, int model, int data, int[] bufs, Tensor qpos, Tensor qvel, Tensor imu_offset) "
+        "-> Tensor[]", &rdenv::read_robot);
+  m.def("score(Tensor[] robot, Tensor[] ref, Tensor action, Tensor last_action, Tensor soft_limits, "
+        "Tensor contacts, Tensor reward_params, Tensor term_params, Tensor tracked, Tensor ee, int anchor) "
+        "-> Tensor[]", &rdenv::score);
+  m.def("observe(Tensor[] robot, Tensor[] ref, Tensor last_action, Tensor default_joint_pos, "
+        "Tensor encoder_bias, Tensor tracked, int anchor) -> Tensor[]", &rdenv::observe);
+}
