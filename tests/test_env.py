@@ -275,6 +275,20 @@ def test_divergence_resets_only_that_env_and_is_counted():
     env.close()
 
 
+def test_physics_rejects_targets_of_the_wrong_shape():
+    """The physics call skips mujoco.rollout's own checks, so its inputs are checked first."""
+    env = make_env(2)
+    env.reset()
+    with pytest.raises(ValueError, match=r"targets must be \(2, 4, 29\) or \(2, 29\), got \(2, 4, 28\)"):
+        env.physics.step(np.zeros((2, 4, 28)), 4)
+    with pytest.raises(ValueError, match=r"got \(3, 29\)"):
+        env.physics.step(np.zeros((3, 29)), 4)
+    before = env.physics.state.copy()
+    env.physics.step(np.zeros((2, 29), dtype=np.float32), 4)  # held targets, any float dtype
+    assert (env.physics.state[:, 0] > before[:, 0]).all()
+    env.close()
+
+
 def test_same_seed_same_rollout():
     outs = []
     for _ in range(2):

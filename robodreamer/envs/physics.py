@@ -106,6 +106,7 @@ class MujocoBatch:
         self.qvel = self.state[:, 1 + model.nq :]
         self._datas = [mujoco.MjData(model) for _ in range(self.num_threads)]
         self._runner = mujoco.rollout.Rollout(nthread=self.num_threads)
+        self._out: tuple[np.ndarray, np.ndarray] | None = None  # the rollout's output buffers
         self._models: list[mujoco.MjModel] = [model] * num_worlds
         self.contact_threshold = contact_threshold
 
@@ -142,10 +143,19 @@ class MujocoBatch:
             targets: (N, nsub, 29) PD position targets for each substep (rad), or (N, 29)
                 to hold one target for all substeps.
         """
+        given = targets.shape
         if targets.ndim == 2:
             targets = np.repeat(targets[:, None], nsub, axis=1)
+        targets = np.ascontiguousarray(targets, dtype=np.float64)
+        if targets.shape != (self.num_worlds, nsub, self.model.nu):
+            raise ValueError(f"targets must be ({self.num_worlds}, {nsub}, {self.model.nu}) or ({self.num_worlds}, "
+                             f"{self.model.nu}), got {given}")
         t_expected = self.state[:, 0] + nsub * self.model.opt.timestep
-        out, sens = self._runner.rollout(self._models, self._datas, self.state, np.ascontiguousarray(targets), nstep=nsub)
+        out, sens = self._outputs(nsub)
+        # shapes and dtypes are checked above and the outputs preallocated, so the wrapper's own
+        # checks are skipped: they cost ~10-15 % of the physics rate at 64 worlds (docs/env_design.md)
+        self._runner.rollout(self._models, self._datas, self.state, targets, nstep=nsub, skip_checks=True,
+                             state=out, sensordata=sens)
         new = out[:, -1]
         # MuJoCo resets a world whose accelerations blow up (its time jumps back): treat as divergence,
         # together with non-finite states and exploding velocities
@@ -158,6 +168,13 @@ class MujocoBatch:
         forces = sens[:, :, self._contact_adr[:, None] + np.arange(3)]  # (N, nsub, bodies, 3)
         touching = (np.linalg.norm(forces, axis=-1) > self.contact_threshold).any(axis=1)
         self.contact_count = touching.sum(axis=1)
+
+    def _outputs(self, nsub: int) -> tuple[np.ndarray, np.ndarray]:
+        """Preallocated (N, nsub, nstate) state and (N, nsub, nsensordata) sensor records."""
+        if self._out is None or self._out[0].shape[1] != nsub:
+            self._out = (np.empty((self.num_worlds, nsub, self.state.shape[1])),
+                         np.empty((self.num_worlds, nsub, self.model.nsensordata)))
+        return self._out
 
     def mjdata(self, i: int) -> mujoco.MjData:
         """A fresh ``MjData`` holding world ``i``'s state with kinematics computed (for tools)."""
