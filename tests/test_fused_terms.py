@@ -118,7 +118,7 @@ def test_read_robot_equals_mujoco_kinematics(model, terms):
 
 def test_bad_inputs_raise_a_clear_error(terms):
     robot, frames, action, last, contacts, bias = _inputs(3, seed=0)
-    with pytest.raises(RuntimeError, match="action must be float32"):
+    with pytest.raises(RuntimeError, match="action must be float32 on the CPU"):
         terms.score(robot, frames, action.double(), last, contacts, RewardConfig(), TerminationConfig())
     with pytest.raises(RuntimeError, match="encoder_bias must hold 29 floats per world"):
         terms.observe(robot, frames, last, bias[:2])

@@ -90,7 +90,7 @@ class G1TrackingConfig:
             with the fused C++ kernel (``robodreamer.envs.fused``: the same values as the PyTorch
             terms of ``robodreamer.envs.mdp``, to float32 rounding, in a fraction of the time).
             When the kernel cannot be built (no C++ compiler) the env warns once and uses the
-            PyTorch terms; False always uses them.
+            PyTorch terms; False, or an env or motion library off the CPU, always uses them.
     """
 
     num_envs: int = 64
@@ -192,7 +192,8 @@ class G1TrackingEnv(EnvBase):
         self.noise_scale = policy_noise_scale()
         #: the fused post-physics kernel, or None: the PyTorch terms (``cfg.fused_terms``)
         self.fused = None
-        if cfg.fused_terms and fused_available():
+        on_cpu = torch.device(cfg.device).type == "cpu" and torch.device(getattr(self.motion, "device", "cpu")).type == "cpu"
+        if cfg.fused_terms and on_cpu and fused_available():
             self.fused = FusedTerms(self.model, cfg.step_dt, self._imu_offset, self.default_joint_pos, self.soft_limits)
 
         # per-env state

@@ -90,12 +90,13 @@ static inline Q qyaw(Q q) {
 
 // a per-world float32 input: (n, ...) with `last` values per world
 static void check_f32(const Tensor& t, const char* name, int64_t n, int64_t last) {
-  TORCH_CHECK(t.scalar_type() == at::kFloat, name, " must be float32");
+  TORCH_CHECK(t.scalar_type() == at::kFloat && t.device().is_cpu(), name, " must be float32 on the CPU");
   TORCH_CHECK(t.dim() >= 1 && t.size(0) == n && t.numel() == n * last, name, " must hold ", last, " floats per world");
 }
 // a float32 constant of `count` values
 static void check_const(const Tensor& t, const char* name, int64_t count) {
-  TORCH_CHECK(t.scalar_type() == at::kFloat && t.numel() == count, name, " must be ", count, " float32 values");
+  TORCH_CHECK(t.scalar_type() == at::kFloat && t.device().is_cpu() && t.numel() == count, name, " must be ", count,
+              " float32 values on the CPU");
 }
 
 // ------------------------------------------------------------------ read_robot
@@ -110,7 +111,8 @@ typedef void (*mj_fn)(const void* m, void* d);
 std::vector<Tensor> read_robot(std::vector<int64_t> fns, int64_t model, int64_t data, std::vector<int64_t> bufs,
                                const Tensor& qpos_in, const Tensor& qvel_in, const Tensor& imu_offset_in) {
   TORCH_CHECK(fns.size() == 3 && bufs.size() == 6, "read_robot: 3 function and 6 buffer addresses");
-  TORCH_CHECK(qpos_in.scalar_type() == at::kDouble && qvel_in.scalar_type() == at::kDouble, "qpos, qvel: float64");
+  TORCH_CHECK(qpos_in.scalar_type() == at::kDouble && qvel_in.scalar_type() == at::kDouble && qpos_in.device().is_cpu() &&
+              qvel_in.device().is_cpu(), "read_robot: qpos, qvel must be float64 on the CPU");
   Tensor qpos = qpos_in.contiguous(), qvel = qvel_in.contiguous(), imu = imu_offset_in.contiguous();
   const int64_t N = qpos.size(0), nq = qpos.size(1), nv = qvel.size(1);
   TORCH_CHECK(qvel.size(0) == N && nq == 7 + NJ && nv == 6 + NJ, "read_robot: qpos (N, 36), qvel (N, 35)");

@@ -7,4 +7,8 @@
 - ``events``: reset noise, domain randomisation, pushes, actuation delay.
 - ``sampling``: adaptive start-frame sampling.
 - ``state``: the robot / reference state containers these terms read.
+
+These functions define the task. On the CPU the env computes the kinematics, observation,
+reward, termination and metric terms through the fused kernel of ``robodreamer.envs.fused``
+by default (``G1TrackingConfig.fused_terms``), which tests hold to these functions' values.
 """
