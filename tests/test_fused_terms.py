@@ -131,6 +131,19 @@ def test_bad_inputs_raise_a_clear_error(terms):
                      np.zeros(29), np.zeros((29, 2)))
 
 
+def test_a_reward_config_with_other_terms_is_refused(terms):
+    """The kernel's terms are fixed; a config that weighs other terms gets a clear error, not
+    weights applied to the wrong terms."""
+
+    class Extra(RewardConfig):
+        def weights(self):
+            return {"alive": 1.0, **super().weights()}
+
+    robot, frames, action, last, contacts, _ = _inputs(2, seed=0)
+    with pytest.raises(ValueError, match="fused_terms=False"):
+        terms.score(robot, frames, action, last, contacts, Extra(), TerminationConfig())
+
+
 def test_env_paths_agree_step_by_step():
     """Two envs, same seed and actions, one on the kernel and one on the PyTorch terms: every
     output key agrees at every step (random actions: falls, partial resets, pushes, DR, noise)."""

@@ -3,9 +3,10 @@ part instead of hundreds of small tensor ops.
 
 The pure-PyTorch functions in :mod:`robodreamer.envs.mdp` are the definition of the task (one
 function per observation, reward, termination and metric term, readable on a screen). On the
-CPU the env calls them on (64, 14, 3)-sized tensors, where each op costs ~5-7 us of dispatch
-and the ~870 ops of a step cost more than the physics (``docs/env_design.md``, "Where the time
-goes"). This module computes the same quantities in ``csrc/post_physics.cpp``:
+CPU the env calls them on (64, 14, 3)-sized tensors, where each op costs ~5-7 us of dispatch,
+and the ~900 top-level ops of a 64-env step cost about as much as the physics. With this
+module a step takes ~425 (``docs/env_design.md``, "Session 14"). It computes the same
+quantities in ``csrc/post_physics.cpp``:
 
 - :meth:`FusedTerms.read_robot`: body kinematics by MuJoCo's own ``mj_kinematics`` /
   ``mj_comPos`` / ``mj_comVel`` in a C loop over the worlds (no Python per world), and the
@@ -31,7 +32,6 @@ from __future__ import annotations
 import ctypes
 import glob
 import os
-import threading
 import warnings
 
 import mujoco
@@ -40,20 +40,20 @@ import torch
 
 from robodreamer.assets import g1_constants as C
 from robodreamer.envs.mdp.state import RobotState
+from robodreamer.utils.native import LazyOps
 
 _KERNEL_VERSION = 1
 _SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "post_physics.cpp")
 
-_lock = threading.Lock()
-_ops = None
-_error: str | None = None
-_tried = False
 
 #: RobotState fields in the kernel's order (read_robot's outputs, observe's robot input).
 ROBOT_FIELDS = ("joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w",
                 "root_ang_vel_b", "root_lin_vel_b")
 #: Reference-frame fields in the kernel's order (a MotionFrames' attributes).
 FRAME_FIELDS = ("joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w")
+#: The reward terms the kernel computes, in its order (``RewardConfig.weights()``'s).
+REWARD_TERMS = ("body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "anchor_pos", "anchor_ori", "action_rate",
+                "joint_limit", "undesired_contacts")
 
 
 def _mujoco_library_path() -> str:
@@ -99,43 +99,24 @@ def _build():
     return ops
 
 
-def _get_ops():
-    """The op namespace, built on first use; None if unavailable (reason in :func:`fused_status`)."""
-    global _ops, _error, _tried
-    if _tried:
-        return _ops
-    with _lock:
-        if _tried:
-            return _ops
-        if os.environ.get("ROBODREAMER_FUSED_ENV", "1").lower() in ("0", "false", "off", "no"):
-            _error = "disabled by ROBODREAMER_FUSED_ENV"
-        else:
-            try:
-                _ops = _build()
-            except Exception as e:  # compiler or ninja missing, self-test, ...
-                _ops = None
-                _error = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
-                warnings.warn(
-                    f"robodreamer: fused env kernel unavailable ({_error}); the env uses the PyTorch terms (slower).",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-        _tried = True
-    return _ops
+#: the op namespace, built on first use (``ROBODREAMER_FUSED_ENV=0``: never)
+_OPS = LazyOps(lambda: _build(), "ROBODREAMER_FUSED_ENV",
+               "fused env kernel unavailable; the env uses the PyTorch terms (slower)")
 
 
 def fused_available() -> bool:
     """True if the C++ post-physics kernel is built (builds it on first call)."""
-    return _get_ops() is not None
+    return _OPS.get() is not None
 
 
 def fused_status() -> str:
     """'ok' or the reason the fused kernel is not used."""
-    return "ok" if fused_available() else str(_error)
+    return _OPS.status()
 
 
 class FusedTerms:
-    """The env's post-physics terms through the fused kernel, for one model and task config.
+    """The env's post-physics terms through the fused kernel, for one model (the reward and
+    termination configs are arguments of :meth:`score`, read at every call).
 
     Args:
         model: the compiled G1 MjModel (nominal: body poses and origin velocities do not depend
@@ -149,9 +130,9 @@ class FusedTerms:
     """
 
     def __init__(self, model, step_dt: float, imu_offset, default_joint_pos, soft_limits, *, _ops_override=None):
-        ops = _ops_override if _ops_override is not None else _get_ops()
+        ops = _ops_override if _ops_override is not None else _OPS.get()
         if ops is None:
-            raise RuntimeError(f"fused env kernel unavailable: {_error}")
+            raise RuntimeError(f"fused env kernel unavailable: {_OPS.error}")
         if model.nq != 7 + C.NUM_JOINTS or model.nv != 6 + C.NUM_JOINTS or model.nbody != C.NUM_BODIES + 1:
             raise ValueError(f"FusedTerms needs the G1 model (nq 36, nv 35, 31 bodies), got nq {model.nq}, "
                              f"nv {model.nv}, nbody {model.nbody}")
@@ -169,6 +150,7 @@ class FusedTerms:
         self._tracked = torch.tensor(C.TRACKED_BODY_IDS, dtype=torch.long)
         self._ee = torch.tensor(C.END_EFFECTOR_TRACKED_INDICES, dtype=torch.long)
         self.step_dt = float(step_dt)
+        self.term_names = REWARD_TERMS  # the columns of score's terms
         self._param_key = None
 
     def _params(self, r, t) -> tuple[torch.Tensor, torch.Tensor]:
@@ -182,7 +164,9 @@ class FusedTerms:
                 t.end_effector_height_threshold, float(t.enabled), float(t.end_effector))
         key = (reward, term, tuple(weights))
         if key != self._param_key:
-            self.term_names = tuple(weights)
+            if tuple(weights) != REWARD_TERMS:
+                raise ValueError(f"the fused env kernel computes the reward terms {REWARD_TERMS}; this RewardConfig "
+                                 f"weighs {tuple(weights)}: use G1TrackingConfig(fused_terms=False)")
             self._reward_tensor = torch.tensor(reward, dtype=torch.float64)
             self._term_tensor = torch.tensor(term, dtype=torch.float64)
             self._param_key = key
@@ -286,7 +270,7 @@ def _self_test(ops) -> None:
 
     model = load_g1_model(G1ModelConfig(visuals=False))
     terms = FusedTerms(model, 0.02, np.array([0.04, -0.01, 0.2]), np.asarray(C.DEFAULT_JOINT_POS),
-                       soft_joint_limits(model), _ops_override=ops)  # the module lock is held: _get_ops would wait on itself
+                       soft_joint_limits(model), _ops_override=ops)  # the loader's lock is held: _OPS.get would wait
     g = torch.Generator().manual_seed(0)
     n = 7
     robot, frames = _random_states(n, g)

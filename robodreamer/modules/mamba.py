@@ -37,13 +37,14 @@ from __future__ import annotations
 
 import math
 import os
-import threading
 import warnings
 from typing import NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from robodreamer.utils.native import LazyOps
 
 __all__ = [
     "RMSNorm",
@@ -66,10 +67,6 @@ __all__ = [
 _NATIVE_VERSION = 18
 _NATIVE_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "selective_scan.cpp")
 
-_native_lock = threading.Lock()
-_native_ops = None
-_native_error: str | None = None
-_native_tried = False
 
 
 def _cpu_isa_flags() -> tuple[str, list[str]]:
@@ -159,30 +156,14 @@ def _self_test(ops) -> None:
         raise RuntimeError("native selective scan (float32) failed its self-test")
 
 
+#: the native op namespace, built on first use (``ROBODREAMER_NATIVE_SSM=0``: never)
+_NATIVE = LazyOps(lambda: _build_native(), "ROBODREAMER_NATIVE_SSM",
+                  "native selective-scan kernel unavailable; using the pure-PyTorch scan (slower)")
+
+
 def _get_native():
     """The native op namespace, building it on first use; None if unavailable."""
-    global _native_ops, _native_error, _native_tried
-    if _native_tried:
-        return _native_ops
-    with _native_lock:
-        if _native_tried:
-            return _native_ops
-        if os.environ.get("ROBODREAMER_NATIVE_SSM", "1").lower() in ("0", "false", "off", "no"):
-            _native_error = "disabled by ROBODREAMER_NATIVE_SSM"
-        else:
-            try:
-                _native_ops = _build_native()
-            except Exception as e:  # compiler missing, ninja missing, self-test, ...
-                _native_ops = None
-                _native_error = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
-                warnings.warn(
-                    f"robodreamer: native selective-scan kernel unavailable ({_native_error}); "
-                    "using the pure-PyTorch scan (slower).",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-        _native_tried = True
-    return _native_ops
+    return _NATIVE.get()
 
 
 def native_available() -> bool:
@@ -192,7 +173,7 @@ def native_available() -> bool:
 
 def native_status() -> str:
     """'ok' or the reason the native kernel is not used."""
-    return "ok" if native_available() else str(_native_error)
+    return _NATIVE.status()
 
 
 _mamba_ssm_scan = None
@@ -295,7 +276,7 @@ class _MambaInnerFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, mask, conv_state,
                 ssm_state, dt_rank, d_state):
-        y, u, x_dbl, _, _ = _inner_forward(_native_ops, xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b,
+        y, u, x_dbl, _, _ = _inner_forward(_NATIVE.ops, xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b,
                                            A_log, Dv, dt_rank, d_state, mask, conv_state, ssm_state)
         ctx.save_for_backward(xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, mask, conv_state,
                               ssm_state, u, x_dbl)
@@ -304,7 +285,7 @@ class _MambaInnerFn(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gy):
-        ops = _native_ops
+        ops = _NATIVE.ops
         (xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, mask, conv_state, ssm_state, u,
          x_dbl) = ctx.saved_tensors
         R, N = ctx.dims
@@ -328,14 +309,14 @@ class _MambaInnerFn(torch.autograd.Function):
 class _RMSNormFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, eps):
-        y, rstd = _native_ops.rms_fwd(x, weight, eps, True)
+        y, rstd = _NATIVE.ops.rms_fwd(x, weight, eps, True)
         ctx.save_for_backward(x, weight, rstd)
         return y
 
     @staticmethod
     def backward(ctx, gy):
         x, weight, rstd = ctx.saved_tensors
-        gx, gw = _native_ops.rms_bwd(x, weight, rstd, gy)
+        gx, gw = _NATIVE.ops.rms_bwd(x, weight, rstd, gy)
         return gx, gw, None
 
 
@@ -358,7 +339,7 @@ class RMSNorm(nn.Module):
         if fused and x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64) and _get_native():
             if torch.is_grad_enabled() and (x.requires_grad or self.weight.requires_grad):
                 return _RMSNormFn.apply(x, self.weight, self.eps)
-            return _native_ops.rms_fwd(x, self.weight, self.eps, False)[0]
+            return _NATIVE.ops.rms_fwd(x, self.weight, self.eps, False)[0]
         return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
 
 
@@ -438,12 +419,12 @@ class MambaMixer(nn.Module):
             if torch.is_grad_enabled() and (xz.requires_grad or self.A_log.requires_grad):
                 if return_state:
                     with torch.no_grad():
-                        *_, nc, hl = _inner_forward(_native_ops, *args, self.dt_rank, self.d_state, mask, conv_state,
+                        *_, nc, hl = _inner_forward(_NATIVE.ops, *args, self.dt_rank, self.d_state, mask, conv_state,
                                                     ssm_state, True)
                     new_state = MambaLayerState(nc, hl)
                 y = _MambaInnerFn.apply(*args, mask, conv_state, ssm_state, self.dt_rank, self.d_state)
             else:
-                y, _, _, nc, hl = _inner_forward(_native_ops, *args, self.dt_rank, self.d_state, mask,
+                y, _, _, nc, hl = _inner_forward(_NATIVE.ops, *args, self.dt_rank, self.d_state, mask,
                                                  conv_state, ssm_state, return_state)
                 if return_state:
                     new_state = MambaLayerState(nc, hl)
@@ -592,7 +573,7 @@ class Mamba(nn.Module):
             for st in state:
                 cs.append(st.conv_state.reshape(-1, *st.conv_state.shape[-2:]).to(h.dtype))
                 ss.append(st.ssm_state.reshape(-1, *st.ssm_state.shape[-2:]).to(h.dtype))
-        out, ncs, nss = _native_ops.stack_fwd(h, params, self.norm_f.weight, self.norm_f.eps, mask, cs, ss,
+        out, ncs, nss = _NATIVE.ops.stack_fwd(h, params, self.norm_f.weight, self.norm_f.eps, mask, cs, ss,
                                               return_state)
         out = out.view(*lead, *out.shape[-2:])
         if not return_state:
