@@ -137,6 +137,9 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
     rec = json.loads(path.read_text())
     assert rec["num_envs"] == 4 and rec["repeats"] == 3
     assert rec["env_torch_threads"] == 1 and rec["collect_threads"] == 1  # as the env and the training loop run
+    from robodreamer.envs.fused import fused_available
+
+    assert rec["env_terms"].startswith("fused kernel" if fused_available() else "PyTorch terms (")  # the path measured
     env_all, ceil_all = rec["env_steps_per_s_all"], rec["ceiling_steps_per_s_all"]
     assert len(env_all) == len(ceil_all) == 3
     assert rec["ratio_all"] == [e / c for e, c in zip(env_all, ceil_all)]
