@@ -144,6 +144,12 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
     assert len(env_all) == len(ceil_all) == 3
     assert rec["ratio_all"] == [e / c for e, c in zip(env_all, ceil_all)]
     assert rec["ratio"] == statistics.median(rec["ratio_all"])
+    # the second reference, one physics call per control step: paired with the same rounds
+    step_all = rec["per_step_ceiling_steps_per_s_all"]
+    assert len(step_all) == 3 and min(step_all) > 0
+    assert rec["per_step_ceiling_share_all"] == [s / c for s, c in zip(step_all, ceil_all)]
+    assert rec["ratio_to_per_step_ceiling_all"] == [e / s for e, s in zip(env_all, step_all)]
+    assert rec["ratio_to_per_step_ceiling"] == statistics.median(rec["ratio_to_per_step_ceiling_all"])
     assert rec["env_steps_per_s"] == statistics.median(env_all)
     for prefix in ("collection", "student_collection"):
         coll_all = rec[f"{prefix}_steps_per_s_all"]

@@ -12,7 +12,12 @@ worlds:
   same run), each from fresh reference-state-initialised start states drawn by the env;
   only the ``mujoco.rollout`` calls are timed.
 
-The ratio env / ceiling is the share of the physics limit the env keeps. The parts are timed in
+The ratio env / ceiling is the share of the physics limit the env keeps. A second reference,
+the **per-step ceiling**, steps the same worlds from the same start states with the same
+controls but with one ``mujoco.rollout`` call per control step, as any env must (the
+ceiling rolls whole segments per call); ``per_step_ceiling_share`` is what that call pattern
+alone keeps of the ceiling, and ``ratio_to_per_step_ceiling`` (env / per-step ceiling) is the
+share our own code leaves (``docs/env_design.md``, "Session 14"). The parts are timed in
 paired rounds (env, ceiling, teacher collection, student collection, then again), each ratio is
 taken within a round and the median over rounds is reported, so a slow spell of a shared machine
 moves both sides of a ratio instead of one. The record also holds
@@ -100,6 +105,25 @@ class _CeilingTimer:
             done += self.segment
         return self.n * done / elapsed
 
+    def time_per_step(self, steps: int) -> float:
+        """The same worlds, start states and controls, but one ``mujoco.rollout`` call per control
+        step (``decimation`` substeps, ``skip_checks`` into preallocated buffers, as the env
+        calls it): the most an env that steps once per control step can keep. Env-steps/s."""
+        state_out = np.empty((self.n, self.dec, self.env.physics.state.shape[1]))
+        sens_out = np.empty((self.n, self.dec, self.env.model.nsensordata))
+        elapsed, done = 0.0, 0
+        while done < steps:
+            state, ctrl = self._start_states(), self._controls()
+            chunks = [np.ascontiguousarray(ctrl[:, k * self.dec:(k + 1) * self.dec]) for k in range(self.segment)]
+            for chunk in chunks:
+                t0 = time.perf_counter()
+                self.runner.rollout(self.models, self.datas, state, chunk, nstep=self.dec, skip_checks=True,
+                                    state=state_out, sensordata=sens_out)
+                state[:] = state_out[:, -1]
+                elapsed += time.perf_counter() - t0
+            done += self.segment
+        return self.n * done / elapsed
+
     def close(self) -> None:
         self.runner.close()
 
@@ -171,6 +195,7 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
         if ceil_t is None:
             ceil_t = _CeilingTimer(env_t.env, min(int(round(env_t.mean_episode_steps)), steps))
         row["ceiling"] = ceil_t.time(steps)
+        row["per_step_ceiling"] = ceil_t.time_per_step(steps)
         for stage, timer in colls.items():
             row[stage] = timer.time(collection_batches)
         rows.append(row)
@@ -198,6 +223,14 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
            "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": env_t.mean_episode_steps,
            "env_steps_per_s_all": env_all, "ceiling_steps_per_s_all": ceil_all,
            "ratio_all": ratio_all}
+    # the second reference: one physics call per control step, as the env must make (the ceiling
+    # above rolls whole segments per call); env / it is the share our own code leaves
+    step_all = [r["per_step_ceiling"] for r in rows]
+    rec["per_step_ceiling_steps_per_s"], rec["per_step_ceiling_steps_per_s_all"] = median(step_all), step_all
+    rec["per_step_ceiling_share_all"] = [s / c for s, c in zip(step_all, ceil_all)]
+    rec["per_step_ceiling_share"] = median(rec["per_step_ceiling_share_all"])  # of the ceiling
+    rec["ratio_to_per_step_ceiling_all"] = [e / s for e, s in zip(env_all, step_all)]
+    rec["ratio_to_per_step_ceiling"] = median(rec["ratio_to_per_step_ceiling_all"])
     for stage in colls:
         prefix = "collection" if stage == "teacher" else "student_collection"
         coll_all = [r[stage] for r in rows]
@@ -240,6 +273,10 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
     print(f"  (ceiling rolled in segments of {int(round(head['mean_episode_steps_random_actions']))} control steps = the env's mean episode under random actions)")
     print(f"  ratio env / ceiling                              : {head['ratio']:10.2f}   (target >= 0.8)   "
           f"{[round(r, 2) for r in head['ratio_all']]}")
+    print(f"  per-step ceiling (one rollout call per control step): {head['per_step_ceiling_steps_per_s']:7.0f} env-steps/s, "
+          f"{head['per_step_ceiling_share']:.2f} of the ceiling   {[round(r, 2) for r in head['per_step_ceiling_share_all']]}")
+    print(f"  ratio env / per-step ceiling (our code's share)  : {head['ratio_to_per_step_ceiling']:10.2f}   "
+          f"{[round(r, 2) for r in head['ratio_to_per_step_ceiling_all']]}")
     for prefix, what in (("collection", "teacher collection (env + window + Mamba actor)"),
                          ("student_collection", "student DAgger collection (+ frozen teacher)")):
         if f"{prefix}_ratio" in head:
@@ -250,9 +287,11 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
         row = head if n == num_envs else measure_paired(n, max(20, steps * 64 // n), motion, repeats)
         rec["scaling"].append({k: v for k, v in row.items() if not k.endswith("_all") and "collection" not in k})
     if rec["scaling"]:
-        print("  width | env steps/s | ceiling steps/s | ratio | us per env-step: env / ceiling / overhead")
+        print("  width | env steps/s | ceiling steps/s | ratio | per-step ceiling share | env / per-step ceiling |"
+              " us per env-step: env / ceiling / overhead")
         for r in rec["scaling"]:
             print(f"  {r['num_envs']:5d} | {r['env_steps_per_s']:11.0f} | {r['ceiling_steps_per_s']:15.0f} | {r['ratio']:5.2f} |"
+                  f" {r['per_step_ceiling_share']:22.2f} | {r['ratio_to_per_step_ceiling']:22.2f} |"
                   f" {r['env_us_per_env_step']:7.1f} / {r['ceiling_us_per_env_step']:7.1f} / {r['overhead_us_per_env_step']:7.1f}")
     rec["loadavg_before"], rec["loadavg_after"] = load_before, loadavg(1)
     print(f"  loadavg before/after: {load_before} / {rec['loadavg_after']}")
