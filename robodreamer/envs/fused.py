@@ -30,6 +30,7 @@ buffers.
 from __future__ import annotations
 
 import ctypes
+import functools
 import glob
 import os
 import warnings
@@ -72,9 +73,11 @@ def _mujoco_library_path() -> str:
     return found[0]
 
 
-def _mujoco_function_addresses() -> list[int]:
+@functools.cache
+def _mujoco_function_addresses() -> tuple[int, ...]:
+    """Addresses of mj_kinematics, mj_comPos, mj_comVel (looked up once per process)."""
     lib = ctypes.CDLL(_mujoco_library_path())
-    return [ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in ("mj_kinematics", "mj_comPos", "mj_comVel")]
+    return tuple(ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in ("mj_kinematics", "mj_comPos", "mj_comVel"))
 
 
 def _build():
@@ -100,7 +103,7 @@ def _build():
 
 
 #: the op namespace, built on first use (``ROBODREAMER_FUSED_ENV=0``: never)
-_OPS = LazyOps(lambda: _build(), "ROBODREAMER_FUSED_ENV",
+_OPS = LazyOps(_build, "ROBODREAMER_FUSED_ENV",
                "fused env kernel unavailable; the env uses the PyTorch terms (slower)")
 
 
@@ -142,7 +145,7 @@ class FusedTerms:
         self.model = model
         self.data = mujoco.MjData(model)  # scratch: its buffers' addresses are fixed for its lifetime
         d = self.data
-        self._fns = _mujoco_function_addresses()
+        self._fns = list(_mujoco_function_addresses())
         self._bufs = [a.ctypes.data for a in (d.qpos, d.qvel, d.xpos, d.xquat, d.cvel, d.subtree_com)]
         self._imu = torch.as_tensor(imu_offset, dtype=torch.float32).contiguous()
         self._q0 = torch.as_tensor(default_joint_pos, dtype=torch.float32).contiguous()

@@ -436,10 +436,10 @@ class G1TrackingEnv(EnvBase):
         robot = self._read_robot()
         contacts = torch.from_numpy(self.physics.contact_count.copy())
         terms, reward, fails, metrics = self._score(robot, action, contacts)
-        terminated = torch.stack(list(fails.values()), -1).any(-1) & ~diverged
+        terminated = fails.any(-1) & ~diverged
         metrics["diverged"] = diverged.float()
-        for name, fired in fails.items():  # which failure term ended the episode (several may fire at once)
-            metrics[f"fail_{name}"] = (fired & terminated).float()
+        for i, name in enumerate(TERMINATION_TERMS):  # which failure term ended the episode (several may fire at once)
+            metrics[f"fail_{name}"] = (fails[:, i] & terminated).float()
         reward = torch.where(diverged, torch.zeros_like(reward), reward)
 
         self.episode_steps += 1
@@ -469,18 +469,19 @@ class G1TrackingEnv(EnvBase):
         return out
 
     def _score(self, robot: RobotState, action: torch.Tensor, contacts: torch.Tensor):
-        """Reward terms, reward (N,), failure terms and tracking metrics (name -> (N,) dicts) of
-        ``robot`` against the current frames: the fused kernel or the PyTorch terms."""
+        """Reward terms (name -> (N,)), reward (N,), failure flags (N, 3) bool in
+        ``TERMINATION_TERMS`` order and tracking metrics (name -> (N,)) of ``robot`` against the
+        current frames: the fused kernel or the PyTorch terms."""
         if self.fused is None:
             ref = self._reference(robot)
             terms = compute_rewards(self.cfg.rewards, robot, ref, action, self.last_action, self.soft_limits, contacts)
             reward = total_reward(self.cfg.rewards, terms, self.cfg.step_dt)
-            return terms, reward, compute_terminations(self.cfg.terminations, robot, ref), tracking_metrics(robot, ref)
+            fails = torch.stack(list(compute_terminations(self.cfg.terminations, robot, ref).values()), -1)
+            return terms, reward, fails, tracking_metrics(robot, ref)
         frames = self.motion.get_frames(self.clip_ids, self.frames)
-        t, reward, f, m = self.fused.score(robot, frames, action, self.last_action, contacts, self.cfg.rewards,
-                                           self.cfg.terminations)
+        t, reward, fails, m = self.fused.score(robot, frames, action, self.last_action, contacts, self.cfg.rewards,
+                                               self.cfg.terminations)
         terms = {name: t[:, i] for i, name in enumerate(self.fused.term_names)}
-        fails = {name: f[:, i] for i, name in enumerate(TERMINATION_TERMS)}
         return terms, reward, fails, {name: m[:, i] for i, name in enumerate(METRIC_NAMES)}
 
     def _apply_pushes(self) -> None:

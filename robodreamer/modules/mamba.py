@@ -68,7 +68,6 @@ _NATIVE_VERSION = 18
 _NATIVE_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "selective_scan.cpp")
 
 
-
 def _cpu_isa_flags() -> tuple[str, list[str]]:
     """Pick vector ISA flags this CPU supports (the build name carries the level, so a
     shared cache never hands an AVX-512 binary to a CPU without it)."""
@@ -157,7 +156,7 @@ def _self_test(ops) -> None:
 
 
 #: the native op namespace, built on first use (``ROBODREAMER_NATIVE_SSM=0``: never)
-_NATIVE = LazyOps(lambda: _build_native(), "ROBODREAMER_NATIVE_SSM",
+_NATIVE = LazyOps(_build_native, "ROBODREAMER_NATIVE_SSM",
                   "native selective-scan kernel unavailable; using the pure-PyTorch scan (slower)")
 
 

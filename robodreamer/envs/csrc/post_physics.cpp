@@ -99,6 +99,19 @@ static void check_const(const Tensor& t, const char* name, int64_t count) {
               " float32 values on the CPU");
 }
 
+// Values per world of the state fields, in read_robot's order: joint_pos, joint_vel (29),
+// body_pos_w (30 x 3), body_quat_w (30 x 4), body_lin_vel_w, body_ang_vel_w (30 x 3),
+// root_ang_vel_b, root_lin_vel_b (3). A reference frame has the first six.
+constexpr int64_t STATE_SIZES[8] = {NJ, NJ, NB * 3, NB * 4, NB * 3, NB * 3, 3, 3};
+
+// `fields` (the first fields.size() state fields of N worlds) made contiguous and checked.
+static void prepare_states(std::vector<Tensor>& fields, int64_t N, const char* name) {
+  for (size_t i = 0; i < fields.size(); ++i) {
+    fields[i] = fields[i].contiguous();
+    check_f32(fields[i], name, N, STATE_SIZES[i]);
+  }
+}
+
 // ------------------------------------------------------------------ read_robot
 typedef void (*mj_fn)(const void* m, void* d);
 
@@ -213,13 +226,8 @@ std::vector<Tensor> score(std::vector<Tensor> robot, std::vector<Tensor> ref, co
                           const Tensor& ee_in, int64_t anchor) {
   TORCH_CHECK(robot.size() == 6 && ref.size() == 6, "score: 6 robot and 6 reference tensors");
   const int64_t N = robot[0].size(0);
-  const int64_t last[6] = {NJ, NJ, NB * 3, NB * 4, NB * 3, NB * 3};
-  for (int i = 0; i < 6; ++i) {
-    robot[i] = robot[i].contiguous();
-    ref[i] = ref[i].contiguous();
-    check_f32(robot[i], "robot state", N, last[i]);
-    check_f32(ref[i], "reference state", N, last[i]);
-  }
+  prepare_states(robot, N, "robot state");
+  prepare_states(ref, N, "reference state");
   Tensor action = action_in.contiguous(), last_action = last_action_in.contiguous();
   Tensor limits = soft_limits_in.contiguous(), contacts = contacts_in.contiguous().to(at::kLong);
   Tensor rp = reward_params_in.contiguous().to(at::kDouble), tp = term_params_in.contiguous().to(at::kDouble);
@@ -336,15 +344,8 @@ std::vector<Tensor> observe(std::vector<Tensor> robot, std::vector<Tensor> ref, 
                             int64_t anchor) {
   TORCH_CHECK(robot.size() == 8 && ref.size() == 6, "observe: 8 robot and 6 reference tensors");
   const int64_t N = robot[0].size(0);
-  const int64_t last[8] = {NJ, NJ, NB * 3, NB * 4, NB * 3, NB * 3, 3, 3};
-  for (int i = 0; i < 8; ++i) {
-    robot[i] = robot[i].contiguous();
-    check_f32(robot[i], "robot state", N, last[i]);
-  }
-  for (int i = 0; i < 6; ++i) {
-    ref[i] = ref[i].contiguous();
-    check_f32(ref[i], "reference state", N, last[i]);
-  }
+  prepare_states(robot, N, "robot state");
+  prepare_states(ref, N, "reference state");
   Tensor last_action = last_action_in.contiguous(), q0 = default_joint_pos_in.contiguous();
   Tensor bias = encoder_bias_in.contiguous(), tracked = tracked_in.contiguous().to(at::kLong);
   check_f32(last_action, "last_action", N, NJ);
