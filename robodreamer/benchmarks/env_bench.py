@@ -206,6 +206,8 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     from robodreamer.envs.fused import fused_status
 
     env_terms = "fused kernel" if env_t.env.fused is not None else f"PyTorch terms ({fused_status()})"
+    env_physics = ("native step_worlds" if getattr(env_t.env.physics, "native", False)
+                   else f"mujoco.rollout ({fused_status()})")
     collect_threads = next(iter(colls.values())).threads if colls else None
     env_t.env.close()
 
@@ -217,7 +219,8 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     env_rate, ceil_rate = median(env_all), median(ceil_all)
     ratio_all = [e / c for e, c in zip(env_all, ceil_all)]
     rec = {"num_envs": num_envs, "steps": steps, "threads": threads, "env_torch_threads": env_torch_threads,
-           "collect_threads": collect_threads, "env_terms": env_terms, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
+           "collect_threads": collect_threads, "env_terms": env_terms,
+           "env_physics": env_physics, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
            "ratio": median(ratio_all),
            "env_us_per_env_step": 1e6 / env_rate, "ceiling_us_per_env_step": 1e6 / ceil_rate,
            "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": env_t.mean_episode_steps,
@@ -267,7 +270,7 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
           f"{collection_batches} batches of each collection), motion '{motion}', "
           f"{head['threads']} physics threads, torch threads: {head['env_torch_threads']} in the env, "
           f"{head['collect_threads']} in the collections, {torch.get_num_threads()} in the process; env terms: "
-          f"{head['env_terms']}; medians over rounds, per round in brackets")
+          f"{head['env_terms']}; env physics: {head['env_physics']}; medians over rounds, per round in brackets")
     print(f"  full env (obs, rewards, terminations, DR, pushes): {head['env_steps_per_s']:10.0f} env-steps/s   {rounded(head['env_steps_per_s_all'])}")
     print(f"  physics ceiling (mujoco.rollout, all cores)      : {head['ceiling_steps_per_s']:10.0f} env-steps/s   {rounded(head['ceiling_steps_per_s_all'])}")
     print(f"  (ceiling rolled in segments of {int(round(head['mean_episode_steps_random_actions']))} control steps = the env's mean episode under random actions)")

@@ -1,6 +1,6 @@
 """Where the time of one training collection step goes, section by section.
 
-``python -m robodreamer.benchmarks.env_profile [BATCHES] [--student] [--torch-terms]`` builds the teacher's
+``python -m robodreamer.benchmarks.env_profile [BATCHES] [--student] [--torch-terms] [--rollout-physics]`` builds the teacher's
 training collection exactly as ``train_teacher`` does (CPU preset, single collector, 64 envs
 x 24 steps), or with ``--student`` the student's DAgger collection as ``distill_student``
 builds it (student env with its windows, masking and label history; the student's acting
@@ -11,7 +11,10 @@ sections nested in it (kinematics and observations of reset rows count as kinema
 observations). With the fused post-physics kernel (the default, ``robodreamer.envs.fused``)
 ``kinematics`` is its ``read_robot``, ``observations`` includes its ``observe``, and ``rewards``
 is its ``score``, which computes rewards, terminations and metrics in one call (so those two
-read 0); ``--torch-terms`` profiles the PyTorch terms instead. ``other`` is what no timer covers: TorchRL's step / reset machinery and the
+read 0); ``--torch-terms`` profiles the PyTorch terms instead. With the native physics step (the
+default, ``robodreamer.envs.physics``) and the kernel's terms, ``physics`` includes the
+kinematics of the new states, read in the same threaded pass (``kinematics`` is then only the
+rows re-read after resets); ``--rollout-physics`` steps through ``mujoco.rollout`` instead. ``other`` is what no timer covers: TorchRL's step / reset machinery and the
 collector. The tables in ``docs/env_design.md`` ("Where the time goes") were made with it.
 Policies are freshly initialised: the cost of a forward pass does not depend on the weights.
 """
@@ -61,11 +64,13 @@ class _Timers:
         self.nested.clear()
 
 
-def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused: bool = True) -> dict[str, float]:
+def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused: bool = True,
+        native_physics: bool = True) -> dict[str, float]:
     """Profile ``batches`` collection batches of ``stage`` ("teacher": PPO collection,
     "student": DAgger collection); returns ms per control step by section ("teacher_label"
     is the frozen teacher's forward inside DAgger's relabelling, 0 for the teacher stage).
-    ``fused`` False: the env computes its terms with PyTorch instead of the fused kernel."""
+    ``fused`` False: the env computes its terms with PyTorch instead of the fused kernel;
+    ``native_physics`` False: its physics steps through ``mujoco.rollout``."""
     import functools
 
     import robodreamer.envs.g1_tracking as env_module
@@ -98,6 +103,14 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
     base = env.base_env
     if not fused:
         base.fused = None
+    if not native_physics and base.physics.native:
+        from robodreamer.envs.physics import MujocoBatch
+
+        old = base.physics
+        base.physics = MujocoBatch(old.model, old.num_worlds, old.num_threads, old.contact_threshold, native=False)
+        base.physics.set_params(old.params)
+        base.physics.state[:] = old.state
+        old.close()
     timers = _Timers()
     timers.wrap(base.physics, "step", "physics")
     timers.wrap(base.kinematics, "forward", "kinematics")
@@ -131,8 +144,9 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
     out["other"] = 1e3 * wall / steps - sum(out.values())
     out["total"] = 1e3 * wall / steps
     terms = "fused kernel" if base.fused is not None else "PyTorch terms"
+    physics = "native step_worlds" if base.physics.native else "mujoco.rollout"
     print(f"{stage} collection, {cfg.num_envs} envs x {cfg.steps_per_env} steps, {batches} batches, "
-          f"1 physics + 1 torch thread, {terms}")
+          f"1 physics + 1 torch thread, {terms}, {physics}")
     for k, v in out.items():
         print(f"  {k:13s} {v:7.2f} ms per control step")
     print(f"  env-steps/s   {cfg.num_envs * steps / wall:7.0f}")
@@ -142,4 +156,4 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
     run(int(args[0]) if args else 8, stage="student" if "--student" in sys.argv[1:] else "teacher",
-        fused="--torch-terms" not in sys.argv[1:])
+        fused="--torch-terms" not in sys.argv[1:], native_physics="--rollout-physics" not in sys.argv[1:])

@@ -47,10 +47,11 @@ def measure(backend: str, num_envs: int, steps: int, device: str = "cpu", warmup
     physics_s = [0.0]
     step = env.physics.step
 
-    def timed_step(targets, nsub):
+    def timed_step(targets, nsub, **kwargs):
         t = time.perf_counter()
-        step(targets, nsub)
+        out = step(targets, nsub, **kwargs)
         physics_s[0] += time.perf_counter() - t
+        return out
 
     env.physics.step = timed_step
     try:

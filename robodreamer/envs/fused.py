@@ -43,8 +43,13 @@ from robodreamer.assets import g1_constants as C
 from robodreamer.envs.mdp.state import RobotState
 from robodreamer.utils.native import LazyOps
 
-_KERNEL_VERSION = 1
-_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "post_physics.cpp")
+_KERNEL_VERSION = 2
+_CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc")
+#: the kernel's sources (one extension, one op namespace) and the header they share
+_SOURCES = tuple(os.path.join(_CSRC, f) for f in ("post_physics.cpp", "step_worlds.cpp"))
+_HEADERS = (os.path.join(_CSRC, "g1_common.h"),)
+#: the MuJoCo functions the kernel calls, by address (``mujoco_function_addresses``)
+MUJOCO_FUNCTIONS = ("mj_setState", "mj_getState", "mj_step", "mj_kinematics", "mj_comPos", "mj_comVel")
 
 
 #: RobotState fields in the kernel's order (read_robot's outputs, observe's robot input).
@@ -74,10 +79,10 @@ def _mujoco_library_path() -> str:
 
 
 @functools.cache
-def _mujoco_function_addresses() -> tuple[int, ...]:
-    """Addresses of mj_kinematics, mj_comPos, mj_comVel (looked up once per process)."""
+def mujoco_function_addresses() -> dict[str, int]:
+    """Addresses of the :data:`MUJOCO_FUNCTIONS` in the loaded libmujoco (looked up once per process)."""
     lib = ctypes.CDLL(_mujoco_library_path())
-    return tuple(ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in ("mj_kinematics", "mj_comPos", "mj_comVel"))
+    return {name: ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in MUJOCO_FUNCTIONS}
 
 
 def _build():
@@ -85,14 +90,16 @@ def _build():
 
     from robodreamer.modules.mamba import _cpu_isa_flags
 
-    if not os.path.isfile(_SOURCE):
-        raise FileNotFoundError(f"kernel source {_SOURCE} is missing (package data not installed?)")
+    for path in _SOURCES + _HEADERS:
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"kernel source {path} is missing (package data not installed?)")
     isa, isa_flags = _cpu_isa_flags()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         load(
             f"robodreamer_env_v{_KERNEL_VERSION}_{isa}",
-            sources=[_SOURCE],
+            sources=list(_SOURCES),
+            extra_include_paths=[_CSRC],
             extra_cflags=["-O3", "-fno-math-errno", *isa_flags],
             is_python_module=False,
             verbose=False,
@@ -115,6 +122,12 @@ def fused_available() -> bool:
 def fused_status() -> str:
     """'ok' or the reason the fused kernel is not used."""
     return _OPS.status()
+
+
+def env_ops():
+    """The kernel's op namespace (``torch.ops.robodreamer_env``), built on first call; None if
+    unavailable (:func:`fused_status` says why)."""
+    return _OPS.get()
 
 
 class FusedTerms:
@@ -145,9 +158,11 @@ class FusedTerms:
         self.model = model
         self.data = mujoco.MjData(model)  # scratch: its buffers' addresses are fixed for its lifetime
         d = self.data
-        self._fns = list(_mujoco_function_addresses())
+        fns = mujoco_function_addresses()
+        self._fns = [fns["mj_kinematics"], fns["mj_comPos"], fns["mj_comVel"]]
         self._bufs = [a.ctypes.data for a in (d.qpos, d.qvel, d.xpos, d.xquat, d.cvel, d.subtree_com)]
-        self._imu = torch.as_tensor(imu_offset, dtype=torch.float32).contiguous()
+        #: (3,) float32 pelvis IMU offset (m), also what the native physics step takes to read kinematics
+        self.imu_offset = torch.as_tensor(imu_offset, dtype=torch.float32).contiguous()
         self._q0 = torch.as_tensor(default_joint_pos, dtype=torch.float32).contiguous()
         self._limits = torch.as_tensor(soft_limits, dtype=torch.float32).contiguous()
         self._tracked = torch.tensor(C.TRACKED_BODY_IDS, dtype=torch.long)
@@ -179,8 +194,13 @@ class FusedTerms:
         """RobotState of worlds with states (qpos (n, 36), qvel (n, 35), float64)."""
         out = self._ops.read_robot(self._fns, self.model._address, self.data._address, self._bufs,
                                    torch.from_numpy(np.ascontiguousarray(qpos, dtype=np.float64)),
-                                   torch.from_numpy(np.ascontiguousarray(qvel, dtype=np.float64)), self._imu)
-        return RobotState(**dict(zip(ROBOT_FIELDS, out)))
+                                   torch.from_numpy(np.ascontiguousarray(qvel, dtype=np.float64)), self.imu_offset)
+        return self.robot_state(out)
+
+    @staticmethod
+    def robot_state(tensors) -> RobotState:
+        """RobotState from the eight tensors of ``read_robot`` / the native physics step (ROBOT_FIELDS order)."""
+        return RobotState(**dict(zip(ROBOT_FIELDS, tensors)))
 
     def score(self, robot: RobotState, frames, action: torch.Tensor, last_action: torch.Tensor,
               contact_count: torch.Tensor, rewards, terminations):
@@ -294,3 +314,34 @@ def _self_test(ops) -> None:
                  (fused.body_ang_vel_w, ang)):
         if not torch.allclose(a, b, atol=1e-5, rtol=1e-5):
             raise RuntimeError("fused env kernel failed its kinematics self-test")
+    _self_test_physics(ops, model, terms)
+
+
+def _self_test_physics(ops, model, terms: "FusedTerms") -> None:
+    """The native physics step against ``mujoco.rollout`` (bit-identical states and contact counts
+    over two control steps, two threads) and its kinematics against ``read_robot``."""
+    from robodreamer.envs.physics import MujocoBatch
+
+    rng = np.random.default_rng(3)
+    n, nsub = 5, 4
+    native = MujocoBatch(model, n, num_threads=2, _ops_override=ops)
+    plain = MujocoBatch(model, n, num_threads=2, native=False)
+    qpos = np.tile(model.qpos0, (n, 1))
+    qpos[:, 2] = rng.uniform(0.3, 0.9, n)  # some worlds start in the floor, some above it
+    qpos[:, 7:] += rng.normal(size=(n, model.nq - 7)) * 0.3
+    qvel = rng.normal(size=(n, model.nv))
+    for batch in (native, plain):
+        batch.set_state(np.arange(n), qpos, qvel)
+    robot = None
+    for _ in range(2):
+        targets = rng.normal(size=(n, nsub, model.nu)) * 0.5
+        robot = native.step(targets, nsub, imu_offset=terms.imu_offset)
+        plain.step(targets, nsub)
+        if not (np.array_equal(native.state, plain.state) and np.array_equal(native.contact_count, plain.contact_count)):
+            raise RuntimeError("fused env kernel failed its physics self-test (states differ from mujoco.rollout)")
+    want = terms.read_robot(native.qpos, native.qvel)
+    for f, a in zip(ROBOT_FIELDS, robot):
+        if not torch.equal(a, getattr(want, f)):
+            raise RuntimeError(f"fused env kernel failed its physics self-test ({f} differs from read_robot)")
+    native.close()
+    plain.close()

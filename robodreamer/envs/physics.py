@@ -1,10 +1,19 @@
-"""Batched C-MuJoCo physics for N G1 worlds through ``mujoco.rollout``.
+"""Batched C-MuJoCo physics for N G1 worlds.
 
-Each control step is one ``Rollout.rollout`` call over all worlds (C++ thread pool, no
-Python per world or per substep): it takes the (N, 1+nq+nv) physics state and the
-(N, decimation, 29) PD targets and returns the state after every substep plus the
-sensor readings. Forward kinematics for observations is done afterwards in torch
-(``robodreamer.envs.kinematics``), so the backend only holds states.
+Each control step is one C++ call over all worlds (threads, no Python per world or per
+substep): it takes the (N, 1+nq+nv) physics state and the (N, decimation, 29) PD targets and
+advances every world by ``decimation`` substeps. Two paths give bit-identical states:
+
+- the env kernel's ``step_worlds`` op (``csrc/step_worlds.cpp``, the default where the kernel
+  builds): per world exactly what ``mujoco.rollout`` does, plus the undesired-contact count and,
+  on request, the body kinematics of the new states in the same threaded pass;
+- ``mujoco.rollout`` (``native=False``, ``ROBODREAMER_FUSED_ENV=0`` or no compiler), which
+  returns the state after every substep and the sensor readings, from which the contact count
+  is taken in numpy.
+
+The native path keeps ~10-20 % more of the physics rate at 64 worlds (``docs/env_design.md``,
+"Session 15"). The backend only holds states; the env reads kinematics through
+``robodreamer.envs.fused`` or ``robodreamer.envs.kinematics``.
 
 Why not Python threads around ``mj_step``? Measured in ``docs/env_design.md``: ``mj_step``
 releases the GIL, but the per-world Python work (ctrl writes, kinematics calls, copies)
@@ -26,6 +35,7 @@ from dataclasses import dataclass
 import mujoco
 import mujoco.rollout
 import numpy as np
+import torch
 
 from robodreamer.assets import g1_constants as C
 
@@ -81,16 +91,22 @@ class MujocoBatch:
     Args:
         model: the compiled G1 scene (``robodreamer.assets.load_g1_model``).
         num_worlds: N.
-        num_threads: rollout threads (default: ``os.cpu_count()``).
+        num_threads: physics threads (default: ``os.cpu_count()``).
+        contact_threshold: N, the contact force above which a body counts as touching.
+        native: step through the env kernel's ``step_worlds`` op; None (default): where it is
+            available (``robodreamer.envs.fused.fused_status``), else ``mujoco.rollout``. True
+            raises if it is not available.
 
     Attributes:
         qpos, qvel: (N, nq) / (N, nv) views into the state; editing them edits the worlds.
         diverged: (N,) bool, set by the last :meth:`step`.
         contact_count: (N,) number of non-end-effector bodies with a net contact force
             above the threshold in any substep of the last step.
+        native: True if :meth:`step` runs the C++ ``step_worlds`` op.
     """
 
-    def __init__(self, model: mujoco.MjModel, num_worlds: int, num_threads: int | None = None, contact_threshold: float = 1.0):
+    def __init__(self, model: mujoco.MjModel, num_worlds: int, num_threads: int | None = None,
+                 contact_threshold: float = 1.0, native: bool | None = None, *, _ops_override=None):
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
         if model.na or model.nmocap:
@@ -111,6 +127,31 @@ class MujocoBatch:
         self.contact_threshold = contact_threshold
 
         init_model_lookups(self, model, num_worlds)
+        self._ops = _ops_override  # the kernel's load-time self-test passes its ops (the loader's lock is held)
+        if self._ops is None and (native or native is None):
+            from robodreamer.envs import fused
+
+            self._ops = fused.env_ops()
+            if self._ops is None and native:
+                raise RuntimeError(f"native physics step unavailable: {fused.fused_status()}")
+        if self._ops is not None:
+            from robodreamer.envs.fused import MUJOCO_FUNCTIONS, mujoco_function_addresses
+
+            fns = mujoco_function_addresses()
+            self._fns = [fns[name] for name in MUJOCO_FUNCTIONS]  # step_worlds's order
+            warning = self._datas[0].warning.number
+            self._nwarning, self._warning_stride = warning.shape[0], warning.strides[0] // warning.itemsize
+            self._bufs = [a.ctypes.data for d in self._datas for a in (
+                d.qpos, d.qvel, d.ctrl, d.qacc_warmstart, d.sensordata, d.warning.number, d.xpos, d.xquat, d.cvel,
+                d.subtree_com)]
+            self._data_adr = [d._address for d in self._datas]
+            self._state_t = torch.from_numpy(self.state)  # shares memory: the op updates self.state
+            self._contact_adr_t = torch.from_numpy(self._contact_adr.astype(np.int64))
+            self._set_model_addresses()
+        self.native = self._ops is not None
+
+    def _set_model_addresses(self) -> None:
+        self._model_adr = [m._address for m in self._models] if self._ops is not None else None
 
     # ------------------------------------------------------------------ parameters
     def set_params(self, params: WorldParams | None) -> None:
@@ -118,6 +159,7 @@ class MujocoBatch:
         self.params = params
         if params is None:
             self._models = [self.model] * self.num_worlds
+            self._set_model_addresses()
             return
         models = []
         for i in range(self.num_worlds):
@@ -127,6 +169,7 @@ class MujocoBatch:
             m.body_ipos[self._torso_body] = self._base_ipos + params.torso_com_offset[i]
             models.append(m)
         self._models = models
+        self._set_model_addresses()
 
     # ------------------------------------------------------------------ state io
     def set_state(self, ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
@@ -136,12 +179,18 @@ class MujocoBatch:
         self.qvel[ids] = qvel
         self.diverged[ids] = False
 
-    def step(self, targets: np.ndarray, nsub: int) -> None:
+    def step(self, targets: np.ndarray, nsub: int, imu_offset: torch.Tensor | None = None) -> list[torch.Tensor] | None:
         """Advance every world by ``nsub`` physics steps.
 
         Args:
             targets: (N, nsub, 29) PD position targets for each substep (rad), or (N, 29)
                 to hold one target for all substeps.
+            imu_offset: (3,) float32 pelvis IMU offset (m): on the native path, also return
+                the RobotState tensors of the new states (``robodreamer.envs.fused.ROBOT_FIELDS``
+                order, kinematics of the nominal model as ``FusedTerms.read_robot``).
+
+        Returns:
+            those eight tensors, or None (no ``imu_offset``, or the ``mujoco.rollout`` path).
         """
         given = targets.shape
         if targets.ndim == 2:
@@ -151,23 +200,36 @@ class MujocoBatch:
             raise ValueError(f"targets must be ({self.num_worlds}, {nsub}, {self.model.nu}) or ({self.num_worlds}, "
                              f"{self.model.nu}), got {given}")
         t_expected = self.state[:, 0] + nsub * self.model.opt.timestep
+        robot = None
+        if self._ops is not None:
+            res = self._ops.step_worlds(self._fns, self._model_adr, self.model._address, self._data_adr,
+                                        self._bufs, self._state_t, torch.from_numpy(targets), self._contact_adr_t,
+                                        float(self.contact_threshold), int(self._spec), self.model.nv, self._nwarning,
+                                        self._warning_stride, imu_offset)
+            self.contact_count = res[0].numpy()
+            robot = res[1:] if imu_offset is not None else None
+            self.diverged = self._diverged(self.state, t_expected)
+            return robot
         out, sens = self._outputs(nsub)
         # shapes and dtypes are checked above and the outputs preallocated, so the wrapper's own
         # checks are skipped: they cost ~10-15 % of the physics rate at 64 worlds (docs/env_design.md)
         self._runner.rollout(self._models, self._datas, self.state, targets, nstep=nsub, skip_checks=True,
                              state=out, sensordata=sens)
         new = out[:, -1]
-        # MuJoCo resets a world whose accelerations blow up (its time jumps back): treat as divergence,
-        # together with non-finite states and exploding velocities
-        finite = np.isfinite(new).all(axis=1)
-        with np.errstate(invalid="ignore"):
-            bad = ~finite | (np.abs(new[:, 1 + self.model.nq :]).max(axis=1) > DIVERGENCE_QVEL_LIMIT)
-        bad |= np.abs(new[:, 0] - t_expected) > 0.5 * self.model.opt.timestep
-        self.diverged = bad
+        self.diverged = self._diverged(new, t_expected)
         self.state[:] = new
         forces = sens[:, :, self._contact_adr[:, None] + np.arange(3)]  # (N, nsub, bodies, 3)
         touching = (np.linalg.norm(forces, axis=-1) > self.contact_threshold).any(axis=1)
         self.contact_count = touching.sum(axis=1)
+        return None
+
+    def _diverged(self, new: np.ndarray, t_expected: np.ndarray) -> np.ndarray:
+        """(N,) bool: MuJoCo resets a world whose accelerations blow up, or a warning stops it (its
+        time is then off): divergence, together with non-finite states and exploding velocities."""
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(new).all(axis=1) | (np.abs(new[:, 1 + self.model.nq :]).max(axis=1) > DIVERGENCE_QVEL_LIMIT)
+        bad |= np.abs(new[:, 0] - t_expected) > 0.5 * self.model.opt.timestep
+        return bad
 
     def _outputs(self, nsub: int) -> tuple[np.ndarray, np.ndarray]:
         """Preallocated (N, nsub, nstate) state and (N, nsub, nsensordata) sensor records."""

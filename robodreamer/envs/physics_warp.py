@@ -181,12 +181,14 @@ class WarpBatch:
             if self.model.nsensordata:
                 wp.copy(self._sensors[s], d.sensordata)
 
-    def step(self, targets: np.ndarray, nsub: int) -> None:
+    def step(self, targets: np.ndarray, nsub: int, imu_offset=None) -> None:
         """Advance every world by ``nsub`` physics steps.
 
         Args:
             targets: (N, nsub, 29) PD position targets for each substep (rad), or (N, 29)
                 to hold one target for all substeps.
+            imu_offset: ignored (``MujocoBatch.step``'s signature; this backend returns no
+                kinematics, the env reads them from the states).
         """
         wp, d = self._wp, self.wdata
         if targets.ndim == 2:

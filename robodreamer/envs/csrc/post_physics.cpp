@@ -16,88 +16,9 @@
 // worlds. Math is in double, outputs float32. Shapes and formulas: see the Python term each
 // block names. Bump _KERNEL_VERSION in fused.py when an op's schema changes.
 
-#include <ATen/core/Tensor.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
-#include <torch/library.h>
-#include <cmath>
-#include <cstdint>
-#include <vector>
+#include "g1_common.h"
 
 namespace rdenv {
-
-using at::Tensor;
-
-constexpr int NJ = 29;       // hinge joints
-constexpr int NB = 30;       // robot bodies (MuJoCo bodies 1..30)
-constexpr int NT = 14;       // tracked bodies
-constexpr int NTERMS = 9;    // reward terms, RewardConfig.weights() order
-constexpr int NFAILS = 3;    // TERMINATION_TERMS order
-constexpr int NMETRICS = 8;  // METRIC_NAMES order
-constexpr int POLICY_DIM = 154;
-constexpr int PRIV_DIM = 286;
-
-// ------------------------------------------------------------------ quaternion helpers
-// (w, x, y, z), Hamilton, as robodreamer/utils/quat.py.
-struct Q { double w, x, y, z; };
-struct V { double x, y, z; };
-
-static inline Q qload(const float* p) { return {p[0], p[1], p[2], p[3]}; }
-static inline V vload(const float* p) { return {p[0], p[1], p[2]}; }
-static inline V vsub(V a, V b) { return {a.x - b.x, a.y - b.y, a.z - b.z}; }
-static inline V vadd(V a, V b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
-static inline V vscale(V a, double s) { return {a.x * s, a.y * s, a.z * s}; }
-static inline double vdot(V a, V b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
-static inline V vcross(V a, V b) { return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x}; }
-static inline Q qconj(Q q) { return {q.w, -q.x, -q.y, -q.z}; }
-static inline Q qmul(Q a, Q b) {
-  return {a.w * b.w - a.x * b.x - a.y * b.y - a.z * b.z, a.w * b.x + a.x * b.w + a.y * b.z - a.z * b.y,
-          a.w * b.y - a.x * b.z + a.y * b.w + a.z * b.x, a.w * b.z + a.x * b.y - a.y * b.x + a.z * b.w};
-}
-// quat_apply: v + w t + xyz x t, t = 2 xyz x v
-static inline V qapply(Q q, V v) {
-  V u{q.x, q.y, q.z};
-  V t = vscale(vcross(u, v), 2.0);
-  return vadd(vadd(v, vscale(t, q.w)), vcross(u, t));
-}
-static inline V qapply_inv(Q q, V v) { return qapply(qconj(q), v); }
-// quat_to_matrix (homogeneous form), row-major
-static inline void qmatrix(Q q, double R[9]) {
-  double w = q.w, x = q.x, y = q.y, z = q.z;
-  R[0] = w * w + x * x - y * y - z * z; R[1] = 2 * (x * y - w * z);         R[2] = 2 * (x * z + w * y);
-  R[3] = 2 * (x * y + w * z);         R[4] = w * w - x * x + y * y - z * z; R[5] = 2 * (y * z - w * x);
-  R[6] = 2 * (x * z - w * y);         R[7] = 2 * (y * z + w * x);         R[8] = w * w - x * x - y * y + z * z;
-}
-// matrix_to_6d(Aᵀ B): first two columns of Aᵀ B, row by row
-static inline void rel_6d(const double A[9], const double B[9], float* out) {
-  for (int r = 0; r < 3; ++r)
-    for (int c = 0; c < 2; ++c)
-      out[2 * r + c] = (float)(A[r] * B[c] + A[3 + r] * B[3 + c] + A[6 + r] * B[6 + c]);
-}
-// quat_error_angle: 4 atan2(min(|a-b|, |a+b|), max(...))
-static inline double qangle(Q a, Q b) {
-  double d = std::sqrt((a.w - b.w) * (a.w - b.w) + (a.x - b.x) * (a.x - b.x) + (a.y - b.y) * (a.y - b.y) +
-                       (a.z - b.z) * (a.z - b.z));
-  double s = std::sqrt((a.w + b.w) * (a.w + b.w) + (a.x + b.x) * (a.x + b.x) + (a.y + b.y) * (a.y + b.y) +
-                       (a.z + b.z) * (a.z + b.z));
-  return 4.0 * std::atan2(std::min(d, s), std::max(d, s));
-}
-// yaw_quat
-static inline Q qyaw(Q q) {
-  double half = 0.5 * std::atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z));
-  return {std::cos(half), 0.0, 0.0, std::sin(half)};
-}
-
-// a per-world float32 input: (n, ...) with `last` values per world
-static void check_f32(const Tensor& t, const char* name, int64_t n, int64_t last) {
-  TORCH_CHECK(t.scalar_type() == at::kFloat && t.device().is_cpu(), name, " must be float32 on the CPU");
-  TORCH_CHECK(t.dim() >= 1 && t.size(0) == n && t.numel() == n * last, name, " must hold ", last, " floats per world");
-}
-// a float32 constant of `count` values
-static void check_const(const Tensor& t, const char* name, int64_t count) {
-  TORCH_CHECK(t.scalar_type() == at::kFloat && t.device().is_cpu() && t.numel() == count, name, " must be ", count,
-              " float32 values on the CPU");
-}
 
 // Values per world of the state fields, in read_robot's order: joint_pos, joint_vel (29),
 // body_pos_w (30 x 3), body_quat_w (30 x 4), body_lin_vel_w, body_ang_vel_w (30 x 3),
@@ -113,12 +34,8 @@ static void prepare_states(std::vector<Tensor>& fields, int64_t N, const char* n
 }
 
 // ------------------------------------------------------------------ read_robot
-typedef void (*mj_fn)(const void* m, void* d);
-
-// The RobotState of N worlds (robodreamer.envs.g1_tracking.G1TrackingEnv._read_robot):
-// joint_pos, joint_vel (N, 29); body_pos_w (N, 30, 3); body_quat_w (N, 30, 4); body_lin_vel_w,
-// body_ang_vel_w (N, 30, 3) (velocities of the body ORIGIN, world frame); root_ang_vel_b (N, 3)
-// (qvel[3:6]); root_lin_vel_b (N, 3) = R_pelvisᵀ v_pelvis + ω_b × imu_offset.
+// The RobotState of N worlds (robodreamer.envs.g1_tracking.G1TrackingEnv._read_robot), in
+// write_robot_row's layout, from their states on one scratch mjData.
 // fns = [mj_kinematics, mj_comPos, mj_comVel]; bufs = addresses of the scratch mjData's qpos,
 // qvel, xpos, xquat, cvel, subtree_com (fixed for that mjData's lifetime).
 std::vector<Tensor> read_robot(std::vector<int64_t> fns, int64_t model, int64_t data, std::vector<int64_t> bufs,
@@ -130,27 +47,17 @@ std::vector<Tensor> read_robot(std::vector<int64_t> fns, int64_t model, int64_t 
   const int64_t N = qpos.size(0), nq = qpos.size(1), nv = qvel.size(1);
   TORCH_CHECK(qvel.size(0) == N && nq == 7 + NJ && nv == 6 + NJ, "read_robot: qpos (N, 36), qvel (N, 35)");
   check_const(imu, "imu_offset", 3);
-  auto f32 = qpos.options().dtype(at::kFloat);
-  Tensor jp = at::empty({N, NJ}, f32), jv = at::empty({N, NJ}, f32);
-  Tensor pos = at::empty({N, NB, 3}, f32), quat = at::empty({N, NB, 4}, f32);
-  Tensor lin = at::empty({N, NB, 3}, f32), ang = at::empty({N, NB, 3}, f32);
-  Tensor wb = at::empty({N, 3}, f32), vb = at::empty({N, 3}, f32);
+  RobotRows rows;
+  std::vector<Tensor> out = alloc_robot_rows(N, qpos.options().dtype(at::kFloat), rows);
   mj_fn kin = (mj_fn)fns[0], compos = (mj_fn)fns[1], comvel = (mj_fn)fns[2];
   const void* m = (const void*)model;
   void* d = (void*)data;
   double* d_qpos = (double*)bufs[0];
   double* d_qvel = (double*)bufs[1];
-  const double* d_xpos = (const double*)bufs[2];
-  const double* d_xquat = (const double*)bufs[3];
-  const double* d_cvel = (const double*)bufs[4];
-  const double* d_com = (const double*)bufs[5];
   const double* qp = qpos.data_ptr<double>();
   const double* qv = qvel.data_ptr<double>();
   const float* io = imu.data_ptr<float>();
   V imu_off{io[0], io[1], io[2]};
-  float *pjp = jp.data_ptr<float>(), *pjv = jv.data_ptr<float>(), *ppos = pos.data_ptr<float>();
-  float *pq = quat.data_ptr<float>(), *plin = lin.data_ptr<float>(), *pang = ang.data_ptr<float>();
-  float *pwb = wb.data_ptr<float>(), *pvb = vb.data_ptr<float>();
   for (int64_t k = 0; k < N; ++k) {
     const double* q = qp + k * nq;
     const double* v = qv + k * nv;
@@ -159,37 +66,10 @@ std::vector<Tensor> read_robot(std::vector<int64_t> fns, int64_t model, int64_t 
     kin(m, d);
     compos(m, d);
     comvel(m, d);
-    // every body's cvel is expressed at the tree root's subtree com (body 1's)
-    V com{d_com[3], d_com[4], d_com[5]};
-    for (int b = 0; b < NB; ++b) {
-      const double* xp = d_xpos + 3 * (b + 1);
-      const double* xq = d_xquat + 4 * (b + 1);
-      const double* cv = d_cvel + 6 * (b + 1);
-      V p{xp[0], xp[1], xp[2]};
-      V w{cv[0], cv[1], cv[2]};
-      V l = vsub(V{cv[3], cv[4], cv[5]}, vcross(w, vsub(com, p)));
-      float* o = ppos + (k * NB + b) * 3;
-      o[0] = (float)p.x; o[1] = (float)p.y; o[2] = (float)p.z;
-      float* oq = pq + (k * NB + b) * 4;
-      for (int c = 0; c < 4; ++c) oq[c] = (float)xq[c];
-      float* ol = plin + (k * NB + b) * 3;
-      ol[0] = (float)l.x; ol[1] = (float)l.y; ol[2] = (float)l.z;
-      float* oa = pang + (k * NB + b) * 3;
-      oa[0] = (float)w.x; oa[1] = (float)w.y; oa[2] = (float)w.z;
-    }
-    for (int j = 0; j < NJ; ++j) {
-      pjp[k * NJ + j] = (float)q[7 + j];
-      pjv[k * NJ + j] = (float)v[6 + j];
-    }
-    // as the torch path: from the float32 pelvis quaternion, velocity and gyro
-    const float* q0 = pq + k * NB * 4;
-    const float* l0 = plin + k * NB * 3;
-    V w_b{(double)(float)v[3], (double)(float)v[4], (double)(float)v[5]};
-    V v_b = vadd(qapply_inv(qload(q0), vload(l0)), vcross(w_b, imu_off));
-    pwb[k * 3 + 0] = (float)w_b.x; pwb[k * 3 + 1] = (float)w_b.y; pwb[k * 3 + 2] = (float)w_b.z;
-    pvb[k * 3 + 0] = (float)v_b.x; pvb[k * 3 + 1] = (float)v_b.y; pvb[k * 3 + 2] = (float)v_b.z;
+    write_robot_row(q, v, (const double*)bufs[2], (const double*)bufs[3], (const double*)bufs[4],
+                    (const double*)bufs[5], imu_off, rows, k);
   }
-  return {jp, jv, pos, quat, lin, ang, wb, vb};
+  return out;
 }
 
 // ------------------------------------------------------------------ reference alignment
