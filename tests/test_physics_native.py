@@ -105,6 +105,30 @@ def test_a_diverging_world_is_stopped_and_flagged_as_rollout_does(model):
     assert native.diverged[1] and native.diverged[2] and not native.diverged[0] and not native.diverged[3]
 
 
+def test_model_edits_take_effect_at_the_next_step(model):
+    """The worlds' model addresses are read at every call: swapping a world's model (as
+    set_params or a tool does) steps it in the new model on both paths alike."""
+    rng = np.random.default_rng(5)
+    n = 3
+    native, plain = _pair(model, n)
+    heavy = load_g1_model(G1ModelConfig(visuals=False))
+    heavy.opt.gravity[2] = -30.0
+    for b in (native, plain):
+        b._models[1] = heavy
+    qpos, qvel = _start(model, n, rng)
+    for b in (native, plain):
+        b.set_state(np.arange(n), qpos, qvel)
+    targets = rng.normal(size=(n, model.nu)) * 0.3
+    native.step(targets, 4)
+    plain.step(targets, 4)
+    assert np.array_equal(native.state, plain.state)
+    nominal = MujocoBatch(model, n, num_threads=1, native=True)
+    nominal.set_state(np.arange(n), qpos, qvel)
+    nominal.step(targets, 4)
+    assert np.array_equal(nominal.state[[0, 2]], native.state[[0, 2]])
+    assert not np.array_equal(nominal.state[1], native.state[1])  # world 1 fell under the heavier gravity
+
+
 def test_native_true_without_the_kernel_is_a_clear_error(model, monkeypatch):
     monkeypatch.setattr(F, "env_ops", lambda: None)
     with pytest.raises(RuntimeError, match="native physics step unavailable"):

@@ -15,16 +15,24 @@ quantities in ``csrc/post_physics.cpp``:
   and the 8 tracking metrics against the reference frame;
 - :meth:`FusedTerms.observe`: the 154-d policy and 286-d privileged observations (noise-free).
 
+The same extension holds the physics step of :class:`~robodreamer.envs.physics.MujocoBatch`
+(``csrc/step_worlds.cpp``: all worlds in C++ threads, bit-identical to ``mujoco.rollout``, with
+the new states' kinematics read in the same pass); :func:`env_ops` hands its op namespace out.
+``csrc/g1_common.h`` holds what both sources share (sizes, quaternion helpers, the RobotState
+row). Bump ``_KERNEL_VERSION`` when a source or the header changes an op: the build cache
+hashes the ``.cpp`` files, not the header.
+
 The kernel is compiled on first use with ``torch.utils.cpp_extension.load`` (~20 s once, then
 cached in ``TORCH_EXTENSIONS_DIR``) and checked at load against the pure-PyTorch terms on
-random robot and reference states; if the build or that check fails, or
+random robot and reference states, and its physics step against ``mujoco.rollout``; if the
+build or that check fails, or
 ``ROBODREAMER_FUSED_ENV=0``, :func:`fused_available` is False and the env uses the PyTorch
 terms (``G1TrackingConfig.fused_terms``). ``tests/test_fused_terms.py`` and
 ``tests/test_env_reference.py`` hold both paths to the same values.
 
-The C++ needs no MuJoCo header or link: it receives the addresses of the three MuJoCo
-functions (from the library the ``mujoco`` module loaded) and of the scratch ``MjData``'s
-buffers.
+The C++ needs no MuJoCo header or link: it receives the addresses of the MuJoCo functions
+(:data:`MUJOCO_FUNCTIONS`, from the library the ``mujoco`` module loaded) and of the scratch
+``MjData``'s buffers.
 """
 
 from __future__ import annotations

@@ -145,13 +145,8 @@ class MujocoBatch:
                 d.qpos, d.qvel, d.ctrl, d.qacc_warmstart, d.sensordata, d.warning.number, d.xpos, d.xquat, d.cvel,
                 d.subtree_com)]
             self._data_adr = [d._address for d in self._datas]
-            self._state_t = torch.from_numpy(self.state)  # shares memory: the op updates self.state
             self._contact_adr_t = torch.from_numpy(self._contact_adr.astype(np.int64))
-            self._set_model_addresses()
         self.native = self._ops is not None
-
-    def _set_model_addresses(self) -> None:
-        self._model_adr = [m._address for m in self._models] if self._ops is not None else None
 
     # ------------------------------------------------------------------ parameters
     def set_params(self, params: WorldParams | None) -> None:
@@ -159,7 +154,6 @@ class MujocoBatch:
         self.params = params
         if params is None:
             self._models = [self.model] * self.num_worlds
-            self._set_model_addresses()
             return
         models = []
         for i in range(self.num_worlds):
@@ -169,7 +163,6 @@ class MujocoBatch:
             m.body_ipos[self._torso_body] = self._base_ipos + params.torso_com_offset[i]
             models.append(m)
         self._models = models
-        self._set_model_addresses()
 
     # ------------------------------------------------------------------ state io
     def set_state(self, ids: np.ndarray, qpos: np.ndarray, qvel: np.ndarray) -> None:
@@ -200,16 +193,17 @@ class MujocoBatch:
             raise ValueError(f"targets must be ({self.num_worlds}, {nsub}, {self.model.nu}) or ({self.num_worlds}, "
                              f"{self.model.nu}), got {given}")
         t_expected = self.state[:, 0] + nsub * self.model.opt.timestep
-        robot = None
         if self._ops is not None:
-            res = self._ops.step_worlds(self._fns, self._model_adr, self.model._address, self._data_adr,
-                                        self._bufs, self._state_t, torch.from_numpy(targets), self._contact_adr_t,
+            # addresses read per call (~7 us at 64 worlds), so edits of _models take effect; the
+            # op updates self.state in place (from_numpy shares its memory)
+            models = [m._address for m in self._models]
+            res = self._ops.step_worlds(self._fns, models, self.model._address, self._data_adr, self._bufs,
+                                        torch.from_numpy(self.state), torch.from_numpy(targets), self._contact_adr_t,
                                         float(self.contact_threshold), int(self._spec), self.model.nv, self._nwarning,
                                         self._warning_stride, imu_offset)
             self.contact_count = res[0].numpy()
-            robot = res[1:] if imu_offset is not None else None
             self.diverged = self._diverged(self.state, t_expected)
-            return robot
+            return res[1:] if imu_offset is not None else None
         out, sens = self._outputs(nsub)
         # shapes and dtypes are checked above and the outputs preallocated, so the wrapper's own
         # checks are skipped: they cost ~10-15 % of the physics rate at 64 worlds (docs/env_design.md)
