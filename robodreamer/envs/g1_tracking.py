@@ -82,7 +82,7 @@ class G1TrackingConfig:
         observation_noise: add the actor's uniform noise (tracking_spec §3) to ``"policy"``;
             ``"teacher_obs"`` and ``"privileged"`` stay clean.
         emit_teacher_obs: also output ``"teacher_obs"`` = clean policy obs ++ privileged obs.
-        physics_backend: ``"mujoco"`` (C MuJoCo through ``mujoco.rollout``, the default) or
+        physics_backend: ``"mujoco"`` (C MuJoCo on CPU threads, the default; see ``native_physics``) or
             ``"warp"`` (MuJoCo Warp, ``robodreamer.envs.physics_warp``; ``pip install
             'robodreamer[warp]'``). Observations, rewards and terminations are the same code.
         warp_device: the Warp device of the ``"warp"`` backend (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
@@ -92,9 +92,10 @@ class G1TrackingConfig:
             When the kernel cannot be built (no C++ compiler) the env warns once and uses the
             PyTorch terms; False, or an env or motion library off the CPU, always uses them.
         native_physics: step the ``"mujoco"`` backend's worlds with the kernel's C++
-            ``step_worlds`` op (bit-identical states to ``mujoco.rollout``, ~10-20 % faster at 64
-            worlds) and, with ``fused_terms``, read their kinematics in the same threaded pass.
-            False, or no kernel, steps through ``mujoco.rollout``.
+            ``step_worlds`` op and, with ``fused_terms``, read their kinematics in the same
+            threaded pass: bit-identical states to ``mujoco.rollout``, ~1.1x the env's rate at
+            64 worlds (``docs/env_design.md``, "Session 15"). False, or no kernel, steps
+            through ``mujoco.rollout``.
     """
 
     num_envs: int = 64

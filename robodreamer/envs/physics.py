@@ -11,7 +11,8 @@ advances every world by ``decimation`` substeps. Two paths give bit-identical st
   returns the state after every substep and the sensor readings, from which the contact count
   is taken in numpy.
 
-The native path keeps ~10-20 % more of the physics rate at 64 worlds (``docs/env_design.md``,
+With the kinematics, the native path keeps ~0.68 of the ``mujoco.rollout`` ceiling at 64
+worlds against ~0.57 for the rollout call plus the kinematics pass (``docs/env_design.md``,
 "Session 15"). The backend only holds states; the env reads kinematics through
 ``robodreamer.envs.fused`` or ``robodreamer.envs.kinematics``.
 
@@ -21,8 +22,9 @@ serialises on it; a threaded loop took ~2x the time of the same rollout call.
 
 Domain randomisation gives every world its own small ``MjModel`` copy (foot friction,
 torso COM offset, contact restitution when its range is set); physics models carry no visual meshes (<0.1 MB).
-``mujoco.rollout`` does not return the solver warm start, so each call starts cold, like
-a fresh ``MjData``; perf_anchors.md measured this to cost ~0-13 % against one long rollout.
+Both paths start every control step's solver cold (``mujoco.rollout`` without a warm start,
+like a fresh ``MjData``); perf_anchors.md measured this to cost ~0-13 % against one long
+rollout, and keeping the warm start per world would change the trajectories.
 """
 
 from __future__ import annotations
