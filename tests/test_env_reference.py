@@ -150,6 +150,14 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
     assert rec["per_step_ceiling_share_all"] == [s / c for s, c in zip(step_all, ceil_all)]
     assert rec["ratio_to_per_step_ceiling_all"] == [e / s for e, s in zip(env_all, step_all)]
     assert rec["ratio_to_per_step_ceiling"] == statistics.median(rec["ratio_to_per_step_ceiling_all"])
+    # the third, the env's own physics call with the kinematics, names the path it timed
+    call_all = rec["physics_call_steps_per_s_all"]
+    assert len(call_all) == 3 and min(call_all) > 0
+    assert rec["physics_call_share_all"] == [p / c for p, c in zip(call_all, ceil_all)]
+    assert rec["ratio_to_physics_call_all"] == [e / p for e, p in zip(env_all, call_all)]
+    assert rec["ratio_to_physics_call"] == statistics.median(rec["ratio_to_physics_call_all"])
+    assert rec["env_physics"].startswith("native step_worlds" if fused_available() else "mujoco.rollout (")
+    assert all("physics_call_share" in r and "ratio_to_physics_call" in r for r in rec["scaling"])
     assert rec["env_steps_per_s"] == statistics.median(env_all)
     for prefix in ("collection", "student_collection"):
         coll_all = rec[f"{prefix}_steps_per_s_all"]

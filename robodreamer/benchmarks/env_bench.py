@@ -17,7 +17,12 @@ the **per-step ceiling**, steps the same worlds from the same start states with 
 controls but with one ``mujoco.rollout`` call per control step, as any env must (the
 ceiling rolls whole segments per call); ``per_step_ceiling_share`` is what that call pattern
 alone keeps of the ceiling, and ``ratio_to_per_step_ceiling`` (env / per-step ceiling) is the
-share our own code leaves (``docs/env_design.md``, "Session 14"). The parts are timed in
+share our own code leaves (``docs/env_design.md``, "Session 14"). A third, the **physics call**,
+steps them through the env's own physics call with the kinematics of the new states, as its
+``_step`` makes it (since session 15 the native ``step_worlds`` op, which beats a
+``mujoco.rollout`` call per step): ``physics_call_share`` of the ceiling, and
+``ratio_to_physics_call`` (env / it), the share the rest of our code (RSI, terms, TorchRL)
+leaves. The parts are timed in
 paired rounds (env, ceiling, teacher collection, student collection, then again), each ratio is
 taken within a round and the median over rounds is reported, so a slow spell of a shared machine
 moves both sides of a ratio instead of one. The record also holds
@@ -124,6 +129,27 @@ class _CeilingTimer:
             done += self.segment
         return self.n * done / elapsed
 
+    def time_physics_call(self, steps: int) -> float:
+        """The same worlds, start states and controls through the env's own physics call, as its
+        ``_step`` makes it: ``physics.step`` (native ``step_worlds`` or ``mujoco.rollout``) and the
+        kinematics of the new states (in that call, or ``_read_robot``). Env-steps/s; what the
+        env would reach with no other code per step."""
+        env, physics = self.env, self.env.physics
+        imu = env.fused.imu_offset if env.fused is not None else None
+        elapsed, done = 0.0, 0
+        while done < steps:
+            state, ctrl = self._start_states(), self._controls()
+            chunks = [np.ascontiguousarray(ctrl[:, k * self.dec:(k + 1) * self.dec]) for k in range(self.segment)]
+            physics.state[:] = state
+            for chunk in chunks:
+                t0 = time.perf_counter()
+                if physics.step(chunk, self.dec, imu_offset=imu) is None:
+                    env._read_robot()
+                elapsed += time.perf_counter() - t0
+            done += self.segment
+        env.reset()  # the env's worlds hold its own states again
+        return self.n * done / elapsed
+
     def close(self) -> None:
         self.runner.close()
 
@@ -196,6 +222,7 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
             ceil_t = _CeilingTimer(env_t.env, min(int(round(env_t.mean_episode_steps)), steps))
         row["ceiling"] = ceil_t.time(steps)
         row["per_step_ceiling"] = ceil_t.time_per_step(steps)
+        row["physics_call"] = ceil_t.time_physics_call(steps)
         for stage, timer in colls.items():
             row[stage] = timer.time(collection_batches)
         rows.append(row)
@@ -234,6 +261,14 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     rec["per_step_ceiling_share"] = median(rec["per_step_ceiling_share_all"])  # of the ceiling
     rec["ratio_to_per_step_ceiling_all"] = [e / s for e, s in zip(env_all, step_all)]
     rec["ratio_to_per_step_ceiling"] = median(rec["ratio_to_per_step_ceiling_all"])
+    # the third: the env's own physics call (native or rollout) with the kinematics; env / it is
+    # the share the rest of our code (RSI, terms, TorchRL) leaves
+    call_all = [r["physics_call"] for r in rows]
+    rec["physics_call_steps_per_s"], rec["physics_call_steps_per_s_all"] = median(call_all), call_all
+    rec["physics_call_share_all"] = [p / c for p, c in zip(call_all, ceil_all)]
+    rec["physics_call_share"] = median(rec["physics_call_share_all"])
+    rec["ratio_to_physics_call_all"] = [e / p for e, p in zip(env_all, call_all)]
+    rec["ratio_to_physics_call"] = median(rec["ratio_to_physics_call_all"])
     for stage in colls:
         prefix = "collection" if stage == "teacher" else "student_collection"
         coll_all = [r[stage] for r in rows]
@@ -280,6 +315,10 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
           f"{head['per_step_ceiling_share']:.2f} of the ceiling   {[round(r, 2) for r in head['per_step_ceiling_share_all']]}")
     print(f"  ratio env / per-step ceiling (our code's share)  : {head['ratio_to_per_step_ceiling']:10.2f}   "
           f"{[round(r, 2) for r in head['ratio_to_per_step_ceiling_all']]}")
+    print(f"  env's physics call + kinematics ({head['env_physics'].split(' (')[0]}): {head['physics_call_steps_per_s']:7.0f} "
+          f"env-steps/s, {head['physics_call_share']:.2f} of the ceiling   {[round(r, 2) for r in head['physics_call_share_all']]}")
+    print(f"  ratio env / that call (the rest of our code's share): {head['ratio_to_physics_call']:7.2f}   "
+          f"{[round(r, 2) for r in head['ratio_to_physics_call_all']]}")
     for prefix, what in (("collection", "teacher collection (env + window + Mamba actor)"),
                          ("student_collection", "student DAgger collection (+ frozen teacher)")):
         if f"{prefix}_ratio" in head:
@@ -291,10 +330,11 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
         rec["scaling"].append({k: v for k, v in row.items() if not k.endswith("_all") and "collection" not in k})
     if rec["scaling"]:
         print("  width | env steps/s | ceiling steps/s | ratio | per-step ceiling share | env / per-step ceiling |"
-              " us per env-step: env / ceiling / overhead")
+              " physics call share | env / physics call | us per env-step: env / ceiling / overhead")
         for r in rec["scaling"]:
             print(f"  {r['num_envs']:5d} | {r['env_steps_per_s']:11.0f} | {r['ceiling_steps_per_s']:15.0f} | {r['ratio']:5.2f} |"
                   f" {r['per_step_ceiling_share']:22.2f} | {r['ratio_to_per_step_ceiling']:22.2f} |"
+                  f" {r['physics_call_share']:18.2f} | {r['ratio_to_physics_call']:18.2f} |"
                   f" {r['env_us_per_env_step']:7.1f} / {r['ceiling_us_per_env_step']:7.1f} / {r['overhead_us_per_env_step']:7.1f}")
     rec["loadavg_before"], rec["loadavg_after"] = load_before, loadavg(1)
     print(f"  loadavg before/after: {load_before} / {rec['loadavg_after']}")
