@@ -44,14 +44,15 @@ def _random_params(n, rng):
                        torso_com_offset=rng.uniform(-0.05, 0.05, (n, 3)))
 
 
-@pytest.mark.parametrize("threads", [(1, 2), (2, 1), (3, 2)])
-def test_native_step_equals_rollout_bit_for_bit(model, threads):
+@pytest.mark.parametrize("n, threads", [(11, (1, 2)), (11, (2, 1)), (11, (3, 2)), (1, (4, 2))])
+def test_native_step_equals_rollout_bit_for_bit(model, n, threads):
     """Randomised worlds, per-substep and held targets, 12 control steps: identical states,
-    contact counts and divergence flags, whatever the thread counts of either side."""
+    contact counts and divergence flags, whatever the thread counts of either side (also more
+    threads than worlds)."""
     rng = np.random.default_rng(0)
-    n = 11
     native, plain = _pair(model, n, threads, _random_params(n, rng))
     qpos, qvel = _start(model, n, rng)
+    qpos[0, 2] = 0.3  # world 0 starts in the floor: contacts
     for b in (native, plain):
         b.set_state(np.arange(n), qpos, qvel)
     touched = 0
