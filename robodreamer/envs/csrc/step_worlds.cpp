@@ -41,6 +41,9 @@ enum Buf { QPOS, QVEL, CTRL, WARMSTART, SENSORDATA, WARNING, XPOS, XQUAT, CVEL, 
 //     (norm) in any substep. warning_stride: ints between mjData.warning[i].number entries.
 //   imu_offset: (3,) float32 to also return the RobotState of the new states, or None.
 // Returns [contact_count (N,) int64] + the eight RobotState tensors when imu_offset is given.
+// The sizes are checked against each other here; against the model (nstate = 1 + nq + nv,
+// nu, the sensor addresses) they are checked by the caller, MujocoBatch, which builds them
+// from it: this op is its internal step, not a public API.
 std::vector<Tensor> step_worlds(std::vector<int64_t> fns, std::vector<int64_t> models, int64_t kin_model,
                                 std::vector<int64_t> datas, std::vector<int64_t> bufs, Tensor state,
                                 const Tensor& targets_in, const Tensor& contact_adr_in, double contact_threshold,
