@@ -21,15 +21,6 @@ def model():
     return load_g1_model(G1ModelConfig(visuals=False))
 
 
-def _start(model, n, rng):
-    """Standing-ish G1 states with joint noise and random velocities; some worlds start in the
-    floor (contacts), some above it."""
-    qpos = np.tile(model.qpos0, (n, 1))
-    qpos[:, 2] = rng.uniform(0.3, 0.9, n)
-    qpos[:, 7:] += rng.normal(size=(n, model.nq - 7)) * 0.3
-    return qpos, rng.normal(size=(n, model.nv))
-
-
 def _pair(model, n, threads=(2, 2), params=None):
     batches = [MujocoBatch(model, n, num_threads=threads[0], native=True),
                MujocoBatch(model, n, num_threads=threads[1], native=False)]
@@ -51,7 +42,7 @@ def test_native_step_equals_rollout_bit_for_bit(model, n, threads):
     threads than worlds)."""
     rng = np.random.default_rng(0)
     native, plain = _pair(model, n, threads, _random_params(n, rng))
-    qpos, qvel = _start(model, n, rng)
+    qpos, qvel = F.random_start_states(model, n, rng)
     qpos[0, 2] = 0.3  # world 0 starts in the floor: contacts
     for b in (native, plain):
         b.set_state(np.arange(n), qpos, qvel)
@@ -76,7 +67,7 @@ def test_native_kinematics_equal_read_robot(model):
     n = 7
     native = MujocoBatch(model, n, num_threads=2, native=True)
     native.set_params(_random_params(n, rng))
-    qpos, qvel = _start(model, n, rng)
+    qpos, qvel = F.random_start_states(model, n, rng)
     native.set_state(np.arange(n), qpos, qvel)
     terms = F.FusedTerms(model, 0.02, np.array([0.04, -0.01, 0.2]), np.zeros(29), np.zeros((29, 2)))
     for _ in range(3):
@@ -93,7 +84,7 @@ def test_a_diverging_world_is_stopped_and_flagged_as_rollout_does(model):
     rng = np.random.default_rng(2)
     n = 4
     native, plain = _pair(model, n)
-    qpos, qvel = _start(model, n, rng)
+    qpos, qvel = F.random_start_states(model, n, rng)
     qvel[2] = np.nan
     qvel[1, 6:] = 1e9  # velocities that blow up the accelerations
     for b in (native, plain):
@@ -116,7 +107,7 @@ def test_model_edits_take_effect_at_the_next_step(model):
     heavy.opt.gravity[2] = -30.0
     for b in (native, plain):
         b._models[1] = heavy
-    qpos, qvel = _start(model, n, rng)
+    qpos, qvel = F.random_start_states(model, n, rng)
     for b in (native, plain):
         b.set_state(np.arange(n), qpos, qvel)
     targets = rng.normal(size=(n, model.nu)) * 0.3

@@ -110,24 +110,34 @@ class _CeilingTimer:
             done += self.segment
         return self.n * done / elapsed
 
-    def time_per_step(self, steps: int) -> float:
-        """The same worlds, start states and controls, but one ``mujoco.rollout`` call per control
-        step (``decimation`` substeps, ``skip_checks`` into preallocated buffers, as the env
-        calls it): the most an env that steps once per control step can keep. Env-steps/s."""
-        state_out = np.empty((self.n, self.dec, self.env.physics.state.shape[1]))
-        sens_out = np.empty((self.n, self.dec, self.env.model.nsensordata))
+    def _time_control_steps(self, steps: int, call) -> float:
+        """Segments from fresh start states (the env's worlds hold them after its reset) with the
+        ceiling's controls, ``call(state, chunk)`` once per control step on the (N, decimation, 29)
+        chunk; only the calls are timed. Env-steps/s."""
         elapsed, done = 0.0, 0
         while done < steps:
             state, ctrl = self._start_states(), self._controls()
             chunks = [np.ascontiguousarray(ctrl[:, k * self.dec:(k + 1) * self.dec]) for k in range(self.segment)]
             for chunk in chunks:
                 t0 = time.perf_counter()
-                self.runner.rollout(self.models, self.datas, state, chunk, nstep=self.dec, skip_checks=True,
-                                    state=state_out, sensordata=sens_out)
-                state[:] = state_out[:, -1]
+                call(state, chunk)
                 elapsed += time.perf_counter() - t0
             done += self.segment
         return self.n * done / elapsed
+
+    def time_per_step(self, steps: int) -> float:
+        """The same worlds, start states and controls, but one ``mujoco.rollout`` call per control
+        step (``decimation`` substeps, ``skip_checks`` into preallocated buffers, as the env
+        calls it): the most an env that steps once per control step can keep. Env-steps/s."""
+        state_out = np.empty((self.n, self.dec, self.env.physics.state.shape[1]))
+        sens_out = np.empty((self.n, self.dec, self.env.model.nsensordata))
+
+        def call(state, chunk):
+            self.runner.rollout(self.models, self.datas, state, chunk, nstep=self.dec, skip_checks=True,
+                                state=state_out, sensordata=sens_out)
+            state[:] = state_out[:, -1]
+
+        return self._time_control_steps(steps, call)
 
     def time_physics_call(self, steps: int) -> float:
         """The same worlds, start states and controls through the env's own physics call, as its
@@ -136,19 +146,14 @@ class _CeilingTimer:
         env would reach with no other code per step."""
         env, physics = self.env, self.env.physics
         imu = env.fused.imu_offset if env.fused is not None else None
-        elapsed, done = 0.0, 0
-        while done < steps:
-            state, ctrl = self._start_states(), self._controls()
-            chunks = [np.ascontiguousarray(ctrl[:, k * self.dec:(k + 1) * self.dec]) for k in range(self.segment)]
-            physics.state[:] = state
-            for chunk in chunks:
-                t0 = time.perf_counter()
-                if physics.step(chunk, self.dec, imu_offset=imu) is None:
-                    env._read_robot()
-                elapsed += time.perf_counter() - t0
-            done += self.segment
+
+        def call(state, chunk):  # the env's physics holds the start state after _start_states' reset
+            if physics.step(chunk, self.dec, imu_offset=imu) is None:
+                env._read_robot()
+
+        rate = self._time_control_steps(steps, call)
         env.reset()  # the env's worlds hold its own states again
-        return self.n * done / elapsed
+        return rate
 
     def close(self) -> None:
         self.runner.close()

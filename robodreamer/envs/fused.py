@@ -325,6 +325,16 @@ def _self_test(ops) -> None:
     _self_test_physics(ops, model, terms)
 
 
+def random_start_states(model, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos (n, 36), qvel (n, 35)): the G1 at ``qpos0`` with pelvis heights in [0.3, 0.9] m
+    (some worlds start in the floor: contacts), joint noise (0.3 rad) and random velocities;
+    for the physics self-test and the tests."""
+    qpos = np.tile(model.qpos0, (n, 1))
+    qpos[:, 2] = rng.uniform(0.3, 0.9, n)
+    qpos[:, 7:] += rng.normal(size=(n, model.nq - 7)) * 0.3
+    return qpos, rng.normal(size=(n, model.nv))
+
+
 def _self_test_physics(ops, model, terms: "FusedTerms") -> None:
     """The native physics step against ``mujoco.rollout`` (bit-identical states and contact counts
     over two control steps, two threads) and its kinematics against ``read_robot``."""
@@ -334,13 +344,9 @@ def _self_test_physics(ops, model, terms: "FusedTerms") -> None:
     n, nsub = 5, 4
     native = MujocoBatch(model, n, num_threads=2, _ops_override=ops)
     plain = MujocoBatch(model, n, num_threads=2, native=False)
-    qpos = np.tile(model.qpos0, (n, 1))
-    qpos[:, 2] = rng.uniform(0.3, 0.9, n)  # some worlds start in the floor, some above it
-    qpos[:, 7:] += rng.normal(size=(n, model.nq - 7)) * 0.3
-    qvel = rng.normal(size=(n, model.nv))
+    qpos, qvel = random_start_states(model, n, rng)
     for batch in (native, plain):
         batch.set_state(np.arange(n), qpos, qvel)
-    robot = None
     for _ in range(2):
         targets = rng.normal(size=(n, nsub, model.nu)) * 0.5
         robot = native.step(targets, nsub, imu_offset=terms.imu_offset)

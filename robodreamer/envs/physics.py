@@ -129,18 +129,16 @@ class MujocoBatch:
         self.contact_threshold = contact_threshold
 
         init_model_lookups(self, model, num_worlds)
+        from robodreamer.envs import fused  # the kernel's module (it imports this one only lazily)
+
         self._ops = _ops_override  # the kernel's load-time self-test passes its ops (the loader's lock is held)
         if self._ops is None and (native or native is None):
-            from robodreamer.envs import fused
-
             self._ops = fused.env_ops()
             if self._ops is None and native:
                 raise RuntimeError(f"native physics step unavailable: {fused.fused_status()}")
         if self._ops is not None:
-            from robodreamer.envs.fused import MUJOCO_FUNCTIONS, mujoco_function_addresses
-
-            fns = mujoco_function_addresses()
-            self._fns = [fns[name] for name in MUJOCO_FUNCTIONS]  # step_worlds's order
+            fns = fused.mujoco_function_addresses()
+            self._fns = [fns[name] for name in fused.MUJOCO_FUNCTIONS]  # step_worlds's order
             warning = self._datas[0].warning.number
             self._nwarning, self._warning_stride = warning.shape[0], warning.strides[0] // warning.itemsize
             self._bufs = [a.ctypes.data for d in self._datas for a in (
