@@ -285,6 +285,53 @@ def test_collector_dagger(real):
         col.shutdown()
 
 
+def test_dagger_collector_stores_the_windows_once():
+    """DaggerCollector's batches are a plain Collector's (same seeds, same values) without the
+    ("next", window) copies, which the root windows hold again; the "next" entries the loss and
+    the training log read stay, and the loss on both batches is the same."""
+    from robodreamer.collectors.storage import DaggerCollector
+
+    batches = {}
+    for cls in (Collector, DaggerCollector):
+        student, teacher = make_modules(real=True)
+        policy = make_dagger_policy(student, teacher, beta=0.5, seed=0)
+        col = cls(make_env(), policy, frames_per_batch=2 * 20, total_frames=-1, auto_register_policy_transforms=False)
+        try:
+            it = iter(col)
+            batches[cls] = [next(it) for _ in range(2)]
+        finally:
+            col.shutdown()
+    windows = [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK, keys.TEACHER_WINDOW,
+               keys.TEACHER_WINDOW_VALID, TEACHER_ACTION_WINDOW, TEACHER_ACTION_WINDOW_VALID]
+    loss = DistillationLoss(student)
+    for full, compact in zip(batches[Collector], batches[DaggerCollector]):
+        stored = set(compact.keys(True, True))
+        assert set(full.keys(True, True)) - stored == {("next", k) for k in windows}
+        for key in stored:
+            assert torch.equal(compact[key], full[key]), key
+        for key in ("next", keys.TEACHER_OBS), ("next", keys.DONE), ("next", keys.REWARD), ("next", keys.METRICS, "mpkpe"):
+            assert key in stored
+        # the dropped copies: ("next", w) at t is the root w at t + 1 wherever t did not end an
+        # episode; the label window's is the root one of the same step (the relabel advanced it)
+        going_on = ~full["next", keys.DONE][:, :-1, 0]
+        assert going_on.any() and not going_on.all()
+        for w in windows[:5]:
+            assert torch.equal(full["next", w][:, :-1][going_on], full[w][:, 1:][going_on]), w
+        for w in windows[5:]:
+            assert torch.equal(full["next", w], full[w]), w
+        with torch.no_grad():
+            torch.testing.assert_close(loss(compact.reshape(-1)), loss(full.reshape(-1)), rtol=0, atol=0)
+
+
+def test_make_collector_checks_the_collector_class():
+    from robodreamer.collectors.distributed import make_collector
+    from robodreamer.training.config import preset
+
+    cfg = preset("student", "smoke", wandb="disabled")
+    with pytest.raises(TypeError, match="subclass of torchrl.collectors.Collector"):
+        make_collector(cfg, None, None, collector_class=dict)
+
+
 @pytest.mark.slow
 def test_multisync_collector_dagger():
     student, teacher = make_modules()

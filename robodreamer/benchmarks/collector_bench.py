@@ -47,6 +47,7 @@ def _student_env(cfg):
 def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, workers: int, clip: str, repeats: int) -> dict:
     """Start-up seconds and env-steps/s of ``repeats`` timed windows for one collector mode."""
     from robodreamer.collectors.distributed import make_collector
+    from robodreamer.collectors.storage import DaggerCollector
     from robodreamer.modules import make_policy_module
     from robodreamer.training.config import preset
     from robodreamer.training.student import make_student_policy
@@ -63,7 +64,7 @@ def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, wor
     if one_thread:
         torch.set_num_threads(1)
     t0 = time.perf_counter()
-    collector, env = make_collector(cfg, _student_env, policy)
+    collector, env = make_collector(cfg, _student_env, policy, collector_class=DaggerCollector)
     frames_target = batches * num_envs * steps
     rates: list[float] = []
     try:

@@ -176,17 +176,21 @@ class _CollectionTimer:
 
         torch.manual_seed(seed)
         tcfg = preset("teacher", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
+        collector_class = None  # torchrl's Collector
         if stage == "teacher":
             cfg, make_env = tcfg, make_teacher_env
             policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
         else:
+            from robodreamer.collectors.storage import DaggerCollector
             from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
+
+            collector_class = DaggerCollector
 
             cfg = preset("student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
             make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
             teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)
             policy = make_dagger_collection_policy(make_student_policy(cfg), teacher, beta=cfg.beta0)
-        self.collector, self.env = make_collector(cfg, make_env, policy, env=make_env(cfg))
+        self.collector, self.env = make_collector(cfg, make_env, policy, env=make_env(cfg), collector_class=collector_class)
         self.threads = cfg.collect_threads  # the torch intra-op threads the training loop collects with
         self._it = iter(self.collector)
         self._next()  # warm-up (first forward passes, kernel self-test)

@@ -87,12 +87,16 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
     torch.set_num_threads(1)
     common = dict(clip=clip or DEFAULT_CLIP, collector="single", wandb="disabled", num_threads=1)
     tcfg = preset("teacher", "cpu", **common)
+    collector_class = None  # torchrl's Collector
     if stage == "teacher":
         cfg, make_env = tcfg, make_teacher_env
         policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
         acting, label = policy, None
     else:
+        from robodreamer.collectors.storage import DaggerCollector
         from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
+
+        collector_class = DaggerCollector
 
         cfg = preset("student", "cpu", **common)
         make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
@@ -129,7 +133,7 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
     timers.wrap(acting, "forward", "policy")
     if label is not None:
         timers.wrap(label, "forward", "teacher_label")
-    collector, env = make_collector(cfg, make_env, policy, env=env)
+    collector, env = make_collector(cfg, make_env, policy, env=env, collector_class=collector_class)
     it = iter(collector)
     next(it), next(it)  # warm-up: first forward passes, kernel self-test, allocator
     timers.clear()

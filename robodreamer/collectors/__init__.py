@@ -6,6 +6,9 @@
   distillation), :func:`make_dagger_transforms`, :class:`BetaSchedule`.
 - ``robodreamer.collectors.distributed``: :func:`make_collector` (the stage configs'
   ``collector`` = single / multisync / multiasync / ray, with weight sync), :func:`init_ray`.
+- ``robodreamer.collectors.storage``: :class:`CompactCollector` (a ``Collector`` whose batches
+  leave out named ``("next", ...)`` copies) and :class:`DaggerCollector` (the student's: its
+  windows stored once, at the root).
 """
 
 from robodreamer.collectors.dagger import (

@@ -110,7 +110,7 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, **kwargs) 
     return True
 
 
-def make_collector(cfg, make_env: Callable, policy, *, env=None):
+def make_collector(cfg, make_env: Callable, policy, *, env=None, collector_class=None):
     """The collector ``cfg.collector`` selects; ``make_env(cfg)`` builds one env of ``cfg.num_envs`` worlds.
 
     Args:
@@ -120,6 +120,10 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None):
         policy: the collector policy (a module; workers get a copy and receive its weights
             through ``update_policy_weights_()``).
         env: for ``"single"``, an env already built by the caller (else ``make_env(cfg)``).
+        collector_class: the ``torchrl.collectors.Collector`` subclass that collects in this
+            process (``"single"``) or in each worker (the others); default ``Collector``. The
+            student passes :class:`robodreamer.collectors.storage.DaggerCollector`, whose batches
+            leave out the ``"next"`` copies of its windows.
 
     Returns:
         ``(collector, env)``: ``env`` is the in-process env of ``"single"`` (the caller closes
@@ -129,10 +133,13 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None):
 
     epw = envs_per_worker(cfg)
     steps = cfg.steps_per_env
+    worker_class = Collector if collector_class is None else collector_class
+    if not (isinstance(worker_class, type) and issubclass(worker_class, Collector)):
+        raise TypeError(f"collector_class must be a subclass of torchrl.collectors.Collector, got {worker_class!r}")
     if cfg.collector == "single":
         env = make_env(cfg) if env is None else env
-        return Collector(env, policy, frames_per_batch=cfg.num_envs * steps, total_frames=-1,
-                         auto_register_policy_transforms=False), env
+        return worker_class(env, policy, frames_per_batch=cfg.num_envs * steps, total_frames=-1,
+                            auto_register_policy_transforms=False), env
     if env is not None:
         env.close()
     factories = [WorkerEnvFactory(make_env, cfg, i) for i in range(cfg.num_workers)]
@@ -143,7 +150,7 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None):
         frames = cfg.num_envs * steps if cfg.collector == "multisync" else epw * steps
         collector = cls(
             factories, policy, frames_per_batch=frames, total_frames=-1,
-            auto_register_policy_transforms=False,
+            auto_register_policy_transforms=False, collector_class=worker_class,
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             num_threads=torch.get_num_threads(),  # this process keeps its threads for the update
         )
@@ -167,7 +174,7 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None):
     # `collected_frames < total_frames` and so stop at once: pass a frame count never reached
     collector = RayCollector(
         factories, policy, frames_per_batch=cfg.num_envs * steps, total_frames=sys.maxsize, sync=True,
-        collector_class=Collector, collector_kwargs={"auto_register_policy_transforms": False},
+        collector_class=worker_class, collector_kwargs={"auto_register_policy_transforms": False},
         remote_configs={"num_cpus": cpus}, num_collectors=cfg.num_workers,
     )
     collector.update_policy_weights_()  # connect the weight sync before the first batch

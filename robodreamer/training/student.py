@@ -115,6 +115,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     side by side as ``student_masked`` and ``student_unmasked``)."""
     from robodreamer.collectors import BetaSchedule
     from robodreamer.collectors.distributed import make_collector
+    from robodreamer.collectors.storage import DaggerCollector
     from robodreamer.modules import make_policy_module
     from robodreamer.objectives import DistillationLoss, minibatch_update
     from robodreamer.training.teacher import PolicyAverage, load_teacher, make_adam
@@ -149,7 +150,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         modules["policy_average"] = average.average
     deployed = student if average is None else average.average  # what student.pt holds
     relabel.beta = beta.value(start_it)
-    collector, env = make_collector(cfg, make_env, policy, env=env)
+    collector, env = make_collector(cfg, make_env, policy, env=env, collector_class=DaggerCollector)
     logger = RunLogger(run_dir, name, cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"),
                        start_step=start_it)
