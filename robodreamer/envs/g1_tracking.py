@@ -201,6 +201,9 @@ class G1TrackingEnv(EnvBase):
         on_cpu = torch.device(cfg.device).type == "cpu" and torch.device(getattr(self.motion, "device", "cpu")).type == "cpu"
         if cfg.fused_terms and on_cpu and fused_available():
             self.fused = FusedTerms(self.model, cfg.step_dt, self._imu_offset, self.default_joint_pos, self.soft_limits)
+        self._term_names = tuple(cfg.rewards.weights())  # the columns of _score's terms, the reward_terms keys
+        if self.fused is not None and tuple(self.fused.term_names) != self._term_names:
+            raise RuntimeError(f"fused kernel reward terms {self.fused.term_names} != config terms {self._term_names}")
 
         # per-env state
         self.clip_ids = torch.zeros(N, dtype=torch.long)
@@ -383,9 +386,10 @@ class G1TrackingEnv(EnvBase):
             obs = self._observe(rows, ids)
             out = TensorDict({k: torch.zeros((N,) + v.shape[1:]) for k, v in obs.items()}, batch_size=[N])
             out[ids] = obs
-        zeros = torch.zeros(N, 1)
-        out.set(keys.METRICS, TensorDict({k: zeros.clone() for k in ENV_METRICS}, batch_size=[N]))
-        out.set(keys.REWARD_TERMS, TensorDict({k: zeros.clone() for k in self.cfg.rewards.weights()}, batch_size=[N]))
+        # metrics and reward terms are 0 after a reset: one (N, 1) column view of one zero tensor each
+        cols = torch.zeros(N, len(ENV_METRICS) + len(self._term_names)).split(1, dim=1)
+        out.set(keys.METRICS, TensorDict(dict(zip(ENV_METRICS, cols)), batch_size=[N]))
+        out.set(keys.REWARD_TERMS, TensorDict(dict(zip(self._term_names, cols[len(ENV_METRICS):])), batch_size=[N]))
         false = torch.zeros(N, 1, dtype=torch.bool)
         out.update({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})
         return out
@@ -452,9 +456,9 @@ class G1TrackingEnv(EnvBase):
         contacts = torch.from_numpy(self.physics.contact_count.copy())
         terms, reward, fails, metrics = self._score(robot, action, contacts)
         terminated = fails.any(-1) & ~diverged
-        metrics["diverged"] = diverged.float()
-        for i, name in enumerate(TERMINATION_TERMS):  # which failure term ended the episode (several may fire at once)
-            metrics[f"fail_{name}"] = (fails[:, i] & terminated).float()
+        # ENV_METRICS order: the tracking metrics, diverged, then which failure term ended the
+        # episode (several may fire at once)
+        metrics = torch.cat((metrics, diverged[:, None].float(), (fails & terminated[:, None]).float()), dim=1)
         reward = torch.where(diverged, torch.zeros_like(reward), reward)
 
         self.episode_steps += 1
@@ -479,25 +483,27 @@ class G1TrackingEnv(EnvBase):
         out.set(keys.TERMINATED, terminated[:, None])
         out.set(keys.TRUNCATED, truncated[:, None])
         out.set(keys.DONE, (terminated | truncated)[:, None])
-        out.set(keys.METRICS, TensorDict({k: v[:, None] for k, v in metrics.items()}, batch_size=[N]))
-        out.set(keys.REWARD_TERMS, TensorDict({k: v[:, None] for k, v in terms.items()}, batch_size=[N]))
+        # one (N, 1) column view per entry (split: one op for all of them)
+        out.set(keys.METRICS, TensorDict(dict(zip(ENV_METRICS, metrics.split(1, dim=1))), batch_size=[N]))
+        out.set(keys.REWARD_TERMS, TensorDict(dict(zip(self._term_names, terms.split(1, dim=1))), batch_size=[N]))
         return out
 
     def _score(self, robot: RobotState, action: torch.Tensor, contacts: torch.Tensor):
-        """Reward terms (name -> (N,)), reward (N,), failure flags (N, 3) bool in
-        ``TERMINATION_TERMS`` order and tracking metrics (name -> (N,)) of ``robot`` against the
-        current frames: the fused kernel or the PyTorch terms."""
+        """Reward terms (N, len(cfg.rewards.weights())) in that order, reward (N,), failure
+        flags (N, 3) bool in ``TERMINATION_TERMS`` order and tracking metrics (N, 8) in
+        ``METRIC_NAMES`` order of ``robot`` against the current frames: the fused kernel or the
+        PyTorch terms."""
         if self.fused is None:
             ref = self._reference(robot)
             terms = compute_rewards(self.cfg.rewards, robot, ref, action, self.last_action, self.soft_limits, contacts)
             reward = total_reward(self.cfg.rewards, terms, self.cfg.step_dt)
             fails = torch.stack(list(compute_terminations(self.cfg.terminations, robot, ref).values()), -1)
-            return terms, reward, fails, tracking_metrics(robot, ref)
+            metrics = tracking_metrics(robot, ref)
+            return (torch.stack([terms[k] for k in self._term_names], 1), reward, fails,
+                    torch.stack([metrics[k] for k in METRIC_NAMES], 1))
         frames = self.motion.get_frames(self.clip_ids, self.frames)
-        t, reward, fails, m = self.fused.score(robot, frames, action, self.last_action, contacts, self.cfg.rewards,
-                                               self.cfg.terminations)
-        terms = {name: t[:, i] for i, name in enumerate(self.fused.term_names)}
-        return terms, reward, fails, {name: m[:, i] for i, name in enumerate(METRIC_NAMES)}
+        return self.fused.score(robot, frames, action, self.last_action, contacts, self.cfg.rewards,
+                                self.cfg.terminations)
 
     def _apply_pushes(self) -> None:
         p = self.cfg.events.push
