@@ -5,11 +5,11 @@ A TorchRL collector stores every step's whole carrier: the root entries (what th
 read) and the ``"next"`` entries (what the env returned). An entry the env carries from step
 to step, such as a history window, is then stored twice: ``("next", window)`` at step t is the
 root ``window`` at step t + 1 (unless the episode ended at t), and the DAgger label window's
-``"next"`` entry is the root one of the same step. For the student's DAgger batches the windows are most of
-the bytes: at 64 envs x 24 steps (the CPU preset), 156 MB per batch with both copies against 84 MB without
-the ``"next"`` one. The distillation loss reads only the root windows (and
-``("next", "teacher_obs")``), so the student's collector, :class:`DaggerCollector`, does not
-store the ``"next"`` copies.
+``"next"`` entry is the root one of the same step. For the student's DAgger batches the
+windows are most of the bytes: at 64 envs x 24 steps (the CPU preset), 156 MB per batch with
+both copies against 84 MB without the ``"next"`` ones. The distillation loss reads only the
+root windows (and ``("next", "teacher_obs")``), so the student's collector,
+:class:`DaggerCollector`, does not store the ``"next"`` copies.
 
 This is TorchRL's own ``compact_obs`` mechanism (the collector excludes the keys from each
 step's stored snapshot and from its preallocated batch; the env, the transforms and the
