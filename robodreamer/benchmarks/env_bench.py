@@ -185,7 +185,6 @@ class _CollectionTimer:
             from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
 
             collector_class = DaggerCollector
-
             cfg = preset("student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
             make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
             teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)

@@ -97,7 +97,6 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
         from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
 
         collector_class = DaggerCollector
-
         cfg = preset("student", "cpu", **common)
         make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
         teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)

@@ -386,10 +386,8 @@ class G1TrackingEnv(EnvBase):
             obs = self._observe(rows, ids)
             out = TensorDict({k: torch.zeros((N,) + v.shape[1:]) for k, v in obs.items()}, batch_size=[N])
             out[ids] = obs
-        # metrics and reward terms are 0 after a reset: one (N, 1) column view of one zero tensor each
-        cols = torch.zeros(N, len(ENV_METRICS) + len(self._term_names)).split(1, dim=1)
-        out.set(keys.METRICS, TensorDict(dict(zip(ENV_METRICS, cols)), batch_size=[N]))
-        out.set(keys.REWARD_TERMS, TensorDict(dict(zip(self._term_names, cols[len(ENV_METRICS):])), batch_size=[N]))
+        zeros = torch.zeros(N, len(ENV_METRICS) + len(self._term_names))  # metrics and reward terms are 0 after a reset
+        self._set_columns(out, zeros[:, :len(ENV_METRICS)], zeros[:, len(ENV_METRICS):])
         false = torch.zeros(N, 1, dtype=torch.bool)
         out.update({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})
         return out
@@ -483,10 +481,15 @@ class G1TrackingEnv(EnvBase):
         out.set(keys.TERMINATED, terminated[:, None])
         out.set(keys.TRUNCATED, truncated[:, None])
         out.set(keys.DONE, (terminated | truncated)[:, None])
-        # one (N, 1) column view per entry (split: one op for all of them)
+        self._set_columns(out, metrics, terms)
+        return out
+
+    def _set_columns(self, out: TensorDict, metrics: torch.Tensor, terms: torch.Tensor) -> None:
+        """Write metrics (N, len(ENV_METRICS)) and reward terms (N, len(cfg.rewards.weights()))
+        into ``out`` as one (N, 1) column view per entry (one split each, no copies)."""
+        N = metrics.shape[0]
         out.set(keys.METRICS, TensorDict(dict(zip(ENV_METRICS, metrics.split(1, dim=1))), batch_size=[N]))
         out.set(keys.REWARD_TERMS, TensorDict(dict(zip(self._term_names, terms.split(1, dim=1))), batch_size=[N]))
-        return out
 
     def _score(self, robot: RobotState, action: torch.Tensor, contacts: torch.Tensor):
         """Reward terms (N, len(cfg.rewards.weights())) in that order, reward (N,), failure
