@@ -309,7 +309,7 @@ def test_dagger_collector_stores_the_windows_once():
         assert set(full.keys(True, True)) - stored == {("next", k) for k in windows}
         for key in stored:
             assert torch.equal(compact[key], full[key]), key
-        for key in ("next", keys.TEACHER_OBS), ("next", keys.DONE), ("next", keys.REWARD), ("next", keys.METRICS, "mpkpe"):
+        for key in ("next", keys.TEACHER_OBS), ("next", keys.DONE), ("next", keys.REWARD), ("next", keys.METRICS):
             assert key in stored
         # the dropped copies: ("next", w) at t is the root w at t + 1 wherever t did not end an
         # episode; the label window's is the root one of the same step (the relabel advanced it)

@@ -12,7 +12,8 @@ from torchrl.envs import check_env_specs
 
 from robodreamer import keys
 from robodreamer.assets import g1_constants as C
-from robodreamer.envs import G1TrackingConfig, G1TrackingEnv, policy_noise_scale
+from robodreamer.envs import (ENV_METRICS, REWARD_TERM_NAMES, G1TrackingConfig, G1TrackingEnv, metric_columns, policy_noise_scale,
+                              reward_term_columns)
 from robodreamer.envs.mdp import observations as O
 from robodreamer.envs.mdp import rewards as R
 from robodreamer.envs.mdp.metrics import tracking_metrics
@@ -43,12 +44,34 @@ def test_output_keys_and_shapes(env):
     assert td[keys.PRIVILEGED_OBS].shape == (4, 286)
     assert td[keys.TEACHER_OBS].shape == (4, 440)
     td = env.rand_step(td)
+    assert td["next", keys.METRICS].shape == (4, len(ENV_METRICS))
+    assert td["next", keys.REWARD_TERMS].shape == (4, len(REWARD_TERM_NAMES))
+    metrics = metric_columns(td["next"])
+    assert tuple(metrics) == ENV_METRICS
     for name in ("mpkpe", "mpjpe", "vel", "yaw_vel", "diverged"):
-        assert td["next", keys.METRICS, name].shape == (4, 1)
+        assert metrics[name].shape == (4, 1)
+        assert torch.equal(metrics[name], td["next", keys.METRICS][:, ENV_METRICS.index(name), None])
     assert td["next", keys.REWARD].shape == (4, 1)
     # teacher_obs = clean policy obs ++ privileged obs (no noise configured here)
     nxt = td["next"]
     torch.testing.assert_close(nxt[keys.TEACHER_OBS], torch.cat((nxt[keys.POLICY_OBS], nxt[keys.PRIVILEGED_OBS]), -1))
+
+
+def test_metric_and_reward_columns_name_the_tables_and_reject_other_inputs():
+    from tensordict import TensorDict
+
+    table = torch.arange(2 * len(ENV_METRICS), dtype=torch.float32).reshape(2, len(ENV_METRICS))
+    td = TensorDict({keys.METRICS: table, keys.REWARD_TERMS: torch.zeros(2, len(REWARD_TERM_NAMES))}, batch_size=[2])
+    cols = metric_columns(td)
+    assert cols["mpkpe"].tolist() == [[0.0], [float(len(ENV_METRICS))]]
+    assert cols["fail_anchor_ori"].tolist() == table[:, ENV_METRICS.index("fail_anchor_ori"), None].tolist()
+    cols["vel"].fill_(-1.0)  # views, not copies
+    assert (table[:, ENV_METRICS.index("vel")] == -1).all()
+    assert tuple(reward_term_columns(td)) == REWARD_TERM_NAMES
+    with pytest.raises(KeyError, match="batch\\['next'\\]"):
+        metric_columns(TensorDict({}, batch_size=[2]))
+    with pytest.raises(ValueError, match="12 columns"):
+        metric_columns(TensorDict({keys.METRICS: torch.zeros(2, 3)}, batch_size=[2]))
 
 
 def test_perfect_tracking_gives_unit_rewards_and_zero_errors(env):
@@ -149,9 +172,9 @@ def test_forced_self_contact_is_counted_and_penalised(env):
     env.physics.qpos[0, 7 + C.JOINT_NAMES.index("right_hip_roll_joint")] = 0.5
     env.mark_state_edited()
     nxt = env.step(td.set("action", torch.zeros(4, 29)))["next"]
-    count = nxt[keys.REWARD_TERMS, "undesired_contacts"].squeeze(-1)
+    count = reward_term_columns(nxt)["undesired_contacts"].squeeze(-1)
     assert count[0] >= 2 and torch.all(count[1:] == 0), count
-    terms = {k: nxt[keys.REWARD_TERMS, k].squeeze(-1) for k in env.cfg.rewards.weights()}
+    terms = {k: v.squeeze(-1) for k, v in reward_term_columns(nxt).items()}
     no_contact = dict(terms, undesired_contacts=torch.zeros(4))
     penalty = R.total_reward(env.cfg.rewards, terms, env.cfg.step_dt) - R.total_reward(env.cfg.rewards, no_contact, env.cfg.step_dt)
     torch.testing.assert_close(penalty, env.cfg.rewards.undesired_contacts_weight * env.cfg.step_dt * count)
@@ -170,7 +193,8 @@ def test_total_reward_is_weighted_sum_times_dt():
 def test_env_reward_matches_reported_terms(env):
     td = env.rand_step(env.reset())
     nxt = td["next"]
-    terms = {k: nxt[keys.REWARD_TERMS, k].squeeze(-1) for k in env.cfg.rewards.weights()}
+    terms = {k: v.squeeze(-1) for k, v in reward_term_columns(nxt).items()}
+    assert tuple(terms) == tuple(env.cfg.rewards.weights())
     torch.testing.assert_close(nxt[keys.REWARD].squeeze(-1), R.total_reward(env.cfg.rewards, terms, env.cfg.step_dt))
 
 
@@ -227,14 +251,14 @@ def test_forced_fall_triggers_anchor_terminations(env):
     assert td["next", keys.TERMINATED].all()
     assert not td["next", keys.TRUNCATED].any()
     # the fall is attributed to the terms that fired: the pelvis is 0.6 m low and the torso lies flat
-    m = td["next", keys.METRICS]
+    m = metric_columns(td["next"])
     assert (m["fail_anchor_pos"] == 1).all() and (m["fail_anchor_ori"] == 1).all()
     # a step on which nothing ends reports no failure term
     td = env.reset()
     env.set_robot_to_reference()
     td = env.step(td.set("action", torch.zeros(4, 29)))
     assert not td["next", keys.DONE].any()
-    assert all((m == 0).all() for k, m in td["next", keys.METRICS].items() if k.startswith("fail_"))
+    assert all((m == 0).all() for k, m in metric_columns(td["next"]).items() if k.startswith("fail_"))
 
 
 def test_partial_reset_leaves_other_envs_untouched():
@@ -262,7 +286,7 @@ def test_divergence_resets_only_that_env_and_is_counted():
     env.physics.qvel[1] = np.nan
     td = env.step(td.set("action", torch.zeros(3, 29)))
     nxt = td["next"]
-    assert nxt[keys.METRICS, "diverged"].squeeze(-1).tolist() == [0.0, 1.0, 0.0]
+    assert metric_columns(nxt)["diverged"].squeeze(-1).tolist() == [0.0, 1.0, 0.0]
     assert nxt[keys.TRUNCATED].squeeze(-1).tolist() == [False, True, False]
     assert nxt[keys.REWARD][1].item() == 0.0
     assert torch.isfinite(nxt[keys.POLICY_OBS]).all() and torch.isfinite(nxt[keys.PRIVILEGED_OBS]).all()
@@ -270,7 +294,7 @@ def test_divergence_resets_only_that_env_and_is_counted():
     assert np.isfinite(env.physics.qvel[1]).all()
     # a NaN action is treated the same way instead of poisoning the simulator
     td = env.step(nxt.clone().set("action", torch.full((3, 29), math.nan)))
-    assert td["next", keys.METRICS, "diverged"].squeeze(-1).tolist() == [1.0, 1.0, 1.0]
+    assert metric_columns(td["next"])["diverged"].squeeze(-1).tolist() == [1.0, 1.0, 1.0]
     assert env.num_diverged == 4
     env.close()
 
@@ -398,6 +422,28 @@ def test_domain_randomisation_gives_each_world_its_parameters():
     nominal._sample_world_params()
     assert nominal.physics._models[0] is nominal.model and torch.all(nominal.encoder_bias == 0)
     nominal.close()
+
+
+def test_reset_noise_draws_equal_one_draw_per_component():
+    """The RSI and push samplers draw all components in one call; the values must be exactly
+    those of one U(-a, a) draw per component, in order (the env's reference rollout relies on it)."""
+    from robodreamer.envs.mdp import events as ev
+
+    cfg = ev.ResetNoiseConfig()
+    for n in (1, 5, 64):
+        g = torch.Generator().manual_seed(11)
+        dp, dq = ev.sample_root_pose_noise(cfg, n, g)
+        dv, dw = ev.sample_root_velocity(cfg.lin_vel_xy, cfg.lin_vel_z, cfg.ang_vel_xy, cfg.ang_vel_z, n, g)
+        after = torch.rand(3, generator=g)
+        g = torch.Generator().manual_seed(11)
+        one = [ev._uniform((-a, a), (n,), g) for a in (cfg.pos_xy, cfg.pos_xy, cfg.pos_z, cfg.roll_pitch, cfg.roll_pitch,
+                                                       cfg.yaw, cfg.lin_vel_xy, cfg.lin_vel_xy, cfg.lin_vel_z,
+                                                       cfg.ang_vel_xy, cfg.ang_vel_xy, cfg.ang_vel_z)]
+        assert torch.equal(dp, torch.stack(one[:3], -1))
+        assert torch.equal(dq, quat_from_euler_xyz(*one[3:6]))
+        assert torch.equal(dv, torch.stack(one[6:9], -1)) and torch.equal(dw, torch.stack(one[9:], -1))
+        assert torch.equal(after, torch.rand(3, generator=g))  # the generator advanced by exactly 12 n draws
+        assert dp[:, :2].abs().max() <= cfg.pos_xy and dp[:, 2].abs().max() <= cfg.pos_z and dw[:, 2].abs().max() <= cfg.ang_vel_z
 
 
 def test_push_changes_root_velocity_on_schedule():

@@ -32,7 +32,7 @@ NUM_ENVS, STEPS, NUM_PROJECTIONS = 8, 50, 16
 
 
 def _rollout(fused: bool = False) -> dict[str, np.ndarray]:
-    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv, metric_columns, reward_term_columns
 
     cfg = G1TrackingConfig(num_envs=NUM_ENVS, seed=3, observation_noise=True, num_threads=1, fused_terms=fused)
     cfg.events.domain_randomization.restitution = (0.0, 0.5)  # the range the reference was recorded with
@@ -52,8 +52,8 @@ def _rollout(fused: bool = False) -> dict[str, np.ndarray]:
         "done": nxt[keys.DONE][..., 0].float(),
         "terminated": nxt[keys.TERMINATED][..., 0].float(),
     }
-    for group in (keys.REWARD_TERMS, keys.METRICS):
-        for name, value in nxt[group].items():
+    for group, columns in ((keys.REWARD_TERMS, reward_term_columns(nxt)), (keys.METRICS, metric_columns(nxt))):
+        for name, value in columns.items():
             out[f"{group}/{name}"] = value[..., 0]
     rng = np.random.default_rng(0)
     for name in (keys.POLICY_OBS, keys.PRIVILEGED_OBS):

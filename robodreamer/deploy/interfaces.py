@@ -316,10 +316,11 @@ class MujocoRobot(RobotInterface):
     # -------------------------------------------------------------- helpers
     def _state_from(self, td, fresh: bool, terminated: bool, truncated: bool) -> RobotState:
         from robodreamer import keys
+        from robodreamer.envs import metric_columns
 
         metrics = {}
         if keys.METRICS in td.keys():
-            metrics = {k: float(v.reshape(-1)[0]) for k, v in td.get(keys.METRICS).items()}
+            metrics = {k: float(v.reshape(-1)[0]) for k, v in metric_columns(td).items()}
         if not fresh:
             return RobotState(timestamp=self.timestamp, step=self._step, fresh=False, metrics=metrics,
                               terminated=terminated, truncated=truncated)

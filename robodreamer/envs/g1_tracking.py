@@ -13,12 +13,17 @@ One env instance holds N MuJoCo worlds (batch size ``(num_envs,)``). Per control
 
 Output keys (see ``robodreamer.keys``): ``"policy"`` (N,154), ``"privileged"`` (N,286),
 ``"teacher_obs"`` (N,440, optional), ``"reward"`` (N,1), ``"done"``/``"terminated"``/
-``"truncated"`` (N,1), ``("reward_terms", name)`` and ``("metrics", name)`` (N,1).
+``"truncated"`` (N,1), ``"reward_terms"`` (N,9): the unweighted reward terms, columns
+``REWARD_TERM_NAMES``, and ``"metrics"`` (N,12): the per-step metrics, columns
+``ENV_METRICS``. :func:`metric_columns` and :func:`reward_term_columns` name the columns:
+``metric_columns(td["next"])["mpkpe"]`` is the (N,1) E_mpkpe of the step. (One tensor per
+table rather than one key per column: TorchRL's step, reset-merge and collector code cost
+per leaf, ``docs/env_design.md``, "Session 17".)
 
 A world whose simulation diverges (NaN/inf, exploding velocities, MuJoCo's bad-qacc
-warning) is re-initialised on the spot, its episode is truncated and
-``("metrics", "diverged")`` is 1 for that step; the run never crashes. ``("metrics",
-"fail_<term>")`` is 1 on the step where that termination term ended the episode.
+warning) is re-initialised on the spot, its episode is truncated and its ``diverged``
+metric is 1 for that step; the run never crashes. The metric ``fail_<term>`` is 1 on the
+step where that termination term ended the episode.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from robodreamer.assets import g1_constants as C
 from robodreamer.envs.mdp import events as ev
 from robodreamer.envs.mdp import observations as obs_terms
 from robodreamer.envs.mdp.metrics import METRIC_NAMES, tracking_metrics
-from robodreamer.envs.mdp.rewards import RewardConfig, compute_rewards, total_reward
+from robodreamer.envs.mdp.rewards import REWARD_TERM_NAMES, RewardConfig, compute_rewards, total_reward
 from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
 from robodreamer.envs.mdp.state import RobotState, make_reference
 from robodreamer.envs.mdp.terminations import TERMINATION_TERMS, TerminationConfig, compute_terminations
@@ -48,9 +53,31 @@ from robodreamer.utils.quat import quat_apply_inverse, quat_mul
 from robodreamer.utils.threads import with_cfg_torch_threads
 
 
-#: Every ``("metrics", name)`` entry: the tracking metrics, ``diverged`` and, per failure term,
-#: ``fail_<term>`` (1 on the step where that term ended the episode).
+#: The columns of the env's ``"metrics"`` output: the tracking metrics, ``diverged`` and, per
+#: failure term, ``fail_<term>`` (1 on the step where that term ended the episode).
 ENV_METRICS = (*METRIC_NAMES, "diverged", *(f"fail_{t}" for t in TERMINATION_TERMS))
+
+
+def metric_columns(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    """The env's metrics of ``td`` (an env output, e.g. ``batch["next"]``) by name: views of
+    shape (..., 1) into ``td["metrics"]`` (..., 12), in ``ENV_METRICS`` order."""
+    return _columns(td, keys.METRICS, ENV_METRICS)
+
+
+def reward_term_columns(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    """The env's unweighted reward terms of ``td`` by name: views of shape (..., 1) into
+    ``td["reward_terms"]`` (..., 9), in ``REWARD_TERM_NAMES`` order."""
+    return _columns(td, keys.REWARD_TERMS, REWARD_TERM_NAMES)
+
+
+def _columns(td: TensorDictBase, key: str, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    table = td.get(key, None)
+    if table is None:
+        raise KeyError(f"{key!r} is not in this TensorDict (keys: {sorted(td.keys())}); pass an env output such as batch['next']")
+    if not isinstance(table, torch.Tensor) or table.shape[-1] != len(names):
+        raise ValueError(f"{key!r} must be a tensor with {len(names)} columns ({', '.join(names)}); got "
+                         f"{type(table).__name__} of shape {tuple(getattr(table, 'shape', ()))}")
+    return dict(zip(names, table.split(1, dim=-1)))
 
 #: Values of ``G1TrackingConfig.physics_backend``.
 PHYSICS_BACKENDS = ("mujoco", "warp")
@@ -201,7 +228,9 @@ class G1TrackingEnv(EnvBase):
         on_cpu = torch.device(cfg.device).type == "cpu" and torch.device(getattr(self.motion, "device", "cpu")).type == "cpu"
         if cfg.fused_terms and on_cpu and fused_available():
             self.fused = FusedTerms(self.model, cfg.step_dt, self._imu_offset, self.default_joint_pos, self.soft_limits)
-        self._term_names = tuple(cfg.rewards.weights())  # the columns of _score's terms, the reward_terms keys
+        self._term_names = tuple(cfg.rewards.weights())  # the columns of _score's terms and of "reward_terms"
+        if self._term_names != REWARD_TERM_NAMES:
+            raise RuntimeError(f"RewardConfig.weights() names {self._term_names}, expected {REWARD_TERM_NAMES}")
         if self.fused is not None and tuple(self.fused.term_names) != self._term_names:
             raise RuntimeError(f"fused kernel reward terms {self.fused.term_names} != config terms {self._term_names}")
 
@@ -231,8 +260,8 @@ class G1TrackingEnv(EnvBase):
         obs = {
             keys.POLICY_OBS: Unbounded(shape=(N, obs_terms.POLICY_OBS_DIM), dtype=torch.float32),
             keys.PRIVILEGED_OBS: Unbounded(shape=(N, obs_terms.PRIVILEGED_OBS_DIM), dtype=torch.float32),
-            keys.METRICS: Composite({name: Unbounded(shape=(N, 1)) for name in ENV_METRICS}, shape=B),
-            keys.REWARD_TERMS: Composite({name: Unbounded(shape=(N, 1)) for name in self.cfg.rewards.weights()}, shape=B),
+            keys.METRICS: Unbounded(shape=(N, len(ENV_METRICS)), dtype=torch.float32),
+            keys.REWARD_TERMS: Unbounded(shape=(N, len(REWARD_TERM_NAMES)), dtype=torch.float32),
         }
         if self.cfg.emit_teacher_obs:
             obs[keys.TEACHER_OBS] = Unbounded(
@@ -386,8 +415,9 @@ class G1TrackingEnv(EnvBase):
             obs = self._observe(rows, ids)
             out = TensorDict({k: torch.zeros((N,) + v.shape[1:]) for k, v in obs.items()}, batch_size=[N])
             out[ids] = obs
-        zeros = torch.zeros(N, len(ENV_METRICS) + len(self._term_names))  # metrics and reward terms are 0 after a reset
-        self._set_columns(out, zeros[:, :len(ENV_METRICS)], zeros[:, len(ENV_METRICS):])
+        # metrics and reward terms are 0 after a reset
+        out.set(keys.METRICS, torch.zeros(N, len(ENV_METRICS)))
+        out.set(keys.REWARD_TERMS, torch.zeros(N, len(self._term_names)))
         false = torch.zeros(N, 1, dtype=torch.bool)
         out.update({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})
         return out
@@ -481,15 +511,9 @@ class G1TrackingEnv(EnvBase):
         out.set(keys.TERMINATED, terminated[:, None])
         out.set(keys.TRUNCATED, truncated[:, None])
         out.set(keys.DONE, (terminated | truncated)[:, None])
-        self._set_columns(out, metrics, terms)
+        out.set(keys.METRICS, metrics)
+        out.set(keys.REWARD_TERMS, terms)
         return out
-
-    def _set_columns(self, out: TensorDict, metrics: torch.Tensor, terms: torch.Tensor) -> None:
-        """Write metrics (N, len(ENV_METRICS)) and reward terms (N, len(cfg.rewards.weights()))
-        into ``out`` as one (N, 1) column view per entry (one split each, no copies)."""
-        N = metrics.shape[0]
-        out.set(keys.METRICS, TensorDict(dict(zip(ENV_METRICS, metrics.split(1, dim=1))), batch_size=[N]))
-        out.set(keys.REWARD_TERMS, TensorDict(dict(zip(self._term_names, terms.split(1, dim=1))), batch_size=[N]))
 
     def _score(self, robot: RobotState, action: torch.Tensor, contacts: torch.Tensor):
         """Reward terms (N, len(cfg.rewards.weights())) in that order, reward (N,), failure

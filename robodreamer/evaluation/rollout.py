@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from robodreamer import keys
+from robodreamer.envs.g1_tracking import metric_columns
 from robodreamer.envs.mdp.metrics import METRIC_NAMES
 from robodreamer.envs.mdp.terminations import TERMINATION_TERMS
 
@@ -133,7 +134,8 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
     """Run ``policy`` on ``env`` (batch (N,)) until every env has finished one episode.
 
     Args:
-        env: a TorchRL env (possibly transformed) whose outputs carry ``("metrics", name)``.
+        env: a TorchRL env (possibly transformed) whose outputs carry ``"metrics"`` (N, 12),
+            columns ``robodreamer.envs.ENV_METRICS`` (G1TrackingEnv's).
         policy: callable td -> td writing ``"action"``.
         max_steps: cap on control steps (default: the env's episode length).
         record_trace: metric names whose per-step values (T, N) to keep (NaN once an
@@ -146,8 +148,7 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
         if name not in METRIC_NAMES:
             raise ValueError(f"unknown metric {name!r} to trace; choose from {METRIC_NAMES}")
     td = env.reset()
-    # which failure term ended each episode, where the env reports it (G1TrackingEnv's fail_<term>)
-    fail_keys = [k for k in TERMINATION_TERMS if (keys.METRICS, f"fail_{k}") in td.keys(True)]
+    fail_keys = list(TERMINATION_TERMS)  # which failure term ended each episode (the fail_<term> metrics)
     ended_by = {k: torch.zeros(n, dtype=torch.bool) for k in fail_keys}
     alive = torch.ones(n, dtype=torch.bool)
     length = torch.zeros(n)
@@ -166,11 +167,12 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
         prev_action = action
         td, td_root = env.step_and_maybe_reset(td)
         nxt = td.get("next")
+        metrics = metric_columns(nxt)
         a = alive.float()
         for k in METRIC_NAMES:
-            sums[k] += a * nxt.get((keys.METRICS, k)).reshape(n)
+            sums[k] += a * metrics[k].reshape(n)
         for k in record_trace:
-            v = nxt.get((keys.METRICS, k)).reshape(n).clone()
+            v = metrics[k].reshape(n).clone()
             v[~alive] = float("nan")
             trace[k].append(v.tolist())
         ret += a * nxt.get(keys.REWARD).reshape(n)
@@ -179,7 +181,7 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
         done = nxt.get(keys.DONE).reshape(n)
         success |= alive & done & ~term & (length >= base.cfg.max_episode_steps)
         for k in fail_keys:
-            ended_by[k] |= alive & done & nxt.get((keys.METRICS, f"fail_{k}")).reshape(n).bool()
+            ended_by[k] |= alive & done & metrics[f"fail_{k}"].reshape(n).bool()
         alive &= ~done
         if progress and t % 50 == 0:
             print(f"  step {t:4d}/{max_steps}: {int(alive.sum())}/{n} episodes running")

@@ -83,6 +83,7 @@ def teacher_in_keys() -> list:
 
 def batch_statistics(batch) -> dict[str, float]:
     """Reward, episode and tracking figures of one collected batch [N, T]."""
+    from robodreamer.envs import metric_columns, reward_term_columns
     from robodreamer.envs.mdp.terminations import TERMINATION_TERMS
 
     nxt = batch.get("next")
@@ -91,15 +92,15 @@ def batch_statistics(batch) -> dict[str, float]:
     if done.any():
         out["episode_length"] = float(nxt.get("step_count").squeeze(-1)[done].float().mean())
         out["fall_rate"] = float(nxt.get(keys.TERMINATED).squeeze(-1)[done].float().mean())
-        metrics = nxt.get(keys.METRICS)
+    metrics = metric_columns(nxt)
+    if done.any():
         for term in TERMINATION_TERMS:  # share of the ended episodes each term ended
-            if f"fail_{term}" in metrics.keys():
-                out[f"ended_by/{term}"] = float(metrics.get(f"fail_{term}").squeeze(-1)[done].mean())
+            out[f"ended_by/{term}"] = float(metrics[f"fail_{term}"].squeeze(-1)[done].mean())
     for name in ("mpkpe", "mpjpe", "vel", "yaw_vel"):
-        out[f"metrics/{name}"] = float(nxt.get((keys.METRICS, name)).mean())
-    out["metrics/diverged"] = float(nxt.get((keys.METRICS, "diverged")).sum())
-    for name in nxt.get(keys.REWARD_TERMS).keys():
-        out[f"reward_terms/{name}"] = float(nxt.get((keys.REWARD_TERMS, name)).mean())
+        out[f"metrics/{name}"] = float(metrics[name].mean())
+    out["metrics/diverged"] = float(metrics["diverged"].sum())
+    for name, term in reward_term_columns(nxt).items():
+        out[f"reward_terms/{name}"] = float(term.mean())
     return out
 
 

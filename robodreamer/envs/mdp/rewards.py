@@ -51,6 +51,10 @@ class RewardConfig:
         }
 
 
+#: The reward terms in the order the env reports them: the columns of its ``"reward_terms"`` output.
+REWARD_TERM_NAMES = tuple(RewardConfig().weights())
+
+
 def body_pos(robot: RobotState, ref: ReferenceState, sigma: float) -> torch.Tensor:
     """exp(−mean_i ‖p̃_i − p_i‖² / σ²) over the 14 tracked bodies, re-anchored reference."""
     err = (ref.aligned_pos_w - robot.tracked("body_pos_w")).square().sum(-1).mean(-1)
