@@ -88,21 +88,27 @@ class EventsConfig:
     action_delay: ActionDelayConfig = field(default_factory=ActionDelayConfig)
 
 
+def _symmetric_rows(half_widths: tuple[float, ...], n: int, g: torch.Generator) -> torch.Tensor:
+    """(k, n): row i ~ U(-a_i, a_i), for the k half-widths a_i.
+
+    One draw of k·n numbers; the values are exactly those of k consecutive
+    ``_uniform((-a_i, a_i), (n,), g)`` calls (the CPU generator fills a tensor in order, and the
+    bounds are rounded to float32 as a scalar operand is), at one op instead of k."""
+    a = torch.tensor(half_widths, dtype=torch.float64)
+    lo, span = (-a).float()[:, None], (2.0 * a).float()[:, None]
+    return lo + span * torch.rand((len(half_widths), n), generator=g)
+
+
 def sample_root_pose_noise(cfg: ResetNoiseConfig, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """Position offsets (n, 3) m and world-frame orientation perturbations (n, 4) wxyz."""
-    dp = torch.stack(
-        (_uniform((-cfg.pos_xy, cfg.pos_xy), (n,), g), _uniform((-cfg.pos_xy, cfg.pos_xy), (n,), g), _uniform((-cfg.pos_z, cfg.pos_z), (n,), g)),
-        dim=-1,
-    )
-    rpy = [_uniform((-a, a), (n,), g) for a in (cfg.roll_pitch, cfg.roll_pitch, cfg.yaw)]
-    return dp, quat_from_euler_xyz(*rpy)
+    u = _symmetric_rows((cfg.pos_xy, cfg.pos_xy, cfg.pos_z, cfg.roll_pitch, cfg.roll_pitch, cfg.yaw), n, g)
+    return u[:3].T, quat_from_euler_xyz(u[3], u[4], u[5])
 
 
 def sample_root_velocity(lin_xy: float, lin_z: float, ang_xy: float, ang_z: float, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """World-frame linear (n, 3) and angular (n, 3) velocity perturbations."""
-    lin = torch.stack([_uniform((-a, a), (n,), g) for a in (lin_xy, lin_xy, lin_z)], dim=-1)
-    ang = torch.stack([_uniform((-a, a), (n,), g) for a in (ang_xy, ang_xy, ang_z)], dim=-1)
-    return lin, ang
+    u = _symmetric_rows((lin_xy, lin_xy, lin_z, ang_xy, ang_xy, ang_z), n, g)
+    return u[:3].T, u[3:].T
 
 
 def sample_push_interval(cfg: PushConfig, n: int, g: torch.Generator, step_dt: float) -> torch.Tensor:

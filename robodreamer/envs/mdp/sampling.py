@@ -82,9 +82,19 @@ class AdaptiveStartSampler:
             self.bin_valid[c, :b] = True
         self.failures = torch.zeros(C, self.max_bins)  # EMA of failure counts F_b
         self._current = torch.zeros(C, self.max_bins)  # failures since the last update
+        self._num_bins_tensor = torch.tensor(self.num_bins)
+        self._kernels: dict[tuple[int, float], torch.Tensor] = {}  # (K, lambda) -> the smoothing kernel, flipped
+
+    def _kernel(self) -> torch.Tensor:
+        """(1, 1, K) the normalised kernel lambda^i, i < K, flipped for conv1d (built once per (K, lambda))."""
+        key = (self.cfg.kernel_size, self.cfg.kernel_lambda)
+        if key not in self._kernels:
+            kernel = torch.tensor([key[1] ** i for i in range(key[0])])
+            self._kernels[key] = (kernel / kernel.sum()).flip(0)[None, None]
+        return self._kernels[key]
 
     def bin_of(self, clip_ids: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
-        B = torch.tensor(self.num_bins)[clip_ids]
+        B = self._num_bins_tensor[clip_ids]
         T = self.lengths[clip_ids]
         return torch.minimum((frames.cpu() * B) // T, B - 1).clamp_min(0)
 
@@ -145,10 +155,8 @@ class AdaptiveStartSampler:
         w = self.failures[clip, :B] + self.cfg.uniform_ratio / B
         K = self.cfg.kernel_size
         if K > 1:
-            kernel = torch.tensor([self.cfg.kernel_lambda**i for i in range(K)])
-            kernel = kernel / kernel.sum()
             padded = torch.cat((w, w[-1:].expand(K - 1)))
-            w = torch.nn.functional.conv1d(padded[None, None], kernel.flip(0)[None, None])[0, 0]
+            w = torch.nn.functional.conv1d(padded[None, None], self._kernel())[0, 0]
         return w / w.sum()
 
     def sample(self, clip_ids: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
