@@ -413,8 +413,8 @@ class G1TrackingEnv(EnvBase):
             rows = self._read_robot(ids)
             self._robot.set_rows(ids, rows)
             obs = self._observe(rows, ids)
-            out = TensorDict({k: torch.zeros((N,) + v.shape[1:]) for k, v in obs.items()}, batch_size=[N])
-            out[ids] = obs
+            out = TensorDict({k: v.new_zeros((N,) + v.shape[1:]).index_copy_(0, ids, v) for k, v in obs.items()},
+                             batch_size=[N])
         # metrics and reward terms are 0 after a reset
         out.set(keys.METRICS, torch.zeros(N, len(ENV_METRICS)))
         out.set(keys.REWARD_TERMS, torch.zeros(N, len(self._term_names)))
@@ -422,16 +422,17 @@ class G1TrackingEnv(EnvBase):
         out.update({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})
         return out
 
-    def _advance(self, ids: torch.Tensor) -> torch.Tensor:
-        """Next frame index of envs ``ids``; clips that run out are resampled (mjlab wrap)."""
-        nxt = self.frames[ids] + 1
-        ended = nxt >= self.motion.lengths[self.clip_ids[ids]]
+    def _advance(self, ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Next frame index of envs ``ids`` (default all); clips that run out are resampled (mjlab wrap)."""
+        sel = slice(None) if ids is None else ids
+        nxt = self.frames[sel] + 1
+        ended = nxt >= self.motion.lengths[self.clip_ids[sel]]
         if ended.any():
-            wrap = ids[ended]
+            wrap = ended.nonzero().squeeze(-1) if ids is None else ids[ended]
             self._initialise(wrap)
             nxt[ended] = self.frames[wrap] + 1
             # a 1-frame clip cannot advance; clamp so frames stay valid
-            nxt = torch.minimum(nxt, self.motion.lengths[self.clip_ids[ids]] - 1)
+            nxt = torch.minimum(nxt, self.motion.lengths[self.clip_ids[sel]] - 1)
         return nxt
 
     @property
@@ -499,8 +500,7 @@ class G1TrackingEnv(EnvBase):
         self.sampler.update()
 
         self.last_action = action
-        all_ids = torch.arange(N)
-        self.frames = self._advance(all_ids)
+        self.frames = self._advance()
         dirty = self._dirty.nonzero().squeeze(-1)
         if dirty.numel():  # worlds re-initialised by a clip wrap or a divergence
             robot.set_rows(dirty, self._read_robot(dirty))

@@ -6,6 +6,7 @@ takes an explicit ``torch.Generator`` so a seed reproduces a rollout.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import torch
@@ -94,9 +95,15 @@ def _symmetric_rows(half_widths: tuple[float, ...], n: int, g: torch.Generator) 
     One draw of k·n numbers; the values are exactly those of k consecutive
     ``_uniform((-a_i, a_i), (n,), g)`` calls (the CPU generator fills a tensor in order, and the
     bounds are rounded to float32 as a scalar operand is), at one op instead of k."""
-    a = torch.tensor(half_widths, dtype=torch.float64)
-    lo, span = (-a).float()[:, None], (2.0 * a).float()[:, None]
+    lo, span = _row_bounds(tuple(half_widths))
     return lo + span * torch.rand((len(half_widths), n), generator=g)
+
+
+@functools.lru_cache(maxsize=64)
+def _row_bounds(half_widths: tuple[float, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(k, 1) float32 lower bounds -a_i and spans 2 a_i (spans computed in float64, as Python does)."""
+    a = torch.tensor(half_widths, dtype=torch.float64)
+    return (-a).float()[:, None], (2.0 * a).float()[:, None]
 
 
 def sample_root_pose_noise(cfg: ResetNoiseConfig, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

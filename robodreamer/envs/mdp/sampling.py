@@ -169,6 +169,9 @@ class AdaptiveStartSampler:
         u = torch.rand(n, generator=generator)
         if self.cfg.mode == "uniform":
             return (u * (T - 1).float()).floor().long()
+        if len(self.num_bins) == 1:  # one clip: every row, in order (the loop below, without its indexing)
+            b = torch.multinomial(self.probabilities(0), n, replacement=True, generator=generator)
+            return ((b.float() + u) / self.num_bins[0] * (self.lengths[0] - 1)).floor().long()
         frames = torch.empty(n, dtype=torch.long)
         for c in clip_ids.unique().tolist():
             sel = (clip_ids == c).nonzero().squeeze(-1)
