@@ -116,6 +116,31 @@ def test_read_robot_equals_mujoco_kinematics(model, terms):
     torch.testing.assert_close(state.root_lin_vel_b, v_b, atol=1e-6, rtol=1e-6)
 
 
+def test_reference_rows_read_the_library_tables_as_get_frames_gathers_them(terms):
+    """The env hands the kernel the motion library's tables and each world's (clip, frame); the
+    results must equal, bit for bit, those against the frames get_frames gathers, including a
+    frame past its clip's end (clamped to the last frame) and a negative one (the first)."""
+    from robodreamer.motion import MotionLibrary
+
+    lib = MotionLibrary(["arm_wave", "walk"])
+    n = 7
+    robot, _, action, last, contacts, bias = _inputs(n, seed=4)
+    clip_ids = torch.tensor([0, 1, 1, 0, 1, 0, 1])
+    frame_ids = torch.tensor([0, 3, 10_000, -2, 57, 120, 1])
+    rows = F.ReferenceRows(lib.all_frames(), clip_ids, frame_ids, lib.starts, lib.lengths)
+    gathered = lib.get_frames(clip_ids, frame_ids)
+    for a, b in zip(terms.score(robot, rows, action, last, contacts, RewardConfig(), TerminationConfig()),
+                    terms.score(robot, gathered, action, last, contacts, RewardConfig(), TerminationConfig())):
+        assert torch.equal(a, b)
+    for a, b in zip(terms.observe(robot, rows, last, bias), terms.observe(robot, gathered, last, bias)):
+        assert torch.equal(a, b)
+    bad = F.ReferenceRows(lib.all_frames(), torch.tensor([0, 2, 0, 0, 0, 0, 0]), frame_ids, lib.starts, lib.lengths)
+    with pytest.raises(RuntimeError, match=r"clip id 2 of world 1 is not in \[0, 2\)"):
+        terms.observe(robot, bad, last, bias)
+    with pytest.raises(RuntimeError, match="one value per world"):
+        terms.score(robot, rows._replace(frame_ids=frame_ids[:3]), action, last, contacts, RewardConfig(), TerminationConfig())
+
+
 def test_bad_inputs_raise_a_clear_error(terms):
     robot, frames, action, last, contacts, bias = _inputs(3, seed=0)
     with pytest.raises(RuntimeError, match="action must be float32 on the CPU"):

@@ -42,6 +42,7 @@ import functools
 import glob
 import os
 import warnings
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -51,7 +52,7 @@ from robodreamer.assets import g1_constants as C
 from robodreamer.envs.mdp.state import RobotState
 from robodreamer.utils.native import LazyOps
 
-_KERNEL_VERSION = 2
+_KERNEL_VERSION = 3
 _CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc")
 #: the kernel's sources (one extension, one op namespace) and the header they share
 _SOURCES = tuple(os.path.join(_CSRC, f) for f in ("post_physics.cpp", "step_worlds.cpp"))
@@ -65,6 +66,22 @@ ROBOT_FIELDS = ("joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin
                 "root_ang_vel_b", "root_lin_vel_b")
 #: Reference-frame fields in the kernel's order (a MotionFrames' attributes).
 FRAME_FIELDS = ("joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w")
+
+
+class ReferenceRows(NamedTuple):
+    """Reference frames the kernel reads in place: ``tables`` (a MotionFrames of T frames, e.g.
+    a motion library's :meth:`~robodreamer.motion.MotionLibrary.all_frames`) and per world its
+    clip and frame, so that world k reads row ``starts[clip_ids[k]] + clamp(frame_ids[k], 0,
+    lengths[clip_ids[k]] - 1)``: the row ``MotionLibrary.get_frames`` would gather, without the
+    gather. ``starts`` and ``lengths`` (C,): each clip's first row and frame count."""
+
+    tables: object
+    clip_ids: torch.Tensor
+    frame_ids: torch.Tensor
+    starts: torch.Tensor
+    lengths: torch.Tensor
+
+
 #: The reward terms the kernel computes, in its order (``RewardConfig.weights()``'s).
 REWARD_TERMS = ("body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "anchor_pos", "anchor_ori", "action_rate",
                 "joint_limit", "undesired_contacts")
@@ -178,6 +195,7 @@ class FusedTerms:
         self.step_dt = float(step_dt)
         self.term_names = REWARD_TERMS  # the columns of score's terms
         self._param_key = None
+        self._identity_rows: dict[int, tuple] = {}  # N -> the ReferenceRows indices of N gathered frames
 
     def _params(self, r, t) -> tuple[torch.Tensor, torch.Tensor]:
         """The kernel's parameters of reward config ``r`` and termination config ``t``, read at every
@@ -212,7 +230,8 @@ class FusedTerms:
 
     def score(self, robot: RobotState, frames, action: torch.Tensor, last_action: torch.Tensor,
               contact_count: torch.Tensor, rewards, terminations):
-        """Rewards, terminations and metrics against reference ``frames`` (a MotionFrames).
+        """Rewards, terminations and metrics against reference ``frames``: N gathered frames (a
+        MotionFrames) or a :class:`ReferenceRows` (the env's: the library's tables, read in place).
 
         Args:
             robot, frames: N worlds' states. action, last_action: (N, 29) raw actions.
@@ -225,14 +244,26 @@ class FusedTerms:
             ``TERMINATION_TERMS`` order, metrics (N, 8) in ``METRIC_NAMES`` order.
         """
         reward_params, term_params = self._params(rewards, terminations)
-        return self._ops.score([getattr(robot, f) for f in FRAME_FIELDS], [getattr(frames, f) for f in FRAME_FIELDS],
+        return self._ops.score([getattr(robot, f) for f in FRAME_FIELDS], *self._reference(frames),
                                action, last_action, self._limits, contact_count, reward_params, term_params,
                                self._tracked, self._ee, C.ANCHOR_BODY_ID)
 
     def observe(self, robot: RobotState, frames, last_action: torch.Tensor, encoder_bias: torch.Tensor):
-        """Noise-free policy (N, 154) and privileged (N, 286) observations against ``frames``."""
-        return self._ops.observe([getattr(robot, f) for f in ROBOT_FIELDS], [getattr(frames, f) for f in FRAME_FIELDS],
+        """Noise-free policy (N, 154) and privileged (N, 286) observations against ``frames`` (as in :meth:`score`)."""
+        return self._ops.observe([getattr(robot, f) for f in ROBOT_FIELDS], *self._reference(frames),
                                  last_action, self._q0, encoder_bias, self._tracked, C.ANCHOR_BODY_ID)
+
+    def _reference(self, frames) -> tuple:
+        """The kernel's reference arguments (tables, clip_ids, frame_ids, starts, lengths) of a
+        :class:`ReferenceRows` or of N gathered frames (a MotionFrames: world k reads row k)."""
+        if isinstance(frames, ReferenceRows):
+            return ([getattr(frames.tables, f) for f in FRAME_FIELDS], frames.clip_ids, frames.frame_ids,
+                    frames.starts, frames.lengths)
+        n = frames.joint_pos.shape[0]
+        if n not in self._identity_rows:
+            self._identity_rows[n] = (torch.zeros(n, dtype=torch.long), torch.arange(n), torch.zeros(1, dtype=torch.long),
+                                      torch.tensor([n]))
+        return ([getattr(frames, f) for f in FRAME_FIELDS], *self._identity_rows[n])
 
 
 # ------------------------------------------------------------------ self-test at load

@@ -46,7 +46,7 @@ from robodreamer.envs.mdp.rewards import REWARD_TERM_NAMES, RewardConfig, comput
 from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
 from robodreamer.envs.mdp.state import RobotState, make_reference
 from robodreamer.envs.mdp.terminations import TERMINATION_TERMS, TerminationConfig, compute_terminations
-from robodreamer.envs.fused import FusedTerms, fused_available
+from robodreamer.envs.fused import FusedTerms, ReferenceRows, fused_available
 from robodreamer.envs.kinematics import BodyKinematics
 from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_dampratio
 from robodreamer.utils.quat import quat_apply_inverse, quat_mul
@@ -228,6 +228,9 @@ class G1TrackingEnv(EnvBase):
         on_cpu = torch.device(cfg.device).type == "cpu" and torch.device(getattr(self.motion, "device", "cpu")).type == "cpu"
         if cfg.fused_terms and on_cpu and fused_available():
             self.fused = FusedTerms(self.model, cfg.step_dt, self._imu_offset, self.default_joint_pos, self.soft_limits)
+            # read in place by the kernel (_reference_rows); a library-like object without the
+            # tables hands the kernel gathered frames instead
+            self._frame_tables = self.motion.all_frames() if hasattr(self.motion, "all_frames") else None
         self._term_names = tuple(cfg.rewards.weights())  # the columns of _score's terms and of "reward_terms"
         if self._term_names != REWARD_TERM_NAMES:
             raise RuntimeError(f"RewardConfig.weights() names {self._term_names}, expected {REWARD_TERM_NAMES}")
@@ -528,9 +531,16 @@ class G1TrackingEnv(EnvBase):
             metrics = tracking_metrics(robot, ref)
             return (torch.stack([terms[k] for k in self._term_names], 1), reward, fails,
                     torch.stack([metrics[k] for k in METRIC_NAMES], 1))
-        frames = self.motion.get_frames(self.clip_ids, self.frames)
-        return self.fused.score(robot, frames, action, self.last_action, contacts, self.cfg.rewards,
+        return self.fused.score(robot, self._reference_rows(), action, self.last_action, contacts, self.cfg.rewards,
                                 self.cfg.terminations)
+
+    def _reference_rows(self, ids: torch.Tensor | None = None):
+        """The current frames of envs ``ids`` (default all) for the fused kernel, which reads them
+        from the library's tables in place (the rows ``motion.get_frames`` would gather)."""
+        sel = slice(None) if ids is None else ids
+        if self._frame_tables is None:
+            return self.motion.get_frames(self.clip_ids[sel], self.frames[sel])
+        return ReferenceRows(self._frame_tables, self.clip_ids[sel], self.frames[sel], self.motion.starts, self.motion.lengths)
 
     def _apply_pushes(self) -> None:
         p = self.cfg.events.push
@@ -554,8 +564,7 @@ class G1TrackingEnv(EnvBase):
         N = robot.joint_pos.shape[0]
         last_action = self.last_action[sel]
         if self.fused is not None:
-            frames = self.motion.get_frames(self.clip_ids[sel], self.frames[sel])
-            clean, priv = self.fused.observe(robot, frames, last_action, self.encoder_bias[sel])
+            clean, priv = self.fused.observe(robot, self._reference_rows(ids), last_action, self.encoder_bias[sel])
         else:
             ref = self._reference(robot, ids)
             anchor_ori = obs_terms.motion_anchor_ori_b(robot, ref)  # in both groups: computed once

@@ -222,6 +222,11 @@ class MotionLibrary:
         rows = self.starts[clip_ids] + torch.minimum(frame_ids.clamp_min(0), self.lengths[clip_ids] - 1)
         return MotionFrames(**{k: v.index_select(0, rows) for k, v in self._data.items()})
 
+    def all_frames(self) -> MotionFrames:
+        """Every frame of every clip, clip after clip, as the stored tensors themselves (T_total, ...):
+        clip c's frame f is row ``starts[c] + f``."""
+        return MotionFrames(**self._data)
+
     def clip_tensors(self, clip_id: int) -> MotionFrames:
         """All frames of one clip as views into the stored tensors (T, ...)."""
         s, n = int(self.starts[clip_id]), int(self.lengths[clip_id])

@@ -33,6 +33,29 @@ static void prepare_states(std::vector<Tensor>& fields, int64_t N, const char* n
   }
 }
 
+// The row of each world's reference frame in the reference tables (T rows): starts[clip] +
+// clamp(frame, 0, lengths[clip] - 1), the row MotionLibrary.get_frames gathers.
+static std::vector<int64_t> frame_rows(const Tensor& clip_in, const Tensor& frame_in, const Tensor& starts_in,
+                                       const Tensor& lengths_in, int64_t N, int64_t T) {
+  Tensor clip = clip_in.contiguous().to(at::kLong), frame = frame_in.contiguous().to(at::kLong);
+  Tensor starts = starts_in.contiguous().to(at::kLong), lengths = lengths_in.contiguous().to(at::kLong);
+  TORCH_CHECK(clip.device().is_cpu() && frame.device().is_cpu() && starts.device().is_cpu() && lengths.device().is_cpu(),
+              "reference frames: index tensors must be on the CPU");
+  TORCH_CHECK(clip.numel() == N && frame.numel() == N, "reference frames: clip_ids and frame_ids must hold one value per world");
+  const int64_t C = starts.numel();
+  TORCH_CHECK(C > 0 && lengths.numel() == C, "reference frames: starts and lengths must hold one value per clip");
+  const int64_t *c = clip.data_ptr<int64_t>(), *f = frame.data_ptr<int64_t>();
+  const int64_t *st = starts.data_ptr<int64_t>(), *len = lengths.data_ptr<int64_t>();
+  std::vector<int64_t> rows(N);
+  for (int64_t k = 0; k < N; ++k) {
+    TORCH_CHECK(c[k] >= 0 && c[k] < C, "reference frames: clip id ", c[k], " of world ", k, " is not in [0, ", C, ")");
+    const int64_t r = st[c[k]] + std::min(std::max<int64_t>(f[k], 0), len[c[k]] - 1);
+    TORCH_CHECK(r >= 0 && r < T, "reference frames: row ", r, " of world ", k, " is outside the tables' ", T, " rows");
+    rows[k] = r;
+  }
+  return rows;
+}
+
 // ------------------------------------------------------------------ read_robot
 // The RobotState of N worlds (robodreamer.envs.g1_tracking.G1TrackingEnv._read_robot), in
 // write_robot_row's layout, from their states on one scratch mjData.
@@ -94,20 +117,25 @@ static inline void align(const float* ref_pos, const float* ref_quat, const int6
 // Rewards (robodreamer/envs/mdp/rewards.py: compute_rewards, total_reward), terminations
 // (terminations.py: compute_terminations) and metrics (metrics.py: tracking_metrics).
 // robot: [joint_pos, joint_vel, body_pos_w, body_quat_w, body_lin_vel_w, body_ang_vel_w] (the
-// first six RobotState fields); ref: the same six fields of the reference frames.
+// first six RobotState fields); ref: the same six fields as tables of T reference frames (T, ...),
+// world k's frame at row ref_starts[ref_clip[k]] + clamp(ref_frame[k], 0, ref_lengths[clip] - 1)
+// (frame_rows; a motion library's own tables, or N gathered frames with rows 0..N-1).
 // reward_params (float64, 15): sigmas of body_pos, body_ori, body_lin_vel, body_ang_vel,
 // anchor_pos, anchor_ori, then the 9 weights (already × dt when scaled).
 // term_params (float64, 6): anchor height, anchor xy (<= 0: off), gravity gap, end-effector
 // height thresholds, enabled, end_effector (0 / 1).
 // Returns terms (N, 9), reward (N,), fails (N, 3) bool, metrics (N, 8).
-std::vector<Tensor> score(std::vector<Tensor> robot, std::vector<Tensor> ref, const Tensor& action_in,
+std::vector<Tensor> score(std::vector<Tensor> robot, std::vector<Tensor> ref, const Tensor& ref_clip,
+                          const Tensor& ref_frame, const Tensor& ref_starts, const Tensor& ref_lengths, const Tensor& action_in,
                           const Tensor& last_action_in, const Tensor& soft_limits_in, const Tensor& contacts_in,
                           const Tensor& reward_params_in, const Tensor& term_params_in, const Tensor& tracked_in,
                           const Tensor& ee_in, int64_t anchor) {
   TORCH_CHECK(robot.size() == 6 && ref.size() == 6, "score: 6 robot and 6 reference tensors");
   const int64_t N = robot[0].size(0);
   prepare_states(robot, N, "robot state");
-  prepare_states(ref, N, "reference state");
+  const int64_t TR = ref[0].size(0);
+  prepare_states(ref, TR, "reference table");
+  const std::vector<int64_t> rows = frame_rows(ref_clip, ref_frame, ref_starts, ref_lengths, N, TR);
   Tensor action = action_in.contiguous(), last_action = last_action_in.contiguous();
   Tensor limits = soft_limits_in.contiguous(), contacts = contacts_in.contiguous().to(at::kLong);
   Tensor rp = reward_params_in.contiguous().to(at::kDouble), tp = term_params_in.contiguous().to(at::kDouble);
@@ -137,8 +165,9 @@ std::vector<Tensor> score(std::vector<Tensor> robot, std::vector<Tensor> ref, co
   bool* o_fail = fails.data_ptr<bool>();
   for (int64_t k = 0; k < N; ++k) {
     const float *rp3 = r_pos + k * NB * 3, *rq4 = r_quat + k * NB * 4, *rl3 = r_lin + k * NB * 3;
-    const float *ra3 = r_ang + k * NB * 3, *fp3 = f_pos + k * NB * 3, *fq4 = f_quat + k * NB * 4;
-    const float *fl3 = f_lin + k * NB * 3, *fa3 = f_ang + k * NB * 3;
+    const int64_t fr = rows[k];  // the world's reference frame
+    const float *ra3 = r_ang + k * NB * 3, *fp3 = f_pos + fr * NB * 3, *fq4 = f_quat + fr * NB * 4;
+    const float *fl3 = f_lin + fr * NB * 3, *fa3 = f_ang + fr * NB * 3;
     V a_pos = vload(rp3 + 3 * anchor), fa_pos = vload(fp3 + 3 * anchor);
     Q a_quat = qload(rq4 + 4 * anchor), fa_quat = qload(fq4 + 4 * anchor);
     Aligned al;
@@ -168,8 +197,8 @@ std::vector<Tensor> score(std::vector<Tensor> robot, std::vector<Tensor> ref, co
       rate += da * da;
       double q = r_jp[k * NJ + j];
       limit += std::max(0.0, (double)lim[2 * j] - q) + std::max(0.0, q - (double)lim[2 * j + 1]);
-      mpjpe += std::fabs(q - (double)f_jp[k * NJ + j]);
-      double dv = (double)r_jv[k * NJ + j] - f_jv[k * NJ + j];
+      mpjpe += std::fabs(q - (double)f_jp[fr * NJ + j]);
+      double dv = (double)r_jv[k * NJ + j] - f_jv[fr * NJ + j];
       jv2 += dv * dv;
     }
     double v[NTERMS] = {
@@ -217,15 +246,19 @@ std::vector<Tensor> score(std::vector<Tensor> robot, std::vector<Tensor> ref, co
 
 // ------------------------------------------------------------------ observe
 // policy_observation and privileged_observation (robodreamer/envs/mdp/observations.py),
-// noise-free. robot: the eight RobotState fields in read_robot's order; ref: the six
-// reference fields as in score. Returns policy (N, 154), privileged (N, 286).
-std::vector<Tensor> observe(std::vector<Tensor> robot, std::vector<Tensor> ref, const Tensor& last_action_in,
+// noise-free. robot: the eight RobotState fields in read_robot's order; ref and its rows as
+// in score. Returns policy (N, 154), privileged (N, 286).
+std::vector<Tensor> observe(std::vector<Tensor> robot, std::vector<Tensor> ref, const Tensor& ref_clip,
+                            const Tensor& ref_frame, const Tensor& ref_starts, const Tensor& ref_lengths,
+                            const Tensor& last_action_in,
                             const Tensor& default_joint_pos_in, const Tensor& encoder_bias_in, const Tensor& tracked_in,
                             int64_t anchor) {
   TORCH_CHECK(robot.size() == 8 && ref.size() == 6, "observe: 8 robot and 6 reference tensors");
   const int64_t N = robot[0].size(0);
   prepare_states(robot, N, "robot state");
-  prepare_states(ref, N, "reference state");
+  const int64_t TR = ref[0].size(0);
+  prepare_states(ref, TR, "reference table");
+  const std::vector<int64_t> rows = frame_rows(ref_clip, ref_frame, ref_starts, ref_lengths, N, TR);
   Tensor last_action = last_action_in.contiguous(), q0 = default_joint_pos_in.contiguous();
   Tensor bias = encoder_bias_in.contiguous(), tracked = tracked_in.contiguous().to(at::kLong);
   check_f32(last_action, "last_action", N, NJ);
@@ -244,7 +277,8 @@ std::vector<Tensor> observe(std::vector<Tensor> robot, std::vector<Tensor> ref, 
   float *o_pol = pol.data_ptr<float>(), *o_priv = priv.data_ptr<float>();
   for (int64_t k = 0; k < N; ++k) {
     const float *rp3 = r_pos + k * NB * 3, *rq4 = r_quat + k * NB * 4;
-    const float *fp3 = f_pos + k * NB * 3, *fq4 = f_quat + k * NB * 4;
+    const int64_t fr = rows[k];  // the world's reference frame
+    const float *fp3 = f_pos + fr * NB * 3, *fq4 = f_quat + fr * NB * 4;
     float* po = o_pol + k * POLICY_DIM;
     float* pr = o_priv + k * PRIV_DIM;
     V a_pos = vload(rp3 + 3 * anchor);
@@ -256,8 +290,8 @@ std::vector<Tensor> observe(std::vector<Tensor> robot, std::vector<Tensor> ref, 
     rel_6d(Ra, Rf, ori6);
     // command: reference joint positions then velocities (58)
     for (int j = 0; j < NJ; ++j) {
-      po[j] = pr[j] = f_jp[k * NJ + j];
-      po[NJ + j] = pr[NJ + j] = f_jv[k * NJ + j];
+      po[j] = pr[j] = f_jp[fr * NJ + j];
+      po[NJ + j] = pr[NJ + j] = f_jv[fr * NJ + j];
     }
     // policy: anchor ori 6, gyro 3, (q + b) − q0 29, q̇ 29, last action 29
     for (int c = 0; c < 6; ++c) po[58 + c] = ori6[c];
@@ -298,9 +332,11 @@ std::vector<Tensor> observe(std::vector<Tensor> robot, std::vector<Tensor> ref, 
 TORCH_LIBRARY(robodreamer_env, m) {
   m.def("read_robot(int[] fns, int model, int data, int[] bufs, Tensor qpos, Tensor qvel, Tensor imu_offset) "
         "-> Tensor[]", &rdenv::read_robot);
-  m.def("score(Tensor[] robot, Tensor[] ref, Tensor action, Tensor last_action, Tensor soft_limits, "
+  m.def("score(Tensor[] robot, Tensor[] ref, Tensor ref_clip, Tensor ref_frame, Tensor ref_starts, "
+        "Tensor ref_lengths, Tensor action, Tensor last_action, Tensor soft_limits, "
         "Tensor contacts, Tensor reward_params, Tensor term_params, Tensor tracked, Tensor ee, int anchor) "
         "-> Tensor[]", &rdenv::score);
-  m.def("observe(Tensor[] robot, Tensor[] ref, Tensor last_action, Tensor default_joint_pos, "
+  m.def("observe(Tensor[] robot, Tensor[] ref, Tensor ref_clip, Tensor ref_frame, Tensor ref_starts, "
+        "Tensor ref_lengths, Tensor last_action, Tensor default_joint_pos, "
         "Tensor encoder_bias, Tensor tracked, int anchor) -> Tensor[]", &rdenv::observe);
 }
