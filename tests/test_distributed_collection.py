@@ -33,6 +33,41 @@ def test_config_fields_validate():
     assert (cfg.collector, envs_per_worker(cfg), cfg.ray_address) == ("multiasync", 16, "10.0.0.1:6379")
 
 
+def test_single_collector_hands_out_each_batch_once_and_never_rewrites_it():
+    """The in-process collector stacks every batch into new tensors and returns it without a
+    clone: a batch kept by the caller must stay as it was while the next ones are collected,
+    and hold the values a default TorchRL Collector (buffer + clone) collects from the same seeds."""
+    from torchrl.collectors import Collector
+
+    cfg = preset("teacher", "smoke", seed=3)
+    batches = {}
+    for kind in ("ours", "torchrl"):
+        torch.manual_seed(0)
+        policy = make_ppo_actor(make_teacher_policy(cfg), in_keys=teacher_in_keys())
+        env = make_teacher_env(cfg)
+        if kind == "ours":
+            col, _ = make_collector(cfg, make_teacher_env, policy, env=env)
+            assert col.return_same_td and not col._use_buffers
+        else:
+            col = Collector(env, policy, frames_per_batch=cfg.num_envs * cfg.steps_per_env, total_frames=-1,
+                            auto_register_policy_transforms=False)
+        try:
+            it = iter(col)
+            first = next(it)
+            kept = first.clone()
+            later = [next(it) for _ in range(2)]
+        finally:
+            col.shutdown()
+            env.close()
+        assert all(b.get(keys.TEACHER_WINDOW).data_ptr() != first.get(keys.TEACHER_WINDOW).data_ptr() for b in later)
+        assert (first == kept).all(), "a later batch overwrote the first one"
+        batches[kind] = [first, *later]
+    for ours, ref in zip(batches["ours"], batches["torchrl"]):
+        assert set(ours.keys(True, True)) == set(ref.keys(True, True))
+        for key in ref.keys(True, True):
+            assert torch.equal(ours[key], ref[key]), key
+
+
 def test_ray_address_resolution(monkeypatch):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     cfg = preset("teacher", "smoke", collector="ray", num_workers=2)
