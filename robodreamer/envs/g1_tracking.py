@@ -79,6 +79,7 @@ def _columns(td: TensorDictBase, key: str, names: tuple[str, ...]) -> dict[str, 
                          f"{type(table).__name__} of shape {tuple(getattr(table, 'shape', ()))}")
     return dict(zip(names, table.split(1, dim=-1)))
 
+
 #: Values of ``G1TrackingConfig.physics_backend``.
 PHYSICS_BACKENDS = ("mujoco", "warp")
 
@@ -225,11 +226,11 @@ class G1TrackingEnv(EnvBase):
         self.noise_scale = policy_noise_scale()
         #: the fused post-physics kernel, or None: the PyTorch terms (``cfg.fused_terms``)
         self.fused = None
+        self._frame_tables = None  # the motion library's frames, which the fused kernel reads in place
         on_cpu = torch.device(cfg.device).type == "cpu" and torch.device(getattr(self.motion, "device", "cpu")).type == "cpu"
         if cfg.fused_terms and on_cpu and fused_available():
             self.fused = FusedTerms(self.model, cfg.step_dt, self._imu_offset, self.default_joint_pos, self.soft_limits)
-            # read in place by the kernel (_reference_rows); a library-like object without the
-            # tables hands the kernel gathered frames instead
+            # (_reference_rows; a library-like object without the tables hands the kernel gathered frames)
             self._frame_tables = self.motion.all_frames() if hasattr(self.motion, "all_frames") else None
         self._term_names = tuple(cfg.rewards.weights())  # the columns of _score's terms and of "reward_terms"
         if self._term_names != REWARD_TERM_NAMES:
