@@ -49,6 +49,7 @@ import numpy as np
 import torch
 
 from robodreamer.assets import g1_constants as C
+from robodreamer.envs.mdp.rewards import REWARD_TERM_NAMES
 from robodreamer.envs.mdp.state import RobotState
 from robodreamer.utils.native import LazyOps
 
@@ -82,9 +83,9 @@ class ReferenceRows(NamedTuple):
     lengths: torch.Tensor
 
 
-#: The reward terms the kernel computes, in its order (``RewardConfig.weights()``'s).
-REWARD_TERMS = ("body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "anchor_pos", "anchor_ori", "action_rate",
-                "joint_limit", "undesired_contacts")
+#: The reward terms the kernel computes, in its order: ``RewardConfig.weights()``'s, the env's
+#: ``"reward_terms"`` columns (``csrc/post_physics.cpp`` writes them in this order).
+REWARD_TERMS = REWARD_TERM_NAMES
 
 
 def _mujoco_library_path() -> str:

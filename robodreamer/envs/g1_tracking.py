@@ -233,10 +233,8 @@ class G1TrackingEnv(EnvBase):
             # (_reference_rows; a library-like object without the tables hands the kernel gathered frames)
             self._frame_tables = self.motion.all_frames() if hasattr(self.motion, "all_frames") else None
         self._term_names = tuple(cfg.rewards.weights())  # the columns of _score's terms and of "reward_terms"
-        if self._term_names != REWARD_TERM_NAMES:
+        if self._term_names != REWARD_TERM_NAMES:  # the fused kernel computes these, and reward_term_columns names them
             raise RuntimeError(f"RewardConfig.weights() names {self._term_names}, expected {REWARD_TERM_NAMES}")
-        if self.fused is not None and tuple(self.fused.term_names) != self._term_names:
-            raise RuntimeError(f"fused kernel reward terms {self.fused.term_names} != config terms {self._term_names}")
 
         # per-env state
         self.clip_ids = torch.zeros(N, dtype=torch.long)

@@ -148,8 +148,7 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
         if name not in METRIC_NAMES:
             raise ValueError(f"unknown metric {name!r} to trace; choose from {METRIC_NAMES}")
     td = env.reset()
-    fail_keys = list(TERMINATION_TERMS)  # which failure term ended each episode (the fail_<term> metrics)
-    ended_by = {k: torch.zeros(n, dtype=torch.bool) for k in fail_keys}
+    ended_by = {k: torch.zeros(n, dtype=torch.bool) for k in TERMINATION_TERMS}  # which failure term ended each episode
     alive = torch.ones(n, dtype=torch.bool)
     length = torch.zeros(n)
     success = torch.zeros(n, dtype=torch.bool)
@@ -180,7 +179,7 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
         term = nxt.get(keys.TERMINATED).reshape(n)
         done = nxt.get(keys.DONE).reshape(n)
         success |= alive & done & ~term & (length >= base.cfg.max_episode_steps)
-        for k in fail_keys:
+        for k in TERMINATION_TERMS:
             ended_by[k] |= alive & done & metrics[f"fail_{k}"].reshape(n).bool()
         alive &= ~done
         if progress and t % 50 == 0:
@@ -194,6 +193,6 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
     pe["success"] = success.float().tolist()
     pe["return"] = ret.tolist()
     pe["smoothness"] = (smooth_sum / smooth_count.clamp_min(1)).tolist()
-    for k in fail_keys:
+    for k in TERMINATION_TERMS:
         pe[f"ended_by_{k}"] = ended_by[k].float().tolist()
     return stats_from_episodes(pe, trace=trace or None)

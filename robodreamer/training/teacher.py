@@ -89,11 +89,10 @@ def batch_statistics(batch) -> dict[str, float]:
     nxt = batch.get("next")
     done = nxt.get(keys.DONE).squeeze(-1)
     out = {"reward": float(nxt.get(keys.REWARD).mean())}
+    metrics = metric_columns(nxt)
     if done.any():
         out["episode_length"] = float(nxt.get("step_count").squeeze(-1)[done].float().mean())
         out["fall_rate"] = float(nxt.get(keys.TERMINATED).squeeze(-1)[done].float().mean())
-    metrics = metric_columns(nxt)
-    if done.any():
         for term in TERMINATION_TERMS:  # share of the ended episodes each term ended
             out[f"ended_by/{term}"] = float(metrics[f"fail_{term}"].squeeze(-1)[done].mean())
     for name in ("mpkpe", "mpjpe", "vel", "yaw_vel"):

@@ -170,16 +170,18 @@ class AdaptiveStartSampler:
         if self.cfg.mode == "uniform":
             return (u * (T - 1).float()).floor().long()
         if len(self.num_bins) == 1:  # one clip: every row, in order (the loop below, without its indexing)
-            b = torch.multinomial(self.probabilities(0), n, replacement=True, generator=generator)
-            return ((b.float() + u) / self.num_bins[0] * (self.lengths[0] - 1)).floor().long()
+            return self._frames_in_bins(0, u, generator)
         frames = torch.empty(n, dtype=torch.long)
         for c in clip_ids.unique().tolist():
             sel = (clip_ids == c).nonzero().squeeze(-1)
-            p = self.probabilities(c)
-            b = torch.multinomial(p, len(sel), replacement=True, generator=generator)
-            B = self.num_bins[c]
-            frames[sel] = ((b.float() + u[sel]) / B * (self.lengths[c] - 1)).floor().long()
+            frames[sel] = self._frames_in_bins(c, u[sel], generator)
         return frames
+
+    def _frames_in_bins(self, clip: int, u: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """Start frames of ``len(u)`` envs on clip ``clip``: a bin drawn by :meth:`probabilities`,
+        then the position ``u`` (uniform in [0, 1)) inside it."""
+        b = torch.multinomial(self.probabilities(clip), len(u), replacement=True, generator=generator)
+        return ((b.float() + u) / self.num_bins[clip] * (self.lengths[clip] - 1)).floor().long()
 
     def stats(self) -> dict[str, float]:
         """Normalised entropy H / ln B and top-1 probability of the bins, averaged over clips.
