@@ -9,7 +9,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from robodreamer import keys as K
 from robodreamer.modules import (RunningNorm, TemporalPolicy, make_acting_module, make_critic, make_policy_module,
-                                make_ppo_actor)
+                                make_ppo_actor, make_ppo_collection_actor)
 
 L, OBS = 12, 154
 
@@ -268,6 +268,34 @@ def test_ppo_actor_log_prob_shape_and_recompute():
         td2 = actor(td2)
     assert td2[K.ACTION_LOG_PROB].shape == (2, 3)
     assert torch.allclose(td2[K.ACTION], td2[K.LOC])
+
+
+def test_ppo_collection_actor_draws_the_full_actors_actions_from_the_last_slot():
+    """make_ppo_collection_actor: the full PPO actor's loc, scale, sampled action and log-prob
+    from the same generator state, without the per-slot outputs; it shares the policy's weights
+    with the loss's actor and the loss's log-prob of the stored action matches."""
+    p = _policy()
+    full, lean = make_ppo_actor(p), make_ppo_collection_actor(p)
+    w, v, m = _batch(2, 5)
+    td = TensorDict({K.POLICY_WINDOW: w, K.POLICY_WINDOW_VALID: v, K.POLICY_WINDOW_MASK: m}, batch_size=[2, 5])
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        torch.manual_seed(7)
+        a = full(td.clone())
+        torch.manual_seed(7)
+        b = lean(td.clone())
+    assert set(b.keys()) - set(td.keys()) == {K.LOC, K.SCALE, K.ACTION, K.ACTION_LOG_PROB}
+    for k in (K.LOC, K.SCALE, K.ACTION, K.ACTION_LOG_PROB):
+        assert b[k].shape == a[k].shape, k
+        torch.testing.assert_close(b[k], a[k], rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(b[K.ACTION], b[K.LOC])  # sampled, not the mean
+    # the loss's actor recomputes the stored action's log-prob from the stored inputs
+    lp = full.get_dist(b.exclude(K.LOC, K.SCALE)).log_prob(b[K.ACTION])
+    torch.testing.assert_close(lp, b[K.ACTION_LOG_PROB], rtol=1e-5, atol=1e-4)
+    # one set of weights: a change to the policy moves both actors
+    with torch.no_grad():
+        p.log_std.add_(0.3)
+        assert torch.allclose(lean(td.clone())[K.SCALE], full(td.clone())[K.SCALE])
+        assert torch.allclose(lean(td.clone())[K.SCALE], torch.full((2, 5, 29), 0.5 * math.exp(0.3)))
 
 
 def test_critic():

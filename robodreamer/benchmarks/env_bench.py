@@ -170,7 +170,7 @@ class _CollectionTimer:
         import functools
 
         from robodreamer.collectors.distributed import make_collector
-        from robodreamer.modules import make_ppo_actor
+        from robodreamer.modules import make_ppo_collection_actor
         from robodreamer.training.config import preset
         from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
 
@@ -179,7 +179,7 @@ class _CollectionTimer:
         collector_class = None  # torchrl's Collector
         if stage == "teacher":
             cfg, make_env = tcfg, make_teacher_env
-            policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
+            policy = make_ppo_collection_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
         else:
             from robodreamer.collectors.storage import DaggerCollector
             from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy

@@ -77,7 +77,7 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
     from robodreamer.collectors.dagger import TeacherLabelHistory
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.envs.transforms import ContinuousMasking, HistoryWindow
-    from robodreamer.modules import make_ppo_actor
+    from robodreamer.modules import make_ppo_collection_actor
     from robodreamer.motion import DEFAULT_CLIP
     from robodreamer.training.config import preset
     from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
@@ -90,7 +90,7 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
     collector_class = None  # torchrl's Collector
     if stage == "teacher":
         cfg, make_env = tcfg, make_teacher_env
-        policy = make_ppo_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
+        policy = make_ppo_collection_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
         acting, label = policy, None
     else:
         from robodreamer.collectors.storage import DaggerCollector

@@ -30,7 +30,8 @@ from robodreamer import keys as K
 from robodreamer.modules.backbones import ROLE_D_MODEL, make_backbone
 from robodreamer.modules.normalization import RunningNorm
 
-__all__ = ["TemporalPolicy", "make_policy_module", "make_acting_module", "make_ppo_actor", "DEFAULT_IN_KEYS"]
+__all__ = ["TemporalPolicy", "make_policy_module", "make_acting_module", "make_ppo_actor", "make_ppo_collection_actor",
+           "DEFAULT_IN_KEYS"]
 
 DEFAULT_IN_KEYS = (K.POLICY_WINDOW, K.POLICY_WINDOW_VALID, K.POLICY_WINDOW_MASK)
 
@@ -205,6 +206,18 @@ class _Gaussian(nn.Module):
         return loc, scale, seq, pred
 
 
+class _LastSlotGaussian(nn.Module):
+    """(window, valid[, mask]) -> (loc, scale) of the last slot only (:meth:`TemporalPolicy.act`)."""
+
+    def __init__(self, policy: TemporalPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, window, valid, mask=None):
+        loc = self.policy.act(window, valid, mask)
+        return loc, self.policy.log_std.exp().expand_as(loc)
+
+
 def make_policy_module(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
                        out_keys: Sequence = (K.ACTION, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS)) -> TensorDictModule:
     """Deterministic TensorDictModule: in_keys [window, valid(, mask)] -> [ACTION (last-slot
@@ -230,10 +243,27 @@ def make_ppo_actor(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
     """ProbabilisticActor with an IndependentNormal over the last slot's action: writes LOC,
     SCALE, ACTION_SEQUENCE, PRED_NEXT_OBS, ACTION and ACTION_LOG_PROB (summed over action
     dims: shape = batch shape)."""
-    from torchrl.modules import IndependentNormal, ProbabilisticActor
-
     module = TensorDictModule(_Gaussian(policy), in_keys=list(in_keys),
                               out_keys=[K.LOC, K.SCALE, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS])
+    return _gaussian_actor(module, action_key, log_prob_key, spec)
+
+
+def make_ppo_collection_actor(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
+                              action_key=K.ACTION, log_prob_key=K.ACTION_LOG_PROB, spec=None):
+    """The PPO actor for collection: :func:`make_ppo_actor`'s LOC, SCALE, ACTION and
+    ACTION_LOG_PROB (the same distribution, the same draws from the same generator state),
+    computed from the last slot only (:meth:`TemporalPolicy.act`), without ACTION_SEQUENCE and
+    PRED_NEXT_OBS. The PPO loss takes :func:`make_ppo_actor` of the same policy and recomputes
+    every head from the stored inputs (it drops a stored PRED_NEXT_OBS), so the two share
+    weights. At 64 envs x 4 tokens (the CPU teacher) it costs 0.9x the full actor's forward
+    (``docs/env_design.md``, "Session 18")."""
+    module = TensorDictModule(_LastSlotGaussian(policy), in_keys=list(in_keys), out_keys=[K.LOC, K.SCALE])
+    return _gaussian_actor(module, action_key, log_prob_key, spec)
+
+
+def _gaussian_actor(module: TensorDictModule, action_key, log_prob_key, spec):
+    from torchrl.modules import IndependentNormal, ProbabilisticActor
+
     return ProbabilisticActor(
         module,
         in_keys=[K.LOC, K.SCALE],

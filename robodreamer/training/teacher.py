@@ -388,7 +388,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     collection and update).
     """
     from robodreamer.collectors.distributed import make_collector
-    from robodreamer.modules import make_critic, make_ppo_actor
+    from robodreamer.modules import make_critic, make_ppo_actor, make_ppo_collection_actor
     from robodreamer.objectives import TeacherLoss, compute_advantages, ppo_update
 
     run_dir = Path(run_dir)
@@ -426,7 +426,10 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     dr_curriculum.update(start_it, elapsed0)
     std_curriculum = ActionStdCurriculum(cfg, policy, applied=std_applied)
     std_curriculum.update(start_it, elapsed0)
-    collector, env = make_collector(cfg, make_teacher_env, actor, env=env)
+    # the collection writes only what the loss reads back (the loss recomputes every head): the same
+    # policy's last-slot actor, without the action sequence and the next-observation prediction
+    collecting = make_ppo_collection_actor(policy, in_keys=teacher_in_keys())
+    collector, env = make_collector(cfg, make_teacher_env, collecting, env=env)
     logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s",
                                "eval/success_rate"), start_step=start_it)
