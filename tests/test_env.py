@@ -299,6 +299,27 @@ def test_divergence_resets_only_that_env_and_is_counted():
     env.close()
 
 
+def test_step_keeps_its_own_copy_of_the_action_and_zeroes_bad_rows():
+    """The step works on the action's values, not on the caller's tensor: the kept last action is
+    neither the caller's tensor nor changed when the caller reuses it; a row with a NaN / inf
+    becomes zeros (and a divergence) while the other rows are kept exactly."""
+    env = make_env(3)
+    td = env.reset()
+    action = torch.full((3, 29), 0.25)
+    action[1, 4] = math.inf
+    td = env.step(td.set("action", action))
+    assert metric_columns(td["next"])["diverged"].squeeze(-1).tolist() == [0.0, 1.0, 0.0]
+    expected = torch.full((3, 29), 0.25)
+    expected[1] = 0.0
+    assert torch.equal(env.last_action, expected)
+    action.fill_(-3.0)  # the caller reuses its buffer
+    assert torch.equal(env.last_action, expected)
+    # the PD target commanded from it (row 1 was re-initialised: its target is the reset pose)
+    commanded = env.default_joint_pos + env.action_scale * expected - env.encoder_bias
+    assert torch.equal(env.prev_target[[0, 2]], commanded[[0, 2]])
+    env.close()
+
+
 def test_physics_rejects_targets_of_the_wrong_shape():
     """The physics call skips mujoco.rollout's own checks, so its inputs are checked first."""
     env = make_env(2)

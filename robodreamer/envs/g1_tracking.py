@@ -222,6 +222,9 @@ class G1TrackingEnv(EnvBase):
         f32 = torch.float32
         self.default_joint_pos = torch.tensor(C.DEFAULT_JOINT_POS, dtype=f32)
         self.action_scale = torch.tensor(C.ACTION_SCALE, dtype=f32)
+        self._default_np, self._action_scale_np = self.default_joint_pos.numpy(), self.action_scale.numpy()
+        self._substeps = np.arange(cfg.decimation)[None, :]  # (1, decimation), for _pd_targets
+        self._rows = np.arange(N)
         self.soft_limits = torch.tensor(soft_joint_limits(self.model), dtype=f32)
         self.noise_scale = policy_noise_scale()
         #: the fused post-physics kernel, or None: the PyTorch terms (``cfg.fused_terms``)
@@ -426,6 +429,10 @@ class G1TrackingEnv(EnvBase):
 
     def _advance(self, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Next frame index of envs ``ids`` (default all); clips that run out are resampled (mjlab wrap)."""
+        if ids is None:  # every env, each step: numpy while no clip ends
+            nxt = self.frames.numpy() + 1
+            if not (nxt >= self.motion.lengths.numpy()[self.clip_ids.numpy()]).any():
+                return torch.from_numpy(nxt)
         sel = slice(None) if ids is None else ids
         nxt = self.frames[sel] + 1
         ended = nxt >= self.motion.lengths[self.clip_ids[sel]]
@@ -442,30 +449,37 @@ class G1TrackingEnv(EnvBase):
         """(N, 29) the PD targets of the previous control step (after a reset: the reset pose)."""
         return self.target_history[:, 0]
 
-    def _pd_targets(self, action: torch.Tensor) -> np.ndarray:
-        """(N, decimation, 29) PD targets per substep, applying the per-env delay.
+    def _pd_targets(self, action: np.ndarray | torch.Tensor) -> np.ndarray:
+        """(N, decimation, 29) float64 PD targets per substep from the (N, 29) actions, applying
+        the per-env delay.
 
         With a delay of d substeps, substep s of this step uses the target commanded
         ceil((d - s) / decimation) steps ago (0 = this step's): the command the actuator
-        sees at time t is the newest one issued at or before t - d x timestep.
+        sees at time t is the newest one issued at or before t - d x timestep. numpy on the
+        env's tensors (the same float32 roundings as torch's ops; ~1 us per op against ~2-10).
         """
-        target = self.default_joint_pos + self.action_scale * action - self.encoder_bias
+        if isinstance(action, torch.Tensor):
+            action = action.detach().to(torch.float32).numpy()
+        target = self._default_np + self._action_scale_np * action - self.encoder_bias.numpy()
         dec = self.cfg.decimation
-        sub = torch.arange(dec)[None, :]
         lag = self.target_history.shape[1]
-        steps_back = ((self.delay[:, None] - sub).clamp_min(0) + dec - 1).div(dec, rounding_mode="floor").clamp_max(lag)
-        stack = torch.cat((target[:, None], self.target_history), dim=1)  # (N, 1 + lag, 29)
-        targets = stack.gather(1, steps_back[..., None].expand(-1, -1, C.NUM_JOINTS))
-        self.target_history = stack[:, :lag].clone()
-        return targets.double().numpy()
+        steps_back = np.minimum((np.maximum(self.delay.numpy()[:, None] - self._substeps, 0) + dec - 1) // dec, lag)
+        stack = np.concatenate((target[:, None], self.target_history.numpy()), axis=1)  # (N, 1 + lag, 29)
+        targets = stack[self._rows[:, None], steps_back]  # (N, dec, 29)
+        self.target_history = torch.from_numpy(stack[:, :lag].copy())
+        return targets.astype(np.float64)
 
     @torch.no_grad()
     @with_cfg_torch_threads
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # The per-env bookkeeping (actions, PD targets, flags, counters) runs in numpy on the env's
+        # tensors: on (N,)-sized arrays a numpy op costs ~1 us against torch's ~2-10 (docs/env_design.md,
+        # "Session 18"); elementwise float32 ops round alike in both, so the values are torch's.
         N = self.cfg.num_envs
-        action = tensordict.get(keys.ACTION).to(torch.float32).reshape(N, C.NUM_JOINTS)
-        bad_action = ~torch.isfinite(action).all(-1)
-        action = torch.where(bad_action[:, None], torch.zeros_like(action), action)
+        action = tensordict.get(keys.ACTION).detach().to(torch.float32).reshape(N, C.NUM_JOINTS).numpy()
+        finite = np.isfinite(action).all(-1)
+        bad_action = ~finite
+        action = np.where(finite[:, None], action, np.float32(0.0))  # a new array: never the caller's
         self._apply_pushes()  # kicks land on the coming physics step
         # the native stepper returns the new states' kinematics from the same threaded pass
         imu = self.fused.imu_offset if self.fused is not None else None
@@ -473,8 +487,8 @@ class G1TrackingEnv(EnvBase):
         if stepped is not None:
             self._dirty.zero_()  # every world's state was just read
 
-        diverged = torch.from_numpy(self.physics.diverged.copy()) | bad_action
-        div_ids = diverged.nonzero().squeeze(-1)
+        diverged = self.physics.diverged | bad_action
+        div_ids = torch.from_numpy(np.flatnonzero(diverged))
         if div_ids.numel():
             self.num_diverged += int(div_ids.numel())
             self._initialise(div_ids)
@@ -485,35 +499,40 @@ class G1TrackingEnv(EnvBase):
             if div_ids.numel():  # re-initialised after the step: their rows are read anew
                 robot.set_rows(div_ids, self._read_robot(div_ids))
         contacts = torch.from_numpy(self.physics.contact_count.copy())
+        action = torch.from_numpy(action)
         terms, reward, fails, metrics = self._score(robot, action, contacts)
+        fails = fails.numpy()
         terminated = fails.any(-1) & ~diverged
         # ENV_METRICS order: the tracking metrics, diverged, then which failure term ended the
         # episode (several may fire at once)
-        metrics = torch.cat((metrics, diverged[:, None].float(), (fails & terminated[:, None]).float()), dim=1)
-        reward = torch.where(diverged, torch.zeros_like(reward), reward)
+        metrics = np.concatenate((metrics.numpy(), diverged[:, None], fails & terminated[:, None]), axis=1, dtype=np.float32)
+        reward = np.where(diverged, np.float32(0.0), reward.numpy())
 
-        self.episode_steps += 1
-        truncated = (self.episode_steps >= self.cfg.max_episode_steps) | diverged
+        episode_steps = self.episode_steps.numpy()
+        episode_steps += 1
+        truncated = (episode_steps >= self.cfg.max_episode_steps) | diverged
         truncated &= ~terminated
 
         # adaptive sampling statistics: failures (not time-outs) at their current frame
-        fail_ids = terminated.nonzero().squeeze(-1)
-        self.sampler.record_failures(self.clip_ids[fail_ids], self.frames[fail_ids])
+        if terminated.any():
+            fail_ids = torch.from_numpy(np.flatnonzero(terminated))
+            self.sampler.record_failures(self.clip_ids[fail_ids], self.frames[fail_ids])
         self.sampler.update()
 
         self.last_action = action
         self.frames = self._advance()
-        dirty = self._dirty.nonzero().squeeze(-1)
-        if dirty.numel():  # worlds re-initialised by a clip wrap or a divergence
+        dirty = np.flatnonzero(self._dirty.numpy())
+        if dirty.size:  # worlds re-initialised by a clip wrap or a divergence
+            dirty = torch.from_numpy(dirty)
             robot.set_rows(dirty, self._read_robot(dirty))
         self._robot = robot
 
         out = self._observe(robot)
-        out.set(keys.REWARD, reward[:, None])
-        out.set(keys.TERMINATED, terminated[:, None])
-        out.set(keys.TRUNCATED, truncated[:, None])
-        out.set(keys.DONE, (terminated | truncated)[:, None])
-        out.set(keys.METRICS, metrics)
+        out.set(keys.REWARD, torch.from_numpy(reward[:, None]))
+        out.set(keys.TERMINATED, torch.from_numpy(terminated[:, None]))
+        out.set(keys.TRUNCATED, torch.from_numpy(truncated[:, None]))
+        out.set(keys.DONE, torch.from_numpy((terminated | truncated)[:, None]))
+        out.set(keys.METRICS, torch.from_numpy(metrics))
         out.set(keys.REWARD_TERMS, terms)
         return out
 
