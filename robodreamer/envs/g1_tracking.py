@@ -459,7 +459,7 @@ class G1TrackingEnv(EnvBase):
         env's tensors (the same float32 roundings as torch's ops; ~1 us per op against ~2-10).
         """
         if isinstance(action, torch.Tensor):
-            action = action.detach().to(torch.float32).numpy()
+            action = action.detach().to("cpu", torch.float32).numpy()
         target = self._default_np + self._action_scale_np * action - self.encoder_bias.numpy()
         dec = self.cfg.decimation
         lag = self.target_history.shape[1]
@@ -476,7 +476,7 @@ class G1TrackingEnv(EnvBase):
         # tensors: on (N,)-sized arrays a numpy op costs ~1 us against torch's ~2-10 (docs/env_design.md,
         # "Session 18"); elementwise float32 ops round alike in both, so the values are torch's.
         N = self.cfg.num_envs
-        action = tensordict.get(keys.ACTION).detach().to(torch.float32).reshape(N, C.NUM_JOINTS).numpy()
+        action = tensordict.get(keys.ACTION).detach().to("cpu", torch.float32).reshape(N, C.NUM_JOINTS).numpy()
         finite = np.isfinite(action).all(-1)
         bad_action = ~finite
         action = np.where(finite[:, None], action, np.float32(0.0))  # a new array: never the caller's
