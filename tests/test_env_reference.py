@@ -158,6 +158,13 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
     assert rec["ratio_to_physics_call"] == statistics.median(rec["ratio_to_physics_call_all"])
     assert rec["env_physics"].startswith("native step_worlds" if fused_available() else "mujoco.rollout (")
     assert all("physics_call_share" in r and "ratio_to_physics_call" in r for r in rec["scaling"])
+    # the fourth, TorchRL's floor: with the physics call it bounds the ratio, per round
+    floor_all = rec["framework_floor_steps_per_s_all"]
+    assert len(floor_all) == 3 and min(floor_all) > 0
+    assert rec["framework_floor_us_per_env_step"] == 1e6 / statistics.median(floor_all)
+    assert rec["ratio_bound_all"] == [1.0 / (c * (1.0 / p + 1.0 / f)) for c, p, f in zip(ceil_all, call_all, floor_all)]
+    assert rec["ratio_bound"] == statistics.median(rec["ratio_bound_all"])
+    assert all("ratio_bound" in r and "framework_floor_us_per_env_step" in r for r in rec["scaling"])
     assert rec["env_steps_per_s"] == statistics.median(env_all)
     for prefix in ("collection", "student_collection"):
         coll_all = rec[f"{prefix}_steps_per_s_all"]
@@ -171,6 +178,28 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
         assert abs(r["overhead_us_per_env_step"] - (r["env_us_per_env_step"] - r["ceiling_us_per_env_step"])) < 1e-6
         assert not any("collection" in k for k in r)
     assert rec["scaling"][1]["env_steps_per_s"] == rec["env_steps_per_s"]  # the headline width is not measured twice
+
+def test_framework_floor_env_has_the_envs_outputs_and_ends_worlds_at_the_given_rate():
+    """The benchmark's TorchRL floor: the env's keys, shapes and dtypes, every output a zero copy,
+    and exactly num_envs / episode_steps worlds ending per step, round robin (so the partial-reset
+    merge runs as often as in the env)."""
+    from robodreamer.benchmarks.env_bench import _make_floor_env
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+
+    env = G1TrackingEnv(G1TrackingConfig(num_envs=8))
+    floor = _make_floor_env(env, episode_steps=4.0)
+    ro = floor.rollout(6, break_when_any_done=False)
+    td = env.reset()
+    for key in env.observation_spec.keys():
+        assert ro[key].shape == (8, 6, *td[key].shape[1:]) and ro[key].dtype == td[key].dtype
+        assert not ro["next", key].any()
+    done = ro["next", "done"].squeeze(-1)  # (8 worlds, 6 steps)
+    assert done.sum(0).tolist() == [2] * 6
+    assert done[:, 0].nonzero().squeeze(-1).tolist() == [0, 1] and done[:, 1].nonzero().squeeze(-1).tolist() == [2, 3]
+    assert (done.sum(1) >= 1).all()  # round robin: every world ends within num_envs / per-step steps
+    floor.close()
+    env.close()
+
 
 def test_env_benchmark_rejects_impossible_sizes(capsys):
     from robodreamer.cli import main

@@ -22,7 +22,11 @@ steps them through the env's own physics call with the kinematics of the new sta
 ``_step`` makes it (since session 15 the native ``step_worlds`` op, which beats a
 ``mujoco.rollout`` call per step): ``physics_call_share`` of the ceiling, and
 ``ratio_to_physics_call`` (env / it), the share the rest of our code (RSI, terms, TorchRL)
-leaves. The parts are timed in
+leaves. A fourth, the **TorchRL floor**, is ``env.rollout`` of an ``EnvBase`` with the env's specs and
+output keys that computes nothing (its steps copy preallocated zeros; worlds end at the env's rate
+under random actions, so TorchRL's partial-reset merge runs as often): with the physics call it
+gives ``ratio_bound``, the most any TorchRL env that makes that call once per control step can
+reach here. The parts are timed in
 paired rounds (env, ceiling, teacher collection, student collection, then again), each ratio is
 taken within a round and the median over rounds is reported, so a slow spell of a shared machine
 moves both sides of a ratio instead of one. The record also holds
@@ -75,6 +79,75 @@ class _EnvTimer:
     def mean_episode_steps(self) -> float:
         """Mean episode length (control steps) of the timed rollouts so far."""
         return self.env_steps / max(self.dones, 1.0)
+
+
+def _make_floor_env(env, episode_steps: float):
+    """An ``EnvBase`` with ``env``'s batch, specs and output keys whose ``_step`` / ``_reset`` only
+    copy preallocated zeros: what TorchRL's ``env.rollout`` (step, step_mdp, the partial-reset
+    merge, the final stack) costs per step around an env that computes nothing. Worlds end on a
+    fixed round-robin schedule at ``num_envs / episode_steps`` per step (the env's mean episode
+    under random actions, measured in the same run), so the partial-reset path runs as often as
+    in the env."""
+    from tensordict import TensorDict
+    from torchrl.envs import EnvBase
+
+    class FrameworkFloorEnv(EnvBase):
+        batch_locked = True
+
+        def __init__(self):
+            n = env.cfg.num_envs
+            super().__init__(device=env.device, batch_size=env.batch_size)
+            self.observation_spec = env.observation_spec.clone()
+            self.action_spec = env.action_spec.clone()
+            self.reward_spec = env.reward_spec.clone()
+            self.done_spec = env.done_spec.clone()
+            self._obs = {k: torch.zeros(spec.shape, dtype=spec.dtype) for k, spec in self.observation_spec.items()}
+            self._reward = torch.zeros(n, 1)
+            self._false = torch.zeros(n, 1, dtype=torch.bool)
+            self._n, self._per_step, self._t, self._next_world = n, n / max(episode_steps, 1.0), 0, 0
+
+        def _outputs(self, done: torch.Tensor) -> TensorDict:
+            out = TensorDict({k: v.clone() for k, v in self._obs.items()}, batch_size=self.batch_size)
+            out.update({"done": done, "terminated": done.clone(), "truncated": self._false.clone()})
+            return out
+
+        def _reset(self, tensordict=None, **kwargs):
+            return self._outputs(self._false.clone())
+
+        def _step(self, tensordict):
+            ends = int((self._t + 1) * self._per_step) - int(self._t * self._per_step)
+            self._t += 1
+            done = self._false.clone()
+            ids = (self._next_world + torch.arange(ends)) % self._n
+            done[ids] = True
+            self._next_world = int(self._next_world + ends) % self._n
+            out = self._outputs(done)
+            out.set("reward", self._reward.clone())
+            return out
+
+        def _set_seed(self, seed):
+            return seed
+
+    return FrameworkFloorEnv()
+
+
+class _FloorTimer:
+    """:func:`_make_floor_env` under the same random policy and ``env.rollout`` call as
+    :class:`_EnvTimer`; ``time(steps)`` in env-steps/s."""
+
+    def __init__(self, env, episode_steps: float, seed: int = 0):
+        self.env, self.num_envs = _make_floor_env(env, episode_steps), env.cfg.num_envs
+        self._gen = torch.Generator().manual_seed(seed)
+        self.env.rollout(10, self._policy, break_when_any_done=False)  # warm-up
+
+    def _policy(self, td):
+        td.set("action", torch.rand(self.num_envs, C.NUM_JOINTS, generator=self._gen) * 2 - 1)
+        return td
+
+    def time(self, steps: int) -> float:
+        t0 = time.perf_counter()
+        self.env.rollout(steps, self._policy, break_when_any_done=False, tensordict=self.env.reset())
+        return self.num_envs * steps / (time.perf_counter() - t0)
 
 
 class _CeilingTimer:
@@ -223,20 +296,23 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     reported. The ceiling's segment is the env's mean episode in the first round."""
     env_t = _EnvTimer(num_envs, motion)
     colls = {stage: _CollectionTimer(stage, num_envs, motion) for stage in ("teacher", "student")} if collection_batches > 0 else {}
-    ceil_t, rows = None, []
+    ceil_t, floor_t, rows = None, None, []
     for _ in range(rounds):
         row = {"env": env_t.time(steps)}
         if ceil_t is None:
             ceil_t = _CeilingTimer(env_t.env, min(int(round(env_t.mean_episode_steps)), steps))
+            floor_t = _FloorTimer(env_t.env, env_t.mean_episode_steps)
         row["ceiling"] = ceil_t.time(steps)
         row["per_step_ceiling"] = ceil_t.time_per_step(steps)
         row["physics_call"] = ceil_t.time_physics_call(steps)
+        row["framework_floor"] = floor_t.time(steps)
         for stage, timer in colls.items():
             row[stage] = timer.time(collection_batches)
         rows.append(row)
     for timer in colls.values():
         timer.close()
     ceil_t.close()
+    floor_t.env.close()
     threads, env_torch_threads = env_t.env.physics.num_threads, env_t.env.cfg.torch_threads
     from robodreamer.envs.fused import fused_status
 
@@ -277,6 +353,13 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     rec["physics_call_share"] = median(rec["physics_call_share_all"])
     rec["ratio_to_physics_call_all"] = [e / p for e, p in zip(env_all, call_all)]
     rec["ratio_to_physics_call"] = median(rec["ratio_to_physics_call_all"])
+    # the fourth: TorchRL's own cost per step around an env that computes nothing; with the physics
+    # call it bounds the ratio any env of this shape can reach here (docs/env_design.md, "Session 19")
+    floor_all = [r["framework_floor"] for r in rows]
+    rec["framework_floor_steps_per_s"], rec["framework_floor_steps_per_s_all"] = median(floor_all), floor_all
+    rec["framework_floor_us_per_env_step"] = 1e6 / rec["framework_floor_steps_per_s"]
+    rec["ratio_bound_all"] = [1.0 / (c * (1.0 / p + 1.0 / f)) for c, p, f in zip(ceil_all, call_all, floor_all)]
+    rec["ratio_bound"] = median(rec["ratio_bound_all"])
     for stage in colls:
         prefix = "collection" if stage == "teacher" else "student_collection"
         coll_all = [r[stage] for r in rows]
@@ -327,6 +410,10 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
           f"env-steps/s, {head['physics_call_share']:.2f} of the ceiling   {[round(r, 2) for r in head['physics_call_share_all']]}")
     print(f"  ratio env / that call (the rest of our code's share): {head['ratio_to_physics_call']:7.2f}   "
           f"{[round(r, 2) for r in head['ratio_to_physics_call_all']]}")
+    print(f"  TorchRL floor (env.rollout of an env with these specs that computes nothing): "
+          f"{head['framework_floor_us_per_env_step']:.1f} us per env-step")
+    print(f"  ratio bound (the physics call + that floor, nothing else): {head['ratio_bound']:6.2f}   "
+          f"{[round(r, 2) for r in head['ratio_bound_all']]}")
     for prefix, what in (("collection", "teacher collection (env + window + Mamba actor)"),
                          ("student_collection", "student DAgger collection (+ frozen teacher)")):
         if f"{prefix}_ratio" in head:
@@ -338,12 +425,13 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
         rec["scaling"].append({k: v for k, v in row.items() if not k.endswith("_all") and "collection" not in k})
     if rec["scaling"]:
         print("  width | env steps/s | ceiling steps/s | ratio | per-step ceiling share | env / per-step ceiling |"
-              " physics call share | env / physics call | us per env-step: env / ceiling / overhead")
+              " physics call share | env / physics call | ratio bound | us per env-step: env / ceiling / overhead / TorchRL floor")
         for r in rec["scaling"]:
             print(f"  {r['num_envs']:5d} | {r['env_steps_per_s']:11.0f} | {r['ceiling_steps_per_s']:15.0f} | {r['ratio']:5.2f} |"
                   f" {r['per_step_ceiling_share']:22.2f} | {r['ratio_to_per_step_ceiling']:22.2f} |"
-                  f" {r['physics_call_share']:18.2f} | {r['ratio_to_physics_call']:18.2f} |"
-                  f" {r['env_us_per_env_step']:7.1f} / {r['ceiling_us_per_env_step']:7.1f} / {r['overhead_us_per_env_step']:7.1f}")
+                  f" {r['physics_call_share']:18.2f} | {r['ratio_to_physics_call']:18.2f} | {r['ratio_bound']:11.2f} |"
+                  f" {r['env_us_per_env_step']:7.1f} / {r['ceiling_us_per_env_step']:7.1f} / {r['overhead_us_per_env_step']:7.1f}"
+                  f" / {r['framework_floor_us_per_env_step']:7.1f}")
     rec["loadavg_before"], rec["loadavg_after"] = load_before, loadavg(1)
     print(f"  loadavg before/after: {load_before} / {rec['loadavg_after']}")
     return write_record(rec, json_path)
