@@ -451,7 +451,7 @@ def test_reset_noise_draws_equal_one_draw_per_component():
     from robodreamer.envs.mdp import events as ev
 
     cfg = ev.ResetNoiseConfig()
-    for n in (1, 5, 64):
+    for n in (1, 5, 20, 64):  # 20: vectorised ops with a scalar tail
         g = torch.Generator().manual_seed(11)
         dp, dq = ev.sample_root_pose_noise(cfg, n, g)
         dv, dw = ev.sample_root_velocity(cfg.lin_vel_xy, cfg.lin_vel_z, cfg.ang_vel_xy, cfg.ang_vel_z, n, g)

@@ -366,12 +366,7 @@ class G1TrackingEnv(EnvBase):
         starts = self.sampler.sample(clips, self._rng)
         self.clip_ids[ids] = clips
         self.frames[ids] = starts
-        fr = self.motion.get_frames(clips, starts)
-        root_pos = fr.body_pos_w[:, 0].clone()
-        root_quat = fr.body_quat_w[:, 0].clone()
-        lin = fr.body_lin_vel_w[:, 0].clone()
-        ang = fr.body_ang_vel_w[:, 0].clone()
-        qj = fr.joint_pos.clone()
+        root_pos, root_quat, lin, ang, qj, joint_vel = self._start_state(clips, starts)
         rn = g.reset_noise
         if rn.enabled:
             dp, dq = ev.sample_root_pose_noise(rn, n, self._rng)
@@ -384,7 +379,7 @@ class G1TrackingEnv(EnvBase):
             qj += ev._uniform((-rn.joint_pos, rn.joint_pos), (n, C.NUM_JOINTS), self._rng)
             qj = torch.maximum(torch.minimum(qj, self.soft_limits[:, 1]), self.soft_limits[:, 0])
         qpos = torch.cat((root_pos, root_quat, qj), dim=-1)
-        qvel = torch.cat((lin, quat_apply_inverse(root_quat, ang), fr.joint_vel), dim=-1)
+        qvel = torch.cat((lin, quat_apply_inverse(root_quat, ang), joint_vel), dim=-1)
         self.physics.set_state(ids.numpy(), qpos.double().numpy(), qvel.double().numpy())
         self._dirty[ids] = True
         ad = g.action_delay
@@ -392,6 +387,21 @@ class G1TrackingEnv(EnvBase):
         self.target_history[ids] = qj[:, None]
         if g.push.enabled:
             self.push_timer[ids] = ev.sample_push_interval(g.push, n, self._rng, self.cfg.step_dt)
+
+    def _start_state(self, clips: torch.Tensor, starts: torch.Tensor):
+        """The reference root position (n, 3), quaternion (n, 4), linear and angular velocity
+        (n, 3) (world frame) and joint positions / velocities (n, 29) at frames ``starts`` of
+        ``clips``, as new tensors (RSI perturbs them in place). With the library's tables at hand
+        only the root rows are gathered (``motion.get_frames``'s rows, without its 30-body
+        copies)."""
+        if self._frame_tables is None:
+            fr = self.motion.get_frames(clips, starts)
+            return (fr.body_pos_w[:, 0].clone(), fr.body_quat_w[:, 0].clone(), fr.body_lin_vel_w[:, 0].clone(),
+                    fr.body_ang_vel_w[:, 0].clone(), fr.joint_pos.clone(), fr.joint_vel)
+        t, lengths = self._frame_tables, self.motion.lengths
+        rows = self.motion.starts[clips] + torch.minimum(starts.clamp_min(0), lengths[clips] - 1)
+        return (t.body_pos_w[rows, 0], t.body_quat_w[rows, 0], t.body_lin_vel_w[rows, 0], t.body_ang_vel_w[rows, 0],
+                t.joint_pos[rows], t.joint_vel[rows])
 
     # ------------------------------------------------------------------ TorchRL API
     @torch.no_grad()  # nothing here needs gradients; skipping autograd bookkeeping saves ~15 % of the non-physics time
@@ -418,13 +428,21 @@ class G1TrackingEnv(EnvBase):
             rows = self._read_robot(ids)
             self._robot.set_rows(ids, rows)
             obs = self._observe(rows, ids)
-            out = TensorDict({k: v.new_zeros((N,) + v.shape[1:]).index_copy_(0, ids, v) for k, v in obs.items()},
-                             batch_size=[N])
+            ids_np = ids.numpy()
+            full = {}
+            for k, v in obs.items():  # numpy zeros and row writes on the CPU: ~1 us per op against torch's ~4
+                if v.device.type != "cpu" or v.dtype != torch.float32:
+                    full[k] = v.new_zeros((N,) + v.shape[1:]).index_copy_(0, ids.to(v.device), v)
+                    continue
+                buf = np.zeros((N,) + tuple(v.shape[1:]), dtype=np.float32)
+                buf[ids_np] = v.numpy()
+                full[k] = torch.from_numpy(buf)
+            out = TensorDict(full, batch_size=[N])
         # metrics and reward terms are 0 after a reset
-        out.set(keys.METRICS, torch.zeros(N, len(ENV_METRICS)))
-        out.set(keys.REWARD_TERMS, torch.zeros(N, len(self._term_names)))
-        false = torch.zeros(N, 1, dtype=torch.bool)
-        out.update({keys.DONE: false, keys.TERMINATED: false.clone(), keys.TRUNCATED: false.clone()})
+        out.set(keys.METRICS, torch.from_numpy(np.zeros((N, len(ENV_METRICS)), dtype=np.float32)))
+        out.set(keys.REWARD_TERMS, torch.from_numpy(np.zeros((N, len(self._term_names)), dtype=np.float32)))
+        for key in (keys.DONE, keys.TERMINATED, keys.TRUNCATED):
+            out.set(key, torch.from_numpy(np.zeros((N, 1), dtype=bool)))
         return out
 
     def _advance(self, ids: torch.Tensor | None = None) -> torch.Tensor:
