@@ -50,16 +50,12 @@ from robodreamer.benchmarks import loadavg, write_record
 from robodreamer.utils.threads import torch_threads
 
 
-class _EnvTimer:
-    """The full env under uniform random actions in [-1, 1]; ``time(steps)`` is one timed rollout
-    from a fresh reset (env-steps/s), and the episodes it ends are counted."""
+class _RandomActionRollouts:
+    """Timed ``env.rollout`` calls from a fresh reset under uniform random actions in [-1, 1]
+    (the benchmark's control distribution), drawn from a seeded generator."""
 
-    def __init__(self, num_envs: int, motion: str, seed: int = 0):
-        from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
-
-        self.env = G1TrackingEnv(G1TrackingConfig(num_envs=num_envs, seed=seed), motion)
-        self.env.reset()
-        self.num_envs, self.env_steps, self.dones = num_envs, 0, 0.0
+    def _start(self, env, num_envs: int, seed: int) -> None:
+        self.env, self.num_envs = env, num_envs
         self._gen = torch.Generator().manual_seed(seed)
         self.env.rollout(10, self._policy, break_when_any_done=False)  # warm-up
 
@@ -67,10 +63,27 @@ class _EnvTimer:
         td.set("action", torch.rand(self.num_envs, C.NUM_JOINTS, generator=self._gen) * 2 - 1)
         return td
 
-    def time(self, steps: int) -> float:
+    def _timed_rollout(self, steps: int):
+        """(env-steps/s, the rollout) of one ``steps``-step rollout from a fresh reset."""
         t0 = time.perf_counter()
         ro = self.env.rollout(steps, self._policy, break_when_any_done=False, tensordict=self.env.reset())
-        rate = self.num_envs * steps / (time.perf_counter() - t0)
+        return self.num_envs * steps / (time.perf_counter() - t0), ro
+
+
+class _EnvTimer(_RandomActionRollouts):
+    """The full env under uniform random actions in [-1, 1]; ``time(steps)`` is one timed rollout
+    from a fresh reset (env-steps/s), and the episodes it ends are counted."""
+
+    def __init__(self, num_envs: int, motion: str, seed: int = 0):
+        from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+
+        env = G1TrackingEnv(G1TrackingConfig(num_envs=num_envs, seed=seed), motion)
+        env.reset()
+        self.env_steps, self.dones = 0, 0.0
+        self._start(env, num_envs, seed)
+
+    def time(self, steps: int) -> float:
+        rate, ro = self._timed_rollout(steps)
         self.env_steps += self.num_envs * steps
         self.dones += float(ro["next", "done"].float().sum())
         return rate
@@ -131,23 +144,15 @@ def _make_floor_env(env, episode_steps: float):
     return FrameworkFloorEnv()
 
 
-class _FloorTimer:
+class _FloorTimer(_RandomActionRollouts):
     """:func:`_make_floor_env` under the same random policy and ``env.rollout`` call as
     :class:`_EnvTimer`; ``time(steps)`` in env-steps/s."""
 
     def __init__(self, env, episode_steps: float, seed: int = 0):
-        self.env, self.num_envs = _make_floor_env(env, episode_steps), env.cfg.num_envs
-        self._gen = torch.Generator().manual_seed(seed)
-        self.env.rollout(10, self._policy, break_when_any_done=False)  # warm-up
-
-    def _policy(self, td):
-        td.set("action", torch.rand(self.num_envs, C.NUM_JOINTS, generator=self._gen) * 2 - 1)
-        return td
+        self._start(_make_floor_env(env, episode_steps), env.cfg.num_envs, seed)
 
     def time(self, steps: int) -> float:
-        t0 = time.perf_counter()
-        self.env.rollout(steps, self._policy, break_when_any_done=False, tensordict=self.env.reset())
-        return self.num_envs * steps / (time.perf_counter() - t0)
+        return self._timed_rollout(steps)[0]
 
 
 class _CeilingTimer:
