@@ -117,7 +117,7 @@ def _make_floor_env(env, episode_steps: float):
             self._obs = {k: torch.zeros(spec.shape, dtype=spec.dtype) for k, spec in self.observation_spec.items()}
             self._reward = torch.zeros(n, 1)
             self._false = torch.zeros(n, 1, dtype=torch.bool)
-            self._n, self._per_step, self._t, self._next_world = n, n / max(episode_steps, 1.0), 0, 0
+            self._n, self._per_step, self._t = n, n / max(episode_steps, 1.0), 0
 
         def _outputs(self, done: torch.Tensor) -> TensorDict:
             out = TensorDict({k: v.clone() for k, v in self._obs.items()}, batch_size=self.batch_size)
@@ -128,12 +128,10 @@ def _make_floor_env(env, episode_steps: float):
             return self._outputs(self._false.clone())
 
         def _step(self, tensordict):
-            ends = int((self._t + 1) * self._per_step) - int(self._t * self._per_step)
+            first = int(self._t * self._per_step)  # worlds ended so far, round robin
             self._t += 1
             done = self._false.clone()
-            ids = (self._next_world + torch.arange(ends)) % self._n
-            done[ids] = True
-            self._next_world = int(self._next_world + ends) % self._n
+            done[(first + torch.arange(int(self._t * self._per_step) - first)) % self._n] = True
             out = self._outputs(done)
             out.set("reward", self._reward.clone())
             return out

@@ -398,8 +398,7 @@ class G1TrackingEnv(EnvBase):
             fr = self.motion.get_frames(clips, starts)
             return (fr.body_pos_w[:, 0].clone(), fr.body_quat_w[:, 0].clone(), fr.body_lin_vel_w[:, 0].clone(),
                     fr.body_ang_vel_w[:, 0].clone(), fr.joint_pos.clone(), fr.joint_vel)
-        t, lengths = self._frame_tables, self.motion.lengths
-        rows = self.motion.starts[clips] + torch.minimum(starts.clamp_min(0), lengths[clips] - 1)
+        t, rows = self._frame_tables, self.motion.frame_rows(clips, starts)
         return (t.body_pos_w[rows, 0], t.body_quat_w[rows, 0], t.body_lin_vel_w[rows, 0], t.body_ang_vel_w[rows, 0],
                 t.joint_pos[rows], t.joint_vel[rows])
 

@@ -217,10 +217,14 @@ class MotionLibrary:
         Returns:
             :class:`MotionFrames` of (N, ...) float32 tensors on the library device.
         """
-        clip_ids = torch.as_tensor(clip_ids, device=self.device).long()
-        frame_ids = torch.as_tensor(frame_ids, device=self.device).long()
-        rows = self.starts[clip_ids] + torch.minimum(frame_ids.clamp_min(0), self.lengths[clip_ids] - 1)
+        rows = self.frame_rows(torch.as_tensor(clip_ids, device=self.device).long(),
+                               torch.as_tensor(frame_ids, device=self.device).long())
         return MotionFrames(**{k: v.index_select(0, rows) for k, v in self._data.items()})
+
+    def frame_rows(self, clip_ids: torch.Tensor, frame_ids: torch.Tensor) -> torch.Tensor:
+        """(N,) rows of :meth:`all_frames` that hold frame ``frame_ids[i]`` of clip ``clip_ids[i]``
+        (long tensors on the library device), frames clamped into [0, length - 1] of their clip."""
+        return self.starts[clip_ids] + torch.minimum(frame_ids.clamp_min(0), self.lengths[clip_ids] - 1)
 
     def all_frames(self) -> MotionFrames:
         """Every frame of every clip, clip after clip, as the stored tensors themselves (T_total, ...):

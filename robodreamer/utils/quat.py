@@ -125,14 +125,21 @@ def quat_from_euler_xyz(roll: torch.Tensor, pitch: torch.Tensor, yaw: torch.Tens
     cr, sr = (0.5 * roll).cos(), (0.5 * roll).sin()
     cp, sp = (0.5 * pitch).cos(), (0.5 * pitch).sin()
     cy, sy = (0.5 * yaw).cos(), (0.5 * yaw).sin()
-    return torch.stack(
+    return quat_from_half_angle_trig(cr, sr, cp, sp, cy, sy, torch.stack)
+
+
+def quat_from_half_angle_trig(cr, sr, cp, sp, cy, sy, stack):
+    """:func:`quat_from_euler_xyz` from the cos / sin of the half angles, as torch tensors or
+    numpy arrays (``stack`` = ``torch.stack`` or ``numpy.stack``): the same products in the same
+    order either way, so float32 inputs give the same values."""
+    return stack(
         (
             cy * cp * cr + sy * sp * sr,
             cy * cp * sr - sy * sp * cr,
             cy * sp * cr + sy * cp * sr,
             sy * cp * cr - cy * sp * sr,
         ),
-        dim=-1,
+        -1,
     )
 
 

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from robodreamer.utils.quat import quat_from_half_angle_trig
+
 
 def _uniform(lo_hi: tuple[float, float] | torch.Tensor, shape: tuple[int, ...], g: torch.Generator) -> torch.Tensor:
     lo, hi = (lo_hi[0], lo_hi[1]) if not isinstance(lo_hi, torch.Tensor) else (lo_hi[..., 0], lo_hi[..., 1])
@@ -109,15 +111,14 @@ def sample_root_pose_noise(cfg: ResetNoiseConfig, n: int, g: torch.Generator) ->
     """Position offsets (n, 3) m and world-frame orientation perturbations (n, 4) wxyz.
 
     The quaternion is :func:`~robodreamer.utils.quat.quat_from_euler_xyz` of the drawn roll,
-    pitch and yaw: the same cos / sin (torch's, row by row) and the same float32 products in the
-    same order, the products in numpy (~1 us per op against torch's ~4 at RSI's few rows; the
-    env re-initialises ~1.5 worlds per step under random actions, docs/env_design.md "Session 19")."""
+    pitch and yaw: the same cos / sin (torch's, row by row) and its products
+    (:func:`~robodreamer.utils.quat.quat_from_half_angle_trig`), in numpy: ~1 us per op against
+    torch's ~4 at RSI's few rows (the env re-initialises ~1.5 worlds per step under random
+    actions, docs/env_design.md "Session 19")."""
     u = _symmetric_rows((cfg.pos_xy, cfg.pos_xy, cfg.pos_z, cfg.roll_pitch, cfg.roll_pitch, cfg.yaw), n, g)
     half = [0.5 * u[i] for i in (3, 4, 5)]
     (cr, cp, cy), (sr, sp, sy) = [h.cos().numpy() for h in half], [h.sin().numpy() for h in half]
-    q = np.stack((cy * cp * cr + sy * sp * sr, cy * cp * sr - sy * sp * cr,
-                  cy * sp * cr + sy * cp * sr, sy * cp * cr - cy * sp * sr), axis=-1)
-    return u[:3].T, torch.from_numpy(q)
+    return u[:3].T, torch.from_numpy(quat_from_half_angle_trig(cr, sr, cp, sp, cy, sy, np.stack))
 
 
 def sample_root_velocity(lin_xy: float, lin_z: float, ang_xy: float, ang_z: float, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
