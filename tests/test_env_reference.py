@@ -158,6 +158,14 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
     assert rec["ratio_to_physics_call"] == statistics.median(rec["ratio_to_physics_call_all"])
     assert rec["env_physics"].startswith("native step_worlds" if fused_available() else "mujoco.rollout (")
     assert all("physics_call_share" in r and "ratio_to_physics_call" in r for r in rec["scaling"])
+    # the same call timed inside the env's rollouts: a part of each rollout's time, so the env's rate
+    # is below the rate of its physics alone in every round
+    inenv_all = rec["physics_in_env_steps_per_s_all"]
+    assert len(inenv_all) == 3 and all(p > e > 0 for p, e in zip(inenv_all, env_all))
+    assert rec["physics_in_env_share_all"] == [p / c for p, c in zip(inenv_all, ceil_all)]
+    assert rec["ratio_to_physics_in_env_all"] == [e / p for e, p in zip(env_all, inenv_all)]
+    assert rec["ratio_to_physics_in_env"] == statistics.median(rec["ratio_to_physics_in_env_all"])
+    assert all(0 < r["ratio_to_physics_in_env"] < 1 and "physics_in_env_share" in r for r in rec["scaling"])
     # the fourth, TorchRL's floor: with the physics call it bounds the ratio, per round
     floor_all = rec["framework_floor_steps_per_s_all"]
     assert len(floor_all) == 3 and min(floor_all) > 0
@@ -199,6 +207,26 @@ def test_framework_floor_env_has_the_envs_outputs_and_ends_worlds_at_the_given_r
     assert (done.sum(1) >= 1).all()  # round robin: every world ends within num_envs / per-step steps
     floor.close()
     env.close()
+
+
+def test_env_timer_times_only_the_physics_calls_of_its_own_rollouts():
+    """``_EnvTimer.time`` sums the env's physics calls made inside its timed rollout (one per control
+    step), and afterwards the env's physics has its own method back: a physics call made outside
+    (the ceiling's physics-call reference steps the same object) is not counted."""
+    from robodreamer.benchmarks.env_bench import _EnvTimer
+    from robodreamer.motion import DEFAULT_CLIP
+
+    timer = _EnvTimer(2, DEFAULT_CLIP)
+    physics = timer.env.physics
+    calls = []
+    step = physics.step
+    physics.step = lambda *a, **k: calls.append(1) or step(*a, **k)  # counts every call below the timer's wrapper
+    rate = timer.time(5)
+    assert len(calls) == 5 and timer.physics_rate > rate > 0
+    assert physics.step.__name__ == "<lambda>"  # the timer removed only its own wrapper
+    del physics.step
+    assert "step" not in vars(physics)
+    timer.env.close()
 
 
 def test_env_benchmark_rejects_impossible_sizes(capsys):

@@ -22,7 +22,9 @@ steps them through the env's own physics call with the kinematics of the new sta
 ``_step`` makes it (since session 15 the native ``step_worlds`` op, which beats a
 ``mujoco.rollout`` call per step): ``physics_call_share`` of the ceiling, and
 ``ratio_to_physics_call`` (env / it), the share the rest of our code (RSI, terms, TorchRL)
-leaves. A fourth, the **TorchRL floor**, is ``env.rollout`` of an ``EnvBase`` with the env's specs and
+leaves. The same call is also timed inside the env's own timed rollouts (``physics_in_env_share``
+of the ceiling: the env's ratio cannot exceed it, whatever the rest costs; ``ratio_to_physics_in_env``,
+the share of the env's step spent in it). A fourth, the **TorchRL floor**, is ``env.rollout`` of an ``EnvBase`` with the env's specs and
 output keys that computes nothing (its steps copy preallocated zeros; worlds end at the env's rate
 under random actions, so TorchRL's partial-reset merge runs as often): with the physics call it
 gives ``ratio_bound``, the most any TorchRL env that makes that call once per control step can
@@ -83,7 +85,28 @@ class _EnvTimer(_RandomActionRollouts):
         self._start(env, num_envs, seed)
 
     def time(self, steps: int) -> float:
-        rate, ro = self._timed_rollout(steps)
+        """One timed rollout (env-steps/s). The env's physics calls inside it are timed too:
+        ``physics_rate`` is then ``num_envs * steps`` over their summed time, the rate the env
+        would reach if everything but its physics cost nothing."""
+        physics, spent = self.env.physics, [0.0]
+        step, own = physics.step, "step" in vars(physics)
+
+        def timed_step(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return step(*args, **kwargs)
+            finally:
+                spent[0] += time.perf_counter() - t0
+
+        physics.step = timed_step  # this rollout only: the ceiling's physics-call timer calls it too
+        try:
+            rate, ro = self._timed_rollout(steps)
+        finally:  # the physics' own step back (an instance attribute someone set, or the class's method)
+            if own:
+                physics.step = step
+            else:
+                del physics.step
+        self.physics_rate = self.num_envs * steps / max(spent[0], 1e-12)
         self.env_steps += self.num_envs * steps
         self.dones += float(ro["next", "done"].float().sum())
         return rate
@@ -302,6 +325,7 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     ceil_t, floor_t, rows = None, None, []
     for _ in range(rounds):
         row = {"env": env_t.time(steps)}
+        row["physics_in_env"] = env_t.physics_rate
         if ceil_t is None:
             ceil_t = _CeilingTimer(env_t.env, min(int(round(env_t.mean_episode_steps)), steps))
             floor_t = _FloorTimer(env_t.env, env_t.mean_episode_steps)
@@ -356,6 +380,15 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     rec["physics_call_share"] = median(rec["physics_call_share_all"])
     rec["ratio_to_physics_call_all"] = [e / p for e, p in zip(env_all, call_all)]
     rec["ratio_to_physics_call"] = median(rec["ratio_to_physics_call_all"])
+    # the same physics call timed inside the env's own rollouts (the env's states, after its Python
+    # work between calls): env / it is the share of the env's step spent in physics, and its share of
+    # the ceiling bounds the env's ratio from above whatever the rest costs
+    inenv_all = [r["physics_in_env"] for r in rows]
+    rec["physics_in_env_steps_per_s"], rec["physics_in_env_steps_per_s_all"] = median(inenv_all), inenv_all
+    rec["physics_in_env_share_all"] = [p / c for p, c in zip(inenv_all, ceil_all)]
+    rec["physics_in_env_share"] = median(rec["physics_in_env_share_all"])
+    rec["ratio_to_physics_in_env_all"] = [e / p for e, p in zip(env_all, inenv_all)]
+    rec["ratio_to_physics_in_env"] = median(rec["ratio_to_physics_in_env_all"])
     # the fourth: TorchRL's own cost per step around an env that computes nothing; with the physics
     # call it bounds the ratio any env of this shape can reach here (docs/env_design.md, "Session 19")
     floor_all = [r["framework_floor"] for r in rows]
@@ -413,6 +446,11 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
           f"env-steps/s, {head['physics_call_share']:.2f} of the ceiling   {[round(r, 2) for r in head['physics_call_share_all']]}")
     print(f"  ratio env / that call (the rest of our code's share): {head['ratio_to_physics_call']:7.2f}   "
           f"{[round(r, 2) for r in head['ratio_to_physics_call_all']]}")
+    print(f"  the same call timed inside the env's rollouts     : {head['physics_in_env_steps_per_s']:10.0f} env-steps/s, "
+          f"{head['physics_in_env_share']:.2f} of the ceiling (the env's ratio cannot exceed it)   "
+          f"{[round(r, 2) for r in head['physics_in_env_share_all']]}")
+    print(f"  share of the env's step spent in that call       : {head['ratio_to_physics_in_env']:10.2f}   "
+          f"{[round(r, 2) for r in head['ratio_to_physics_in_env_all']]}")
     print(f"  TorchRL floor (env.rollout of an env with these specs that computes nothing): "
           f"{head['framework_floor_us_per_env_step']:.1f} us per env-step")
     print(f"  ratio bound (the physics call + that floor, nothing else): {head['ratio_bound']:6.2f}   "
@@ -428,11 +466,12 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
         rec["scaling"].append({k: v for k, v in row.items() if not k.endswith("_all") and "collection" not in k})
     if rec["scaling"]:
         print("  width | env steps/s | ceiling steps/s | ratio | per-step ceiling share | env / per-step ceiling |"
-              " physics call share | env / physics call | ratio bound | us per env-step: env / ceiling / overhead / TorchRL floor")
+              " physics call share | env / physics call | physics in env share | ratio bound | us per env-step: env / ceiling / overhead / TorchRL floor")
         for r in rec["scaling"]:
             print(f"  {r['num_envs']:5d} | {r['env_steps_per_s']:11.0f} | {r['ceiling_steps_per_s']:15.0f} | {r['ratio']:5.2f} |"
                   f" {r['per_step_ceiling_share']:22.2f} | {r['ratio_to_per_step_ceiling']:22.2f} |"
-                  f" {r['physics_call_share']:18.2f} | {r['ratio_to_physics_call']:18.2f} | {r['ratio_bound']:11.2f} |"
+                  f" {r['physics_call_share']:18.2f} | {r['ratio_to_physics_call']:18.2f} |"
+                  f" {r['physics_in_env_share']:20.2f} | {r['ratio_bound']:11.2f} |"
                   f" {r['env_us_per_env_step']:7.1f} / {r['ceiling_us_per_env_step']:7.1f} / {r['overhead_us_per_env_step']:7.1f}"
                   f" / {r['framework_floor_us_per_env_step']:7.1f}")
     rec["loadavg_before"], rec["loadavg_after"] = load_before, loadavg(1)
