@@ -58,6 +58,11 @@ def test_runner_short_run_gives_finite_metrics_and_timing(student_ckpt):
 
 
 def test_realtime_mode_paces_the_loop_at_50_hz(student_ckpt):
+    """On the real clock: tick k of a realtime episode starts no earlier than the loop's start +
+    k x 20 ms, so 15 control steps and the closing read span at least 15 x 20 ms of wall time (a
+    free-running loop takes ~5 ms per step here). Load can only stretch the loop, never break this
+    bound. How close to 20 ms the periods stay on a given machine is what ``robodreamer play``'s
+    timing report measures; it is not asserted here (a loaded 2-core CI machine reached 41 ms)."""
     robot = MujocoRobot("arm_wave", seed=0)
     try:
         runner = Runner(student_ckpt, robot, mode="plain", realtime=True)
@@ -66,12 +71,57 @@ def test_realtime_mode_paces_the_loop_at_50_hz(student_ckpt):
         wall = time.perf_counter() - t0
     finally:
         robot.close()
-    assert ep.steps == 15
-    period = np.asarray(ep.period_s)
-    assert wall >= 14 * DT  # cannot run faster than real time
-    # paced: never faster than 20 ms (as fast as possible would be ~5 ms per step here); the upper
-    # bound only catches a pathologically slow loop (a loaded 2-core CI machine reached 41 ms)
-    assert 0.018 <= np.median(period) <= 0.06
+    assert ep.steps == 15 and len(ep.period_s) == 15
+    assert wall >= 15 * DT - 1e-6
+
+
+class _FakeClock:
+    """``perf_counter`` / ``sleep`` on a simulated clock: time moves only when the loop sleeps or
+    the robot's ``write_targets`` spends the work time the test sets."""
+
+    def __init__(self):
+        self.now = 1000.0
+        self.slept = []
+
+    def perf_counter(self):
+        return self.now
+
+    def sleep(self, seconds):
+        assert seconds > 0
+        self.slept.append(seconds)
+        self.now += seconds
+
+
+def test_realtime_schedule_sleeps_to_each_tick_and_restarts_after_an_overrun(student_ckpt, monkeypatch):
+    """The pacing rule on a simulated clock (no wall time, so no load can change it): a tick's
+    work of 5 ms is followed by a sleep to the next 20 ms tick; a tick whose work overruns (30 ms)
+    starts the next tick at once, and the schedule restarts from there instead of catching up
+    (the period after it is 20 ms again, not 10)."""
+    import robodreamer.deploy.runner as runner_module
+
+    clock = _FakeClock()
+    monkeypatch.setattr(runner_module, "time", clock)
+    work = [0.005] * 10
+    work[3] = 0.030  # tick 3 overruns its 20 ms
+    ticks = []
+    robot = MujocoRobot("arm_wave", seed=0)
+    write = robot.write_targets
+
+    def write_and_spend(q_target):  # the tick's work time passes on the simulated clock
+        clock.now += work[len(ticks)]
+        ticks.append(q_target)
+        write(q_target)
+
+    monkeypatch.setattr(robot, "write_targets", write_and_spend)
+    try:
+        ep = Runner(student_ckpt, robot, mode="plain", realtime=True).run_episode(seconds=0.2)
+    finally:
+        robot.close()
+    assert ep.steps == 10 and len(ticks) == 10
+    expected = [0.02, 0.02, 0.02, 0.03, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02]
+    np.testing.assert_allclose(ep.period_s, expected, atol=1e-9)
+    # every tick but the overrun slept its 20 ms tick less its 5 ms of work, after the restart too
+    np.testing.assert_allclose(clock.slept, [0.015] * 9, atol=1e-9)
 
 
 def test_dropouts_become_exactly_the_masked_slots(student_ckpt):
