@@ -364,31 +364,27 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
            "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": env_t.mean_episode_steps,
            "env_steps_per_s_all": env_all, "ceiling_steps_per_s_all": ceil_all,
            "ratio_all": ratio_all}
+    def reference(name):
+        """A reference timed in the same rounds: its rate, its share of the ceiling
+        (``{name}_share``) and env / it (``ratio_to_{name}``), per round and as medians."""
+        rates = [r[name] for r in rows]
+        rec[f"{name}_steps_per_s"], rec[f"{name}_steps_per_s_all"] = median(rates), rates
+        rec[f"{name}_share_all"] = [p / c for p, c in zip(rates, ceil_all)]
+        rec[f"{name}_share"] = median(rec[f"{name}_share_all"])
+        rec[f"ratio_to_{name}_all"] = [e / p for e, p in zip(env_all, rates)]
+        rec[f"ratio_to_{name}"] = median(rec[f"ratio_to_{name}_all"])
+        return rates
+
     # the second reference: one physics call per control step, as the env must make (the ceiling
     # above rolls whole segments per call); env / it is the share our own code leaves
-    step_all = [r["per_step_ceiling"] for r in rows]
-    rec["per_step_ceiling_steps_per_s"], rec["per_step_ceiling_steps_per_s_all"] = median(step_all), step_all
-    rec["per_step_ceiling_share_all"] = [s / c for s, c in zip(step_all, ceil_all)]
-    rec["per_step_ceiling_share"] = median(rec["per_step_ceiling_share_all"])  # of the ceiling
-    rec["ratio_to_per_step_ceiling_all"] = [e / s for e, s in zip(env_all, step_all)]
-    rec["ratio_to_per_step_ceiling"] = median(rec["ratio_to_per_step_ceiling_all"])
+    reference("per_step_ceiling")
     # the third: the env's own physics call (native or rollout) with the kinematics; env / it is
     # the share the rest of our code (RSI, terms, TorchRL) leaves
-    call_all = [r["physics_call"] for r in rows]
-    rec["physics_call_steps_per_s"], rec["physics_call_steps_per_s_all"] = median(call_all), call_all
-    rec["physics_call_share_all"] = [p / c for p, c in zip(call_all, ceil_all)]
-    rec["physics_call_share"] = median(rec["physics_call_share_all"])
-    rec["ratio_to_physics_call_all"] = [e / p for e, p in zip(env_all, call_all)]
-    rec["ratio_to_physics_call"] = median(rec["ratio_to_physics_call_all"])
+    call_all = reference("physics_call")
     # the same physics call timed inside the env's own rollouts (the env's states, after its Python
     # work between calls): env / it is the share of the env's step spent in physics, and its share of
     # the ceiling bounds the env's ratio from above whatever the rest costs
-    inenv_all = [r["physics_in_env"] for r in rows]
-    rec["physics_in_env_steps_per_s"], rec["physics_in_env_steps_per_s_all"] = median(inenv_all), inenv_all
-    rec["physics_in_env_share_all"] = [p / c for p, c in zip(inenv_all, ceil_all)]
-    rec["physics_in_env_share"] = median(rec["physics_in_env_share_all"])
-    rec["ratio_to_physics_in_env_all"] = [e / p for e, p in zip(env_all, inenv_all)]
-    rec["ratio_to_physics_in_env"] = median(rec["ratio_to_physics_in_env_all"])
+    reference("physics_in_env")
     # the fourth: TorchRL's own cost per step around an env that computes nothing; with the physics
     # call it bounds the ratio any env of this shape can reach here (docs/env_design.md, "Session 19")
     floor_all = [r["framework_floor"] for r in rows]
