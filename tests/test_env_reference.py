@@ -187,6 +187,7 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
         assert not any("collection" in k for k in r)
     assert rec["scaling"][1]["env_steps_per_s"] == rec["env_steps_per_s"]  # the headline width is not measured twice
 
+
 def test_framework_floor_env_has_the_envs_outputs_and_ends_worlds_at_the_given_rate():
     """The benchmark's TorchRL floor: the env's keys, shapes and dtypes, every output a zero copy,
     and exactly num_envs / episode_steps worlds ending per step, round robin (so the partial-reset
