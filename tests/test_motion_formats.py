@@ -210,7 +210,8 @@ def test_undetectable_quaternion_order_names_the_option(tmp_path, wave):
     with pytest.raises(MotionFormatError) as err:
         load_motion(path)
     msg = str(err.value)
-    assert "cannot tell the order" in msg and "quat_order='wxyz' or 'xyzw' (CLI: --quat-order)" in msg, msg
+    assert "cannot tell the order" in msg and "--quat-order wxyz or --quat-order xyzw" in msg, msg
+    assert "\n" not in msg, msg  # one line
     _assert_same_clip(load_motion(path, quat_order="xyzw"), wave, joint_tol=1e-6, pos_tol=1e-5)
     as_wxyz = load_motion(path, quat_order="wxyz")  # the other reading: turned by 180 degrees
     np.testing.assert_allclose(np.abs(as_wxyz.body_quat_w[:, 0]), np.tile([0, 0, 0, 1.0], (len(q), 1)), atol=1e-6)
@@ -219,6 +220,72 @@ def test_undetectable_quaternion_order_names_the_option(tmp_path, wave):
     yaw = np.linspace(0, 6, 50)
     assert detect_quat_order(quat_from_yaw(yaw), "x") == "wxyz"
     assert detect_quat_order(wxyz_to_xyzw(quat_from_yaw(yaw)), "x") == "xyzw"
+
+
+def _bent_over(clip, yaw: float, pitch: float = float(np.arccos(0.75))):
+    """(T, 36) wxyz qpos of ``clip`` with its pelvis pitched forward by ``pitch`` (up-axis z = cos
+    pitch, 0.75 by default: a bent-over box lift) and turned to heading ``yaw``."""
+    q = clip.qpos()
+    T = len(q)
+    bend = np.tile([np.cos(pitch / 2), 0.0, np.sin(pitch / 2), 0.0], (T, 1))
+    turn = np.tile(quat_from_yaw(np.array([yaw]))[0], (T, 1))
+    q[:, 3:7] = quat_mul(turn, quat_mul(bend, q[:, 3:7]))
+    return q
+
+
+def _whole_body_tracking_npz(path, q, order: str, pelvis_quat: bool) -> None:
+    """A whole-body-tracking npz as such tools write it: the full qpos (T, 36) under
+    ``joint_pos`` (root quaternion in ``order``), joint velocities (T, 35), 51 named bodies whose
+    pelvis quaternion (w, x, y, z) is the true root's when ``pelvis_quat`` (else garbage),
+    29 joint names and fps."""
+    T = len(q)
+    stored = q.copy()
+    if order == "xyzw":
+        stored[:, 3:7] = wxyz_to_xyzw(q[:, 3:7])
+    rng = np.random.default_rng(0)
+    body_quat = rng.normal(size=(T, 51, 4))
+    body_quat /= np.linalg.norm(body_quat, axis=-1, keepdims=True)
+    names = [f"link_{i}" for i in range(51)]
+    names[3] = "pelvis" if pelvis_quat else "hips"
+    body_quat[:, 3] = q[:, 3:7]
+    np.savez(path, joint_pos=stored, joint_vel=np.full((T, 35), 0.3), body_pos_w=np.zeros((T, 51, 3)),
+             body_quat_w=body_quat, body_lin_vel_w=np.zeros((T, 51, 3)), body_ang_vel_w=np.zeros((T, 51, 3)),
+             body_names=np.array(names), joint_names=np.array(C.JOINT_NAMES), fps=np.array(50.0))
+
+
+@pytest.mark.parametrize("order", ["wxyz", "xyzw"])
+def test_whole_body_tracking_npz_with_a_bent_over_pelvis_loads_in_auto_mode(tmp_path, wave, order):
+    # heading 1.2 rad: the two readings differ in uprightness (0.75 against a lower one); decided
+    # by the better reading even without a stored pelvis (the old rule wanted > 0.8)
+    q = _bent_over(wave, yaw=1.2)
+    ref = clip_from_qpos(q, 50.0, "bent")
+    np.testing.assert_allclose(1 - 2 * (q[:, 4] ** 2 + q[:, 5] ** 2), 0.75, atol=1e-6)  # up-axis z of the truth
+    path = tmp_path / f"bent_{order}.npz"
+    _whole_body_tracking_npz(path, q, order, pelvis_quat=False)
+    _assert_same_clip(load_motion(path), ref, joint_tol=1e-6, pos_tol=1e-5)
+    # heading 0 stored x, y, z, w: both readings are equally upright (0.75), so only the stored
+    # pelvis decides (stored w, x, y, z, the other reading is upside down: -0.75)
+    q0 = _bent_over(wave, yaw=0.0)
+    ref0 = clip_from_qpos(q0, 50.0, "bent0")
+    _whole_body_tracking_npz(tmp_path / "with_pelvis.npz", q0, order, pelvis_quat=True)
+    _assert_same_clip(load_motion(tmp_path / "with_pelvis.npz"), ref0, joint_tol=1e-6, pos_tol=1e-5)
+    _whole_body_tracking_npz(tmp_path / "no_pelvis.npz", q0, order, pelvis_quat=False)
+    if order == "wxyz":
+        _assert_same_clip(load_motion(tmp_path / "no_pelvis.npz"), ref0, joint_tol=1e-6, pos_tol=1e-5)
+        return
+    with pytest.raises(MotionFormatError) as err:
+        load_motion(tmp_path / "no_pelvis.npz")
+    msg = str(err.value)
+    assert "cannot tell the order of 'joint_pos' columns 3:7" in msg and "\n" not in msg, msg
+    assert "--quat-order wxyz or --quat-order xyzw" in msg and "+0.75 read as w,x,y,z, +0.75 read as x,y,z,w" in msg, msg
+    _assert_same_clip(load_motion(tmp_path / "no_pelvis.npz", quat_order=order), ref0, joint_tol=1e-6, pos_tol=1e-5)
+
+
+def test_stated_mjlab_layout_on_a_full_qpos_joint_pos_names_the_qpos_option(tmp_path, wave):
+    q = _bent_over(wave, yaw=1.2)
+    _whole_body_tracking_npz(tmp_path / "wbt.npz", q, "wxyz", pelvis_quat=True)
+    with pytest.raises(MotionFormatError, match=r"\(T, 36\) full qpos.*--layout qpos:joint_pos"):
+        load_motion(tmp_path / "wbt.npz", layout="mjlab")
 
 
 def test_full_qpos_npz_validation_errors(tmp_path, wave):

@@ -21,11 +21,13 @@ Formats (tracking_spec §2):
 - **Full-qpos npz** (other tools): detected by shape and content, not by one key name: a
   (T, 36) array under any key (``qpos``, ``joint_pos``, ``dof_pos``, ...) whose columns 3:7
   are unit quaternions, or ``root_pos`` (T, 3) + ``root_rot``/``root_quat`` (T, 4) +
-  ``dof_pos``/``joint_pos`` (T, 29). (T, 35) velocities and body arrays of any body set
-  are ignored. The root quaternion order is detected from the content (a humanoid's
-  pelvis is upright most of the time) unless ``quat_order`` states it; an ambiguous file
-  raises an error naming the keys and shapes found and the ``layout`` / ``quat_order``
-  option (CLI ``--layout`` / ``--quat-order``) that resolves it.
+  ``dof_pos``/``joint_pos`` (T, 29). A whole-body-tracking npz with the mjlab keys whose
+  ``joint_pos`` is (T, 7 + 29) is such a file. (T, 35) velocities and body arrays of any
+  body set are ignored, except to decide the root quaternion order: unless ``quat_order``
+  states it, the reading that agrees with the file's stored pelvis quaternion wins, else
+  the more upright one (:func:`detect_quat_order`); only a real tie raises, naming both
+  options. An ambiguous layout raises an error naming the keys and shapes found and the
+  ``layout`` option (CLI ``--layout``) that resolves it.
 
 Third-party body data is never trusted: every non-canonical path regenerates all 30
 bodies by FK on our model, and a canonical 50 Hz mjlab npz is spot-checked against FK
@@ -217,7 +219,8 @@ def _load_npz(path: Path, name: str, input_fps: float | None, layout: str = "aut
         qpos = _array(data, key, path)
         if qpos.ndim == 2 and qpos.shape[1] == NQ:
             qpos = qpos.astype(np.float64)
-            qpos[:, 3:7] = _root_quat_wxyz(qpos[:, 3:7], quat_order, path, f"'{key}' columns 3:7")
+            qpos[:, 3:7] = _root_quat_wxyz(qpos[:, 3:7], quat_order, path, f"'{key}' columns 3:7",
+                                           reference=_stored_pelvis_quat(data, len(qpos)))
         fps = _fps_of(data, path, input_fps, default=None)
         return clip_from_qpos(qpos, fps, name, source=str(path))
     if kind == "root+dof":
@@ -242,9 +245,12 @@ def _load_mjlab(data: dict[str, np.ndarray], path: Path, name: str, input_fps: f
 
     jp = arrays["joint_pos"]
     if jp.ndim != 2 or jp.shape[1] != C.NUM_JOINTS:
+        hint = ""
+        if jp.ndim == 2 and jp.shape[1] == NQ:
+            hint = f"; a (T, {NQ}) full qpos (root pos, root quat, joints) loads with layout='qpos:joint_pos' (CLI: --layout qpos:joint_pos)"
         raise MotionFormatError(
             f"{path}: joint_pos has shape {tuple(jp.shape)}, expected (T, {C.NUM_JOINTS}) "
-            f"({jp.shape[-1] if jp.ndim else 0} joints instead of {C.NUM_JOINTS})"
+            f"({jp.shape[-1] if jp.ndim else 0} joints instead of {C.NUM_JOINTS}){hint}"
         )
     for key in ("body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w"):
         width = 4 if key == "body_quat_w" else 3
@@ -316,6 +322,23 @@ def _load_mjlab(data: dict[str, np.ndarray], path: Path, name: str, input_fps: f
     return clip_from_qpos(qpos, fps, name, source=str(path))
 
 
+def _stored_pelvis_quat(data: dict[str, np.ndarray], num_frames: int) -> np.ndarray | None:
+    """(T, 4) w, x, y, z: the pelvis quaternion of the file's own body data (``body_quat_w``, the
+    body named 'pelvis' in ``body_names``, else body 0 of the G1's 30 bodies), or None."""
+    quat = data.get("body_quat_w")
+    if quat is None or not np.issubdtype(np.asarray(quat).dtype, np.number):
+        return None
+    quat = np.asarray(quat)
+    if quat.ndim != 3 or quat.shape[0] != num_frames or quat.shape[2] != 4:
+        return None
+    if "body_names" in data:
+        names = [str(n) for n in np.asarray(data["body_names"]).reshape(-1)]
+        if len(names) != quat.shape[1] or "pelvis" not in names:
+            return None
+        return quat[:, names.index("pelvis")]
+    return quat[:, 0] if quat.shape[1] == C.NUM_BODIES else None
+
+
 def _fk_mismatch(clip: MotionClip, num_checks: int = 8) -> str | None:
     """None when the stored body positions equal FK of (root, joints) on ``num_checks`` frames
     spread over the clip (within FK_CHECK_TOL); else a description of the largest difference."""
@@ -371,7 +394,8 @@ def _npz_layout(data: dict[str, np.ndarray], path: Path, layout: str) -> tuple[s
                 f"one of {list(_DOF_KEYS)}; found {_shapes(data)}"
             )
         return "root+dof", None
-    if kind == "auto" and all(k in data for k in _MJLAB_KEYS):
+    # the mjlab keys with a (T, 7 + 29) joint_pos: a whole-body-tracking file that stores the full qpos there
+    if kind == "auto" and all(k in data for k in _MJLAB_KEYS) and not _is_qpos_like(data["joint_pos"]):
         return "mjlab", None
     cands = [k for k in sorted(data) if _is_qpos_like(data[k])]
     if len(cands) > 1 and all(np.array_equal(np.asarray(data[k]), np.asarray(data[cands[0]])) for k in cands[1:]):
@@ -409,41 +433,65 @@ def _npz_layout(data: dict[str, np.ndarray], path: Path, layout: str) -> tuple[s
     )
 
 
-def detect_quat_order(quat: np.ndarray, source: str, what: str = "root quaternion") -> str:
-    """``"wxyz"`` or ``"xyzw"``: the order under which a (T, 4) root trajectory is upright.
+#: two readings of a root quaternion closer than this (mean pelvis up-axis z, or mean |dot| with a
+#: stored pelvis quaternion) are a tie: the order cannot be told from the content
+QUAT_ORDER_TIE = 0.1
 
-    A humanoid's pelvis z axis points up most of the time; its world z component is
-    1 - 2(x² + y²) in (w, x, y, z) terms. Both readings are averaged over the finite frames;
-    the order whose mean is above 0.8 and at least 0.25 above the other's wins. (Stored
-    x, y, z, w at heading ψ reads as w, x, y, z with mean up-axis z = mean cos ψ, so clips
-    that keep within ~40° of heading 0 need ``quat_order``.)
+
+def detect_quat_order(quat: np.ndarray, source: str, what: str = "root quaternion",
+                      reference: np.ndarray | None = None) -> str:
+    """``"wxyz"`` or ``"xyzw"``: the better of the two readings of a (T, 4) root trajectory.
+
+    With ``reference`` (the file's own stored root / pelvis body quaternion, (T, 4) w, x, y, z)
+    the reading that agrees with it wins (mean |q . q_ref| over the frames, larger by at least
+    ``QUAT_ORDER_TIE``). Otherwise, or when neither reading agrees with it, the more upright
+    reading wins: a humanoid's pelvis z axis points up most of the time; its world z component
+    is 1 - 2(x² + y²) in (w, x, y, z) terms, averaged over the finite frames. The better mean
+    must be above 0 and ahead by ``QUAT_ORDER_TIE`` (a bent-over box lift reads +0.77 one way
+    and +0.16 the other: decided). Stored x, y, z, w at heading ψ reads as w, x, y, z with
+    mean up-axis z = mean cos ψ, so a clip that faces within ~25° of heading 0 (or of 180°)
+    throughout is a real tie.
 
     Raises:
-        MotionFormatError: neither order is clearly upright (e.g. a clip that always faces
-            yaw 180°, where both readings are upright, or a clip lying on the floor).
+        MotionFormatError: a real tie (both readings equally upright and no stored pelvis
+            quaternion to decide), or neither reading upright; the message names both options.
     """
     q = np.asarray(quat, dtype=np.float64)
-    q = q[np.isfinite(q).all(axis=1)]
+    keep = np.isfinite(q).all(axis=1)
     norm = np.linalg.norm(q, axis=1)
-    q = q[norm > 1e-9] / norm[norm > 1e-9, None]
+    keep &= norm > 1e-9
+    q = q[keep] / norm[keep, None]
     if len(q) == 0:
         return "wxyz"  # nothing to decide on: check_qpos reports the bad values
-    up_wxyz = float(np.mean(1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2)))
-    up_xyzw = float(np.mean(1.0 - 2.0 * (q[:, 0] ** 2 + q[:, 1] ** 2)))
-    if up_wxyz > 0.8 and up_wxyz - up_xyzw > 0.25:
-        return "wxyz"
-    if up_xyzw > 0.8 and up_xyzw - up_wxyz > 0.25:
-        return "xyzw"
+    readings = {"wxyz": q, "xyzw": xyzw_to_wxyz(q)}
+    if reference is not None:
+        ref = np.asarray(reference, dtype=np.float64)
+        if ref.shape == quat.shape:
+            ref = ref[keep]
+            ok = np.isfinite(ref).all(axis=1) & (np.linalg.norm(ref, axis=1) > 1e-9)
+            if ok.any():
+                r = ref[ok] / np.linalg.norm(ref[ok], axis=1, keepdims=True)
+                agree = {k: float(np.mean(np.abs(np.sum(v[ok] * r, axis=1)))) for k, v in readings.items()}
+                best, other = sorted(agree, key=agree.get, reverse=True)
+                if agree[best] > 0.9 and agree[best] - agree[other] >= QUAT_ORDER_TIE:
+                    return best
+    up = {k: float(np.mean(1.0 - 2.0 * (v[:, 1] ** 2 + v[:, 2] ** 2))) for k, v in readings.items()}
+    best, other = sorted(up, key=up.get, reverse=True)
+    if up[best] > 0.0 and up[best] - up[other] >= QUAT_ORDER_TIE:
+        return best
     raise MotionFormatError(
-        f"{source}: cannot tell the order of {what} from the content (mean pelvis up-axis z {up_wxyz:+.2f} read as "
-        f"w,x,y,z, {up_xyzw:+.2f} read as x,y,z,w); state it with quat_order='wxyz' or 'xyzw' (CLI: --quat-order)"
+        f"{source}: cannot tell the order of {what} from the content (mean pelvis up-axis z {up['wxyz']:+.2f} read as "
+        f"w,x,y,z, {up['xyzw']:+.2f} read as x,y,z,w, and no stored pelvis quaternion decides); state it with "
+        f"quat_order='wxyz' or quat_order='xyzw' (CLI: --quat-order wxyz or --quat-order xyzw)"
     )
 
 
-def _root_quat_wxyz(quat: np.ndarray, order: str, path: Path, what: str, default: str | None = None) -> np.ndarray:
-    """A (T, 4) root quaternion array in wxyz: ``order``, else ``default``, else detected."""
+def _root_quat_wxyz(quat: np.ndarray, order: str, path: Path, what: str, default: str | None = None,
+                    reference: np.ndarray | None = None) -> np.ndarray:
+    """A (T, 4) root quaternion array in wxyz: ``order``, else ``default``, else detected (with
+    the file's stored pelvis quaternion ``reference`` where it has one)."""
     if order == "auto":
-        order = default or detect_quat_order(quat, str(path), what)
+        order = default or detect_quat_order(quat, str(path), what, reference=reference)
     quat = np.asarray(quat, dtype=np.float64)
     return xyzw_to_wxyz(quat) if order == "xyzw" else quat.copy()
 
