@@ -238,3 +238,49 @@ def test_cli_evaluate_set_changes_the_perturbed_simulator(tmp_path, capsys):
     capsys.readouterr()
     assert main(common + ["--out", str(tmp_path / "bad"), "--set", "sim2sim.kp=0.5"]) == 2
     assert "unknown config field 'sim2sim.kp'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("clip_frames", [10, None])
+def test_end_xy_error_is_the_torso_offset_at_the_clips_last_frame(clip_frames):
+    """``end_xy_error``: before the k-th step envs 0 and 1 are put on the reference, env 1 then
+    (0.006 k, 0.008 k) m off it (0.01 k m horizontally), and env 2 falls at step 3. With a
+    10-frame clip the error is read at its last frame (k = the clip's length); with a clip
+    longer than the 20-step episode, at the time-out (k = 20). Read one 20-ms physics step
+    after the placement: within 2 mm."""
+    from robodreamer import keys
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.envs.mdp.terminations import TerminationConfig
+    from robodreamer.evaluation.rollout import evaluate_policy
+    from robodreamer.motion import builtin_clip, clip_from_qpos
+
+    stand = builtin_clip("stand")
+    clip = stand if clip_frames is None else clip_from_qpos(stand.qpos()[:clip_frames], 50.0, "short_stand")
+    cfg = G1TrackingConfig.evaluation(num_envs=3, terminations=TerminationConfig(episode_length_s=0.4))
+    env = G1TrackingEnv(cfg, clip)
+    calls = []
+
+    def policy(td):
+        calls.append(1)
+        if len(calls) == 4:
+            env.physics.qpos[2, 2] = 0.15  # env 2 falls
+            env.mark_state_edited()
+        env.set_robot_to_reference(torch.tensor([0, 1]))
+        env.physics.qpos[1, 0] += 0.006 * len(calls)
+        env.physics.qpos[1, 1] += 0.008 * len(calls)
+        env.mark_state_edited()
+        return td.set(keys.ACTION, torch.zeros(3, 29))
+
+    try:
+        stats = evaluate_policy(env, policy)
+    finally:
+        env.close()
+    err = stats.per_episode["end_xy_error"]
+    assert stats.per_episode["episode_length"][2] < 20 and math.isnan(err[2])  # fell first: no value
+    # read before the call that tracks the last frame (the env's first observation already looks
+    # at frame 1): the robot placed at call k, L - 2 for a clip of L frames, 19 at the time-out
+    k = int(env.motion.lengths[0]) - 2 if clip_frames is not None else 19
+    assert err[0] < 0.002, err
+    assert abs(err[1] - 0.01 * k) < 0.002, (err, k)
+    report = stats.to_report()
+    assert report["end_xy_episodes"] == 2
+    assert report["end_xy_error_m"] == pytest.approx((err[0] + err[1]) / 2)

@@ -216,17 +216,18 @@ def test_report_warns_when_the_teacher_did_not_learn(tmp_path):
     summary = fake_summary(teacher_success=0.0, teacher_length=37.5)
     write_report(tmp_path, summary, plots=False)
     report = (tmp_path / "report.md").read_text()
-    assert summary["verdict"] == {"teacher_tracks": False, "teacher_clean_success": 0.0, "threshold": 0.5,
-                                  "teacher_clean_mpkpe_mm": 45.0, "mpkpe_threshold_mm": 100.0}
+    assert summary["verdict"] == {"label": "falls", "teacher_tracks": False, "teacher_clean_success": 0.0, "threshold": 0.5,
+                                  "teacher_clean_mpkpe_mm": 45.0, "mpkpe_threshold_mm": 100.0,
+                                  "teacher_end_xy_error_m": None, "drift_threshold_m": 0.3}
     lines = report.splitlines()
-    warning = next(line for line in lines if line.startswith("WARNING: the teacher did not learn to track"))
+    warning = next(line for line in lines if line.startswith("WARNING: the teacher falls"))
     assert lines.index(warning) < lines.index(next(line for line in lines if line.startswith("| policy")))  # near the top
     assert "0.00" in warning and "0.50" in warning and "37.5 of 500 steps" in warning
     assert "inherit a falling teacher" in warning and "The teacher tracks" not in report
     # just below the threshold is still a failure; at the threshold it tracks
     summary = fake_summary(teacher_success=0.49)
     write_report(tmp_path, summary, plots=False)
-    assert summary["verdict"]["teacher_tracks"] is False and "did not learn" in (tmp_path / "report.md").read_text()
+    assert summary["verdict"]["teacher_tracks"] is False and "teacher falls" in (tmp_path / "report.md").read_text()
     summary = fake_summary(teacher_success=0.5)
     write_report(tmp_path, summary, plots=False)
     assert summary["verdict"]["teacher_tracks"] is True
@@ -239,9 +240,10 @@ def test_report_says_the_teacher_tracks(tmp_path):
     write_report(tmp_path, summary, plots=False)
     report = (tmp_path / "report.md").read_text()
     assert "The teacher tracks: clean success 0.95, E_mpkpe 45.0 mm." in report
-    assert "WARNING" not in report and "did not learn" not in report
-    assert summary["verdict"] == {"teacher_tracks": True, "teacher_clean_success": 0.95, "threshold": 0.5,
-                                  "teacher_clean_mpkpe_mm": 45.0, "mpkpe_threshold_mm": 100.0}
+    assert "WARNING" not in report and "falls" not in report
+    assert summary["verdict"] == {"label": "tracks", "teacher_tracks": True, "teacher_clean_success": 0.95, "threshold": 0.5,
+                                  "teacher_clean_mpkpe_mm": 45.0, "mpkpe_threshold_mm": 100.0,
+                                  "teacher_end_xy_error_m": None, "drift_threshold_m": 0.3}
     assert verdict_line(summary) == "The teacher tracks: clean success 0.95, E_mpkpe 45.0 mm."
     # the table is still there, with the values
     assert "| teacher | clean | 0.95 | 500.0 | 45.0 |" in report
@@ -257,9 +259,9 @@ def test_report_warns_when_the_teacher_survives_but_drifts(tmp_path):
     write_report(tmp_path, summary, plots=False)
     report = (tmp_path / "report.md").read_text()
     assert summary["verdict"]["teacher_tracks"] is False
-    warning = next(line for line in report.splitlines() if line.startswith("WARNING: the teacher survives but does not track"))
+    warning = next(line for line in report.splitlines() if line.startswith("WARNING: the teacher survives but drifts"))
     assert "1.00" in warning and "1300.0 mm" in warning and "threshold 100 mm" in warning
-    assert "The teacher tracks" not in report and "did not learn" not in report
+    assert "The teacher tracks" not in report and "teacher falls" not in report
     # at the threshold it tracks; just above, it does not
     summary = fake_summary(teacher_success=1.0, teacher_mpkpe=100.0)
     write_report(tmp_path, summary, plots=False)
@@ -270,7 +272,26 @@ def test_report_warns_when_the_teacher_survives_but_drifts(tmp_path):
     # a falling teacher keeps the falling warning, whatever its error
     summary = fake_summary(teacher_success=0.2, teacher_mpkpe=1300.0)
     write_report(tmp_path, summary, plots=False)
-    assert "did not learn to track" in (tmp_path / "report.md").read_text()
+    assert "WARNING: the teacher falls" in (tmp_path / "report.md").read_text()
+    assert summary["verdict"]["label"] == "falls"
+
+
+def test_verdict_reads_the_torsos_drift_at_the_clips_end(tmp_path):
+    """Success and E_mpkpe within their thresholds, but the torso ends the clip more than
+    TEACHER_END_DRIFT_THRESHOLD_M off the reference: "survives but drifts"; at it: "tracks"."""
+    from robodreamer.training.pipeline import TEACHER_END_DRIFT_THRESHOLD_M, VERDICTS, verdict_line
+
+    assert TEACHER_END_DRIFT_THRESHOLD_M == 0.3 and VERDICTS == ("falls", "survives but drifts", "tracks")
+    summary = fake_summary(teacher_success=0.97, teacher_mpkpe=60.0)
+    summary["results"]["teacher"]["clean"]["end_xy_error_m"] = 0.31
+    line = verdict_line(summary)
+    assert summary["verdict"]["label"] == "survives but drifts" and summary["verdict"]["teacher_end_xy_error_m"] == 0.31
+    assert line.startswith("WARNING: the teacher survives but drifts") and "torso 0.31 m off the reference at the clip's end" in line
+    summary["results"]["teacher"]["clean"]["end_xy_error_m"] = 0.3
+    assert verdict_line(summary) == ("The teacher tracks: clean success 0.97, E_mpkpe 60.0 mm, torso 0.30 m off the "
+                                     "reference at the clip's end.")
+    summary["results"]["teacher"]["clean"]["end_xy_error_m"] = float("nan")  # no episode got to the end
+    assert verdict_line(summary) == "The teacher tracks: clean success 0.97, E_mpkpe 60.0 mm."
 
 
 def test_report_masking_sentence_direction_ci_and_success(tmp_path):
@@ -695,3 +716,29 @@ def test_student_with_replay_trains_on_the_last_batches(tmp_path):
         assert all(math.isfinite(r["loss_distill"]) for r in rows)
     with pytest.raises(ValueError, match="replay_batches must be >= 1"):
         preset("student", "smoke", replay_batches=0)
+
+
+def test_env_step_budget_drives_the_curricula_and_stops_the_stage(tmp_path):
+    """``max_env_steps``: progress is the env steps spent over the budget whatever the wall
+    clock says (``max_minutes`` only guards), and the stage stops at the budget."""
+    from robodreamer.training.student import student_lr
+    from robodreamer.training.teacher import budget_progress, train_teacher
+
+    cfg = preset("teacher", "smoke", iterations=100, max_env_steps=320, max_minutes=1.0)  # 32 env steps per iteration
+    assert cfg.num_envs * cfg.steps_per_env == 32
+    # 5 iterations = 160 of 320 env steps: half, even with 10 of the guard's 1 min spent
+    assert budget_progress(cfg, 5, 600.0) == pytest.approx(0.5)
+    assert budget_progress(preset("teacher", "smoke", iterations=100, max_minutes=1.0), 5, 30.0) == pytest.approx(0.5)
+    scfg = preset("student", "smoke", iterations=100, lr=1e-3, lr_final=1e-4, max_env_steps=320)
+    assert student_lr(scfg, 5, 1e6) == pytest.approx(5.5e-4, rel=1e-9)
+    with pytest.raises(ValueError, match="max_env_steps=16 is less than one iteration's 32"):
+        preset("teacher", "smoke", max_env_steps=16)
+
+    out = train_teacher(preset("teacher", "smoke", iterations=100, d_model=16, max_env_steps=96, max_minutes=None), tmp_path)
+    assert (out["iterations"], out["env_steps"]) == (3, 96)
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["env_steps"] for r in rows] == [32, 64, 96]
+    # resumed at its budget it collects nothing more
+    out = train_teacher(preset("teacher", "smoke", iterations=100, d_model=16, max_env_steps=96, max_minutes=None), tmp_path,
+                        resume=True)
+    assert (out["iterations"], out["env_steps"]) == (3, 96)

@@ -60,7 +60,11 @@ class EpisodeStats:
     episode's alive steps) and for ``episode_length`` (steps), ``success`` (0/1),
     ``return`` and ``smoothness`` (mean ‖a_t − a_{t−1}‖₂ over the episode, in raw action
     units), and, where the env reports it, ``ended_by_<term>`` (1 if that failure term ended
-    the episode; several can fire on the same step). ``trace`` (when recorded) is ``{metric: (T, N) per-step values}`` with NaN
+    the episode; several can fire on the same step), and ``end_xy_error`` (m): the horizontal
+    distance of the robot's torso (the anchor) from the reference's when the reference reaches
+    its clip's last frame, or at the time-out when the clip is longer than the episode (NaN for
+    an episode that fell before either; the robot's last state before the clip ends, against
+    the reference frame it was scored against). ``trace`` (when recorded) is ``{metric: (T, N) per-step values}`` with NaN
     after an episode ended.
     """
 
@@ -96,6 +100,10 @@ class EpisodeStats:
             for name in pe:
                 if name.startswith("ended_by_"):  # share of episodes that this failure term ended
                     out[name] = mean_ci(pe[name])[0]
+            if "end_xy_error" in pe:  # over the episodes that got to the clip's end alive
+                reached = [v for v in pe["end_xy_error"] if math.isfinite(v)]
+                out["end_xy_error_m"], out["end_xy_error_m_ci"] = mean_ci(reached) if reached else (float("nan"), float("nan"))
+                out["end_xy_episodes"] = len(reached)
         return out
 
     def as_dict(self) -> dict:
@@ -157,7 +165,12 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
     smooth_sum, smooth_count = torch.zeros(n), torch.zeros(n)
     prev_action = None
     trace = {k: [] for k in record_trace}
+    # the torso's horizontal error at the clip's last frame (or at the time-out), G1TrackingEnv only
+    end_xy = torch.full((n,), float("nan"))
+    tracks_clip_end = hasattr(base, "reference_state") and hasattr(base, "frames") and hasattr(base, "motion")
     for t in range(max_steps):
+        if tracks_clip_end:
+            _record_end_xy_error(base, alive & end_xy.isnan(), t == max_steps - 1, end_xy)
         td = policy(td)
         action = td.get(keys.ACTION).reshape(n, -1).clone()
         if prev_action is not None:
@@ -195,4 +208,23 @@ def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = 
     pe["smoothness"] = (smooth_sum / smooth_count.clamp_min(1)).tolist()
     for k in TERMINATION_TERMS:
         pe[f"ended_by_{k}"] = ended_by[k].float().tolist()
+    if tracks_clip_end:
+        pe["end_xy_error"] = end_xy.tolist()
     return stats_from_episodes(pe, trace=trace or None)
+
+
+def _record_end_xy_error(base, pending: torch.Tensor, last_step: bool, out: torch.Tensor) -> None:
+    """Write into ``out`` the horizontal torso error (m) of the ``pending`` envs whose clip ends
+    with the coming step (its reference is at the last frame; every pending env on the
+    ``last_step``): the robot's torso against the reference torso of the frame its current
+    state was scored against (the previous one; the env's observation looks one frame ahead)."""
+    from robodreamer.assets import g1_constants as C
+
+    at_end = pending.clone() if last_step else pending & (base.frames == base.motion.lengths[base.clip_ids] - 1)
+    if not at_end.any():
+        return
+    ids = at_end.nonzero().squeeze(-1)
+    scored = base.motion.get_frames(base.clip_ids[ids], (base.frames[ids] - 1).clamp_min(0))
+    ref_xy = scored.body_pos_w[:, C.ANCHOR_BODY_ID, :2].to(torch.float32)
+    robot_xy = base.robot_state().anchor_pos_w[ids, :2].to(torch.float32)
+    out[ids] = (robot_xy - ref_xy).norm(dim=-1)

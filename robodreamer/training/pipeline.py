@@ -44,6 +44,12 @@ TEACHER_SUCCESS_THRESHOLD = 0.5
 # episode at 1.3 m, standing while the clip walked 3 m away; docs/motion.md); the tracking
 # teachers of the main job read 15-18 mm, the falling policies ~125 mm
 TEACHER_MPKPE_THRESHOLD_MM = 100.0
+# above this horizontal torso error at the clip's end (m, ``end_xy_error_m`` of the clean
+# evaluation) a teacher that survives drifts too: on a locomotion clip the error grows with
+# the distance walked, so a teacher can keep E_mpkpe near the threshold while ending far off
+TEACHER_END_DRIFT_THRESHOLD_M = 0.3
+#: the three verdicts on the teacher (``summary["verdict"]["label"]``)
+VERDICTS = ("falls", "survives but drifts", "tracks")
 
 
 def _phase(summary: dict, name: str, fn) -> dict:
@@ -203,40 +209,56 @@ def _full_episode_steps(summary: dict) -> int:
 
 
 def teacher_verdict(summary: dict, threshold: float = TEACHER_SUCCESS_THRESHOLD,
-                    mpkpe_threshold_mm: float = TEACHER_MPKPE_THRESHOLD_MM) -> dict | None:
-    """``summary["verdict"]``: does the teacher track? Clean success rate >= ``threshold``
-    (it survives) and clean E_mpkpe <= ``mpkpe_threshold_mm`` (it stays on the reference).
+                    mpkpe_threshold_mm: float = TEACHER_MPKPE_THRESHOLD_MM,
+                    drift_threshold_m: float = TEACHER_END_DRIFT_THRESHOLD_M) -> dict | None:
+    """``summary["verdict"]``: does the teacher track? Its ``label`` (one of ``VERDICTS``):
+    "falls" below a clean success rate of ``threshold``; else "survives but drifts" when its
+    clean E_mpkpe is above ``mpkpe_threshold_mm`` or its torso ends the clip more than
+    ``drift_threshold_m`` off the reference horizontally (``end_xy_error_m``, where measured);
+    else "tracks".
 
-    Returns (and stores) ``{"teacher_tracks", "teacher_clean_success", "threshold",
-    "teacher_clean_mpkpe_mm", "mpkpe_threshold_mm"}``, or None (nothing stored) when the
-    summary holds no clean teacher result.
+    Returns (and stores) ``{"label", "teacher_tracks", "teacher_clean_success", "threshold",
+    "teacher_clean_mpkpe_mm", "mpkpe_threshold_mm", "teacher_end_xy_error_m",
+    "drift_threshold_m"}``, or None (nothing stored) when the summary holds no clean teacher
+    result.
     """
     clean = summary.get("results", {}).get("teacher", {}).get("clean")
     if clean is None:
         return None
     success, mpkpe = float(clean["success_rate"]), float(clean["mpkpe_mm"])
-    verdict = {"teacher_tracks": bool(success >= threshold and mpkpe <= mpkpe_threshold_mm),
-               "teacher_clean_success": success, "threshold": float(threshold),
-               "teacher_clean_mpkpe_mm": mpkpe, "mpkpe_threshold_mm": float(mpkpe_threshold_mm)}
+    drift = clean.get("end_xy_error_m")
+    drift = None if drift is None or not math.isfinite(float(drift)) else float(drift)
+    if success < threshold:
+        label = "falls"
+    elif mpkpe > mpkpe_threshold_mm or (drift is not None and drift > drift_threshold_m):
+        label = "survives but drifts"
+    else:
+        label = "tracks"
+    verdict = {"label": label, "teacher_tracks": label == "tracks", "teacher_clean_success": success,
+               "threshold": float(threshold), "teacher_clean_mpkpe_mm": mpkpe, "mpkpe_threshold_mm": float(mpkpe_threshold_mm),
+               "teacher_end_xy_error_m": drift, "drift_threshold_m": float(drift_threshold_m)}
     summary["verdict"] = verdict
     return verdict
 
 
 def verdict_line(summary: dict) -> str:
-    """The verdict in plain words (one line); (re)computes ``summary["verdict"]``."""
+    """The verdict in plain words (one line): the teacher "tracks", "survives but drifts" or
+    "falls"; (re)computes ``summary["verdict"]``."""
     verdict = teacher_verdict(summary)
     if verdict is None:
         return "No clean teacher evaluation: no verdict on whether the teacher tracks."
     clean = summary["results"]["teacher"]["clean"]
-    if verdict["teacher_tracks"]:
-        return f"The teacher tracks: clean success {clean['success_rate']:.2f}, E_mpkpe {clean['mpkpe_mm']:.1f} mm."
-    if verdict["teacher_clean_success"] >= verdict["threshold"]:
-        return (f"WARNING: the teacher survives but does not track: clean success rate {clean['success_rate']:.2f}, "
-                f"but E_mpkpe {clean['mpkpe_mm']:.1f} mm (threshold {verdict['mpkpe_threshold_mm']:.0f} mm): it stays "
-                "up while drifting from the reference (on a locomotion clip, typically standing while the clip "
-                "walks away). The student results inherit a teacher that does not track and should not be read "
-                "as the method's.")
-    return (f"WARNING: the teacher did not learn to track: clean success rate {clean['success_rate']:.2f} "
+    drift = verdict["teacher_end_xy_error_m"]
+    at_end = "" if drift is None else f", torso {drift:.2f} m off the reference at the clip's end"
+    if verdict["label"] == "tracks":
+        return f"The teacher tracks: clean success {clean['success_rate']:.2f}, E_mpkpe {clean['mpkpe_mm']:.1f} mm{at_end}."
+    if verdict["label"] == "survives but drifts":
+        return (f"WARNING: the teacher survives but drifts: clean success rate {clean['success_rate']:.2f}, "
+                f"but E_mpkpe {clean['mpkpe_mm']:.1f} mm (threshold {verdict['mpkpe_threshold_mm']:.0f} mm){at_end} "
+                f"(threshold {verdict['drift_threshold_m']:.2f} m): it stays up while drifting from the reference (on "
+                "a locomotion clip, typically standing or stepping while the clip walks away). The student results "
+                "inherit a teacher that does not track and should not be read as the method's.")
+    return (f"WARNING: the teacher falls: clean success rate {clean['success_rate']:.2f} "
             f"(threshold {verdict['threshold']:.2f}), clean episode length {clean['episode_length']:.1f} of "
             f"{_full_episode_steps(summary)} steps. The student results inherit a falling teacher and should "
             "not be read as the method's.")
