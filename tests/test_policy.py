@@ -155,6 +155,47 @@ def test_recurrent_step_matches_windows():
         _policy("gru").init_state(1)
 
 
+def test_reference_action_is_a_residual_on_the_reference_and_matches_in_every_path():
+    """``reference_action``: each slot's action mean = the head's output + (q_ref - q_default) /
+    action_scale of that slot's raw command joint positions (first 29 values), exact zeros on
+    hidden slots; ``act``, the recurrent step and ``encode_with_state`` agree with the window."""
+    from robodreamer.assets import g1_constants as C
+
+    plain = _policy()
+    ref = _policy(reference_action=True)
+    ref.load_state_dict(plain.state_dict())  # the same weights: only the prior differs
+    w, valid, mask = _batch(3)
+    prior = (w[..., :29] - torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32)) / torch.tensor(C.ACTION_SCALE, dtype=torch.float32)
+    keep = (valid & ~mask).unsqueeze(-1)
+    with torch.no_grad():
+        a_plain, o_plain = plain(w, valid, mask)
+        a_ref, o_ref = ref(w, valid, mask)
+        torch.testing.assert_close(a_ref, a_plain + torch.where(keep, prior, torch.zeros(())), rtol=0, atol=1e-5)
+        torch.testing.assert_close(o_ref, o_plain, rtol=0, atol=0)  # Psi does not see the prior
+        assert mask[..., -1].all()  # a hidden last slot: no prior
+        torch.testing.assert_close(ref.act(w, valid, mask), a_plain[..., -1, :], rtol=0, atol=1e-5)
+        torch.testing.assert_close(ref.act(w, valid, None), ref(w, valid, None)[0][..., -1, :], rtol=0, atol=1e-5)
+        # with the head at zero the action is exactly the reference's own (PD replay)
+        ref.action_head.weight.zero_()
+        ref.action_head.bias.zero_()
+        torch.testing.assert_close(ref(w, valid, None)[0][valid], prior[valid], rtol=0, atol=1e-5)
+    ref = _policy(reference_action=True).eval()
+    T = 6
+    obs = torch.randn(2, T, OBS, generator=torch.Generator().manual_seed(4))
+    masked = torch.zeros(2, T, dtype=torch.bool)
+    masked[:, 3] = True
+    with torch.inference_mode():
+        st, steps = ref.init_state(2), []
+        for t in range(T):
+            a, _, st = ref.step(obs[:, t], st, masked[:, t])
+            steps.append(a)
+        a_seq, _, _ = ref.encode_with_state(obs, torch.ones(2, T, dtype=torch.bool), masked)
+        for t in range(T):
+            torch.testing.assert_close(a_seq[:, t], steps[t], rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="reference_action needs action_dim = 29"):
+        TemporalPolicy(OBS, action_dim=12, reference_action=True)
+
+
 def test_running_norm():
     n = RunningNorm(3)
     x1, x2 = torch.randn(100, 3) * 2 + 1, torch.randn(4, 50, 3) - 2

@@ -144,7 +144,7 @@ class RecurrentExport(nn.Module):
         state = tuple(MambaLayerState(states[2 * i], states[2 * i + 1]) for i in range(self.n_layers))
         tok = self.policy.embed(obs, masked > 0.5)
         feat, new = self.policy.backbone.mamba.step(tok, state, scan=EXPORT_SCAN)
-        out = [self.policy.action_head(feat)]
+        out = [self.policy.action_head(feat) + self.policy.reference_prior(obs, None, masked > 0.5)]
         for s in new:
             out += [s.conv_state, s.ssm_state]
         return tuple(out)

@@ -231,7 +231,8 @@ class RecurrentMambaPolicy(_StatefulMixin, TensorDictModuleBase):
     - backbone: ``policy.backbone`` if it has ``step``/``init_state`` (a
       :class:`robodreamer.modules.mamba.Mamba`), else ``policy.backbone.mamba``;
     - head: ``policy.head(features) -> action_mean`` (or a tuple whose first item is it);
-      else ``policy.action_head(features)``.
+      else ``policy.action_head(features)``, plus ``policy.reference_prior(obs, None, mask)``
+      where the policy has it (a TemporalPolicy's ``reference_action``).
 
     ``scan`` is passed to ``backbone.step`` when not ``None`` (e.g. ``"torch"``).
     The observation is ``obs_key`` if given, else the last slot of ``window_key`` (and the
@@ -332,5 +333,7 @@ class RecurrentMambaPolicy(_StatefulMixin, TensorDictModuleBase):
         kwargs = {} if self.scan is None else {"scan": self.scan}
         feat, self._state = self.backbone.step(tok, self._state, **kwargs)
         action = self.head(feat)
+        if hasattr(self.policy, "reference_prior"):  # a TemporalPolicy with reference_action
+            action = action + self.policy.reference_prior(obs.reshape(n, -1), None, mask_now.reshape(n))
         td.set(self.action_key, action.reshape(*lead, -1))
         return td

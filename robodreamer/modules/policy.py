@@ -12,6 +12,12 @@
    (action means) and ``obs_head`` (Psi, prediction of the next clean policy observation);
    a state-independent ``log_std`` parameter gives the PPO scale.
 
+``reference_action=True`` (the CPU real-motion teacher): each position's action mean is a
+residual on the reference's own action, ``(q_ref - q_default) / action_scale`` with ``q_ref``
+the raw command joint positions of that slot (its first 29 values; zero on hidden slots),
+so a zero head output replays the reference through the PD controllers. The env, its
+action convention and every consumer of the action stay as they are.
+
 ``mask_scope="proprio"`` (method.md §4 variant): a masked slot keeps its first
 ``command_dims`` observation values (the reference command) visible and hides the rest;
 its token is proj(command part) + [M].
@@ -41,7 +47,7 @@ class TemporalPolicy(nn.Module):
                  d_model: int | None = None, pred_obs_dim: int = 154, init_log_std: float = math.log(0.5),
                  window: int = 35, mask_scope: str = "token", command_dims: int = 64,
                  psi_hidden: Sequence[int] = (), norm_clip: float | None = None,
-                 backbone_kwargs: dict | None = None):
+                 backbone_kwargs: dict | None = None, reference_action: bool = False):
         super().__init__()
         if mask_scope not in ("token", "proprio"):
             raise ValueError("mask_scope must be 'token' or 'proprio'")
@@ -66,14 +72,37 @@ class TemporalPolicy(nn.Module):
         psi.append(nn.Linear(dims[-1], pred_obs_dim))
         self.obs_head = psi[0] if len(psi) == 1 else nn.Sequential(*psi)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+        self.reference_action = bool(reference_action)
+        if self.reference_action:
+            from robodreamer.assets import g1_constants as C
+
+            if action_dim != C.NUM_JOINTS or obs_dim < C.NUM_JOINTS:
+                raise ValueError(f"reference_action needs action_dim = {C.NUM_JOINTS} and the command joint positions "
+                                 f"in the first {C.NUM_JOINTS} observation values, got action_dim={action_dim}, obs_dim={obs_dim}")
+            self.register_buffer("_ref_default", torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32), persistent=False)
+            self.register_buffer("_ref_inv_scale", 1.0 / torch.tensor(C.ACTION_SCALE, dtype=torch.float32), persistent=False)
         if mask_scope == "proprio":
             hide = torch.ones(obs_dim, dtype=torch.bool)
             hide[:command_dims] = False
             self.register_buffer("_proprio_cols", hide, persistent=False)
 
     def heads(self, feats: torch.Tensor):
-        """Per-position heads: feats (..., F) -> (action_mean, pred_next_obs)."""
+        """Per-position heads: feats (..., F) -> (action_mean, pred_next_obs), without the
+        reference action of ``reference_action`` (:meth:`reference_prior` adds it)."""
         return self.action_head(feats), self.obs_head(feats)
+
+    def reference_prior(self, obs: torch.Tensor, valid: torch.Tensor | None = None,
+                        mask: torch.Tensor | None = None) -> torch.Tensor | float:
+        """(..., action_dim) the reference's own action ``(q_ref - q_default) / action_scale`` of
+        raw observations (..., obs_dim) (exact zeros on hidden slots), or 0.0 without
+        ``reference_action``."""
+        if not self.reference_action:
+            return 0.0
+        prior = (obs[..., : self.action_dim] - self._ref_default.to(obs.dtype)) * self._ref_inv_scale.to(obs.dtype)
+        keep = valid if mask is None else (~mask if valid is None else valid & ~mask)
+        if keep is not None:
+            prior = torch.where(keep.unsqueeze(-1), prior, prior.new_zeros(()))
+        return prior
 
     # ------------------------------------------------------------------ tokens
     def tokens(self, window: torch.Tensor, valid: torch.Tensor | None = None,
@@ -124,14 +153,19 @@ class TemporalPolicy(nn.Module):
     def forward(self, window: torch.Tensor, valid: torch.Tensor | None = None,
                 mask: torch.Tensor | None = None):
         """-> (action_mean (..., L, action_dim), pred_next_obs (..., L, pred_obs_dim))."""
-        return self.heads(self.features(window, valid, mask))
+        action, pred = self.heads(self.features(window, valid, mask))
+        return action + self.reference_prior(window, valid, mask), pred
 
     def act(self, window: torch.Tensor, valid: torch.Tensor | None = None,
             mask: torch.Tensor | None = None) -> torch.Tensor:
         """The last slot's action mean only, (..., action_dim): the same value as
         ``forward(...)[0][..., -1, :]`` without the other slots' action head and the
         next-observation head (collection, where only the executed action is needed)."""
-        return self.action_head(self.features(window, valid, mask)[..., -1, :])
+        action = self.action_head(self.features(window, valid, mask)[..., -1, :])
+        if not self.reference_action:
+            return action
+        last = lambda x: None if x is None else x[..., -1]  # noqa: E731
+        return action + self.reference_prior(window[..., -1, :], last(valid), last(mask))
 
     def action_scale(self) -> torch.Tensor:
         return self.log_std.exp()
@@ -158,14 +192,16 @@ class TemporalPolicy(nn.Module):
         self._require_recurrent()
         feats, state = self.backbone.mamba(self.tokens(window, valid, mask), valid=valid, scan=self.backbone.scan,
                                            return_state=True)
-        return (*self.heads(feats), state)
+        action, pred = self.heads(feats)
+        return action + self.reference_prior(window, valid, mask), pred, state
 
     def step(self, obs_t: torch.Tensor, state, masked_t: torch.Tensor | None = None):
         """One new observation (..., obs_dim) (``masked_t`` (...) bool: feed [M] instead)
         -> (action_mean (..., A), pred_next_obs (..., pred_obs_dim), new_state)."""
         self._require_recurrent()
         feat, state = self.backbone.step(self.embed(obs_t, masked_t), state)
-        return (*self.heads(feat), state)
+        action, pred = self.heads(feat)
+        return action + self.reference_prior(obs_t, None, masked_t), pred, state
 
 
 class _Deterministic(nn.Module):
