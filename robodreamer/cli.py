@@ -115,6 +115,9 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the training presets of robodreamer.training.config.PRESETS (kept literal: the CLI's help must
+#: not import torch; tests/test_cli.py holds the two equal)
+PRESET_NAMES = ("cpu", "cpu-real", "cpu-multi", "paper", "smoke")
 CLIP_HELP = ("built-in clip name, motion file, folder, glob (quoted), motions.json index or comma list of these; "
              "several clips train one policy (default: the built-in default clip)")
 
@@ -127,6 +130,27 @@ def _check_clip_spec(spec: str | None) -> None:
         resolve_motion_spec(spec)
 
 
+def resolve_preset(preset_name: str | None, clip: str | None) -> str:
+    """The preset a command runs: ``preset_name`` when given, else ``"cpu-real"`` for a clip spec
+    that names motion files (real retargeted motion a user brings) and ``"cpu"`` for built-in
+    clips (the default clip included)."""
+    if preset_name is not None:
+        return preset_name
+    if not clip:
+        return "cpu"
+    from robodreamer.motion.builtin import BUILTIN_CLIPS
+
+    items = [item.strip() for item in clip.split(",") if item.strip()]
+    return "cpu" if items and all(item in BUILTIN_CLIPS for item in items) else "cpu-real"
+
+
+def _picked_preset(args: argparse.Namespace) -> str:
+    name = resolve_preset(args.preset, getattr(args, "clip", None))
+    if args.preset is None:
+        print(f"preset: {name} ({'motion files' if name == 'cpu-real' else 'built-in clips'}; --preset chooses another)")
+    return name
+
+
 def _stage_config(kind: str, args: argparse.Namespace):
     from robodreamer.training.config import apply_overrides, preset
 
@@ -136,7 +160,7 @@ def _stage_config(kind: str, args: argparse.Namespace):
     if getattr(args, "clip", None):
         _check_clip_spec(args.clip)
         extra["clip"] = args.clip
-    cfg = preset(kind, args.preset, **extra)
+    cfg = preset(kind, _picked_preset(args), **extra)
     return apply_overrides(cfg, args.set or [])
 
 
@@ -168,10 +192,11 @@ def _cmd_main(args: argparse.Namespace) -> int:
     _check_clip_spec(args.clip)
     extra = {"clip": args.clip} if args.clip else {}
     seed = {"seed": args.seed} if args.seed is not None else {}
-    tcfg = apply_overrides(preset("teacher", args.preset, **extra, **seed), args.set_teacher or [])
-    scfg = apply_overrides(preset("student", args.preset, clip=tcfg.clip, **seed), args.set_student or [])
+    name = _picked_preset(args)
+    tcfg = apply_overrides(preset("teacher", name, **extra, **seed), args.set_teacher or [])
+    scfg = apply_overrides(preset("student", name, clip=tcfg.clip, **seed), args.set_student or [])
     ecfg = EvalConfig(clip=tcfg.clip, mask_prob=scfg.mask_prob, mask_len=scfg.mask_len)
-    if args.preset == "smoke":
+    if name == "smoke":
         ecfg.num_envs, ecfg.episode_s = 4, 1.0
     t0 = time.time()
     run_main_job(args.run_dir, tcfg, scfg, ecfg, resume=args.resume)
@@ -216,11 +241,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="robodreamer", description="RoboDreamer: robust humanoid motion tracking (TorchRL + MuJoCo).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    presets = ("cpu (default: learns on a 2-core CPU), cpu-multi (one policy for all built-in clips, a 2-hour main job), "
+    presets = ("default: cpu for built-in clips, cpu-real for motion files; cpu (learns on a 2-core CPU), cpu-real (real retargeted human motion: walking, jogging; a "
+               "one-hour main job), cpu-multi (one policy for all built-in clips, a 2-hour main job), "
                "paper (4096 envs, paper hyper-parameters), smoke (seconds, for tests)")
     p = sub.add_parser("main", help="the whole pipeline on a built-in clip: teacher, students, evaluation, report")
     p.add_argument("--run-dir", default="runs/main")
-    p.add_argument("--preset", default="cpu", choices=["cpu", "cpu-multi", "paper", "smoke"], help=presets)
+    p.add_argument("--preset", default=None, choices=list(PRESET_NAMES), help=presets)
     p.add_argument("--clip", default=None, help=CLIP_HELP)
     p.add_argument("--resume", action="store_true", help="skip finished phases, continue an interrupted one")
     p.add_argument("--seed", type=int, default=None, help="seed of the teacher and both students (default: the preset's, 0)")
@@ -230,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, kind, fn in (("train-teacher", "teacher", _cmd_train_teacher), ("distill", "student", _cmd_distill)):
         p = sub.add_parser(name, help=f"stage {'I: PPO + consistency teacher' if kind == 'teacher' else 'II: DAgger student under masking'}")
-        p.add_argument("--preset", default="cpu", choices=["cpu", "cpu-multi", "paper", "smoke"], help=presets)
+        p.add_argument("--preset", default=None, choices=list(PRESET_NAMES), help=presets)
         p.add_argument("--run-dir", default=f"runs/{kind}")
         p.add_argument("--backbone", default=None, choices=["mamba", "mlp", "transformer", "gru", "lstm"])
         p.add_argument("--clip", default=None, help=CLIP_HELP)

@@ -57,3 +57,20 @@ def test_console_script_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "robodreamer.cli", "--help"], capture_output=True, text=True, check=True).stdout
     for cmd in ("rollout", "convert-motion", "inspect-motion", "benchmark"):
         assert cmd in out
+
+
+def test_cli_preset_choices_are_the_training_presets():
+    from robodreamer.cli import PRESET_NAMES
+    from robodreamer.training.config import PRESETS
+
+    assert set(PRESET_NAMES) == set(PRESETS["teacher"]) == set(PRESETS["student"])
+
+
+def test_main_picks_the_real_motion_preset_for_motion_files():
+    from robodreamer.cli import resolve_preset
+
+    assert resolve_preset(None, None) == "cpu"  # the default clip
+    assert resolve_preset(None, "arm_wave") == "cpu" and resolve_preset(None, "stand, walk") == "cpu"
+    assert resolve_preset(None, "data/walk.npz") == "cpu-real" and resolve_preset(None, "data/real_g1/") == "cpu-real"
+    assert resolve_preset(None, "stand,data/walk.npz") == "cpu-real"
+    assert resolve_preset("cpu", "data/walk.npz") == "cpu" and resolve_preset("smoke", "arm_wave") == "smoke"

@@ -87,6 +87,11 @@ class StageConfig:
     collector: str = "single"
     num_workers: int = 1
     ray_address: str | None = None
+    # the budget in env steps (None: ``iterations`` and ``max_minutes``). When set, the stage stops
+    # after this many env steps, its curricula and schedules advance with the env steps spent,
+    # and ``max_minutes`` is only a guard that stops a run on a slow machine (it no longer drives
+    # the curricula), so a faster or slower machine trains the same policy
+    max_env_steps: int | None = None
     # the deployed policy: 0 the last iterate; d in (0, 1) an exponential moving average of the
     # policy's parameters, updated after every iteration with weight 1 - d on the new iterate
     # (time constant 1 / (1 - d) iterations), which the teacher's periodic evaluation scores
@@ -105,6 +110,10 @@ class TeacherConfig(StageConfig):
     # default standing pose against gravity (robodreamer.assets.statics; with the soft actuators
     # a zero action lets the robot sink and fall within ~1.5 s)
     init_action: str = "zero"
+    # the action mean as a residual on the reference's own action (q_ref - q_default) / action_scale,
+    # read from the command in each window slot (TemporalPolicy.reference_action): a zero head
+    # output replays the clip through the PD controllers, so PPO explores around the gait
+    reference_action: bool = False
     ppo: PPOConfig = field(default_factory=PPOConfig)
     # curriculum: the first ``easy_fraction`` of the budget (of max_minutes when set, else of
     # iterations) trains with easy starts: no reset noise and no end-effector termination; the
@@ -229,6 +238,9 @@ def _check_common(cfg) -> None:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{type(cfg).__name__}.{name} must be >= 1, got {getattr(cfg, name)}")
     envs_per_worker(cfg)
+    if cfg.max_env_steps is not None and cfg.max_env_steps < cfg.num_envs * cfg.steps_per_env:
+        raise ValueError(f"{type(cfg).__name__}.max_env_steps={cfg.max_env_steps} is less than one iteration's "
+                         f"{cfg.num_envs * cfg.steps_per_env} env steps (num_envs x steps_per_env), or None: no env-step budget")
     if not 0.0 <= cfg.policy_average < 1.0:
         raise ValueError(f"{type(cfg).__name__}.policy_average must be in [0, 1) (0: the last iterate), got {cfg.policy_average}")
     if cfg.start_sampling not in ("adaptive", "uniform", "start"):
@@ -296,6 +308,12 @@ PRESETS = {
         # (every 100 would cost ~10 % of the budget)
         "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000,
                       "eval_every": 300},
+        # real retargeted human motion (walking, jogging; docs/training.md, "Real motion"): the CPU
+        # preset with the action as a residual on the reference's own action, a training-only
+        # end to episodes whose torso drifts > 0.5 m from the clip horizontally, and a budget in
+        # env steps (the curricula advance with them) with a wall-clock guard
+        "cpu-real": {"reference_action": True, "anchor_xy_termination": 0.5, "max_env_steps": 3_500_000,
+                     "iterations": 100_000, "max_minutes": 50.0},
     },
     "student": {
         # the teacher's training starts (no reset noise, no end-effector termination): the CPU
@@ -322,10 +340,14 @@ PRESETS = {
         "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
         # the two students of the 2-hour main job, side by side: 16 min each
         "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000},
+        # the students of a real-motion teacher, side by side: an env-step budget (~270 DAgger
+        # iterations, ~10 min each here) with a wall-clock guard, the teacher's drift termination
+        "cpu-real": {"anchor_xy_termination": 0.5, "max_env_steps": 410_000, "iterations": 100_000, "max_minutes": 15.0},
     },
 }
 for _kind in ("teacher", "student"):
-    PRESETS[_kind]["cpu-multi"] = {**PRESETS[_kind]["cpu"], **PRESETS[_kind]["cpu-multi"]}
+    for _name in ("cpu-multi", "cpu-real"):
+        PRESETS[_kind][_name] = {**PRESETS[_kind]["cpu"], **PRESETS[_kind][_name]}
 
 
 def backbone_kwargs(cfg) -> dict:

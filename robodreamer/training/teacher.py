@@ -74,7 +74,7 @@ def make_teacher_policy(cfg: TeacherConfig):
 
     return TemporalPolicy(TEACHER_OBS_DIM, backbone=cfg.backbone, role="teacher", window=cfg.history,
                           d_model=getattr(cfg, "d_model", None), init_log_std=cfg.init_log_std,
-                          backbone_kwargs=backbone_kwargs(cfg))
+                          backbone_kwargs=backbone_kwargs(cfg), reference_action=cfg.reference_action)
 
 
 def teacher_in_keys() -> list:
@@ -125,14 +125,15 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
     modules, syncs the collector's weights and returns the stats to log), then one logged row
     (batch statistics, the stats, env steps, collection / update time and rates) and
     ``save_latest(it, env_steps, elapsed)`` every ``cfg.save_every`` iterations and at the end.
-    Stops at ``cfg.iterations`` or after ``cfg.max_minutes`` of wall clock (resumed time
-    included). Shuts the collector, the logger and ``env`` (when not None) down.
+    Stops at ``cfg.iterations``, at ``cfg.max_env_steps`` env steps, or after ``cfg.max_minutes``
+    of wall clock (resumed time included). Shuts the collector, the logger and ``env`` (when not None) down.
 
     Returns ``(iterations done, env steps, elapsed seconds)``.
     """
     t_start = t_collect = time.time()
     it = start_it
-    batches = iter(collector) if it < cfg.iterations else iter(())
+    budget_left = it < cfg.iterations and (cfg.max_env_steps is None or env_steps < cfg.max_env_steps)
+    batches = iter(collector) if budget_left else iter(())
     try:
         while True:
             with torch_threads(cfg.collect_threads):  # the update below runs at the process's count
@@ -156,9 +157,15 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
             out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
             if it % cfg.save_every == 0:
                 save_latest(it, env_steps, elapsed)
+            steps_spent = cfg.max_env_steps is not None and env_steps >= cfg.max_env_steps
             if out_of_time:
-                print(f"[{name}] wall-clock budget of {cfg.max_minutes} min reached at iteration {it}", flush=True)
-            if out_of_time or it >= cfg.iterations:
+                what = "guard" if cfg.max_env_steps is not None else "budget"
+                print(f"[{name}] wall-clock {what} of {cfg.max_minutes} min reached at iteration {it} "
+                      f"({env_steps} env steps)", flush=True)
+            elif steps_spent:
+                print(f"[{name}] env-step budget of {cfg.max_env_steps} reached at iteration {it} "
+                      f"({elapsed / 60:.1f} min)", flush=True)
+            if out_of_time or steps_spent or it >= cfg.iterations:
                 break
             t_collect = time.time()
     finally:
@@ -187,8 +194,12 @@ def init_action_mean(policy, init_action: str) -> None:
 
 def budget_progress(cfg: TeacherConfig, it: int, elapsed_s: float) -> float:
     """The fraction of the stage's budget spent: the larger of ``it / iterations`` and
-    ``elapsed_s / max_minutes`` (the latter only when ``max_minutes`` is set)."""
+    ``elapsed_s / max_minutes`` (the latter only when ``max_minutes`` is set), or with
+    ``max_env_steps`` set the larger of ``it / iterations`` and the env steps of ``it``
+    iterations over ``max_env_steps`` (``max_minutes`` then only guards the run)."""
     frac = it / cfg.iterations
+    if cfg.max_env_steps is not None:
+        return max(frac, it * cfg.num_envs * cfg.steps_per_env / cfg.max_env_steps)
     if cfg.max_minutes is not None:
         frac = max(frac, elapsed_s / (60.0 * cfg.max_minutes))
     return frac
