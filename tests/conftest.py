@@ -39,3 +39,18 @@ def pytest_make_collect_report(collector):
     """A whole module skipped at import (``pytest.importorskip`` at module level) too."""
     outcome = yield
     _fail_if_required(outcome.get_result())
+
+
+#: real retargeted G1 clips (walk, jog; mjlab npz at 50 Hz) for the real-motion tests: the folder
+#: named by $ROBODREAMER_REAL_MOTION_DIR, else the project's development set beside the checkout
+REAL_MOTION_ENV = "ROBODREAMER_REAL_MOTION_DIR"
+
+
+@pytest.fixture(scope="session")
+def real_motion_dir():
+    from pathlib import Path
+
+    path = Path(os.environ.get(REAL_MOTION_ENV) or Path(__file__).resolve().parents[2] / "shared" / "data" / "real_g1")
+    if not sorted(path.glob("*.npz")):
+        pytest.skip(f"no real motion clips in {path} (set {REAL_MOTION_ENV} to a folder of G1 npz clips)")
+    return path

@@ -170,17 +170,20 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
         "student_masked": ("student", load_student(run_dir / "student_masked" / "student.pt")[0], scfg.history),
         "student_unmasked": ("student", load_student(run_dir / "student_unmasked" / "student.pt")[0], scfg.history),
     }
-    results = {}
-    for name, (kind, pol, hist) in policies.items():
-        results[name] = {}
-        for protocol in MAIN_JOB_PROTOCOLS:
-            stats = evaluate(kind, pol, protocol, ecfg, history=hist)
-            results[name][protocol] = stats.to_report()
-            r = results[name][protocol]
-            print(f"  {name:17s} {protocol:5s} success {r['success_rate']:.2f}  length {r['episode_length']:6.1f}  "
-                  f"E_mpkpe {r['mpkpe_mm']:7.1f} mm  E_mpjpe {r['mpjpe']:6.1f}  E_vel {r['vel']:.3f}  E_yaw-vel {r['yaw_vel']:.3f}")
+    results = _evaluate_policies(policies, ecfg)
     summary["results"] = results
     summary.update(results)  # top-level entry per policy, as the interface asks
+    # one row per clip: the pooled results for a one-clip spec, each clip on its own otherwise
+    from robodreamer.motion.library import expand_clip_items
+
+    clips = expand_clip_items([ecfg.clip])
+    if len(clips) == 1:
+        summary["per_clip"] = {clips[0][0]: results}
+    else:
+        summary["per_clip"] = {}
+        for label, spec in clips:
+            print(f"  -- clip {label} --")
+            summary["per_clip"][label] = _evaluate_policies(policies, dataclasses.replace(ecfg, clip=spec))
     summary["wall_clock_s"]["evaluation"] = time.time() - t0
     verdict = teacher_verdict(summary)
 
@@ -197,6 +200,19 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
         print("== verdict ==")
         print(verdict_line(summary))
     return summary
+
+
+def _evaluate_policies(policies: dict, ecfg: EvalConfig) -> dict:
+    """``{policy: {protocol: report}}`` of every ``(kind, policy, history)`` of ``policies`` under
+    ``MAIN_JOB_PROTOCOLS`` on ``ecfg``'s clips, one line printed per row."""
+    results = {}
+    for name, (kind, pol, hist) in policies.items():
+        results[name] = {}
+        for protocol in MAIN_JOB_PROTOCOLS:
+            r = results[name][protocol] = evaluate(kind, pol, protocol, ecfg, history=hist).to_report()
+            print(f"  {name:17s} {protocol:5s} success {r['success_rate']:.2f}  length {r['episode_length']:6.1f}  "
+                  f"E_mpkpe {r['mpkpe_mm']:7.1f} mm  E_mpjpe {r['mpjpe']:6.1f}  E_vel {r['vel']:.3f}  E_yaw-vel {r['yaw_vel']:.3f}")
+    return results
 
 
 def _full_episode_steps(summary: dict) -> int:
@@ -298,10 +314,30 @@ def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
         for protocol, r in summary["results"].get(name, {}).items():
             lines.append(f"| {name} | {protocol} | {r['success_rate']:.2f} | {r['episode_length']:.1f} | {r['mpkpe_mm']:.1f} | "
                          f"{r['mpjpe']:.1f} | {r['vel']:.3f} | {r['yaw_vel']:.3f} |")
+    per_clip = summary.get("per_clip") or {}
+    if per_clip:
+        lines += ["", "Per clip (teacher clean; masked student under masking; the torso's horizontal error at the "
+                  "clip's end over the episodes that got there alive):", "",
+                  "| clip | teacher success | teacher E_mpkpe (mm) | teacher root-relative (mm) | teacher end drift (m) | "
+                  "masked student success (mask) | masked student E_mpkpe (mm, mask) | unmasked student E_mpkpe (mm, mask) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for label, rows in per_clip.items():
+            t = rows.get("teacher", {}).get("clean", {})
+            m = rows.get("student_masked", {}).get("mask", {})
+            u = rows.get("student_unmasked", {}).get("mask", {})
+            drift = t.get("end_xy_error_m", float("nan"))
+            lines.append(f"| {label} | {t.get('success_rate', float('nan')):.2f} | {t.get('mpkpe_mm', float('nan')):.1f} | "
+                         f"{t.get('r_mpkpe_mm', float('nan')):.1f} | {drift:.2f} | {m.get('success_rate', float('nan')):.2f} | "
+                         f"{m.get('mpkpe_mm', float('nan')):.1f} | {u.get('mpkpe_mm', float('nan')):.1f} |")
     res = summary["results"]
     masked, unmasked = res.get("student_masked", {}).get("mask"), res.get("student_unmasked", {}).get("mask")
     if masked is not None and unmasked is not None:
         lines += ["", masking_sentence(masked, unmasked)]
+    trained = [(k, summary[f"{k}_training"]) for k in PHASES if isinstance(summary.get(f"{k}_training"), dict)]
+    if trained:
+        lines += ["", "| stage | iterations | env steps | minutes |", "|---|---|---|---|"]
+        lines += [f"| {k} | {t.get('iterations', 0)} | {t.get('env_steps', 0)} | {t.get('wall_clock_s', 0.0) / 60:.1f} |"
+                  for k, t in trained]
     lines += ["", "| phase | wall-clock (s) |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in summary["wall_clock_s"].items()]
     lines += ["", "| stage | env steps/s during collection |", "|---|---|"]
