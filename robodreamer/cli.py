@@ -75,7 +75,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     first = expand_clip_items(clips)[0][1]  # fail fast on a bad spec; the masking-event figure's clip
     cfg = EvalConfig(clip=first, num_envs=args.episodes, seed=args.seed, episode_s=args.seconds,
                      mask_prob=args.mask_prob, mask_len=args.mask_len, blackout_len=args.blackout_len,
-                     blackout_prob=args.blackout_prob)
+                     blackout_prob=args.blackout_prob, starts=args.starts)
     if args.set:
         from robodreamer.training.config import apply_overrides
 
@@ -275,7 +275,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baselines", nargs="*", default=None, choices=["pd_replay", "zero", "windowed_pd_replay"],
                    help="hand-built policies to add")
     p.add_argument("--protocols", nargs="+", default=list(DEFAULT_PROTOCOLS),
-                   help="clean | mask[:C[:M]] | blackout[:M[@S,..]] | chunk:K | refine | sim2sim")
+                   help="clean | mask[:C[:M]] | blackout[:M[@S,..]] | chunk:K | refine | sim2sim | push")
+    p.add_argument("--starts", default="exact", choices=["exact", "field"],
+                   help="episode starts: exact (the clip's first frame as it is) or field (mjlab's evaluation: the reset "
+                        "pose, velocity and joint perturbation on)")
     p.add_argument("--clips", nargs="*", default=None,
                    help="clip specs (built-in names, files, folders, globs, motions.json, comma lists); every clip "
                         "is reported on its own and pooled (default: the training clip spec)")

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -284,3 +285,86 @@ def test_end_xy_error_is_the_torso_offset_at_the_clips_last_frame(clip_frames):
     report = stats.to_report()
     assert report["end_xy_episodes"] == 2
     assert report["end_xy_error_m"] == pytest.approx((err[0] + err[1]) / 2)
+
+
+def test_field_starts_perturb_the_reset_within_the_configured_range():
+    """``starts="field"``: the joints start off the clip's first frame by up to the configured
+    0.1 rad and not beyond, the root within its pose ranges; two seeds start differently; exact
+    starts are the first frame itself."""
+    from robodreamer.envs.mdp.events import ResetNoiseConfig
+    from robodreamer.evaluation.protocols import make_eval_env
+    from robodreamer.motion import builtin_clip
+
+    first = builtin_clip("arm_wave").qpos()[0]
+    noise = ResetNoiseConfig()
+    starts = {}
+    for name, seed in (("exact", 1), ("field", 1), ("field", 2)):
+        env, _ = make_eval_env(EvalConfig(clip="arm_wave", num_envs=64, seed=seed, starts=name), "student", "clean", 4)
+        try:
+            env.reset()
+            starts[name, seed] = env.base_env.physics.qpos.copy()
+        finally:
+            env.close()
+    exact = starts["exact", 1]
+    assert abs(exact - first).max() < 1e-6
+    for seed in (1, 2):
+        q = starts["field", seed]
+        dj = abs(q[:, 7:] - first[7:])
+        assert dj.max() <= noise.joint_pos + 1e-6 and dj.max() > 0.9 * noise.joint_pos, dj.max()
+        dp = abs(q[:, :3] - first[:3])
+        assert dp[:, :2].max() <= noise.pos_xy + 1e-6 and dp[:, 2].max() <= noise.pos_z + 1e-6
+        assert dp[:, :2].max() > 0.8 * noise.pos_xy
+    assert abs(starts["field", 1] - starts["field", 2]).max() > 0.05
+    with pytest.raises(ValueError, match="starts must be one of"):
+        EvalConfig(starts="random")
+
+
+@pytest.mark.parametrize("protocol", ["push", "clean"])
+def test_push_protocol_kicks_the_root_within_range_at_the_interval(protocol):
+    """``push``: every env's root velocity jumps by a draw inside mjlab's ranges, 1-3 s apart
+    (50-150 control steps); ``clean`` never pushes."""
+    from robodreamer import keys
+    from robodreamer.envs.mdp.events import PushConfig
+    from robodreamer.evaluation.protocols import make_eval_env
+    from robodreamer.motion.rotations import quat_rotate
+
+    cfg = EvalConfig(clip="stand", num_envs=6, episode_s=4.0)
+    env, _ = make_eval_env(cfg, "student", protocol, 4)
+    base = env.base_env
+    kicks = []  # (step, env, d lin vel world, d ang vel world)
+    original = base._apply_pushes
+    step = {"t": 0}
+
+    def recording():
+        before = base.physics.qvel[:, :6].copy()
+        original()
+        delta = base.physics.qvel[:, :6] - before
+        quat = base.physics.qpos[:, 3:7]
+        for i in np.flatnonzero(abs(delta).max(1) > 0):
+            kicks.append((step["t"], i, delta[i, :3], quat_rotate(quat[i:i + 1], delta[i:i + 1, 3:6])[0]))
+
+    base._apply_pushes = recording
+    try:
+        td = env.reset()
+        for t in range(200):
+            step["t"] = t
+            base.set_robot_to_reference()  # keep every env up: only the kicks matter here
+            base.mark_state_edited()
+            td.set(keys.ACTION, torch.zeros(6, 29))
+            td = env.step_mdp(env.step(td))
+    finally:
+        env.close()
+    if protocol == "clean":
+        assert kicks == []
+        return
+    p = PushConfig()
+    assert {i for _, i, _, _ in kicks} == set(range(6))  # every env was pushed
+    for _, _, dv, dw in kicks:
+        assert abs(dv[:2]).max() <= p.lin_vel_xy + 1e-6 and abs(dv[2]) <= p.lin_vel_z + 1e-6
+        assert abs(dw[:2]).max() <= p.ang_vel_xy + 1e-5 and abs(dw[2]) <= p.ang_vel_z + 1e-5
+    for i in range(6):
+        times = [t for t, j, _, _ in kicks if j == i]
+        gaps = np.diff(times)
+        assert len(times) >= 1 and all(50 <= g <= 150 for g in gaps), (i, times)
+        assert times[0] <= 150
+    assert max(abs(dv[:2]).max() for _, _, dv, _ in kicks) > 0.2  # not all tiny

@@ -15,11 +15,16 @@ A protocol is named by a string; ``parse_protocol`` turns it into a :class:`Prot
                    actions executed without new observations (reduced sensing frequency)
 ``refine``         implicit refinement: mean of the predicted (a_{t-1}, a_t, a_{t+1})
 ``sim2sim``        clean sensing in a perturbed MuJoCo configuration (:class:`Sim2SimConfig`)
+``push``           clean sensing, and mjlab's push event during the episode: every U(1, 3) s
+                   the root velocity gets U(x, y ±0.5, z ±0.2 m/s; roll, pitch ±0.52, yaw
+                   ±0.78 rad/s) added (:class:`~robodreamer.envs.mdp.events.PushConfig`)
 =================  ======================================================================
 
-The env runs the evaluation preset: every episode starts at frame 0, no pushes, no reset
-perturbation, startup domain randomisation kept, actor observation noise on (mjlab's
-evaluate script).
+The env runs the evaluation preset: every episode starts at frame 0, no pushes, startup
+domain randomisation kept, actor observation noise on, and the starts ``EvalConfig.starts``
+selects: ``"exact"`` (the clip's first frame as it is, no reset perturbation) or ``"field"``
+(mjlab's evaluation: the reset pose, velocity and ±0.1 rad joint perturbation of
+:class:`~robodreamer.envs.mdp.events.ResetNoiseConfig` on, as its evaluate script keeps them).
 
 Policy kinds:
 - ``"student"``: a 154-d TemporalPolicy on the (noisy) policy window;
@@ -43,7 +48,9 @@ from robodreamer import keys
 from robodreamer.evaluation.rollout import EpisodeStats, evaluate_policy
 from robodreamer.utils.threads import torch_threads
 
-PROTOCOLS = ("clean", "mask", "blackout", "chunk", "refine", "sim2sim")
+PROTOCOLS = ("clean", "mask", "blackout", "chunk", "refine", "sim2sim", "push")
+#: the episode starts of an evaluation (EvalConfig.starts)
+STARTS = ("exact", "field")
 
 
 @dataclass
@@ -94,10 +101,19 @@ class EvalConfig:
     episode_s: float = 10.0
     observation_noise: bool = True
     sim2sim: Sim2SimConfig = field(default_factory=Sim2SimConfig)
+    # "exact": every episode starts on the clip's first frame as it is; "field": mjlab's evaluation
+    # starts (the reset pose / velocity / joint perturbation on)
+    starts: str = "exact"
     # torch intra-op threads while evaluating (env and policy; None: the process's count): with
     # another process on the 2 cores a 32-episode evaluation ran 3.6-5x faster at 1 than at 2,
     # with the same values (docs/env_design.md, "Session 13")
     torch_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        if self.starts not in STARTS:
+            raise ValueError(f"EvalConfig.starts must be one of {STARTS}, got {self.starts!r}")
+        if self.num_envs < 1:
+            raise ValueError(f"EvalConfig.num_envs (episodes per row) must be >= 1, got {self.num_envs}")
 
 
 @dataclass(frozen=True)
@@ -124,13 +140,13 @@ class Protocol:
 
 
 def parse_protocol(spec: str | Protocol) -> Protocol:
-    """``"clean" | "mask[:C[:M]]" | "blackout[:M[@S1,S2..]]" | "chunk:K" | "refine" | "sim2sim"``."""
+    """``"clean" | "mask[:C[:M]]" | "blackout[:M[@S1,S2..]]" | "chunk:K" | "refine" | "sim2sim" | "push"``."""
     if isinstance(spec, Protocol):
         return spec
     name, _, arg = str(spec).strip().partition(":")
     if name not in PROTOCOLS:
         raise ValueError(f"unknown protocol {spec!r}; choose from clean, mask[:C[:M]], blackout[:M[@S,..]], "
-                         "chunk:K, refine, sim2sim")
+                         "chunk:K, refine, sim2sim, push")
     try:
         if name == "chunk":
             if not arg:
@@ -181,6 +197,8 @@ def make_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history:
     env_cfg = G1TrackingConfig.evaluation(num_envs=cfg.num_envs, seed=cfg.seed)
     env_cfg.observation_noise = cfg.observation_noise
     env_cfg.terminations.episode_length_s = cfg.episode_s
+    env_cfg.events.reset_noise.enabled = cfg.starts == "field"
+    env_cfg.events.push.enabled = p.name == "push"
     if p.name == "sim2sim":
         cfg.sim2sim.apply(env_cfg)
     base = G1TrackingEnv(env_cfg, cfg.clip)

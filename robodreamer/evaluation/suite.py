@@ -201,7 +201,8 @@ def write_report(suite: dict, out_dir: str | Path, title: str = "RoboDreamer eva
     cfg = suite["config"]
     md = [f"# {title}", "",
           f"{cfg['num_envs']} episodes per policy, protocol and clip, each up to {cfg['episode_s']:g} s from frame 0 "
-          f"(evaluation preset: no pushes or reset perturbation, startup randomisation and actor noise on). "
+          f"(evaluation preset: {_starts_text(cfg.get('starts', 'exact'))}, no pushes but in `push`, startup "
+          f"randomisation and actor noise on). "
           f"Clips: {', '.join(suite['clips'])}. Mean ± half-width of the 95 % CI over episodes. "
           f"E_mpkpe/E_mpjpe/E_vel/E_yaw-vel are averaged over each episode's alive steps; smoothness = mean "
           f"‖a_t − a_(t−1)‖ (raw action units).", "",
@@ -223,6 +224,12 @@ def write_report(suite: dict, out_dir: str | Path, title: str = "RoboDreamer eva
     with open(paths["markdown"], "w") as f:
         f.write("\n".join(md))
     return paths
+
+
+def _starts_text(starts: str) -> str:
+    if starts == "field":
+        return "field starts (mjlab's evaluation: reset pose, velocity and ±0.1 rad joint perturbation on)"
+    return "exact starts (no reset perturbation)"
 
 
 def _sim2sim_text(s: dict) -> str:
