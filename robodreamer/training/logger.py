@@ -52,8 +52,10 @@ class RunLogger:
     """
 
     def __init__(self, run_dir: str | Path, name: str, wandb_mode: str = "auto", config: dict | None = None,
-                 print_keys: tuple[str, ...] = (), total: int | None = None, start_step: int = 0):
+                 print_keys: tuple[str, ...] = (), total: int | None = None, start_step: int = 0,
+                 env_step_budget: int | None = None):
         self.dir = Path(run_dir)
+        self.env_step_budget = env_step_budget  # printed as "env steps 1.20M/3.50M" (then no iteration total)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.name = name
         self.print_keys = print_keys
@@ -97,7 +99,11 @@ class RunLogger:
         self._print(row)
 
     def _print(self, row: dict) -> None:
-        parts = [f"[{self.name}] it {row['step']}" + (f"/{self.total}" if self.total else "")]
+        if self.env_step_budget:
+            done = row.get("env_steps", float("nan"))
+            parts = [f"[{self.name}] it {row['step']}  env steps {done / 1e6:.2f}M/{self.env_step_budget / 1e6:.2f}M"]
+        else:
+            parts = [f"[{self.name}] it {row['step']}" + (f"/{self.total}" if self.total else "")]
         for k in self.print_keys:
             if k in row and not math.isnan(row[k]):
                 v = row[k]

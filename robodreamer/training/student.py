@@ -152,6 +152,7 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     relabel.beta = beta.value(start_it)
     collector, env = make_collector(cfg, make_env, policy, env=env, collector_class=DaggerCollector)
     logger = RunLogger(run_dir, name, cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
+                       env_step_budget=cfg.max_env_steps,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"),
                        start_step=start_it)
 

@@ -442,6 +442,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     collecting = make_ppo_collection_actor(policy, in_keys=teacher_in_keys())
     collector, env = make_collector(cfg, make_teacher_env, collecting, env=env)
     logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
+                       env_step_budget=cfg.max_env_steps,
                        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s",
                                "eval/success_rate"), start_step=start_it)
 
