@@ -368,3 +368,25 @@ def test_push_protocol_kicks_the_root_within_range_at_the_interval(protocol):
         assert len(times) >= 1 and all(50 <= g <= 150 for g in gaps), (i, times)
         assert times[0] <= 150
     assert max(abs(dv[:2]).max() for _, _, dv, _ in kicks) > 0.2  # not all tiny
+
+
+def test_video_draws_the_reference_ghost():
+    """The recorder draws the reference pose as a translucent blue ghost: with the robot moved
+    1 m away from the reference, the frame with the ghost has blue pixels the one without lacks."""
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.evaluation.video import VideoRecorder
+
+    env = G1TrackingEnv(G1TrackingConfig.evaluation(num_envs=1), "stand")
+    try:
+        env.reset()
+        env.physics.qpos[0, 1] += 1.0  # the robot 1 m to the side of its reference
+        frames = {}
+        for ghost in (False, True):
+            rec = VideoRecorder(env, "unused.gif", 25, (120, 160), env.cfg.step_dt, reference_ghost=ghost)
+            rec.capture()
+            rec.renderer.close()
+            frames[ghost] = rec.frames[0].astype(int)
+    finally:
+        env.close()
+    blue = lambda f: ((f[..., 2] - f[..., 0] > 60) & (f[..., 2] > 120)).sum()  # noqa: E731
+    assert blue(frames[True]) > 200 and blue(frames[False]) < 20, (blue(frames[True]), blue(frames[False]))

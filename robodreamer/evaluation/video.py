@@ -67,18 +67,32 @@ class OffscreenRenderer:
                                "this project's machines, OSMesa needs libosmesa6") from exc
         self.backend = backend
 
-    def render(self, data, camera) -> np.ndarray:
+    def render(self, data, camera, ghost=None) -> np.ndarray:
+        """RGB (h, w, 3) of ``data`` from ``camera``; ``ghost`` (another MjData of the same model,
+        e.g. the reference pose) is drawn into the same scene, translucent blue."""
         import mujoco
 
         if self._renderer is not None:
             self._renderer.update_scene(data, camera=camera)
+            if ghost is not None:
+                self._add_ghost(ghost, self._renderer.scene, mujoco.MjvOption())
             return self._renderer.render().copy()
         self._ctx.make_current()
         mujoco.mjv_updateScene(self.model, data, self._opt, self._pert, camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        if ghost is not None:
+            self._add_ghost(ghost, self._scene, self._opt)
         mujoco.mjr_render(self._rect, self._scene, self._con)
         rgb = np.empty((self.h, self.w, 3), dtype=np.uint8)
         mujoco.mjr_readPixels(rgb, None, self._rect, self._con)
         return np.flipud(rgb).copy()
+
+    def _add_ghost(self, ghost, scene, opt) -> None:
+        import mujoco
+
+        first = scene.ngeom
+        mujoco.mjv_addGeoms(self.model, ghost, opt, mujoco.MjvPerturb(), mujoco.mjtCatBit.mjCAT_DYNAMIC, scene)
+        for i in range(first, scene.ngeom):
+            scene.geoms[i].rgba[:] = (0.3, 0.55, 1.0, 0.35)
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -90,9 +104,12 @@ class OffscreenRenderer:
 
 
 class VideoRecorder:
-    """Offscreen frames of world 0 (tracking camera on the pelvis) written at ``close``."""
+    """Offscreen frames of world 0 (tracking camera on the pelvis) written at ``close``. With
+    ``reference_ghost`` (and an env with a motion library) the reference pose of the frame the
+    robot is tracking is drawn beside it as a translucent blue ghost."""
 
-    def __init__(self, env, path: str, fps: float, size: tuple[int, int], control_dt: float):
+    def __init__(self, env, path: str, fps: float, size: tuple[int, int], control_dt: float,
+                 reference_ghost: bool = True):
         import mujoco
 
         suffix = os.path.splitext(path)[1].lower()
@@ -110,6 +127,7 @@ class VideoRecorder:
         self.fps = 1.0 / (self.every * control_dt)
         self.frames: list[np.ndarray] = []
         self._count = 0
+        self.ghost = mujoco.MjData(self.model) if reference_ghost and hasattr(env, "motion") else None
 
     def capture(self) -> None:
         import mujoco
@@ -119,7 +137,13 @@ class VideoRecorder:
             return
         self.data.qpos[:] = self.env.physics.qpos[0]
         mujoco.mj_forward(self.model, self.data)
-        self.frames.append(self.renderer.render(self.data, self.camera))
+        if self.ghost is not None:  # the frame world 0's state was scored against (its observation looks one ahead)
+            env = self.env
+            frame = (env.frames[:1] - 1).clamp_min(0)
+            ref = env.motion.get_frames(env.clip_ids[:1], frame)
+            self.ghost.qpos[:] = torch.cat((ref.body_pos_w[0, 0], ref.body_quat_w[0, 0], ref.joint_pos[0])).double().numpy()
+            mujoco.mj_forward(self.model, self.ghost)
+        self.frames.append(self.renderer.render(self.data, self.camera, self.ghost))
 
     def close(self) -> None:
         self.renderer.close()
