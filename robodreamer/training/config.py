@@ -312,8 +312,8 @@ PRESETS = {
         # preset with the action as a residual on the reference's own action, a training-only
         # end to episodes whose torso drifts > 0.5 m from the clip horizontally, and a budget in
         # env steps (the curricula advance with them) with a wall-clock guard
-        "cpu-real": {"reference_action": True, "anchor_xy_termination": 0.5, "max_env_steps": 3_500_000,
-                     "iterations": 100_000, "max_minutes": 50.0},
+        "cpu-real": {"reference_action": True, "anchor_xy_termination": 0.5, "max_env_steps": 6_500_000,
+                     "iterations": 100_000, "max_minutes": 70.0},
     },
     "student": {
         # the teacher's training starts (no reset noise, no end-effector termination): the CPU
