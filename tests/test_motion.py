@@ -706,3 +706,26 @@ def test_cli_convert_and_inspect(tmp_path, capsys, wave):
     args = _parser().parse_args(["convert-motion", str(bad), str(tmp_path / "x.npz")])
     assert args.func(args) == 2
     assert "36 columns" in capsys.readouterr().err
+
+
+def test_reference_penetration_measures_what_a_clip_asks_of_the_collision_set():
+    """The built-in stand touches nothing; the same clip with the left arm swung into the hip
+    (shoulder roll toward the body, elbow straight) interpenetrates the hip, and a clip lowered
+    3 cm into the floor penetrates the floor by about that much."""
+    from robodreamer.motion import builtin_clip, clip_from_qpos
+    from robodreamer.motion.contacts import reference_penetration
+
+    stand = builtin_clip("stand")
+    clean = reference_penetration(stand)
+    assert clean.self_depth.max() == 0.0 and clean.floor_depth.max() == 0.0 and clean.worst_pair == ""
+    q = stand.qpos()
+    names = list(C.JOINT_NAMES)
+    q[:, 7 + names.index("left_shoulder_roll_joint")] = -0.6  # toward the body (+ is outward on the left)
+    q[:, 7 + names.index("left_elbow_joint")] = 0.0
+    hug = reference_penetration(clip_from_qpos(q, 50.0, "hug"))
+    assert hug.self_depth.min() > 0.01, hug.self_depth.max()
+    assert "left" in hug.worst_pair and "self up to" in hug.summary()
+    low = stand.qpos()
+    low[:, 2] -= 0.03
+    sunk = reference_penetration(clip_from_qpos(low, 50.0, "sunk"))
+    assert 0.02 < sunk.floor_depth.min() and sunk.floor_depth.max() < 0.05, (sunk.floor_depth.min(), sunk.floor_depth.max())

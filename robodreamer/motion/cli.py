@@ -139,7 +139,10 @@ def inspect_motion(args: argparse.Namespace) -> int:
 
 
 def describe_clip(clip: MotionClip) -> str:
-    """Multi-line text summary of a clip (rates, ranges, travel, filter result)."""
+    """Multi-line text summary of a clip (rates, ranges, travel, filter result, the
+    interpenetration it asks of the G1's collision set)."""
+    from robodreamer.motion.contacts import reference_penetration
+
     root = clip.body_pos_w[:, 0].astype(np.float64)
     travel = float(np.linalg.norm(root[-1, :2] - root[0, :2]))
     path = float(np.linalg.norm(np.diff(root[:, :2], axis=0), axis=1).sum())
@@ -159,6 +162,7 @@ def describe_clip(clip: MotionClip) -> str:
         f"motion filter (eps_stab {report.eps_stab:g} m): {'keep' if report.keep else 'reject'} ({report.reason}); "
         f"{100 * report.stable_fraction:.1f} % stable frames, longest unstable run {report.longest_unstable_run}"
     )
+    lines.append(reference_penetration(clip).summary())
     return "\n".join(lines)
 
 
