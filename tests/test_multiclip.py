@@ -205,3 +205,24 @@ def test_cpu_multi_preset_trains_on_every_builtin_clip():
     student_cpu = preset("student", "cpu")
     assert (s.history, s.minibatches, s.lr_final, s.policy_average) == (
         student_cpu.history, student_cpu.minibatches, student_cpu.lr_final, student_cpu.policy_average)
+
+
+@pytest.mark.parametrize("mode", ["adaptive", "uniform"])
+def test_first_frame_prob_starts_that_share_on_the_first_frame(mode):
+    """``first_frame_prob=0.2``: 20 % of the starts (within 0.01 over 40 000 draws) are frame 0,
+    the rest as the sampler draws them (the same frames where the extra draw says no); 0 adds no
+    draw, so the random stream is the sampler's alone."""
+    clips = torch.tensor([0, 1, 2] * 13_334)[:40_000]
+    plain, extra = _sampler(mode), _sampler(mode, first_frame_prob=0.2)
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    a, b = plain.sample(clips, g1), extra.sample(clips, g2)
+    at_zero = b == 0
+    assert abs(float(at_zero.float().mean()) - 0.2) < 0.01
+    assert torch.equal(b[~at_zero], a[~at_zero])  # the other starts are the sampler's own
+    assert float((a == 0).float().mean()) < 0.01  # the sampler alone rarely starts there
+    g3, g4 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    _sampler(mode, first_frame_prob=0.0).sample(clips, g3)
+    plain.sample(clips, g4)
+    assert torch.equal(torch.rand(3, generator=g3), torch.rand(3, generator=g4))
+    with pytest.raises(ValueError, match="first_frame_prob must be in"):
+        SamplingConfig(first_frame_prob=1.5)

@@ -398,14 +398,18 @@ def test_plot_curves_without_periodic_evaluation(tmp_path):
 def test_stage_config_task_options_reach_the_training_env_but_not_evaluation():
     from robodreamer.training.teacher import make_env_config
 
-    cfg = preset("teacher", "cpu", reset_noise=False, end_effector_termination=False, start_sampling="uniform")
+    cfg = preset("teacher", "cpu", reset_noise=False, end_effector_termination=False, start_sampling="uniform",
+                 first_frame_prob=0.25)
     env_cfg = make_env_config(cfg, 4, 0)
     assert not env_cfg.events.reset_noise.enabled and not env_cfg.terminations.end_effector
-    assert env_cfg.sampling.mode == "uniform"
+    assert env_cfg.sampling.mode == "uniform" and env_cfg.sampling.first_frame_prob == 0.25
     default = make_env_config(preset("teacher", "paper"), 4, 0)
     assert default.events.reset_noise.enabled and default.terminations.end_effector and default.sampling.mode == "adaptive"
     ev = make_env_config(cfg, 4, 0, evaluation=True)  # evaluation keeps frame-0 starts and every termination
     assert ev.sampling.mode == "start" and ev.terminations.end_effector and not ev.events.reset_noise.enabled
+    assert ev.sampling.first_frame_prob == 0.0
+    with pytest.raises(ValueError, match="first_frame_prob"):
+        preset("teacher", "cpu", first_frame_prob=-0.1)
     with pytest.raises(ValueError, match="start_sampling"):
         preset("teacher", "cpu", start_sampling="random")
     with pytest.raises(ValueError, match="kl_adapt"):

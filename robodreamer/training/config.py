@@ -68,6 +68,9 @@ class StageConfig:
     # (None: the task's height-only check; evaluation always keeps the task's terminations)
     anchor_xy_termination: float | None = None
     start_sampling: str = "adaptive"  # reset phase: "adaptive" (failure-weighted bins) | "uniform" | "start"
+    # training only: this share of the resets starts on the clip's first frame, where evaluation starts
+    # (SamplingConfig.first_frame_prob; 0: the sampler alone)
+    first_frame_prob: float = 0.0
     # each env's first training episode times out after a random 1..max steps, so that envs that
     # survive do not all time out (and reset) at once every episode (TerminationConfig)
     random_first_time_out: bool = False
@@ -243,6 +246,8 @@ def _check_common(cfg) -> None:
                          f"{cfg.num_envs * cfg.steps_per_env} env steps (num_envs x steps_per_env), or None: no env-step budget")
     if not 0.0 <= cfg.policy_average < 1.0:
         raise ValueError(f"{type(cfg).__name__}.policy_average must be in [0, 1) (0: the last iterate), got {cfg.policy_average}")
+    if not 0.0 <= cfg.first_frame_prob <= 1.0:
+        raise ValueError(f"{type(cfg).__name__}.first_frame_prob must be in [0, 1], got {cfg.first_frame_prob}")
     if cfg.start_sampling not in ("adaptive", "uniform", "start"):
         raise ValueError(f"{type(cfg).__name__}.start_sampling must be 'adaptive', 'uniform' or 'start', got {cfg.start_sampling!r}")
     if cfg.anchor_xy_termination is not None and not cfg.anchor_xy_termination > 0:

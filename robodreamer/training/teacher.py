@@ -53,6 +53,7 @@ def make_env_config(clip_cfg, num_envs: int, seed: int, *, noise: bool = False, 
         cfg.events.reset_noise.enabled = getattr(clip_cfg, "reset_noise", True) and not easy
         cfg.terminations.end_effector = getattr(clip_cfg, "end_effector_termination", True) and not easy
         cfg.sampling.mode = getattr(clip_cfg, "start_sampling", "adaptive")
+        cfg.sampling.first_frame_prob = getattr(clip_cfg, "first_frame_prob", 0.0)
         cfg.terminations.random_first_time_out = getattr(clip_cfg, "random_first_time_out", False)
         cfg.terminations.anchor_xy_threshold = getattr(clip_cfg, "anchor_xy_termination", None)
         cfg.terminations.__post_init__()  # validates the threshold

@@ -34,8 +34,14 @@ class SamplingConfig:
     alpha: float = 0.001  # EMA rate of the failure counts, per control step
     clip_adaptive: bool = True  # adaptive mode: weight clips by their failure rate too
     clip_uniform_ratio: float = 0.3  # u: share of the clip draws that follow the library weights alone
+    # "adaptive" / "uniform": this share of the starts is the clip's first frame instead (evaluation
+    # and deployment start there; a real clip often opens with a gait initiation from standing,
+    # which starts inside the clip rarely rehearse). 0: no extra draw (the random stream as before)
+    first_frame_prob: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.first_frame_prob <= 1.0:
+            raise ValueError(f"SamplingConfig.first_frame_prob must be in [0, 1], got {self.first_frame_prob}")
         if self.mode not in ("adaptive", "uniform", "start"):
             raise ValueError(f"SamplingConfig.mode must be 'adaptive', 'uniform' or 'start', got {self.mode!r}")
         if self.kernel_size < 1:
@@ -168,13 +174,16 @@ class AdaptiveStartSampler:
             return torch.zeros(n, dtype=torch.long)
         u = torch.rand(n, generator=generator)
         if self.cfg.mode == "uniform":
-            return (u * (T - 1).float()).floor().long()
-        if len(self.num_bins) == 1:  # one clip: every row, in order (the loop below, without its indexing)
-            return self._frames_in_bins(0, u, generator)
-        frames = torch.empty(n, dtype=torch.long)
-        for c in clip_ids.unique().tolist():
-            sel = (clip_ids == c).nonzero().squeeze(-1)
-            frames[sel] = self._frames_in_bins(c, u[sel], generator)
+            frames = (u * (T - 1).float()).floor().long()
+        elif len(self.num_bins) == 1:  # one clip: every row, in order (the loop below, without its indexing)
+            frames = self._frames_in_bins(0, u, generator)
+        else:
+            frames = torch.empty(n, dtype=torch.long)
+            for c in clip_ids.unique().tolist():
+                sel = (clip_ids == c).nonzero().squeeze(-1)
+                frames[sel] = self._frames_in_bins(c, u[sel], generator)
+        if self.cfg.first_frame_prob > 0.0:
+            frames[torch.rand(n, generator=generator) < self.cfg.first_frame_prob] = 0
         return frames
 
     def _frames_in_bins(self, clip: int, u: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
