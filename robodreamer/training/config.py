@@ -315,10 +315,12 @@ PRESETS = {
                       "eval_every": 300},
         # real retargeted human motion (walking, jogging; docs/training.md, "Real motion"): the CPU
         # preset with the action as a residual on the reference's own action, a training-only
-        # end to episodes whose torso drifts > 0.5 m from the clip horizontally, and a budget in
-        # env steps (the curricula advance with them) with a wall-clock guard
-        "cpu-real": {"reference_action": True, "anchor_xy_termination": 0.5, "max_env_steps": 6_500_000,
-                     "iterations": 100_000, "max_minutes": 70.0},
+        # end to episodes whose torso drifts > 0.5 m from the clip horizontally, a fifth of the
+        # starts on the clip's first frame (where evaluation starts: real clips open with a gait
+        # initiation from standing, which in-clip starts rarely rehearse), and a budget in env
+        # steps (the curricula advance with them) with a wall-clock guard
+        "cpu-real": {"reference_action": True, "anchor_xy_termination": 0.5, "first_frame_prob": 0.2,
+                     "max_env_steps": 6_500_000, "iterations": 100_000, "max_minutes": 70.0},
     },
     "student": {
         # the teacher's training starts (no reset noise, no end-effector termination): the CPU
@@ -346,8 +348,10 @@ PRESETS = {
         # the two students of the 2-hour main job, side by side: 16 min each
         "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000},
         # the students of a real-motion teacher, side by side: an env-step budget (~270 DAgger
-        # iterations, ~10 min each here) with a wall-clock guard, the teacher's drift termination
-        "cpu-real": {"anchor_xy_termination": 0.5, "max_env_steps": 410_000, "iterations": 100_000, "max_minutes": 15.0},
+        # iterations, ~8 min each here) with a wall-clock guard, the teacher's drift termination
+        # and first-frame starts
+        "cpu-real": {"anchor_xy_termination": 0.5, "first_frame_prob": 0.2, "max_env_steps": 410_000, "iterations": 100_000,
+                     "max_minutes": 15.0},
     },
 }
 for _kind in ("teacher", "student"):
