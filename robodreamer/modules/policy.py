@@ -42,6 +42,11 @@ __all__ = ["TemporalPolicy", "make_policy_module", "make_acting_module", "make_p
 DEFAULT_IN_KEYS = (K.POLICY_WINDOW, K.POLICY_WINDOW_VALID, K.POLICY_WINDOW_MASK)
 
 
+def _visible(valid: torch.Tensor | None, mask: torch.Tensor | None) -> torch.Tensor | None:
+    """(..., L) bool: the slots that are valid and not masked (None: every slot)."""
+    return valid if mask is None else (~mask if valid is None else valid & ~mask)
+
+
 class TemporalPolicy(nn.Module):
     def __init__(self, obs_dim: int, action_dim: int = 29, backbone: str = "mamba", role: str = "student",
                  d_model: int | None = None, pred_obs_dim: int = 154, init_log_std: float = math.log(0.5),
@@ -99,7 +104,7 @@ class TemporalPolicy(nn.Module):
         if not self.reference_action:
             return 0.0
         prior = (obs[..., : self.action_dim] - self._ref_default.to(obs.dtype)) * self._ref_inv_scale.to(obs.dtype)
-        keep = valid if mask is None else (~mask if valid is None else valid & ~mask)
+        keep = _visible(valid, mask)
         if keep is not None:
             prior = torch.where(keep.unsqueeze(-1), prior, prior.new_zeros(()))
         return prior
@@ -115,7 +120,7 @@ class TemporalPolicy(nn.Module):
             # any gradient. For big batches the normalisation is folded into the projection:
             # proj(norm(x)) = x @ (W diag(s))^T + b - W diag(s) mean, s = 1/sqrt(var + eps)
             # (same values, two passes fewer over the raw window).
-            keep = valid if mask is None else (~mask if valid is None else valid & ~mask)
+            keep = _visible(valid, mask)
             x = window if keep is None else torch.where(keep.unsqueeze(-1), window, zero)
             n, lin = self.obs_norm, self.token_proj
             if x.numel() > lin.weight.numel():  # big batch: scale the weight, not the data
