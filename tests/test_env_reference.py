@@ -1,7 +1,7 @@
 """Speed-ups keep the env's values: a fixed-seed 50-step rollout equals a recorded reference.
 
-The reference (``tests/data/env_reference_50.npz``) was recorded from the env before the
-throughput work of issue 13 (``python tests/test_env_reference.py --record``). Every
+The reference (``tests/data/env_reference_50.npz``) was recorded from the env before its
+throughput work (2026-12-15, commit a9cda4a; ``python tests/test_env_reference.py --record``). Every
 observation, reward, reward term, metric and done flag of the rollout is compared:
 
 - rewards, reward terms, metrics and done flags as they are, (N, T) each;

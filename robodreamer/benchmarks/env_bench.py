@@ -17,9 +17,9 @@ the **per-step ceiling**, steps the same worlds from the same start states with 
 controls but with one ``mujoco.rollout`` call per control step, as any env must (the
 ceiling rolls whole segments per call); ``per_step_ceiling_share`` is what that call pattern
 alone keeps of the ceiling, and ``ratio_to_per_step_ceiling`` (env / per-step ceiling) is the
-share our own code leaves (``docs/env_design.md``, "Session 14"). A third, the **physics call**,
+share our own code leaves (``docs/experiment_log.md``, "2026-12-21, commit d68ec6f"). A third, the **physics call**,
 steps them through the env's own physics call with the kinematics of the new states, as its
-``_step`` makes it (since session 15 the native ``step_worlds`` op, which beats a
+``_step`` makes it (since commit 19d9468, 2026-12-21, the native ``step_worlds`` op, which beats a
 ``mujoco.rollout`` call per step): ``physics_call_share`` of the ceiling, and
 ``ratio_to_physics_call`` (env / it), the share the rest of our code (RSI, terms, TorchRL)
 leaves. The same call is also timed inside the env's own timed rollouts (``physics_in_env_share``
@@ -386,7 +386,7 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     # the ceiling bounds the env's ratio from above whatever the rest costs
     reference("physics_in_env")
     # the fourth: TorchRL's own cost per step around an env that computes nothing; with the physics
-    # call it bounds the ratio any env of this shape can reach here (docs/env_design.md, "Session 19")
+    # call it bounds the ratio any env of this shape can reach here (docs/experiment_log.md, "2026-12-23, commit cd5826e")
     floor_all = [r["framework_floor"] for r in rows]
     rec["framework_floor_steps_per_s"], rec["framework_floor_steps_per_s_all"] = median(floor_all), floor_all
     rec["framework_floor_us_per_env_step"] = 1e6 / rec["framework_floor_steps_per_s"]

@@ -141,7 +141,7 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None, collector_class
         # Each batch is stacked into new tensors (use_buffers=False), so it can be handed out as
         # it is (return_same_td=True): no batch is ever written again, and the default's second
         # copy (stack into a preallocated buffer, then clone it) is saved. docs/env_design.md,
-        # "Session 17".
+        # "2026-12-22, commit 29db147".
         return worker_class(env, policy, frames_per_batch=cfg.num_envs * steps, total_frames=-1,
                             auto_register_policy_transforms=False, use_buffers=False, return_same_td=True), env
     if env is not None:

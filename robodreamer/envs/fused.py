@@ -5,7 +5,7 @@ The pure-PyTorch functions in :mod:`robodreamer.envs.mdp` are the definition of 
 function per observation, reward, termination and metric term, readable on a screen). On the
 CPU the env calls them on (64, 14, 3)-sized tensors, where each op costs ~5-7 us of dispatch,
 and the ~900 top-level ops of a 64-env step cost about as much as the physics. With this
-module a step takes ~425 (``docs/env_design.md``, "Session 14"). It computes the same
+module a step takes ~425 (``docs/experiment_log.md``, "2026-12-21, commit d68ec6f"). It computes the same
 quantities in ``csrc/post_physics.cpp``:
 
 - :meth:`FusedTerms.read_robot`: body kinematics by MuJoCo's own ``mj_kinematics`` /

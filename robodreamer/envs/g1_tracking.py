@@ -18,7 +18,7 @@ Output keys (see ``robodreamer.keys``): ``"policy"`` (N,154), ``"privileged"`` (
 ``ENV_METRICS``. :func:`metric_columns` and :func:`reward_term_columns` name the columns:
 ``metric_columns(td["next"])["mpkpe"]`` is the (N,1) E_mpkpe of the step. (One tensor per
 table rather than one key per column: TorchRL's step, reset-merge and collector code cost
-per leaf, ``docs/env_design.md``, "Session 17".)
+per leaf, ``docs/experiment_log.md``, "2026-12-22, commit 29db147".)
 
 A world whose simulation diverges (NaN/inf, exploding velocities, MuJoCo's bad-qacc
 warning) is re-initialised on the spot, its episode is truncated and its ``diverged``
@@ -106,7 +106,7 @@ class G1TrackingConfig:
         torch_threads: torch intra-op threads while the env steps and resets (restored after;
             None = whatever the caller set). 1 by default: the post-physics tensors are far below
             torch's parallel grain, and a second OpenMP team's spin-waiting workers take the
-            cores the physics threads need (docs/env_design.md, "Session 13").
+            cores the physics threads need (docs/experiment_log.md, "2026-12-21, commit b857e99").
         observation_noise: add the actor's uniform noise (tracking_spec §3) to ``"policy"``;
             ``"teacher_obs"`` and ``"privileged"`` stay clean.
         emit_teacher_obs: also output ``"teacher_obs"`` = clean policy obs ++ privileged obs.
@@ -122,7 +122,7 @@ class G1TrackingConfig:
         native_physics: step the ``"mujoco"`` backend's worlds with the kernel's C++
             ``step_worlds`` op and, with ``fused_terms``, read their kinematics in the same
             threaded pass: bit-identical states to ``mujoco.rollout``, ~1.1x the env's rate at
-            64 worlds (``docs/env_design.md``, "Session 15"). False, or no kernel, steps
+            64 worlds (``docs/experiment_log.md``, "2026-12-21, commit 19d9468"). False, or no kernel, steps
             through ``mujoco.rollout``.
     """
 
@@ -491,7 +491,7 @@ class G1TrackingEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         # The per-env bookkeeping (actions, PD targets, flags, counters) runs in numpy on the env's
         # tensors: on (N,)-sized arrays a numpy op costs ~1 us against torch's ~2-10 (docs/env_design.md,
-        # "Session 18"); elementwise float32 ops round alike in both, so the values are torch's.
+        # "2026-12-22, commit 964ff5a"); elementwise float32 ops round alike in both, so the values are torch's.
         N = self.cfg.num_envs
         action = tensordict.get(keys.ACTION).detach().to("cpu", torch.float32).reshape(N, C.NUM_JOINTS).numpy()
         finite = np.isfinite(action).all(-1)

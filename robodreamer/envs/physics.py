@@ -13,7 +13,7 @@ advances every world by ``decimation`` substeps. Two paths give bit-identical st
 
 With the kinematics, the native path keeps ~0.68-0.70 of the ``mujoco.rollout`` ceiling at
 64 worlds against ~0.57-0.64 for the rollout call plus the kinematics pass
-(``docs/env_design.md``, "Session 15"). The backend only holds states; the env reads kinematics through
+(``docs/experiment_log.md``, "2026-12-21, commit 19d9468"). The backend only holds states; the env reads kinematics through
 ``robodreamer.envs.fused`` or ``robodreamer.envs.kinematics``.
 
 Why not Python threads around ``mj_step``? Measured in ``docs/env_design.md``: ``mj_step``

@@ -106,7 +106,7 @@ class EvalConfig:
     starts: str = "exact"
     # torch intra-op threads while evaluating (env and policy; None: the process's count): with
     # another process on the 2 cores a 32-episode evaluation ran 3.6-5x faster at 1 than at 2,
-    # with the same values (docs/env_design.md, "Session 13")
+    # with the same values (docs/experiment_log.md, "2026-12-21, commit b857e99")
     torch_threads: int | None = 1
 
     def __post_init__(self) -> None:

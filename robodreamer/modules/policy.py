@@ -274,7 +274,7 @@ def make_acting_module(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KE
 
     For collection, where only the executed action is needed (DAgger's student and its
     frozen teacher label): it skips the other slots' action head, the next-observation head
-    and their per-step TensorDict entries (``docs/env_design.md``, "Session 10"). The losses
+    and their per-step TensorDict entries (``docs/experiment_log.md``, "2026-12-21, commit d805ff7"). The losses
     take :func:`make_policy_module` of the same policy, so the two share weights."""
     return TensorDictModule(_LastSlotAction(policy), in_keys=list(in_keys), out_keys=[action_key])
 
@@ -297,7 +297,7 @@ def make_ppo_collection_actor(policy: TemporalPolicy, in_keys: Sequence = DEFAUL
     PRED_NEXT_OBS. The PPO loss takes :func:`make_ppo_actor` of the same policy and recomputes
     every head from the stored inputs (it drops a stored PRED_NEXT_OBS), so the two share
     weights. At 64 envs x 4 tokens (the CPU teacher) it costs 0.9x the full actor's forward
-    (``docs/env_design.md``, "Session 18")."""
+    (``docs/experiment_log.md``, "2026-12-22, commit 964ff5a")."""
     module = TensorDictModule(_LastSlotGaussian(policy), in_keys=list(in_keys), out_keys=[K.LOC, K.SCALE])
     return _gaussian_actor(module, action_key, log_prob_key, spec)
 

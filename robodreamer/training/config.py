@@ -80,7 +80,7 @@ class StageConfig:
     # process's count); the update keeps the process's count. 1: on 2 cores the teacher's / the
     # student's collection ran 1.10x / 0.95x as fast with 1 as with 2 on a quiet machine (medians of
     # 5 paired rounds) and 2.6-6.2x as fast with another training process beside it
-    # (docs/env_design.md, "Session 13")
+    # (docs/experiment_log.md, "2026-12-21, commit b857e99")
     collect_threads: int | None = 1
     physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
     warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
@@ -279,9 +279,9 @@ PRESETS = {
         # termination) for the first 75 % of the budget, then the evaluation's terminations (starts
         # still without reset noise, every termination on: continuing a main-job teacher 100
         # iterations with the end-effector termination gave evaluation success 0.97 against 0.72
-        # without it; docs/training.md, "Session 6"); 2 epochs (at 650 iterations 27.5 mm against
+        # without it; docs/experiment_log.md, "2026-12-15, commit 92a6e04"); 2 epochs (at 650 iterations 27.5 mm against
         # 38.1 mm for 3, at 0.72x the update time, which keeps the update under half of the
-        # teacher's time; "Session 9" and "Session 10"); the first batch only fills the normalisers;
+        # teacher's time; "2026-12-20, commit b32b79a" and "2026-12-21, commit d805ff7"); the first batch only fills the normalisers;
         # the critic at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no
         # pushes; BeyondMimic's entropy weight; the nominal model for the first 70 % of the budget,
         # then start-up randomisation (a teacher trained in the nominal model learns 2x faster per
@@ -290,10 +290,10 @@ PRESETS = {
         # teacher is the exponential average of the last ~20 iterates (policy_average=0.95: two
         # main-job teachers continued 150 iterations, evaluated every 25 on 32 episodes, read
         # 0.62 mean success for the average against 0.53 for the last iterate, with a narrower
-        # spread; docs/training.md, "Session 7"); the action std set from its learned ~0.47 to 0.3
+        # spread; docs/experiment_log.md, "2026-12-15, commit 47655a3"); the action std set from its learned ~0.47 to 0.3
         # for the last 15 % of the budget (the same two teachers continued with std 0.3 read
         # 0.94-1.00 at every evaluation within 20-40 iterations, against 0.19-0.72 with the
-        # learned std; "Session 7"); 23 of the main job's 35 minutes.
+        # learned std; "2026-12-15, commit 47655a3"); 23 of the main job's 35 minutes.
         "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 23.0,
                 "easy_fraction": 0.75, "reset_noise": False, "dr_start": 0.7, "eval_every": 100, "eval_episodes": 16,
                 "policy_average": 0.95, "final_std": 0.3, "final_std_start": 0.85,
@@ -330,16 +330,16 @@ PRESETS = {
         # reached clean success 0.31 (136 vs 210 mm), and the update costs 1.7x less;
         # 16 minibatches of 96 instead of 4 of 384 (the same epochs, 1.06-1.24x the update time): the
         # student is short of optimiser steps, not of data: at 44 iterations clean success 0.78
-        # instead of 0.31, 98.8 instead of 136.1 mm (docs/training.md, "Session 6");
+        # instead of 0.31, 98.8 instead of 136.1 mm (docs/experiment_log.md, "2026-12-15, commit 92a6e04");
         # 7 minutes: the main job trains its two students side by side (one core each, 1.40x
         # the iterations of one after the other), ~110 DAgger iterations each here: a student
-        # of the session-7 teacher met every student target from 100 iterations on, and was a
-        # draw at 60 ("Session 7", "Session 8");
+        # of the teacher of 2026-12-15, commit 47655a3 met every student target from 100 iterations on, and was a
+        # draw at 60 ("2026-12-15, commit 47655a3", "2026-12-15, commit 8898ff2");
         # the learning rate falling linearly from 1e-3 to 1e-4 over the budget and the deployed
         # student the exponential average of the last ~10 iterates: at a constant rate the last
         # iterate wanders (four students of one teacher at 90 / 105 iterations: clean success
         # 0.88, 0.97 / 0.03, 0.88); with the decay and the average two students read clean
-        # 1.00 / 0.97 and under masking 0.97 / 0.94 at 31-36 mm ("Session 8")
+        # 1.00 / 0.97 and under masking 0.97 / 0.94 at 31-36 mm ("2026-12-15, commit 8898ff2")
         "cpu": {"history": 16, "pushes": False, "max_minutes": 7.0, "reset_noise": False, "end_effector_termination": False,
                 "minibatches": 16, "lr_final": 1e-4, "policy_average": 0.9},
         "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,

@@ -71,7 +71,7 @@ def distill_in_parallel(students: dict, teacher_path: str | Path, run_dir: str |
     (``robodreamer.training.student_worker``) with ``threads`` torch and physics threads
     (default: :func:`threads_per_student`), into ``run_dir/<name>``. On 2 cores two 1-thread
     students make 1.40x the DAgger iterations of one after the other at 2 threads
-    (docs/training.md, "Session 8"). Returns ``{name: (stage summary, wall-clock s)}``; a
+    (docs/experiment_log.md, "2026-12-15, commit 8898ff2"). Returns ``{name: (stage summary, wall-clock s)}``; a
     student whose process fails raises a RuntimeError naming it (its traceback is printed
     above; ``resume=True`` continues from its ``latest.pt``)."""
     import subprocess

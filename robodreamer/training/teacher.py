@@ -274,7 +274,7 @@ class ActionStdCurriculum:
 
     The CPU teacher's learned std stays near its initial 0.5 (0.47 after 530 iterations);
     setting it to 0.3 at the end of a main-job teacher took its clean evaluation from
-    0.19-0.72 to 0.94-1.00 within 20-40 iterations (docs/training.md, "Session 7").
+    0.19-0.72 to 0.94-1.00 within 20-40 iterations (docs/experiment_log.md, "2026-12-15, commit 47655a3").
     ``applied`` is saved in ``latest.pt``, so a resumed run does not set it twice.
     """
 
@@ -332,7 +332,7 @@ class PolicyAverage:
     towards the policy's: ``avg <- decay * avg + (1 - decay) * param``, and copies the
     buffers (the observation normaliser's statistics) as they are. With ``decay`` d the
     average spans about ``1 / (1 - d)`` iterations, which smooths the iterate-to-iterate
-    wander of a PPO policy trained on small batches (docs/training.md, "Session 7").
+    wander of a PPO policy trained on small batches (docs/experiment_log.md, "2026-12-15, commit 47655a3").
     """
 
     def __init__(self, policy: torch.nn.Module, decay: float):
@@ -368,7 +368,7 @@ class PolicyAverage:
 def make_adam(params, **kwargs) -> torch.optim.Adam:
     """Adam with the fused (one kernel for every tensor) step where torch has one for the
     parameters' device, else torch's default; the same update either way. A few per cent of
-    the CPU update time (docs/training.md, "Session 6")."""
+    the CPU update time (docs/experiment_log.md, "2026-12-15, commit 92a6e04")."""
     params = [{**g, "params": list(g["params"])} if isinstance(g, dict) else g for g in params]
     tensors = [q for g in params for q in (g["params"] if isinstance(g, dict) else [g])]
     fused = bool(tensors) and all(q.is_floating_point() and q.device.type in ("cpu", "cuda") for q in tensors)

@@ -1,4 +1,4 @@
-"""Torch intra-op thread counts for the small-tensor hot paths (docs/env_design.md, "Session 13").
+"""Torch intra-op thread counts for the small-tensor hot paths (docs/experiment_log.md, "2026-12-21, commit b857e99").
 
 The env's post-physics step is ~900 torch ops on tensors of a few thousand elements. With
 two intra-op threads, each matmul opens an OpenMP team whose workers then spin-wait; those

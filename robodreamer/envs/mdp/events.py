@@ -114,7 +114,7 @@ def sample_root_pose_noise(cfg: ResetNoiseConfig, n: int, g: torch.Generator) ->
     pitch and yaw: the same cos / sin (torch's, row by row) and its products
     (:func:`~robodreamer.utils.quat.quat_from_half_angle_trig`), in numpy: ~1 us per op against
     torch's ~4 at RSI's few rows (the env re-initialises ~1.5 worlds per step under random
-    actions, docs/env_design.md "Session 19")."""
+    actions, docs/experiment_log.md, "2026-12-23, commit cd5826e")."""
     u = _symmetric_rows((cfg.pos_xy, cfg.pos_xy, cfg.pos_z, cfg.roll_pitch, cfg.roll_pitch, cfg.yaw), n, g)
     half = [0.5 * u[i] for i in (3, 4, 5)]
     (cr, cp, cy), (sr, sp, sy) = [h.cos().numpy() for h in half], [h.sin().numpy() for h in half]

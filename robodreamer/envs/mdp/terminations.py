@@ -30,7 +30,7 @@ class TerminationConfig:
     # the first episode of every env (after the env's first reset) times out after a uniform
     # random 1..max_episode_steps steps instead of all at once (IsaacLab / rsl_rl's
     # init_at_random_ep_len): envs that all survive otherwise reset together every episode
-    # length, and the batch after is all fresh windows (docs/training.md, "Session 8")
+    # length, and the batch after is all fresh windows (docs/experiment_log.md, "2026-12-15, commit 8898ff2")
     random_first_time_out: bool = False
 
     def __post_init__(self):
