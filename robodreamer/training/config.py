@@ -1,12 +1,18 @@
-"""Training configurations (dataclasses) with a CPU default preset and the paper's preset.
+"""Training configurations: one dataclass per stage, whose defaults are the CPU preset.
 
 ``TeacherConfig`` (stage I: PPO + consistency) and ``StudentConfig`` (stage II: DAgger
-distillation under masking). ``preset(name)`` returns a copy with a named preset applied:
+distillation under masking) share ``StageConfig``. The class defaults are the ``cpu`` preset
+(it learns on a 2-core CPU); ``preset(kind, name)`` applies a named preset on top of them:
 
-- ``cpu`` (default): sized to learn on a 2-core CPU in about a quarter of an hour per stage;
-- ``paper``: 4096 envs, 24 steps per env, the paper's hyper-parameters (GPU-cluster scale).
+- ``cpu``: the defaults (the main job on a built-in clip);
+- ``cpu-real``: real retargeted human motion (a 1-hour main job; budgets in env steps);
+- ``cpu-multi``: one policy for all built-in clips (a 2-hour main job);
+- ``paper``: the paper's hyper-parameters at its scale (4096 envs);
+- ``smoke``: the paper's hyper-parameters at a size that runs in seconds (tests).
 
-Every field can also be overridden from the command line (``--set key=value``).
+Every field is documented once, by the string under it (``docs/config.md`` is rendered from
+these by ``robodreamer.training.config_reference``; a test keeps it current). Every field can
+be overridden from the command line (``--set key=value``, ``--set ppo.lr=3e-4``).
 """
 
 from __future__ import annotations
@@ -18,22 +24,36 @@ from dataclasses import dataclass, field
 
 @dataclass
 class PPOConfig:
-    epochs: int = 5
+    """The teacher's PPO + consistency update (``robodreamer.objectives.ppo``)."""
+
+    epochs: int = 2
+    """passes over each iteration's batch (the paper: 5; 2 gave 27.5 against 38.1 mm for 3 at 650 iterations, at 0.72x the update time)"""
     minibatches: int = 4
-    lr: float = 1e-3
-    desired_kl: float = 0.01
+    """minibatches per epoch"""
+    lr: float = 3e-4
+    """initial actor learning rate, adapted by the KL rule"""
+    desired_kl: float = 0.02
+    """target KL divergence (nats) of the KL-adaptive learning rate"""
     max_grad_norm: float = 1.0
+    """gradient-norm clip"""
     gamma: float = 0.99
+    """discount per 20-ms policy step"""
     lmbda: float = 0.95
+    """GAE lambda"""
     clip_epsilon: float = 0.2
-    entropy_coeff: float = 0.01
+    """PPO ratio clip (and the value clip)"""
+    entropy_coeff: float = 0.005
+    """entropy bonus weight (BeyondMimic's 0.005; the paper: 0.01)"""
     critic_coeff: float = 1.0
+    """value-loss weight"""
     lambda_cons: float = 1.0
-    # "iteration": adapt once per iteration on the exact KL over the whole batch after the update;
-    # "minibatch": rsl_rl's rule, before every optimiser step on that minibatch's exact KL
+    """weight of the next-observation consistency loss"""
     kl_adapt: str = "iteration"
-    critic_lr: float | None = None  # a fixed rate for the critic in its own Adam group (None: it shares the actor's adapted rate)
-    normalizer_warmup: bool = False  # the first batch only fills the observation normalisers (no update on raw inputs)
+    """when the rate adapts: "iteration": once per iteration on the exact KL over the whole batch after the update; "minibatch": rsl_rl's rule, before every optimiser step on that minibatch's KL"""
+    critic_lr: float | None = 1e-3
+    """a fixed learning rate for the critic in its own Adam group (None: it shares the actor's adapted rate; the KL rule throttled the critic with the actor)"""
+    normalizer_warmup: bool = True
+    """the first batch only fills the observation normalisers (no update on raw inputs)"""
 
     def __post_init__(self) -> None:
         if self.kl_adapt not in ("iteration", "minibatch"):
@@ -46,94 +66,101 @@ class PPOConfig:
 
 @dataclass
 class StageConfig:
-    """What both training stages share (``TeacherConfig``, ``StudentConfig``): the clip, the
-    backbone and its window, the env batch, run bookkeeping, and how the stage simulates and
-    collects."""
+    """What both training stages share: the clip, the backbone and its window, the env batch,
+    the task's training starts and terminations, the budget, and how the stage collects."""
 
     clip: str = "arm_wave"
+    """built-in clip name, motion file, folder, glob, motions.json index or comma list (several clips: one policy)"""
     backbone: str = "mamba"
-    layers: int | None = None  # backbone depth (None: Mamba/Transformer 2, GRU/LSTM 1, MLP 4 hidden layers)
-    d_model: int | None = None  # token width of the backbone (None: the role's default, teacher 256 / student 128)
+    """the policy's temporal backbone: mamba | mlp | transformer | gru | lstm"""
+    layers: int | None = None
+    """backbone depth (None: Mamba / Transformer 2, GRU / LSTM 1, MLP 4 hidden layers)"""
+    d_model: int | None = None
+    """token width of the backbone (None: the role's default, teacher 256 / student 128)"""
     history: int = 35
+    """window length h, in 20-ms policy steps"""
     num_envs: int = 64
+    """parallel envs (worlds)"""
     steps_per_env: int = 24
+    """env steps per env and iteration (an iteration collects num_envs x steps_per_env env steps)"""
     seed: int = 0
+    """seed of the env, the policy initialisation and the samplers"""
     save_every: int = 25
-    wandb: str = "auto"  # "auto" (offline if wandb is installed) | "disabled" | "offline" | "online"
+    """iterations between checkpoints (latest.pt)"""
+    wandb: str = "auto"
+    """logging to wandb: "auto" (offline if wandb is installed), "disabled", "offline" or "online"."""
     domain_randomization: bool = True
-    pushes: bool = True
-    reset_noise: bool = True  # perturb the reference state written at reset (tracking_spec §4.4)
-    end_effector_termination: bool = True  # end an episode when a hand/foot height is off by > 0.25 m
-    # training only: end an episode when the torso drifts this far (m) from the clip's horizontally
-    # (None: the task's height-only check; evaluation always keeps the task's terminations)
+    """start-up randomisation of friction, masses, CoM, joint offsets (TeacherConfig.dr_start schedules it)"""
+    pushes: bool = False
+    """mjlab's push event in training (1-3 s apart); off on CPU"""
+    reset_noise: bool = False
+    """perturb the reference state written at reset (pose, velocity, joints); off on CPU"""
+    end_effector_termination: bool = True
+    """end an episode when a hand / foot height is off by > 0.25 m"""
     anchor_xy_termination: float | None = None
-    start_sampling: str = "adaptive"  # reset phase: "adaptive" (failure-weighted bins) | "uniform" | "start"
-    # training only: this share of the resets starts on the clip's first frame, where evaluation starts
-    # (SamplingConfig.first_frame_prob; 0: the sampler alone)
+    """m; training only: end an episode when the torso drifts this far from the clip horizontally (None: the task's height-only check)"""
+    start_sampling: str = "adaptive"
+    """reset phase: "adaptive" (failure-weighted bins) | "uniform" | "start" (frame 0)"""
     first_frame_prob: float = 0.0
-    # each env's first training episode times out after a random 1..max steps, so that envs that
-    # survive do not all time out (and reset) at once every episode (TerminationConfig)
+    """training only: share of the resets on the clip's first frame, where evaluation starts (0: the sampler alone)"""
     random_first_time_out: bool = False
-    action_delay_substeps: tuple[int, int] = (0, 0)  # per-episode actuation delay range, 5-ms substeps ((4, 6): 20-30 ms)
+    """each env's first episode times out after a random 1..max steps, so surviving envs do not all reset at once"""
+    action_delay_substeps: tuple[int, int] = (0, 0)
+    """per-episode actuation delay range in 5-ms physics substeps ((4, 6): 20-30 ms)"""
     num_threads: int | None = None
-    # torch intra-op threads while collecting (env, window transforms, the acting policy; None: the
-    # process's count); the update keeps the process's count. 1: on 2 cores the teacher's / the
-    # student's collection ran 1.10x / 0.95x as fast with 1 as with 2 on a quiet machine (medians of
-    # 5 paired rounds) and 2.6-6.2x as fast with another training process beside it
-    # (docs/experiment_log.md, "2026-12-21, commit b857e99")
+    """physics threads of the env (None: all cores)"""
     collect_threads: int | None = 1
-    physics_backend: str = "mujoco"  # "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)
-    warp_device: str = "cpu"  # the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")
-    # collection (docs/scale_out.md): "single" (one process), "multisync" / "multiasync" (TorchRL
-    # MultiSync/MultiAsyncCollector, num_workers processes on this machine) or "ray" (RayCollector
-    # on the cluster at ray_address, else $RAY_ADDRESS, else a local one); num_envs is split evenly
+    """torch intra-op threads while collecting (None: the process's count); 1 ran 1.10x / 0.95x as fast as 2 alone and 2.6-6.2x beside another process (docs/experiment_log.md, "2026-12-21, commit b857e99")"""
+    physics_backend: str = "mujoco"
+    """the physics: "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)"""
+    warp_device: str = "cpu"
+    """the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")"""
     collector: str = "single"
+    """collection: "single" (one process) | "multisync" / "multiasync" (TorchRL collectors, num_workers processes) | "ray" (docs/scale_out.md)"""
     num_workers: int = 1
+    """collector processes; num_envs is split evenly between them"""
     ray_address: str | None = None
-    # the budget in env steps (None: ``iterations`` and ``max_minutes``). When set, the stage stops
-    # after this many env steps, its curricula and schedules advance with the env steps spent,
-    # and ``max_minutes`` is only a guard that stops a run on a slow machine (it no longer drives
-    # the curricula), so a faster or slower machine trains the same policy
+    """the Ray cluster of collector="ray" (None: $RAY_ADDRESS, else a local one)"""
     max_env_steps: int | None = None
-    # the deployed policy: 0 the last iterate; d in (0, 1) an exponential moving average of the
-    # policy's parameters, updated after every iteration with weight 1 - d on the new iterate
-    # (time constant 1 / (1 - d) iterations), which the teacher's periodic evaluation scores
-    # and teacher.pt / student.pt hold (the normaliser statistics are the last iterate's)
+    """env steps; the budget (None: iterations and max_minutes). When set, the curricula advance with env steps and max_minutes is only a guard"""
     policy_average: float = 0.0
+    """the deployed policy: 0 the last iterate; d in (0, 1) an exponential moving average of the parameters (time constant 1 / (1 - d) iterations)"""
 
 
 @dataclass
 class TeacherConfig(StageConfig):
-    """Stage I. The teacher sees clean policy + privileged tokens over ``history`` steps."""
+    """Stage I: the teacher sees clean policy + privileged tokens over ``history`` steps."""
 
+    history: int = 4
+    """window length h, in 20-ms policy steps (the paper: 35; the update of a 35-token d256 window costs ~20x that of 4 tokens at d128 here)"""
+    d_model: int | None = 128
+    """token width of the backbone (the paper: 256)"""
+    policy_average: float = 0.95
+    """the deployed teacher: an average of the last ~20 iterates (0.62 mean evaluation success against 0.53 for the last iterate; docs/experiment_log.md, "2026-12-15, commit 47655a3")"""
     iterations: int = 1500
-    max_minutes: float | None = 14.0  # stop early at this wall-clock budget (None: run all iterations)
+    """iteration cap"""
+    max_minutes: float | None = 23.0
+    """min; wall-clock budget (None: run all iterations); with max_env_steps only a guard"""
     init_log_std: float = math.log(0.5)
-    # initial action mean: "zero" (PPO practice) or "gravity": the static action that holds the
-    # default standing pose against gravity (robodreamer.assets.statics; with the soft actuators
-    # a zero action lets the robot sink and fall within ~1.5 s)
+    """log of the initial action std (every action dim)"""
     init_action: str = "zero"
-    # the action mean as a residual on the reference's own action (q_ref - q_default) / action_scale,
-    # read from the command in each window slot (TemporalPolicy.reference_action): a zero head
-    # output replays the clip through the PD controllers, so PPO explores around the gait
+    """initial action mean: "zero" (PPO practice) or "gravity" (the static action that holds the default pose)"""
     reference_action: bool = False
+    """the action mean as a residual on the reference's own action (a zero head output replays the clip through the PD controllers)"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
-    # curriculum: the first ``easy_fraction`` of the budget (of max_minutes when set, else of
-    # iterations) trains with easy starts: no reset noise and no end-effector termination; the
-    # rest with the task as configured (reset_noise, end_effector_termination)
-    easy_fraction: float = 0.0
-    # curriculum: with domain_randomization, the first ``dr_start`` of the budget trains in the
-    # nominal model and the rest with start-up randomisation (0: randomised from the start)
-    dr_start: float = 0.0
-    # curriculum: once ``final_std_start`` of the budget is spent, the action std (the PPO
-    # exploration noise, every action dim) is set to ``final_std`` and learned on from there
-    # (None: the learned std throughout); works with every collector (it travels with the weights)
-    final_std: float | None = None
+    """the PPO update (PPOConfig)"""
+    easy_fraction: float = 0.75
+    """curriculum: the first share of the budget trains with easy starts (no reset noise, no end-effector termination)"""
+    dr_start: float = 0.7
+    """curriculum: the first share of the budget trains in the nominal model, the rest with start-up randomisation (a nominal teacher learns 2x faster per env step)"""
+    final_std: float | None = 0.3
+    """curriculum: once final_std_start of the budget is spent the action std is set to this and learned on (None: the learned std throughout)"""
     final_std_start: float = 0.85
-    # a cheap clean evaluation (frame-0 starts, every termination, eval_episodes episodes) every
-    # eval_every iterations, logged as eval/success_rate, eval/episode_length, eval/mpkpe_mm (0: off)
-    eval_every: int = 0
+    """share of the budget at which final_std applies (std 0.3 read 0.94-1.00 success against 0.19-0.72 with the learned ~0.47)"""
+    eval_every: int = 100
+    """iterations between cheap clean evaluations (frame-0 starts, every termination), logged as eval/* (0: off)"""
     eval_episodes: int = 16
+    """episodes of each periodic evaluation"""
 
     def __post_init__(self) -> None:
         _check_common(self)
@@ -154,28 +181,46 @@ class TeacherConfig(StageConfig):
 
 @dataclass
 class StudentConfig(StageConfig):
-    """Stage II. The student sees noisy, masked 154-d policy tokens; the frozen teacher labels."""
+    """Stage II: the student sees noisy, masked 154-d policy tokens; the frozen teacher labels."""
 
+    history: int = 16
+    """window length h, in 20-ms policy steps (the paper: 35; at 44 DAgger iterations 16 tracked 136 against 210 mm, at 1.7x less update time)"""
+    end_effector_termination: bool = False
+    """end an episode when a hand / foot height is off by > 0.25 m (off: the CPU teacher never met those ends)"""
+    policy_average: float = 0.9
+    """the deployed student: an average of the last ~10 iterates"""
     iterations: int = 400
-    max_minutes: float | None = 6.0
+    """iteration cap"""
+    max_minutes: float | None = 7.0
+    """min; wall-clock budget (None: run all iterations); with max_env_steps only a guard"""
     masking: bool = True
-    mask_prob: float = 0.5  # c
-    mask_len: int = 5  # m_max
-    mask_scope: str = "token"  # "token": a masked slot hides the whole token; "proprio": the command stays visible
+    """random trailing masks on the student's window in training"""
+    mask_prob: float = 0.5
+    """c: probability that a window is masked"""
+    mask_len: int = 5
+    """m_max: the most trailing slots a mask hides, in policy steps"""
+    mask_scope: str = "token"
+    """what a mask hides: "token": a masked slot hides the whole token; "proprio": the command stays visible"""
     observation_noise: bool = True
-    beta0: float = 1.0  # DAgger: execute the teacher's action with probability beta (decays to 0)
+    """the actor's uniform observation noise on the student's tokens"""
+    beta0: float = 1.0
+    """DAgger: the probability of executing the teacher's action at the start (decays to 0)"""
     beta_iterations: int = 40
+    """iterations over which beta decays linearly to 0"""
     epochs: int = 2
-    minibatches: int = 4
+    """passes over each batch"""
+    minibatches: int = 16
+    """minibatches per epoch (16 of 96 windows: at 44 iterations clean success 0.78 against 0.31 for 4 of 384)"""
     lr: float = 1e-3
-    # the learning rate falls linearly from ``lr`` to ``lr_final`` over the budget (progress =
-    # the larger of it / iterations and elapsed / max_minutes; None: ``lr`` throughout)
-    lr_final: float | None = None
+    """initial learning rate"""
+    lr_final: float | None = 1e-4
+    """the rate falls linearly from lr to this over the budget (None: lr throughout; at a constant rate the last iterate wanders)"""
     max_grad_norm: float = 1.0
+    """gradient-norm clip"""
     lambda_cons: float = 1.0
-    # DAgger's data aggregation: the update draws its epochs x minibatches steps (of the same
-    # size as on one batch) from the last ``replay_batches`` batches (1: the newest batch only)
+    """weight of the next-observation consistency loss"""
     replay_batches: int = 1
+    """DAgger aggregation: the update draws from the last this many batches (1: the newest only)"""
 
     def __post_init__(self) -> None:
         _check_common(self)
@@ -271,92 +316,43 @@ def _check_common(cfg) -> None:
 #: the clip spec of the ``cpu-multi`` presets: every built-in clip (robodreamer.motion.BUILTIN_CLIPS)
 MULTI_CLIP_SPEC = "stand,squat,arm_wave,step_in_place,walk,crouch,single_leg,turn_in_place"
 
+#: the paper's hyper-parameters where the CPU defaults depart from them (``paper`` and ``smoke``)
+PAPER_TEACHER = {"history": 35, "d_model": None, "pushes": True, "reset_noise": True, "max_minutes": None,
+                 "easy_fraction": 0.0, "dr_start": 0.0, "eval_every": 0, "policy_average": 0.0, "final_std": None,
+                 "ppo": {"epochs": 5, "lr": 1e-3, "desired_kl": 0.01, "entropy_coeff": 0.01, "critic_lr": None,
+                         "normalizer_warmup": False}}
+PAPER_STUDENT = {"history": 35, "pushes": True, "reset_noise": True, "end_effector_termination": True, "max_minutes": None,
+                 "minibatches": 4, "lr_final": None, "policy_average": 0.0}
+
+#: preset name -> the fields it changes from the class defaults (the ``cpu`` preset), per stage.
+#: Why each value: the field's documentation; the measurements: docs/training.md and docs/experiment_log.md.
 PRESETS = {
     "teacher": {
-        # CPU (docs/training.md, "The CPU preset"): a Mamba teacher with privileged information, a
-        # short history and a narrower width (the PPO update of a 35-token d256 window costs ~20x
-        # that of 4 tokens at d128 here), easy starts (no reset noise, no end-effector
-        # termination) for the first 75 % of the budget, then the evaluation's terminations (starts
-        # still without reset noise, every termination on: continuing a main-job teacher 100
-        # iterations with the end-effector termination gave evaluation success 0.97 against 0.72
-        # without it; docs/experiment_log.md, "2026-12-15, commit 92a6e04"); 2 epochs (at 650 iterations 27.5 mm against
-        # 38.1 mm for 3, at 0.72x the update time, which keeps the update under half of the
-        # teacher's time; "2026-12-20, commit b32b79a" and "2026-12-21, commit d805ff7"); the first batch only fills the normalisers;
-        # the critic at a fixed rate; the KL rule on the whole batch with desired_kl 0.02; no
-        # pushes; BeyondMimic's entropy weight; the nominal model for the first 70 % of the budget,
-        # then start-up randomisation (a teacher trained in the nominal model learns 2x faster per
-        # env step and became robust to the randomisation within 110 iterations of it); a periodic
-        # 16-episode evaluation every 100 iterations (a successful one costs ~10 s); the deployed
-        # teacher is the exponential average of the last ~20 iterates (policy_average=0.95: two
-        # main-job teachers continued 150 iterations, evaluated every 25 on 32 episodes, read
-        # 0.62 mean success for the average against 0.53 for the last iterate, with a narrower
-        # spread; docs/experiment_log.md, "2026-12-15, commit 47655a3"); the action std set from its learned ~0.47 to 0.3
-        # for the last 15 % of the budget (the same two teachers continued with std 0.3 read
-        # 0.94-1.00 at every evaluation within 20-40 iterations, against 0.19-0.72 with the
-        # learned std; "2026-12-15, commit 47655a3"); 23 of the main job's 35 minutes.
-        "cpu": {"history": 4, "d_model": 128, "init_log_std": math.log(0.5), "pushes": False, "max_minutes": 23.0,
-                "easy_fraction": 0.75, "reset_noise": False, "dr_start": 0.7, "eval_every": 100, "eval_episodes": 16,
-                "policy_average": 0.95, "final_std": 0.3, "final_std_start": 0.85,
-                "ppo": {"epochs": 2, "lr": 3e-4, "desired_kl": 0.02, "entropy_coeff": 0.005, "critic_lr": 1e-3,
-                        "normalizer_warmup": True}},
-        "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "max_minutes": None, "save_every": 500,
-                  "ppo": {"entropy_coeff": 0.01}},
-        "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8, "max_minutes": None},
-        # one teacher for all eight built-in clips (74 s of motion; docs/motion.md, "One policy for
-        # many clips"): the CPU preset with the clip library and 96 of the main job's 2 hours
-        # (filled in from "cpu" below, so the two cannot drift apart), and a training-only end to
-        # episodes whose torso drifts > 0.5 m from the clip horizontally: with the task's
-        # height-only check a single-clip walk teacher survived every episode 1.35 m behind the
-        # clip (docs/motion.md, "A teacher that survives without tracking"); the budget is the
-        # wall clock alone (the CPU preset's 1500 iterations take ~25 min here and would end the
-        # teacher after a quarter of its 96 min) and the periodic evaluation every 300 iterations
-        # (every 100 would cost ~10 % of the budget)
+        "cpu": {},
+        "paper": {**PAPER_TEACHER, "num_envs": 4096, "steps_per_env": 24, "iterations": 30000, "save_every": 500},
+        "smoke": {**PAPER_TEACHER, "num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8},
+        # one teacher for all eight built-in clips: 96 of the 2-hour main job's minutes, the wall clock alone
+        # (1500 iterations would end it after ~25 min), the 0.5-m drift end (docs/motion.md, "One policy for many clips")
         "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000,
                       "eval_every": 300},
-        # real retargeted human motion (walking, jogging; docs/training.md, "Real motion"): the CPU
-        # preset with the action as a residual on the reference's own action, a training-only
-        # end to episodes whose torso drifts > 0.5 m from the clip horizontally, a fifth of the
-        # starts on the clip's first frame (where evaluation starts: real clips open with a gait
-        # initiation from standing, which in-clip starts rarely rehearse), and a budget in env
-        # steps (the curricula advance with them) with a wall-clock guard
+        # real retargeted human motion (docs/training.md, "Real motion"): the residual action, the 0.5-m drift end,
+        # a fifth of the starts on the first frame (real clips open with a gait initiation), an env-step budget
         "cpu-real": {"reference_action": True, "anchor_xy_termination": 0.5, "first_frame_prob": 0.2,
                      "max_env_steps": 6_500_000, "iterations": 100_000, "max_minutes": 70.0},
     },
     "student": {
-        # the teacher's training starts (no reset noise, no end-effector termination): the CPU
-        # teacher never met the paper's starts, so under them its DAgger labels come from a
-        # falling teacher (the main job's students lived ~50 steps in training with them)
-        # history 16 instead of the paper's 35: at 44 DAgger iterations from the same teacher both
-        # reached clean success 0.31 (136 vs 210 mm), and the update costs 1.7x less;
-        # 16 minibatches of 96 instead of 4 of 384 (the same epochs, 1.06-1.24x the update time): the
-        # student is short of optimiser steps, not of data: at 44 iterations clean success 0.78
-        # instead of 0.31, 98.8 instead of 136.1 mm (docs/experiment_log.md, "2026-12-15, commit 92a6e04");
-        # 7 minutes: the main job trains its two students side by side (one core each, 1.40x
-        # the iterations of one after the other), ~110 DAgger iterations each here: a student
-        # of the teacher of 2026-12-15, commit 47655a3 met every student target from 100 iterations on, and was a
-        # draw at 60 ("2026-12-15, commit 47655a3", "2026-12-15, commit 8898ff2");
-        # the learning rate falling linearly from 1e-3 to 1e-4 over the budget and the deployed
-        # student the exponential average of the last ~10 iterates: at a constant rate the last
-        # iterate wanders (four students of one teacher at 90 / 105 iterations: clean success
-        # 0.88, 0.97 / 0.03, 0.88); with the decay and the average two students read clean
-        # 1.00 / 0.97 and under masking 0.97 / 0.94 at 31-36 mm ("2026-12-15, commit 8898ff2")
-        "cpu": {"history": 16, "pushes": False, "max_minutes": 7.0, "reset_noise": False, "end_effector_termination": False,
-                "minibatches": 16, "lr_final": 1e-4, "policy_average": 0.9},
-        "paper": {"num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "max_minutes": None, "save_every": 500,
+        "cpu": {},
+        "paper": {**PAPER_STUDENT, "num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "save_every": 500,
                   "epochs": 5},
-        "smoke": {"num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "max_minutes": None, "mask_len": 3},
+        "smoke": {**PAPER_STUDENT, "num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "mask_len": 3},
         # the two students of the 2-hour main job, side by side: 16 min each
         "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000},
-        # the students of a real-motion teacher, side by side: an env-step budget (~270 DAgger
-        # iterations, ~8 min each here) with a wall-clock guard, the teacher's drift termination
+        # the students of a real-motion teacher, side by side: ~270 DAgger iterations each, the teacher's drift end
         # and first-frame starts
         "cpu-real": {"anchor_xy_termination": 0.5, "first_frame_prob": 0.2, "max_env_steps": 410_000, "iterations": 100_000,
                      "max_minutes": 15.0},
     },
 }
-for _kind in ("teacher", "student"):
-    for _name in ("cpu-multi", "cpu-real"):
-        PRESETS[_kind][_name] = {**PRESETS[_kind]["cpu"], **PRESETS[_kind][_name]}
 
 
 def backbone_kwargs(cfg) -> dict:
