@@ -24,6 +24,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 
 def _cmd_rollout(args: argparse.Namespace) -> int:
@@ -344,6 +345,23 @@ def build_parser() -> argparse.ArgumentParser:
     add_motion_commands(sub)
     add_deploy_commands(sub)
 
+    p = sub.add_parser("results", help="results files of main-job runs (docs/results/*.json) and the README tables rendered from them")
+    rsub = p.add_subparsers(dest="results_command", required=True)
+    q = rsub.add_parser("add", help="write a results file from a run's summary.json")
+    q.add_argument("summary", metavar="SUMMARY", help="a main job's summary.json")
+    q.add_argument("--name", required=True, help="the results file's name (docs/results/NAME.json) and its README block")
+    q.add_argument("--commit", required=True, help="the commit the run was made at")
+    q.add_argument("--date", required=True, help="the run's date, YYYY-MM-DD")
+    q.add_argument("--machine", default="2-core CPU", help="the machine, in words")
+    q.add_argument("--command", dest="run_command", required=True, help="the command that made the run")
+    q.add_argument("--results-dir", default="docs/results")
+    q.set_defaults(func=_cmd_results_add)
+    q = rsub.add_parser("render", help="re-render the results blocks of Markdown files from the results files")
+    q.add_argument("files", nargs="+", metavar="FILE.md")
+    q.add_argument("--results-dir", default="docs/results")
+    q.add_argument("--check", action="store_true", help="write nothing; exit 1 if a file is out of date")
+    q.set_defaults(func=_cmd_results_render)
+
     p = sub.add_parser("benchmark", help="speed benchmarks (print numbers and ratios against a same-run baseline)")
     p.add_argument("what", choices=["env", "policy", "collector", "warp"])
     p.add_argument("--json", default=None, help="write the records here")
@@ -361,6 +379,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cuda", help="warp: Warp device (cpu for a small smoke run)")
     p.set_defaults(func=_cmd_benchmark)
     return parser
+
+
+def _cmd_results_add(args: argparse.Namespace) -> int:
+    from robodreamer.evaluation.results_tables import results_from_summary
+
+    summary = json.loads(Path(args.summary).read_text())
+    res = results_from_summary(summary, commit=args.commit, date=args.date, machine=args.machine, command=args.run_command)
+    out = Path(args.results_dir) / f"{args.name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_results_render(args: argparse.Namespace) -> int:
+    from robodreamer.evaluation.results_tables import blocks, update_markdown
+
+    stale = []
+    for name in args.files:
+        path = Path(name)
+        text = path.read_text()
+        new = update_markdown(text, Path(args.results_dir))
+        if new != text:
+            stale.append(name)
+            if not args.check:
+                path.write_text(new)
+        print(f"{name}: {len(blocks(text))} results block(s){' updated' if new != text and not args.check else ''}")
+    if args.check and stale:
+        print(f"out of date: {', '.join(stale)} (robodreamer results render {' '.join(stale)})", file=sys.stderr)
+        return 1
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
