@@ -46,7 +46,7 @@ def pytest_make_collect_report(collector):
 REAL_MOTION_ENV = "ROBODREAMER_REAL_MOTION_DIR"
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def real_motion_dir():
     from pathlib import Path
 

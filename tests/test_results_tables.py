@@ -65,6 +65,7 @@ def test_update_markdown_rewrites_only_the_blocks(tmp_path):
 def test_the_repos_results_blocks_are_current():
     files = [p for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "recipes" / "README.md"]
              if p.is_file() and blocks(p.read_text())]
+    assert ROOT / "README.md" in files, "the README's headline tables are rendered from docs/results"
     for path in files:
         text = path.read_text()
         assert update_markdown(text, ROOT / "docs" / "results") == text, (

@@ -1,0 +1,68 @@
+"""The repo speaks for itself: no work-session numbers, no outside tracker, no path outside the repo.
+
+Results are dated and committed ("2026-12-23, commit 3a424e3"), never "session N" or "issue N",
+and no file points at a folder beside the checkout (a user who clones the project has none).
+The one exception: ``tests/conftest.py`` names the development set of real clips beside the
+checkout as the default of ``$ROBODREAMER_REAL_MOTION_DIR``.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TEXT_SUFFIXES = {".py", ".md", ".toml", ".txt", ".sh", ".cfg", ".yaml", ".yml", ".json", ".cpp", ".h", ".cu", ""}
+
+#: (name, pattern, files allowed to match, lines allowed to match)
+RULES = (
+    ("work session", re.compile(r"\bsession\b", re.IGNORECASE), (), re.compile(r"self\.session\b|InferenceSession")),
+    ("outside tracker", re.compile(r"\bissues? ?#?\d+", re.IGNORECASE), (), None),
+    ("path outside the repo", re.compile(r"\.\./shared|\bshared/(docs|paper|data)\b"), ("tests/conftest.py",), None),
+)
+
+
+def tracked_files() -> list[Path]:
+    try:
+        out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        names = out.split()
+    except (OSError, subprocess.CalledProcessError):  # not a git checkout (an unpacked sdist): walk the tree
+        names = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*") if p.is_file() and ".venv" not in p.parts and ".git" not in p.parts]
+    return [ROOT / n for n in names if Path(n).suffix in TEXT_SUFFIXES and (ROOT / n).is_file() and n != "tests/test_repo_hygiene.py"]
+
+
+def violations(path: Path, text: str, rel: str) -> list[str]:
+    """Lines of ``text`` (the file ``rel``) that break a rule, as ``rel:line: [rule] text``."""
+    found = []
+    for name, pattern, allowed_files, allowed_line in RULES:
+        if rel in allowed_files:
+            continue
+        for i, line in enumerate(text.splitlines(), 1):
+            if pattern.search(line) and not (allowed_line and allowed_line.search(line)):
+                found.append(f"{rel}:{i}: [{name}] {line.strip()[:120]}")
+    return found
+
+
+def test_the_rules_catch_what_they_name():
+    bad = 'x = 1  # measured in session 12\nsee issue 13\nread ../shared/docs/method.md\n'
+    good = 'self.session = ort.InferenceSession(path)\n# 2026-12-23, commit 3a424e3\nsee docs/method.md\n'
+    assert [v.split("[")[1].split("]")[0] for v in violations(Path("x.py"), bad, "x.py")] == [
+        "work session", "outside tracker", "path outside the repo"]
+    assert violations(Path("x.py"), good, "x.py") == []
+
+
+def test_no_file_names_work_sessions_an_outside_tracker_or_a_path_outside_the_repo():
+    files = tracked_files()
+    assert len(files) > 50, f"found only {len(files)} files under {ROOT}"
+    found = []
+    for path in files:
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            continue
+        found += violations(path, text, str(path.relative_to(ROOT)))
+    if found:
+        pytest.fail(f"{len(found)} line(s) break the repo's hygiene rules:\n" + "\n".join(found[:60]))
