@@ -5,7 +5,7 @@ history length, D_pol = 154, D_priv = 286, A = 29.
 """
 
 # --- environment outputs (G1TrackingEnv)
-POLICY_OBS = "policy"  # (N, 154) actor observation, no state estimation (tracking_spec §3)
+POLICY_OBS = "policy"  # (N, 154) actor observation, no state estimation (docs/task_spec.md §3)
 PRIVILEGED_OBS = "privileged"  # (N, 286) critic / teacher observation, never noisy
 TEACHER_OBS = "teacher_obs"  # (N, 440) clean policy obs ++ privileged obs: one teacher token
 REWARD = "reward"  # (N, 1) sum of weighted terms, scaled by dt

@@ -1,7 +1,7 @@
 """Unitree G1 (29 DoF) constants: joint/body order, actuator model, default pose.
 
 All numbers follow mjlab's G1 tracking task (see ``docs/robot_model.md`` and the shared
-``tracking_spec.md`` §1). Arrays are in :data:`JOINT_NAMES` order unless stated otherwise.
+``docs/task_spec.md`` §1). Arrays are in :data:`JOINT_NAMES` order unless stated otherwise.
 Units: rad, rad/s, N·m, kg·m².
 """
 

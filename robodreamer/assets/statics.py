@@ -1,6 +1,6 @@
 """Static equilibrium of the G1 standing on both feet: the gravity-compensating action.
 
-With mjlab's soft position actuators (kp = armature · (2π · 10 Hz)², tracking_spec §1.3) a
+With mjlab's soft position actuators (kp = armature · (2π · 10 Hz)², docs/task_spec.md §1.3) a
 PD target equal to the pose does not hold the pose: the legs sag under the robot's weight
 and a zero-action G1 collapses within about 1.5 s. The joint torques that hold a pose
 statically on flat ground solve
@@ -12,7 +12,7 @@ and rotational Jacobians of the two ankle-roll bodies at their origins, and w (1
 ground's wrenches on the feet. The root rows say the feet carry the whole weight; of the
 many such w, the minimum-norm one (least squares) splits it evenly between symmetric feet.
 A PD actuator produces τ at the pose q when its target is q + τ / kp, so the raw action
-that holds q is a = (q − q_default + τ / kp) / action_scale (tracking_spec §1.4).
+that holds q is a = (q − q_default + τ / kp) / action_scale (docs/task_spec.md §1.4).
 
 Used to initialise the teacher's action mean (``TeacherConfig.init_action = "gravity"``):
 PPO then starts from a robot that stands instead of one that sinks (``docs/training.md``).

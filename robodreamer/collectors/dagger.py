@@ -1,4 +1,4 @@
-"""DAgger collection (method.md §4 stage II, torchrl_notes §2.1).
+"""DAgger collection (docs/method.md §4 stage II).
 
 The collector policy is ``TensorDictSequential(student, TeacherRelabel(teacher, beta))``
 (:func:`make_dagger_policy`): the student acts, the frozen teacher labels every step with

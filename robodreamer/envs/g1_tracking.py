@@ -107,7 +107,7 @@ class G1TrackingConfig:
             None = whatever the caller set). 1 by default: the post-physics tensors are far below
             torch's parallel grain, and a second OpenMP team's spin-waiting workers take the
             cores the physics threads need (docs/experiment_log.md, "2026-12-21, commit b857e99").
-        observation_noise: add the actor's uniform noise (tracking_spec §3) to ``"policy"``;
+        observation_noise: add the actor's uniform noise (docs/task_spec.md §3) to ``"policy"``;
             ``"teacher_obs"`` and ``"privileged"`` stay clean.
         emit_teacher_obs: also output ``"teacher_obs"`` = clean policy obs ++ privileged obs.
         physics_backend: ``"mujoco"`` (C MuJoCo on CPU threads, the default; see ``native_physics``) or
@@ -175,7 +175,7 @@ class G1TrackingConfig:
         return cfg
 
 
-#: Uniform actor-noise half-widths per policy-observation term (tracking_spec §3).
+#: Uniform actor-noise half-widths per policy-observation term (docs/task_spec.md §3).
 POLICY_NOISE = {"motion_anchor_ori_b": 0.05, "base_ang_vel": 0.2, "joint_pos": 0.01, "joint_vel": 0.5}
 
 

@@ -1,7 +1,7 @@
 """TorchRL transforms for masked-history policies.
 
-Every transform here keeps its per-env state *in the tensordict* (pattern B of
-``docs/torchrl_notes.md`` §1.2): the transform object itself holds only its
+Every transform here keeps its per-env state *in the tensordict* (the pattern
+of TorchRL's own ``CatFrames``; ``docs/transforms.md``): the transform object itself holds only its
 configuration and a private random generator. This makes them picklable, lets
 them sit inside or outside a :class:`~torchrl.envs.ParallelEnv`, and puts the
 exact window / mask the policy saw into the collected batch (so PPO can
@@ -309,7 +309,7 @@ class HistoryWindow(_StatefulTransform):
 # ContinuousMasking
 # --------------------------------------------------------------------------------------
 class ContinuousMasking(_Seeded, _StatefulTransform):
-    """Random trailing masks for training (method.md §4).
+    """Random trailing masks for training (docs/method.md §4).
 
     Per env and per episode a rate ``rho ~ U(0, max_prob)`` is drawn at the reset of
     that env and kept for the whole episode. At every observation (the reset
@@ -446,7 +446,7 @@ class ContinuousMasking(_Seeded, _StatefulTransform):
 # --------------------------------------------------------------------------------------
 # ObservationNoise
 # --------------------------------------------------------------------------------------
-# (term, dim, half-width) of the 154-d G1 policy observation, in order (tracking_spec.md §3,
+# (term, dim, half-width) of the 154-d G1 policy observation, in order (docs/task_spec.md §3,
 # "No-State-Estimation" actor group).
 G1_POLICY_NOISE_TERMS: tuple[tuple[str, int, float], ...] = (
     ("command", 58, 0.0),

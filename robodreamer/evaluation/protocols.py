@@ -1,4 +1,4 @@
-"""Evaluation protocols (method.md §6): how the sensing or the simulator is degraded at test time.
+"""Evaluation protocols (docs/method.md §6): how the sensing or the simulator is degraded at test time.
 
 A protocol is named by a string; ``parse_protocol`` turns it into a :class:`Protocol`:
 

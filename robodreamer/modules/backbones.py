@@ -6,7 +6,7 @@ Invalid slots (before the episode start) arrive as zero tokens (the policy zeroe
 
 | name        | causal | size rule (see :func:`make_backbone`)                                   |
 |-------------|--------|-------------------------------------------------------------------------|
-| mamba       | yes    | method.md §3: 2 layers, d_model = d_in (256 teacher / 128 student)      |
+| mamba       | yes    | docs/method.md §3: 2 layers, d_model = d_in (256 teacher / 128 student)      |
 | gru, lstm   | yes    | 1 layer, hidden size solved so params match the same-role Mamba (±1 %)  |
 | transformer | yes    | fixed by the paper: 2 layers, d_model 256, 4 heads, FF 1024, learned pos |
 | mlp         | no     | fixed by the paper: 4 x 512 (ELU) on the flattened window, then L x 32   |
@@ -43,7 +43,7 @@ __all__ = [
     "param_count",
 ]
 
-#: token width per role (method.md §3)
+#: token width per role (docs/method.md §3)
 ROLE_D_MODEL = {"teacher": 256, "student": 128}
 
 

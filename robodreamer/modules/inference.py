@@ -1,4 +1,4 @@
-"""Inference modes that reuse the [M] token (method.md §5), as TorchRL policies.
+"""Inference modes that reuse the [M] token (docs/method.md §5), as TorchRL policies.
 
 All three wrap a *TemporalPolicy*, i.e. a module with the windowed contract::
 

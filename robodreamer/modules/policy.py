@@ -1,4 +1,4 @@
-"""The temporal policy (method.md §3) and its TorchRL wrappers.
+"""The temporal policy (docs/method.md §3) and its TorchRL wrappers.
 
 ``TemporalPolicy.forward(window (..., L, obs_dim), valid (..., L) bool, mask (..., L) bool)
 -> (action_mean (..., L, action_dim), pred_next_obs (..., L, pred_obs_dim))``:
@@ -18,7 +18,7 @@ the raw command joint positions of that slot (its first 29 values; zero on hidde
 so a zero head output replays the reference through the PD controllers. The env, its
 action convention and every consumer of the action stay as they are.
 
-``mask_scope="proprio"`` (method.md §4 variant): a masked slot keeps its first
+``mask_scope="proprio"`` (docs/method.md §4 variant): a masked slot keeps its first
 ``command_dims`` observation values (the reference command) visible and hides the rest;
 its token is proj(command part) + [M].
 """

@@ -1,6 +1,6 @@
 """Joint-space trajectory -> canonical 50 Hz :class:`MotionClip` (resample, differentiate, FK).
 
-This is mjlab's ``csv_to_npz`` algorithm (tracking_spec §2.3), shared by every input
+This is mjlab's ``csv_to_npz`` algorithm (docs/task_spec.md §2.3), shared by every input
 path (CSV, qpos npz, non-50 Hz mjlab npz, built-in clips):
 
 1. resample root position / joints by linear interpolation and the root quaternion by

@@ -1,6 +1,6 @@
 """Motion files: read mjlab npz, qpos npz and LAFAN1 CSV; write npz and CSV.
 
-Formats (tracking_spec §2):
+Formats (docs/task_spec.md §2):
 
 - **mjlab / BeyondMimic npz**: keys ``fps`` (1,), ``joint_pos`` (T, 29), ``joint_vel``
   (T, 29), ``body_pos_w`` (T, 30, 3), ``body_quat_w`` (T, 30, 4) wxyz,

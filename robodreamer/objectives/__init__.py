@@ -1,4 +1,4 @@
-"""Training objectives (method.md §4).
+"""Training objectives (docs/method.md §4).
 
 - :class:`ConsistencyLoss` / :func:`consistency_loss`: next-observation consistency.
 - :class:`TeacherLoss` (stage I): ``ClipPPOLoss`` + lambda * consistency, with

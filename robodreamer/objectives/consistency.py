@@ -1,4 +1,4 @@
-"""Next-observation consistency loss (method.md §4, paper eq. L_cons).
+"""Next-observation consistency loss (docs/method.md §4, paper eq. L_cons).
 
 The observation head Psi of a TemporalPolicy predicts, at every window position ``j``,
 the next *clean* policy observation ``o_{j+1}``. The loss is the squared error of that

@@ -1,4 +1,4 @@
-"""Stage II objective: DAgger distillation under masking + lambda * consistency (method.md §4).
+"""Stage II objective: DAgger distillation under masking + lambda * consistency (docs/method.md §4).
 
 ``L = mean_{valid (n, j)} ||pi_S(O_masked)_j - a_T(t_j)||^2 / A + lambda * L_cons``
 

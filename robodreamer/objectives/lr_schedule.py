@@ -1,8 +1,8 @@
-"""KL-adaptive learning rate (rsl_rl's rule, tracking_spec §5) and the exact Gaussian KL.
+"""KL-adaptive learning rate (rsl_rl's rule, docs/task_spec.md §5) and the exact Gaussian KL.
 
 rsl_rl adapts the rate after every minibatch with the minibatch's KL. Here it is applied
 once per PPO iteration with the exact KL between the policy that collected the batch and
-the policy after the update, over the whole batch: perf_anchors §5 found that this works,
+the policy after the update, over the whole batch: this works (docs/experiment_log.md, "2026-12-13, commit 03d1dd5"),
 while per-minibatch adaptation on TorchRL's sample-based ``kl_approx`` drove the rate to
 its floor.
 """

@@ -1,4 +1,4 @@
-"""Stage I objective: clipped PPO + lambda * next-observation consistency (method.md §4).
+"""Stage I objective: clipped PPO + lambda * next-observation consistency (docs/method.md §4).
 
 - :class:`TeacherLoss`: TorchRL ``ClipPPOLoss`` (clip 0.2, entropy 0.01, value coef 1.0,
   clipped L2 value loss) plus ``loss_consistency``. The consistency prediction comes from
@@ -59,7 +59,7 @@ class TeacherLoss(ClipPPOLoss):
             (its ``coeff`` is overwritten by ``lambda_cons``); default: teacher keys
             (clean target = ``teacher_window[..., :154]``, next = ``("next", "teacher_obs")``).
         share_actor_forward: reuse the prediction of PPO's own actor pass (default).
-        clip_epsilon, entropy_coeff, critic_coeff: 0.2, 0.01 (method.md; the BeyondMimic
+        clip_epsilon, entropy_coeff, critic_coeff: 0.2, 0.01 (docs/method.md; the BeyondMimic
             spec uses 0.005), 1.0.
         clip_value: clip the value loss around the stored ``state_value`` (True = with
             ``clip_epsilon``, or a float).

@@ -1,6 +1,6 @@
 """Events: reference state initialisation (RSI) noise, domain randomisation, pushes, delay.
 
-Ranges follow method.md §1 (the paper's table) and tracking_spec §4.4/4.6. Every sampler
+Ranges follow docs/method.md §1 (the paper's table) and docs/task_spec.md §4.4/4.6. Every sampler
 takes an explicit ``torch.Generator`` so a seed reproduces a rollout.
 """
 
@@ -46,7 +46,7 @@ class DomainRandomizationConfig:
     #: become one foot friction drawn from the dynamic range (mjlab's choice).
     foot_friction: tuple[float, float] = (0.3, 1.2)
     #: restitution e, mapped to the damping ratio of every robot contact (physics.restitution_to_dampratio).
-    #: Off by default, as in mjlab's MuJoCo port (tracking_spec §4.6): PhysX's restitution acts on
+    #: Off by default, as in mjlab's MuJoCo port (docs/task_spec.md §4.6): PhysX's restitution acts on
     #: impacts only, while a MuJoCo damping ratio below 1 makes every resting contact springy. With
     #: the paper's (0, 0.5) a teacher trained in the nominal model kept 0.25 of its success under the
     #: other terms and 0.12 with this one added (docs/training.md, "Which randomisation term").

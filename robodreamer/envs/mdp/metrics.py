@@ -1,4 +1,4 @@
-"""Per-step tracking metrics (method.md §6), SI units, each (N,).
+"""Per-step tracking metrics (docs/method.md §6), SI units, each (N,).
 
 - ``mpkpe``: mean over the 14 tracked bodies of ‖p_i − p̂_i‖, world frame, drift included (m);
 - ``r_mpkpe``: the same against the yaw/xy re-anchored reference (m);

@@ -1,4 +1,4 @@
-"""Observation terms (tracking_spec §3). One pure function per term; shapes (N, dim).
+"""Observation terms (docs/task_spec.md §3). One pure function per term; shapes (N, dim).
 
 The two groups:
 

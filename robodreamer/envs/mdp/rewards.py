@@ -1,4 +1,4 @@
-"""Reward terms (method.md §1, tracking_spec §4.2). One pure function per term, each (N,).
+"""Reward terms (docs/method.md §1, docs/task_spec.md §4.2). One pure function per term, each (N,).
 
 Tracking terms are exp(−err / σ²) and equal exactly 1 on a perfect track. The env sums
 weight × value × dt (dt = 0.02 s) and also reports every unweighted value.

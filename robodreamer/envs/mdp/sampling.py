@@ -1,4 +1,4 @@
-"""Clip and start-frame sampling for reference state initialisation (tracking_spec §4.4-4.5).
+"""Clip and start-frame sampling for reference state initialisation (docs/task_spec.md §4.4-4.5).
 
 :class:`AdaptiveStartSampler` keeps, for every clip, failure statistics per ~1 s bin and
 draws start frames where the policy fails most often (BeyondMimic's adaptive sampling),

@@ -65,7 +65,7 @@ class ReferenceState(_BodyArrays):
 
     ``body_*`` hold all 30 bodies as stored in the motion file; ``aligned_pos_w`` /
     ``aligned_quat_w`` are the 14 tracked bodies moved so the reference anchor sits at the
-    robot anchor's xy and heading (tracking_spec §4.1), keeping the reference heights.
+    robot anchor's xy and heading (docs/task_spec.md §4.1), keeping the reference heights.
     """
 
     joint_pos: torch.Tensor  # (N, 29)

@@ -1,4 +1,4 @@
-"""Termination terms (tracking_spec §4.3). Each returns a bool (N,) tensor."""
+"""Termination terms (docs/task_spec.md §4.3). Each returns a bool (N,) tensor."""
 
 from __future__ import annotations
 
