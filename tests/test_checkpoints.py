@@ -17,10 +17,10 @@ import pytest
 import torch
 
 from robodreamer.cli import main
-from robodreamer.training.checkpoint import (UnsafeCheckpointError, convert_checkpoint, load_checkpoint, load_policy,
-                                             save_checkpoint)
+from robodreamer.training.checkpoint import UnsafeCheckpointError, convert_checkpoint, load_checkpoint, save_checkpoint
 from robodreamer.training.config import preset
 from robodreamer.training.logger import RunLogger
+from robodreamer.training.policies import load_policy
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -57,8 +57,7 @@ def test_the_malicious_file_would_run_code_with_weights_only_false(tmp_path):
 
 def test_a_malicious_checkpoint_is_refused_by_every_loader(tmp_path):
     from robodreamer.deploy.runner import load_backend
-    from robodreamer.training.student import load_student
-    from robodreamer.training.teacher import load_teacher
+    from robodreamer.training.policies import load_student, load_teacher
 
     target = tmp_path / "pwned"
     evil = _malicious(tmp_path / "evil.pt", target)
@@ -250,8 +249,11 @@ def test_a_killed_teacher_run_resumes_cleanly(tmp_path):
     assert [r["step"] for r in before] == [1, 2, 3, 4]
     with open(run / "metrics.jsonl", "a") as f:  # and a torn row, as from a kill during a log write
         f.write('{"step": 5, "reward": 0.0')
-    # 2. resumed, then killed at a random point (after a random iteration's progress line)
-    kill_after = random.randint(3, its - 1)
+    # 2. resumed, then killed at a random point (after a random iteration's progress line), drawn
+    # from a seeded generator ($ROBODREAMER_KILL_SEED, default 0) and printed, so a failure reproduces
+    kill_seed = int(os.environ.get("ROBODREAMER_KILL_SEED", "0"))
+    kill_after = random.Random(kill_seed).randint(3, its - 1)
+    print(f"SIGKILL after iteration {kill_after} (ROBODREAMER_KILL_SEED={kill_seed})")
     proc = subprocess.Popen([sys.executable, "-c", "from robodreamer.cli import main; main()", *args, "--resume"],
                             env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     out = []

@@ -16,10 +16,10 @@ from robodreamer.assets import g1_constants as C
 from robodreamer.deploy.export import METADATA_KEY, export_policy, jit_load, read_metadata
 from robodreamer.deploy.interfaces import ReplayRobot, RobotState
 from robodreamer.deploy.runner import Runner, load_backend
-from robodreamer.training.checkpoint import load_policy, save_checkpoint
+from robodreamer.training.checkpoint import save_checkpoint
 from robodreamer.training.config import StudentConfig, TeacherConfig
-from robodreamer.training.student import make_student_policy
-from robodreamer.training.teacher import make_teacher_policy
+from robodreamer.training.policies import load_policy, make_student_policy, make_teacher_policy
+
 
 def _missing(name: str) -> bool:
     try:

@@ -14,7 +14,8 @@ from robodreamer import keys
 from robodreamer.collectors.distributed import WorkerEnvFactory, make_collector, ray_address, worker_threads
 from robodreamer.modules import make_ppo_actor
 from robodreamer.training.config import apply_overrides, envs_per_worker, preset
-from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
+from robodreamer.training.policies import make_teacher_policy, teacher_in_keys
+from robodreamer.training.teacher import make_teacher_env
 
 
 def test_config_fields_validate():

@@ -152,7 +152,7 @@ def test_suite_writes_json_markdown_and_headless_plots(tmp_path):
 def _tiny_student_checkpoint(path):
     from robodreamer.training.checkpoint import save_checkpoint
     from robodreamer.training.config import StudentConfig
-    from robodreamer.training.student import make_student_policy
+    from robodreamer.training.policies import make_student_policy
 
     cfg = StudentConfig(history=6, mask_len=3, clip="stand")
     save_checkpoint(path, modules={"policy": make_student_policy(cfg)}, optimizer=None, config=cfg, step=0,

@@ -31,7 +31,7 @@ def test_every_experiment_has_valid_variants_and_protocols():
 
 
 def test_layers_field_changes_the_backbone_depth():
-    from robodreamer.training.student import make_student_policy
+    from robodreamer.training.policies import make_student_policy
 
     cfg = student_config(EXPERIMENTS["layers"].variants[2], "smoke", "stand")
     assert len(make_student_policy(cfg).backbone.mamba.layers) == 3

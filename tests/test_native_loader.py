@@ -1,4 +1,5 @@
-"""The shared lazy loader of the C++ kernels (robodreamer.utils.native.LazyOps)."""
+"""The shared lazy loader of the C++ kernels (robodreamer.utils.native.LazyOps): one build, its
+check, the reason it is unavailable."""
 
 from __future__ import annotations
 
@@ -52,3 +53,56 @@ def test_the_switch_turns_the_kernel_off_without_building(monkeypatch, value):
         warnings.simplefilter("error")
         assert lazy.get() is None
     assert lazy.status() == "disabled by ROBODREAMER_TEST_KERNEL"
+
+
+def test_the_check_sees_the_namespace_under_test_and_a_failed_check_disables_it():
+    seen = []
+    lazy = LazyOps(lambda: "ops", "ROBODREAMER_TEST_KERNEL", "test kernel unavailable",
+                   check=lambda: seen.append(lazy.get()))  # the check's objects fetch their ops through get
+    assert lazy.get() == "ops" and seen == ["ops"]
+
+    def wrong():
+        assert lazy_bad.get() == "bad ops"
+        raise RuntimeError("kernel failed its self-test")
+
+    lazy_bad = LazyOps(lambda: "bad ops", "ROBODREAMER_TEST_KERNEL", "test kernel unavailable", check=wrong)
+    with pytest.warns(RuntimeWarning, match=r"test kernel unavailable \(RuntimeError: kernel failed its self-test\)"):
+        assert lazy_bad.get() is None
+    assert lazy_bad.status() == "RuntimeError: kernel failed its self-test"
+
+
+def test_other_threads_wait_for_the_checks_verdict():
+    started, release, got = threading.Event(), threading.Event(), []
+
+    def check():
+        started.set()
+        release.wait(5)
+        raise RuntimeError("no")
+
+    lazy = LazyOps(lambda: "ops", "ROBODREAMER_TEST_KERNEL", "test kernel unavailable", check=check)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        builder = threading.Thread(target=lazy.get)
+        builder.start()
+        started.wait(5)
+        other = threading.Thread(target=lambda: got.append(lazy.get()))
+        other.start()
+        other.join(0.2)
+        assert other.is_alive()  # not handed the namespace under test
+        release.set()
+        builder.join()
+        other.join()
+    assert got == [None]
+
+
+def test_an_unavailable_prerequisite_is_recorded_without_a_second_warning():
+    from robodreamer.utils.native import OpsUnavailable
+
+    def build():
+        raise OpsUnavailable("disabled by ROBODREAMER_BASE_KERNEL")
+
+    lazy = LazyOps(build, "ROBODREAMER_TEST_KERNEL", "x", check=lambda: pytest.fail("checked without a namespace"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert lazy.get() is None
+    assert lazy.status() == "disabled by ROBODREAMER_BASE_KERNEL"

@@ -11,9 +11,11 @@ import torch
 from robodreamer import keys
 from robodreamer.assets import G1ModelConfig, load_g1_model
 from robodreamer.envs import fused as F
-from robodreamer.envs.physics import MujocoBatch, WorldParams
+from robodreamer.envs import physics
+from robodreamer.envs.physics import MujocoBatch, WorldParams, random_start_states
 
-pytestmark = pytest.mark.skipif(not F.fused_available(), reason=f"env kernel unavailable: {F.fused_status()}")
+pytestmark = pytest.mark.skipif(physics.native_step_ops() is None,
+                                reason=f"env kernel unavailable: {physics.native_step_status()}")
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +44,7 @@ def test_native_step_equals_rollout_bit_for_bit(model, n, threads):
     threads than worlds)."""
     rng = np.random.default_rng(0)
     native, plain = _pair(model, n, threads, _random_params(n, rng))
-    qpos, qvel = F.random_start_states(model, n, rng)
+    qpos, qvel = random_start_states(model, n, rng)
     qpos[0, 2] = 0.3  # world 0 starts in the floor: contacts
     for b in (native, plain):
         b.set_state(np.arange(n), qpos, qvel)
@@ -67,7 +69,7 @@ def test_native_kinematics_equal_read_robot(model):
     n = 7
     native = MujocoBatch(model, n, num_threads=2, native=True)
     native.set_params(_random_params(n, rng))
-    qpos, qvel = F.random_start_states(model, n, rng)
+    qpos, qvel = random_start_states(model, n, rng)
     native.set_state(np.arange(n), qpos, qvel)
     terms = F.FusedTerms(model, 0.02, np.array([0.04, -0.01, 0.2]), np.zeros(29), np.zeros((29, 2)))
     for _ in range(3):
@@ -84,7 +86,7 @@ def test_a_diverging_world_is_stopped_and_flagged_as_rollout_does(model):
     rng = np.random.default_rng(2)
     n = 4
     native, plain = _pair(model, n)
-    qpos, qvel = F.random_start_states(model, n, rng)
+    qpos, qvel = random_start_states(model, n, rng)
     qvel[2] = np.nan
     qvel[1, 6:] = 1e9  # velocities that blow up the accelerations
     for b in (native, plain):
@@ -107,7 +109,7 @@ def test_model_edits_take_effect_at_the_next_step(model):
     heavy.opt.gravity[2] = -30.0
     for b in (native, plain):
         b._models[1] = heavy
-    qpos, qvel = F.random_start_states(model, n, rng)
+    qpos, qvel = random_start_states(model, n, rng)
     for b in (native, plain):
         b.set_state(np.arange(n), qpos, qvel)
     targets = rng.normal(size=(n, model.nu)) * 0.3
@@ -122,7 +124,7 @@ def test_model_edits_take_effect_at_the_next_step(model):
 
 
 def test_native_true_without_the_kernel_is_a_clear_error(model, monkeypatch):
-    monkeypatch.setattr(F, "env_ops", lambda: None)
+    monkeypatch.setattr(physics, "native_step_ops", lambda: None)
     with pytest.raises(RuntimeError, match="native physics step unavailable"):
         MujocoBatch(model, 2, native=True)
     assert not MujocoBatch(model, 2).native  # the default falls back to mujoco.rollout

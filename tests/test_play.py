@@ -14,9 +14,9 @@ from robodreamer.cli import main
 from robodreamer.deploy.export import export_policy
 from robodreamer.deploy.interfaces import MujocoRobot, ReplayRobot, UnitreeBridge
 from robodreamer.deploy.runner import Runner, TorchPolicyBackend, format_report, parse_mode, run_policy
-from robodreamer.training.checkpoint import load_policy, save_checkpoint
+from robodreamer.training.checkpoint import save_checkpoint
 from robodreamer.training.config import StudentConfig
-from robodreamer.training.student import make_student_policy
+from robodreamer.training.policies import load_policy, make_student_policy
 
 H = 8
 DT = 0.02

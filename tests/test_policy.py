@@ -391,7 +391,7 @@ def test_training_update_benchmark_uses_the_cpu_preset_sizes():
     from robodreamer.benchmarks.policy_bench import measure_training_updates
     from robodreamer.modules.backbones import param_count
     from robodreamer.training.config import preset
-    from robodreamer.training.teacher import make_teacher_policy
+    from robodreamer.training.policies import make_teacher_policy
 
     tc = preset("teacher", "cpu")
     cfg = {"threads": 1, "min_time": 0.0, "repeats": 1}

@@ -45,7 +45,8 @@ def test_ray_collector_trains_and_ships_weights(local_ray, monkeypatch):
     from robodreamer.modules import make_critic, make_ppo_actor
     from robodreamer.objectives import TeacherLoss, compute_advantages, ppo_update
     from robodreamer.training.config import preset
-    from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
+    from robodreamer.training.policies import make_teacher_policy, teacher_in_keys
+    from robodreamer.training.teacher import make_teacher_env
 
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     torch.manual_seed(0)

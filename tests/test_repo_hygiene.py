@@ -22,6 +22,7 @@ RULES = (
     ("work session", re.compile(r"\bsession\b", re.IGNORECASE), (), re.compile(r"self\.session\b|InferenceSession")),
     ("outside tracker", re.compile(r"\bissues? ?#?\d+", re.IGNORECASE), (), None),
     ("path outside the repo", re.compile(r"\.\./shared|\bshared/(docs|paper|data)\b"), ("tests/conftest.py",), None),
+    ("document outside the repo", re.compile(r"tracking_spec|perf_anchors|torchrl_notes|(?<![/\w(\[])method\.md"), (), None),
 )
 
 
@@ -47,10 +48,10 @@ def violations(path: Path, text: str, rel: str) -> list[str]:
 
 
 def test_the_rules_catch_what_they_name():
-    bad = 'x = 1  # measured in session 12\nsee issue 13\nread ../shared/docs/method.md\n'
+    bad = 'x = 1  # measured in session 12\nsee issue 13\nread ../shared/docs/x.md\nsee perf_anchors §5\n'
     good = 'self.session = ort.InferenceSession(path)\n# 2026-12-23, commit 3a424e3\nsee docs/method.md\n'
     assert [v.split("[")[1].split("]")[0] for v in violations(Path("x.py"), bad, "x.py")] == [
-        "work session", "outside tracker", "path outside the repo"]
+        "work session", "outside tracker", "path outside the repo", "document outside the repo"]
     assert violations(Path("x.py"), good, "x.py") == []
 
 

@@ -62,7 +62,8 @@ def test_gravity_compensation_holds_the_stance_that_zero_action_loses(model):
 
 def test_teacher_init_action_sets_the_action_mean():
     from robodreamer.training.config import preset
-    from robodreamer.training.teacher import init_action_mean, make_teacher_policy
+    from robodreamer.training.policies import make_teacher_policy
+    from robodreamer.training.teacher import init_action_mean
 
     cfg = preset("teacher", "smoke", d_model=16)
     policy = make_teacher_policy(cfg)

@@ -72,7 +72,16 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeyp
     assert [r["step"] for r in rows] == [1, 2]
     second = torch.load(run / "latest.pt", weights_only=True)
     changed = [not torch.equal(first["modules"]["policy"][k], second["modules"]["policy"][k]) for k in first["modules"]["policy"]]
-    assert any(changed)  # the resumed run trained further from the saved weights
+    assert any(changed)  # the resumed run trained further
+    # ... from the saved state, not from a re-initialisation (which would count one batch and one
+    # iteration's Adam steps): the normalisers and Adam's step counts went on from the checkpoint's.
+    # The exact state at the resume point is compared in tests/test_resume_exact.py.
+    frames = cfg.num_envs * cfg.steps_per_env
+    assert int(first["modules"]["policy"]["obs_norm.count"]) == frames
+    assert int(second["modules"]["policy"]["obs_norm.count"]) == 2 * frames
+    per_iteration = cfg.ppo.epochs * cfg.ppo.minibatches
+    assert {int(s["step"]) for s in first["optimizer"]["state"].values()} == {per_iteration}
+    assert {int(s["step"]) for s in second["optimizer"]["state"].values()} == {2 * per_iteration}
 
     # killed between phases: the teacher finished, the first student had not started
     import robodreamer.training.pipeline as pipeline
@@ -143,7 +152,7 @@ def test_students_side_by_side_equal_the_students_one_after_the_other(tmp_path):
 
 def test_stage_configs_select_the_physics_backend():
     from robodreamer.training.config import StudentConfig, TeacherConfig
-    from robodreamer.training.teacher import make_env_config
+    from robodreamer.training.stage import make_env_config
 
     with pytest.raises(ValueError, match="physics_backend"):
         TeacherConfig(physics_backend="bullet")
@@ -396,7 +405,7 @@ def test_plot_curves_without_periodic_evaluation(tmp_path):
 
 
 def test_stage_config_task_options_reach_the_training_env_but_not_evaluation():
-    from robodreamer.training.teacher import make_env_config
+    from robodreamer.training.stage import make_env_config
 
     cfg = preset("teacher", "cpu", reset_noise=False, end_effector_termination=False, start_sampling="uniform",
                  first_frame_prob=0.25)
@@ -426,7 +435,7 @@ def test_easy_start_curriculum_switches_the_env_at_the_stated_progress():
     from types import SimpleNamespace
 
     from robodreamer.envs import G1TrackingConfig
-    from robodreamer.training.teacher import EasyStartCurriculum
+    from robodreamer.training.curricula import EasyStartCurriculum
 
     env_cfg = G1TrackingConfig(num_envs=2)
     env = SimpleNamespace(base_env=SimpleNamespace(cfg=env_cfg))
@@ -455,7 +464,7 @@ def test_randomization_curriculum_switches_the_worlds():
     import numpy as np
 
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
-    from robodreamer.training.teacher import RandomizationCurriculum
+    from robodreamer.training.curricula import RandomizationCurriculum
 
     env = G1TrackingEnv(G1TrackingConfig(num_envs=3, num_threads=1), "stand")
     physics = env.physics
@@ -477,7 +486,7 @@ def test_randomization_curriculum_switches_the_worlds():
     assert torch.isfinite(td["next", "reward"]).all()
     env.close()
     assert RandomizationCurriculum(preset("teacher", "cpu", dr_start=0.0), env).update(0, 0.0) == {}
-    # 1 is static (make_env_config builds the nominal env): no switch even once the budget is spent
+    # 1 is static (apply_static_curricula builds the nominal env): no switch even once the budget is spent
     assert RandomizationCurriculum(preset("teacher", "cpu", dr_start=1.0, iterations=10), env).update(10, 0.0) == {}
     no_dr = preset("teacher", "cpu", dr_start=0.5, domain_randomization=False)
     assert RandomizationCurriculum(no_dr, env).update(0, 0.0) == {}
@@ -490,19 +499,19 @@ def test_randomization_curriculum_switches_the_worlds():
 def test_static_curriculum_ends_build_the_worker_env():
     """easy_fraction=1 / dr_start=1 never switch, so they work with multi-process collectors:
     the env every worker builds has easy starts / the nominal model; 0 is the configured task."""
-    from robodreamer.training.teacher import make_env_config
+    from robodreamer.training.teacher import make_teacher_env_config
 
     multi = dict(collector="multisync", num_workers=2)
     cfg = preset("teacher", "cpu", easy_fraction=1.0, dr_start=1.0, **multi)
-    env_cfg = make_env_config(cfg, 4, 0)
+    env_cfg = make_teacher_env_config(cfg, 4, 0)
     assert not env_cfg.events.reset_noise.enabled and not env_cfg.terminations.end_effector
     assert not env_cfg.events.domain_randomization.enabled
-    ev = make_env_config(cfg, 4, 0, evaluation=True)  # evaluation keeps its own starts and DR
+    ev = make_teacher_env_config(cfg, 4, 0, evaluation=True)  # evaluation keeps its own starts and DR
     assert ev.events.domain_randomization.enabled and ev.terminations.end_effector
-    cpu_task = make_env_config(preset("teacher", "cpu", easy_fraction=0.0, dr_start=0.0, **multi), 4, 0)
+    cpu_task = make_teacher_env_config(preset("teacher", "cpu", easy_fraction=0.0, dr_start=0.0, **multi), 4, 0)
     assert not cpu_task.events.reset_noise.enabled and cpu_task.terminations.end_effector  # the CPU preset's task
     cfg0 = preset("teacher", "cpu", easy_fraction=0.0, dr_start=0.0, reset_noise=True, **multi)
-    env_cfg0 = make_env_config(cfg0, 4, 0)
+    env_cfg0 = make_teacher_env_config(cfg0, 4, 0)
     assert env_cfg0.events.reset_noise.enabled and env_cfg0.terminations.end_effector
     assert env_cfg0.events.domain_randomization.enabled
     with pytest.raises(ValueError, match=r"easy_fraction 0 or 1: no switch"):
@@ -514,7 +523,8 @@ def test_static_curriculum_ends_build_the_worker_env():
 def test_teacher_optimizer_gives_the_critic_a_fixed_rate():
     from robodreamer.modules import make_critic, make_ppo_actor
     from robodreamer.objectives import TeacherLoss
-    from robodreamer.training.teacher import make_teacher_optimizer, make_teacher_policy, teacher_in_keys
+    from robodreamer.training.policies import make_teacher_policy, teacher_in_keys
+    from robodreamer.training.teacher import make_teacher_optimizer
 
     cfg = preset("teacher", "smoke", d_model=16, ppo={"lr": 3e-4, "critic_lr": 1e-3})
     policy = make_teacher_policy(cfg)
@@ -534,7 +544,7 @@ def test_teacher_optimizer_gives_the_critic_a_fixed_rate():
 
 
 def test_make_adam_is_fused_on_cpu_and_steps_like_the_per_tensor_adam():
-    from robodreamer.training.teacher import make_adam
+    from robodreamer.training.stage import make_adam
 
     torch.manual_seed(0)
     a, b = torch.nn.Linear(5, 3), torch.nn.Linear(5, 3)
@@ -556,7 +566,8 @@ def test_make_adam_is_fused_on_cpu_and_steps_like_the_per_tensor_adam():
 
 @pytest.mark.slow
 def test_teacher_warmup_curriculum_and_periodic_evaluation_run(tmp_path):
-    from robodreamer.training.teacher import make_teacher_policy, train_teacher
+    from robodreamer.training.policies import make_teacher_policy
+    from robodreamer.training.teacher import train_teacher
 
     cfg = preset("teacher", "smoke", iterations=3, d_model=16, easy_fraction=0.5, eval_every=2, eval_episodes=2,
                  ppo={"normalizer_warmup": True, "critic_lr": 1e-3})
@@ -584,7 +595,7 @@ def test_teacher_warmup_curriculum_and_periodic_evaluation_run(tmp_path):
 
 
 def test_policy_average_is_the_exponential_average_of_the_iterates():
-    from robodreamer.training.teacher import PolicyAverage
+    from robodreamer.training.stage import PolicyAverage
 
     net = torch.nn.Linear(3, 2)
     net.register_buffer("stat", torch.zeros(2))
@@ -666,7 +677,9 @@ def test_student_lr_falls_linearly_to_lr_final_over_the_budget():
 
 
 def test_action_std_curriculum_sets_the_std_once_at_the_switch(tmp_path):
-    from robodreamer.training.teacher import ActionStdCurriculum, make_teacher_policy, train_teacher
+    from robodreamer.training.curricula import ActionStdCurriculum
+    from robodreamer.training.policies import make_teacher_policy
+    from robodreamer.training.teacher import train_teacher
 
     cfg = preset("teacher", "smoke", iterations=4, d_model=16, final_std=0.3, final_std_start=0.5)
     policy = make_teacher_policy(cfg)
@@ -725,8 +738,9 @@ def test_student_with_replay_trains_on_the_last_batches(tmp_path):
 def test_env_step_budget_drives_the_curricula_and_stops_the_stage(tmp_path):
     """``max_env_steps``: progress is the env steps spent over the budget whatever the wall
     clock says (``max_minutes`` only guards), and the stage stops at the budget."""
+    from robodreamer.training.stage import budget_progress
     from robodreamer.training.student import student_lr
-    from robodreamer.training.teacher import budget_progress, train_teacher
+    from robodreamer.training.teacher import train_teacher
 
     cfg = preset("teacher", "smoke", iterations=100, max_env_steps=320, max_minutes=1.0)  # 32 env steps per iteration
     assert cfg.num_envs * cfg.steps_per_env == 32

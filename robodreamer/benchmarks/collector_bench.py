@@ -2,8 +2,8 @@
 
 The stage-II collection of ``distill_student`` without the teacher: the real ``G1TrackingEnv``
 (``num_envs`` worlds, observation noise, domain randomisation, no pushes: the CPU preset)
-with the student's transforms (noisy 35-step policy window, continuous masking, the clean
-windows) and a student-sized Mamba ``TemporalPolicy`` (154-d tokens, d_model 128, 2 layers,
+with the student's transforms (the CPU student preset's noisy policy window, continuous masking,
+the clean windows) and a student-sized Mamba ``TemporalPolicy`` (154-d tokens, d_model 128, 2 layers,
 deterministic), built through :func:`robodreamer.collectors.distributed.make_collector`
 exactly as the training loops build it:
 
@@ -50,7 +50,7 @@ def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, wor
     from robodreamer.collectors.storage import DaggerCollector
     from robodreamer.modules import make_policy_module
     from robodreamer.training.config import preset
-    from robodreamer.training.student import make_student_policy
+    from robodreamer.training.policies import make_student_policy
 
     torch.manual_seed(0)
     one_thread = mode == "single-1t"
@@ -87,7 +87,7 @@ def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, wor
     from robodreamer.collectors.distributed import worker_threads
 
     physics_threads = (cfg.num_threads or os.cpu_count() or 1) if kind == "single" else worker_threads(cfg)
-    return {"mode": mode, "workers": n_workers, "envs_per_worker": num_envs // n_workers, "batch_shape": shape,
+    return {"mode": mode, "workers": n_workers, "envs_per_worker": num_envs // n_workers, "history": cfg.history, "batch_shape": shape,
             "threads_per_process": f"{physics_threads} physics / {1 if one_thread or kind != 'single' else threads} torch",
             "startup_s": startup_s, "env_steps_per_s": float(np.median(rates)), "env_steps_per_s_all": rates,
             "loadavg_before": load_before, "loadavg_after": loadavg()}
@@ -107,7 +107,7 @@ def run(num_envs: int = 64, steps: int = 24, batches: int = 4, warmup: int = 1, 
     base = 0.5 * (first["env_steps_per_s"] + last["env_steps_per_s"])
     drift = last["env_steps_per_s"] / first["env_steps_per_s"] - 1.0
     print(f"Collection: student env ({num_envs} envs in all, {steps} steps per batch, clip '{clip}'), student-sized Mamba "
-          f"(history 35), {batches} batches per timed window x {repeats} (median), torch {torch.__version__}")
+          f"(history {records[0]['history']}), {batches} batches per timed window x {repeats} (median), torch {torch.__version__}")
     print(f"  {'mode':<11} {'workers':>7} {'envs/w':>6} {'threads/process':>20} {'batch':>12} {'start-up s':>10} {'env-steps/s':>12} "
           f"{'x single':>9}  loadavg before -> after")
     for r in records:

@@ -271,7 +271,8 @@ class _CollectionTimer:
         from robodreamer.collectors.distributed import make_collector
         from robodreamer.modules import make_ppo_collection_actor
         from robodreamer.training.config import preset
-        from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
+        from robodreamer.training.policies import make_teacher_policy, teacher_in_keys
+        from robodreamer.training.teacher import make_teacher_env
 
         torch.manual_seed(seed)
         tcfg = preset("teacher", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
@@ -281,7 +282,8 @@ class _CollectionTimer:
             policy = make_ppo_collection_actor(make_teacher_policy(tcfg), in_keys=teacher_in_keys())
         else:
             from robodreamer.collectors.storage import DaggerCollector
-            from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
+            from robodreamer.training.policies import make_student_policy
+            from robodreamer.training.student import make_dagger_collection_policy, make_student_env
 
             collector_class = DaggerCollector
             cfg = preset("student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
@@ -342,10 +344,11 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     floor_t.env.close()
     threads, env_torch_threads = env_t.env.physics.num_threads, env_t.env.cfg.torch_threads
     from robodreamer.envs.fused import fused_status
+    from robodreamer.envs.physics import native_step_status
 
     env_terms = "fused kernel" if env_t.env.fused is not None else f"PyTorch terms ({fused_status()})"
     env_physics = ("native step_worlds" if getattr(env_t.env.physics, "native", False)
-                   else f"mujoco.rollout ({fused_status()})")
+                   else f"mujoco.rollout ({native_step_status()})")
     collect_threads = next(iter(colls.values())).threads if colls else None
     env_t.env.close()
 

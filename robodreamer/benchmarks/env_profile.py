@@ -80,7 +80,8 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
     from robodreamer.modules import make_ppo_collection_actor
     from robodreamer.motion import DEFAULT_CLIP
     from robodreamer.training.config import preset
-    from robodreamer.training.teacher import make_teacher_env, make_teacher_policy, teacher_in_keys
+    from robodreamer.training.policies import make_teacher_policy, teacher_in_keys
+    from robodreamer.training.teacher import make_teacher_env
 
     if stage not in ("teacher", "student"):
         raise ValueError(f"stage must be 'teacher' or 'student', got {stage!r}")
@@ -94,7 +95,8 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
         acting, label = policy, None
     else:
         from robodreamer.collectors.storage import DaggerCollector
-        from robodreamer.training.student import make_dagger_collection_policy, make_student_env, make_student_policy
+        from robodreamer.training.policies import make_student_policy
+        from robodreamer.training.student import make_dagger_collection_policy, make_student_env
 
         collector_class = DaggerCollector
         cfg = preset("student", "cpu", **common)

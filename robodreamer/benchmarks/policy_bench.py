@@ -18,7 +18,7 @@ Plus the PPO update at the CPU preset's sizes (``kind`` "update": its Mamba teac
 control and the paper-size teacher on the preset's minibatch, seconds per minibatch and per
 iteration, and the ratio to the MLP control), the recurrent Mamba step (one new token with carried conv + SSM state; FLOPs per
 step) and the pure-PyTorch fallback scan of the Mamba policies, and a reference
-``gru256_ref`` (student tokens, GRU hidden 256, 1 layer: perf_anchors' "GRU-256 1-layer").
+``gru256_ref`` (student tokens, GRU hidden 256, 1 layer: the reference of docs/experiment_log.md, "2026-12-13, commit 03d1dd5").
 Timings are medians of repeats (``*_min`` fields: the fastest repeat); the machine's
 ``/proc/loadavg`` is recorded at the start and end. Then the target checks are printed; the
 two relative targets (student batch-256 throughput vs ``gru256_ref``, teacher fwd+bwd vs
@@ -189,7 +189,7 @@ def measure_training_updates(cfg, gen, verbose: bool = True) -> list[dict]:
     preset's minibatch (num_envs x steps_per_env / minibatches windows) and its
     epochs x minibatches steps per iteration."""
     from robodreamer.training.config import preset
-    from robodreamer.training.teacher import make_teacher_policy
+    from robodreamer.training.policies import make_teacher_policy
 
     tc = preset("teacher", "cpu")
     batch = tc.num_envs * tc.steps_per_env // tc.ppo.minibatches
@@ -361,7 +361,7 @@ def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 
             ref = TemporalPolicy(obs_dim, ACTION_DIM, backbone="gru", role=role, window=WINDOW,
                                  backbone_kwargs={"hidden_size": 256})
             rec = _measure_model("gru256_ref", ref, role, obs_dim, cfg, gen)
-            rec["note"] = "perf_anchors' GRU-256 1-layer, as a full policy on student tokens"
+            rec["note"] = "GRU-256 1-layer, the baseline of 2026-12-13 (commit 03d1dd5), as a full policy on student tokens"
             records.append(rec)
             keep["gru256_ref"] = ref
     if "teacher" in roles:

@@ -1,6 +1,6 @@
 """Export a trained TemporalPolicy (student or teacher) to ONNX or TorchScript for deployment.
 
-:func:`export_policy` loads a checkpoint (``robodreamer.training.checkpoint.load_policy``)
+:func:`export_policy` loads a checkpoint (``robodreamer.training.policies.load_policy``)
 and writes one self-contained model: the observation normaliser (``RunningNorm``), the
 zeroing of hidden slots, the learnable [M] token and the action head are all inside it,
 so the deploy side feeds raw observation tokens and gets raw actions.
@@ -308,7 +308,7 @@ def export_policy(checkpoint: str | Path, out_path: str | Path, format: str = "o
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"no checkpoint at {checkpoint}")
-    from robodreamer.training.checkpoint import load_policy
+    from robodreamer.training.policies import load_policy
 
     policy, cfg, kind = load_policy(checkpoint)
     if mode == "recurrent" and not hasattr(policy.backbone, "step"):

@@ -17,7 +17,7 @@ Policies (:func:`load_backend`): a PyTorch checkpoint (``teacher.pt`` / ``studen
 fused CPU Mamba kernel), an ONNX model (onnxruntime) or a TorchScript model written by
 ``robodreamer.deploy.export``.
 
-Inference modes (method.md §5, the semantics of ``robodreamer.modules.inference``, whose
+Inference modes (docs/method.md §5, the semantics of ``robodreamer.modules.inference``, whose
 modules run them here for every backend: the exported windowed models are wrapped as the
 ``policy(window, valid, mask) -> actions`` callable those modules take):
 
@@ -214,7 +214,7 @@ def load_backend(policy, threads: int = 1) -> PolicyBackend:
         return OnnxPolicyBackend(path, read_metadata(path), threads=threads)
     if _is_torchscript(path):
         return TorchScriptPolicyBackend(path, read_metadata(path))
-    from robodreamer.training.checkpoint import load_policy
+    from robodreamer.training.policies import load_policy
 
     pol, cfg, kind = load_policy(path)
     return TorchPolicyBackend(pol, cfg, kind, source=str(path))

@@ -15,33 +15,21 @@ quantities in ``csrc/post_physics.cpp``:
   and the 8 tracking metrics against the reference frame;
 - :meth:`FusedTerms.observe`: the 154-d policy and 286-d privileged observations (noise-free).
 
-The same extension holds the physics step of :class:`~robodreamer.envs.physics.MujocoBatch`
-(``csrc/step_worlds.cpp``: all worlds in C++ threads, bit-identical to ``mujoco.rollout``, with
-the new states' kinematics read in the same pass); :func:`env_ops` hands its op namespace out.
-``csrc/g1_common.h`` holds what both sources share (sizes, quaternion helpers, the RobotState
-row). Bump ``_KERNEL_VERSION`` when a source or the header changes an op: the build cache
-hashes the ``.cpp`` files, not the header.
-
-The kernel is compiled on first use with ``torch.utils.cpp_extension.load`` (~20 s once, then
-cached in ``TORCH_EXTENSIONS_DIR``) and checked at load against the pure-PyTorch terms on
-random robot and reference states, and its physics step against ``mujoco.rollout``; if the
-build or that check fails, or
-``ROBODREAMER_FUSED_ENV=0``, :func:`fused_available` is False and the env uses the PyTorch
-terms (``G1TrackingConfig.fused_terms``). ``tests/test_fused_terms.py`` and
-``tests/test_env_reference.py`` hold both paths to the same values.
+The kernel is the env's C++ extension (``robodreamer.envs.kernel``: sources, build, op
+namespace), which also holds the physics step of :class:`~robodreamer.envs.physics.MujocoBatch`.
+Before the env uses its terms, this module checks them once per process against the pure-PyTorch
+terms on random robot and reference states, and its body kinematics against the Python ones;
+if the build or that check fails, or ``ROBODREAMER_FUSED_ENV=0``, :func:`fused_available` is
+False and the env uses the PyTorch terms (``G1TrackingConfig.fused_terms``).
+``tests/test_fused_terms.py`` and ``tests/test_env_reference.py`` hold both paths to the same
+values.
 
 The C++ needs no MuJoCo header or link: it receives the addresses of the MuJoCo functions
-(:data:`MUJOCO_FUNCTIONS`, from the library the ``mujoco`` module loaded) and of the scratch
-``MjData``'s buffers.
+(``robodreamer.envs.kernel.MUJOCO_FUNCTIONS``) and of the scratch ``MjData``'s buffers.
 """
 
 from __future__ import annotations
 
-import ctypes
-import functools
-import glob
-import os
-import warnings
 from typing import NamedTuple
 
 import mujoco
@@ -49,18 +37,10 @@ import numpy as np
 import torch
 
 from robodreamer.assets import g1_constants as C
+from robodreamer.envs.kernel import mujoco_function_addresses, require_env_ops
 from robodreamer.envs.mdp.rewards import REWARD_TERM_NAMES
 from robodreamer.envs.mdp.state import RobotState
 from robodreamer.utils.native import LazyOps
-
-_KERNEL_VERSION = 3
-_CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc")
-#: the kernel's sources (one extension, one op namespace) and the header they share
-_SOURCES = tuple(os.path.join(_CSRC, f) for f in ("post_physics.cpp", "step_worlds.cpp"))
-_HEADERS = (os.path.join(_CSRC, "g1_common.h"),)
-#: the MuJoCo functions the kernel calls, by address (``mujoco_function_addresses``)
-MUJOCO_FUNCTIONS = ("mj_setState", "mj_getState", "mj_step", "mj_kinematics", "mj_comPos", "mj_comVel")
-
 
 #: RobotState fields in the kernel's order (read_robot's outputs, observe's robot input).
 ROBOT_FIELDS = ("joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w",
@@ -88,72 +68,15 @@ class ReferenceRows(NamedTuple):
 REWARD_TERMS = REWARD_TERM_NAMES
 
 
-def _mujoco_library_path() -> str:
-    """The libmujoco shared library the ``mujoco`` module has loaded."""
-    try:
-        with open("/proc/self/maps") as f:
-            for line in f:
-                path = line.split()[-1] if line.strip() else ""
-                if "/libmujoco.so" in path and os.path.isfile(path):
-                    return path
-    except OSError:
-        pass
-    found = sorted(glob.glob(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco.so*")))
-    if not found:
-        raise FileNotFoundError("libmujoco shared library not found next to the mujoco module")
-    return found[0]
-
-
-@functools.cache
-def mujoco_function_addresses() -> dict[str, int]:
-    """Addresses of the :data:`MUJOCO_FUNCTIONS` in the loaded libmujoco (looked up once per process)."""
-    lib = ctypes.CDLL(_mujoco_library_path())
-    return {name: ctypes.cast(getattr(lib, name), ctypes.c_void_p).value for name in MUJOCO_FUNCTIONS}
-
-
-def _build():
-    from torch.utils.cpp_extension import load
-
-    from robodreamer.modules.mamba import _cpu_isa_flags
-
-    for path in _SOURCES + _HEADERS:
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"kernel source {path} is missing (package data not installed?)")
-    isa, isa_flags = _cpu_isa_flags()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        load(
-            f"robodreamer_env_v{_KERNEL_VERSION}_{isa}",
-            sources=list(_SOURCES),
-            extra_include_paths=[_CSRC],
-            extra_cflags=["-O3", "-fno-math-errno", *isa_flags],
-            is_python_module=False,
-            verbose=False,
-        )
-    ops = torch.ops.robodreamer_env
-    _self_test(ops)
-    return ops
-
-
-#: the op namespace, built on first use (``ROBODREAMER_FUSED_ENV=0``: never)
-_OPS = LazyOps(_build, "ROBODREAMER_FUSED_ENV",
-               "fused env kernel unavailable; the env uses the PyTorch terms (slower)")
-
-
 def fused_available() -> bool:
-    """True if the C++ post-physics kernel is built (builds it on first call)."""
-    return _OPS.get() is not None
+    """True if the C++ post-physics kernel is built and passed its check (builds and checks it
+    on first call)."""
+    return _TERMS.get() is not None
 
 
 def fused_status() -> str:
     """'ok' or the reason the fused kernel is not used."""
-    return _OPS.status()
-
-
-def env_ops():
-    """The kernel's op namespace (``torch.ops.robodreamer_env``), built on first call; None if
-    unavailable (:func:`fused_status` says why)."""
-    return _OPS.get()
+    return _TERMS.status()
 
 
 class FusedTerms:
@@ -171,10 +94,10 @@ class FusedTerms:
         RuntimeError: the kernel is unavailable (check :func:`fused_available` first).
     """
 
-    def __init__(self, model, step_dt: float, imu_offset, default_joint_pos, soft_limits, *, _ops_override=None):
-        ops = _ops_override if _ops_override is not None else _OPS.get()
+    def __init__(self, model, step_dt: float, imu_offset, default_joint_pos, soft_limits):
+        ops = _TERMS.get()
         if ops is None:
-            raise RuntimeError(f"fused env kernel unavailable: {_OPS.error}")
+            raise RuntimeError(f"fused env kernel unavailable: {_TERMS.error}")
         if model.nq != 7 + C.NUM_JOINTS or model.nv != 6 + C.NUM_JOINTS or model.nbody != C.NUM_BODIES + 1:
             raise ValueError(f"FusedTerms needs the G1 model (nq 36, nv 35, 31 bodies), got nq {model.nq}, "
                              f"nv {model.nv}, nbody {model.nbody}")
@@ -267,7 +190,7 @@ class FusedTerms:
         return ([getattr(frames, f) for f in FRAME_FIELDS], *self._identity_rows[n])
 
 
-# ------------------------------------------------------------------ self-test at load
+# ------------------------------------------------------------------ the check before first use
 def _random_states(n: int, g: torch.Generator):
     """Random reference states of the G1 and robot states that deviate from them by a per-world
     amount from none to far off (unit quaternions), so every termination branch both fires and
@@ -323,9 +246,10 @@ def compare_with_torch_terms(terms: "FusedTerms", cfg_rewards, cfg_terms, step_d
     return out
 
 
-def _self_test(ops) -> None:
-    """The kernel against the PyTorch terms on random states and against the Python body
-    kinematics on random joint states; a miscompiled kernel is never used."""
+def _self_test() -> None:
+    """The kernel's terms against the PyTorch terms on random states and its body kinematics
+    against the Python ones on random joint states; a miscompiled kernel is never used. Runs
+    inside :data:`_TERMS`'s first ``get``, whose thread it hands the ops under test."""
     from robodreamer.assets import G1ModelConfig, load_g1_model, soft_joint_limits
     from robodreamer.envs.kinematics import BodyKinematics
     from robodreamer.envs.mdp.rewards import RewardConfig
@@ -333,7 +257,7 @@ def _self_test(ops) -> None:
 
     model = load_g1_model(G1ModelConfig(visuals=False))
     terms = FusedTerms(model, 0.02, np.array([0.04, -0.01, 0.2]), np.asarray(C.DEFAULT_JOINT_POS),
-                       soft_joint_limits(model), _ops_override=ops)  # the loader's lock is held: _OPS.get would wait
+                       soft_joint_limits(model))
     g = torch.Generator().manual_seed(0)
     n = 7
     robot, frames = _random_states(n, g)
@@ -354,40 +278,8 @@ def _self_test(ops) -> None:
                  (fused.body_ang_vel_w, ang)):
         if not torch.allclose(a, b, atol=1e-5, rtol=1e-5):
             raise RuntimeError("fused env kernel failed its kinematics self-test")
-    _self_test_physics(ops, model, terms)
 
 
-def random_start_states(model, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(qpos (n, 36), qvel (n, 35)): the G1 at ``qpos0`` with pelvis heights in [0.3, 0.9] m
-    (some worlds start in the floor: contacts), joint noise (0.3 rad) and random velocities;
-    for the physics self-test and the tests."""
-    qpos = np.tile(model.qpos0, (n, 1))
-    qpos[:, 2] = rng.uniform(0.3, 0.9, n)
-    qpos[:, 7:] += rng.normal(size=(n, model.nq - 7)) * 0.3
-    return qpos, rng.normal(size=(n, model.nv))
-
-
-def _self_test_physics(ops, model, terms: "FusedTerms") -> None:
-    """The native physics step against ``mujoco.rollout`` (bit-identical states and contact counts
-    over two control steps, two threads) and its kinematics against ``read_robot``."""
-    from robodreamer.envs.physics import MujocoBatch
-
-    rng = np.random.default_rng(3)
-    n, nsub = 5, 4
-    native = MujocoBatch(model, n, num_threads=2, _ops_override=ops)
-    plain = MujocoBatch(model, n, num_threads=2, native=False)
-    qpos, qvel = random_start_states(model, n, rng)
-    for batch in (native, plain):
-        batch.set_state(np.arange(n), qpos, qvel)
-    for _ in range(2):
-        targets = rng.normal(size=(n, nsub, model.nu)) * 0.5
-        robot = native.step(targets, nsub, imu_offset=terms.imu_offset)
-        plain.step(targets, nsub)
-        if not (np.array_equal(native.state, plain.state) and np.array_equal(native.contact_count, plain.contact_count)):
-            raise RuntimeError("fused env kernel failed its physics self-test (states differ from mujoco.rollout)")
-    want = terms.read_robot(native.qpos, native.qvel)
-    for f, a in zip(ROBOT_FIELDS, robot):
-        if not torch.equal(a, getattr(want, f)):
-            raise RuntimeError(f"fused env kernel failed its physics self-test ({f} differs from read_robot)")
-    native.close()
-    plain.close()
+#: the kernel's op namespace once its terms passed :func:`_self_test` (``ROBODREAMER_FUSED_ENV=0``: never)
+_TERMS = LazyOps(require_env_ops, "ROBODREAMER_FUSED_ENV",
+                 "fused env kernel unavailable; the env uses the PyTorch terms (slower)", check=_self_test)

@@ -4,9 +4,11 @@ Each control step is one C++ call over all worlds (threads, no Python per world 
 substep): it takes the (N, 1+nq+nv) physics state and the (N, decimation, 29) PD targets and
 advances every world by ``decimation`` substeps. Two paths give bit-identical states:
 
-- the env kernel's ``step_worlds`` op (``csrc/step_worlds.cpp``, the default where the kernel
-  builds): per world exactly what ``mujoco.rollout`` does, plus the undesired-contact count and,
-  on request, the body kinematics of the new states in the same threaded pass;
+- the env kernel's ``step_worlds`` op (``csrc/step_worlds.cpp``, built by
+  ``robodreamer.envs.kernel``; the default where the kernel builds and the step passes its
+  check, :func:`native_step_status`): per world exactly what ``mujoco.rollout`` does, plus the
+  undesired-contact count and, on request, the body kinematics of the new states in the same
+  threaded pass;
 - ``mujoco.rollout`` (``native=False``, ``ROBODREAMER_FUSED_ENV=0`` or no compiler), which
   returns the state after every substep and the sensor readings, from which the contact count
   is taken in numpy.
@@ -20,10 +22,14 @@ Why not Python threads around ``mj_step``? Measured in ``docs/env_design.md``: `
 releases the GIL, but the per-world Python work (ctrl writes, kinematics calls, copies)
 serialises on it; a threaded loop took ~2x the time of the same rollout call.
 
+Before the first native step in a process, the step is checked against ``mujoco.rollout``
+(bit-identical states and contact counts) and its kinematics against ``FusedTerms.read_robot``;
+if that check fails, :class:`MujocoBatch` steps with ``mujoco.rollout``.
+
 Domain randomisation gives every world its own small ``MjModel`` copy (foot friction,
 torso COM offset, contact restitution when its range is set); physics models carry no visual meshes (<0.1 MB).
 Both paths start every control step's solver cold (``mujoco.rollout`` without a warm start,
-like a fresh ``MjData``); perf_anchors.md measured this to cost ~0-13 % against one long
+like a fresh ``MjData``); this was measured to cost ~0-13 % against one long
 rollout, and keeping the warm start per world would change the trajectories.
 """
 
@@ -40,6 +46,8 @@ import numpy as np
 import torch
 
 from robodreamer.assets import g1_constants as C
+from robodreamer.envs.kernel import MUJOCO_FUNCTIONS, mujoco_function_addresses, require_env_ops
+from robodreamer.utils.native import LazyOps, OpsUnavailable
 
 #: Robot bodies whose contacts are allowed (end effectors): the undesired-contact term ignores them.
 ALLOWED_CONTACT_BODIES = ("left_ankle_roll_link", "right_ankle_roll_link", "left_wrist_yaw_link", "right_wrist_yaw_link")
@@ -96,8 +104,8 @@ class MujocoBatch:
         num_threads: physics threads (default: ``os.cpu_count()``).
         contact_threshold: N, the contact force above which a body counts as touching.
         native: step through the env kernel's ``step_worlds`` op; None (default): where it is
-            available (``robodreamer.envs.fused.fused_status``), else ``mujoco.rollout``. True
-            raises if it is not available.
+            available (:func:`native_step_status`), else ``mujoco.rollout``. True raises if it
+            is not available.
 
     Attributes:
         qpos, qvel: (N, nq) / (N, nv) views into the state; editing them edits the worlds.
@@ -108,7 +116,7 @@ class MujocoBatch:
     """
 
     def __init__(self, model: mujoco.MjModel, num_worlds: int, num_threads: int | None = None,
-                 contact_threshold: float = 1.0, native: bool | None = None, *, _ops_override=None):
+                 contact_threshold: float = 1.0, native: bool | None = None):
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
         if model.na or model.nmocap:
@@ -129,16 +137,12 @@ class MujocoBatch:
         self.contact_threshold = contact_threshold
 
         init_model_lookups(self, model, num_worlds)
-        from robodreamer.envs import fused  # the kernel's module (it imports this one only lazily)
-
-        self._ops = _ops_override  # the kernel's load-time self-test passes its ops (the loader's lock is held)
-        if self._ops is None and (native or native is None):
-            self._ops = fused.env_ops()
-            if self._ops is None and native:
-                raise RuntimeError(f"native physics step unavailable: {fused.fused_status()}")
+        self._ops = native_step_ops() if native or native is None else None
+        if self._ops is None and native:
+            raise RuntimeError(f"native physics step unavailable: {native_step_status()}")
         if self._ops is not None:
-            fns = fused.mujoco_function_addresses()
-            self._fns = [fns[name] for name in fused.MUJOCO_FUNCTIONS]  # step_worlds's order
+            fns = mujoco_function_addresses()
+            self._fns = [fns[name] for name in MUJOCO_FUNCTIONS]  # step_worlds's order
             warning = self._datas[0].warning.number
             self._nwarning, self._warning_stride = warning.shape[0], warning.strides[0] // warning.itemsize
             self._bufs = [a.ctypes.data for d in self._datas for a in (
@@ -243,3 +247,65 @@ class MujocoBatch:
         if self._runner is not None:
             self._runner.close()
             self._runner = None
+
+
+# ------------------------------------------------------------------ the native step's check before first use
+def random_start_states(model, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos (n, 36), qvel (n, 35)): the G1 at ``qpos0`` with pelvis heights in [0.3, 0.9] m
+    (some worlds start in the floor: contacts), joint noise (0.3 rad) and random velocities;
+    for the native step's check and the tests."""
+    qpos = np.tile(model.qpos0, (n, 1))
+    qpos[:, 2] = rng.uniform(0.3, 0.9, n)
+    qpos[:, 7:] += rng.normal(size=(n, model.nq - 7)) * 0.3
+    return qpos, rng.normal(size=(n, model.nv))
+
+
+def _self_test() -> None:
+    """The native physics step against ``mujoco.rollout`` (bit-identical states and contact counts
+    over two control steps, two threads) and its kinematics against ``FusedTerms.read_robot``; a
+    miscompiled step is never used. Runs inside :data:`_NATIVE_STEP`'s first ``get``, whose
+    thread it hands the ops under test. Without the kernel's checked terms (the reference for the
+    kinematics) the step is unavailable too, for their reason."""
+    from robodreamer.assets import G1ModelConfig, load_g1_model, soft_joint_limits
+    from robodreamer.envs import fused
+
+    if not fused.fused_available():
+        raise OpsUnavailable(fused.fused_status())
+    model = load_g1_model(G1ModelConfig(visuals=False))
+    terms = fused.FusedTerms(model, 0.02, np.array([0.04, -0.01, 0.2]), np.asarray(C.DEFAULT_JOINT_POS),
+                             soft_joint_limits(model))
+    rng = np.random.default_rng(3)
+    n, nsub = 5, 4
+    native = MujocoBatch(model, n, num_threads=2, native=True)
+    plain = MujocoBatch(model, n, num_threads=2, native=False)
+    qpos, qvel = random_start_states(model, n, rng)
+    for batch in (native, plain):
+        batch.set_state(np.arange(n), qpos, qvel)
+    for _ in range(2):
+        targets = rng.normal(size=(n, nsub, model.nu)) * 0.5
+        robot = native.step(targets, nsub, imu_offset=terms.imu_offset)
+        plain.step(targets, nsub)
+        if not (np.array_equal(native.state, plain.state) and np.array_equal(native.contact_count, plain.contact_count)):
+            raise RuntimeError("fused env kernel failed its physics self-test (states differ from mujoco.rollout)")
+    want = terms.read_robot(native.qpos, native.qvel)
+    for f, a in zip(fused.ROBOT_FIELDS, robot):
+        if not torch.equal(a, getattr(want, f)):
+            raise RuntimeError(f"fused env kernel failed its physics self-test ({f} differs from read_robot)")
+    native.close()
+    plain.close()
+
+
+#: the kernel's op namespace once its step passed :func:`_self_test` (``ROBODREAMER_FUSED_ENV=0``: never)
+_NATIVE_STEP = LazyOps(require_env_ops, "ROBODREAMER_FUSED_ENV",
+                       "native physics step unavailable; MujocoBatch steps with mujoco.rollout", check=_self_test)
+
+
+def native_step_ops():
+    """The env kernel's op namespace once its ``step_worlds`` passed its check (builds and checks
+    it on first call); None if unavailable (:func:`native_step_status` says why)."""
+    return _NATIVE_STEP.get()
+
+
+def native_step_status() -> str:
+    """'ok' or the reason :class:`MujocoBatch` does not step through the native ``step_worlds``."""
+    return _NATIVE_STEP.status()

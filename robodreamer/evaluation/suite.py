@@ -47,7 +47,7 @@ class PolicyEntry:
 
 def load_entries(checkpoints: list[str], names: list[str] | None = None, baselines: list[str] = ()) -> list[PolicyEntry]:
     """PolicyEntries for checkpoint paths (names default to the run folder) and baselines."""
-    from robodreamer.training.checkpoint import load_policy
+    from robodreamer.training.policies import load_policy
 
     if names and len(names) != len(checkpoints):
         raise ValueError(f"got {len(names)} names for {len(checkpoints)} checkpoints")

@@ -37,14 +37,13 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from typing import NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from robodreamer.utils.native import LazyOps
+from robodreamer.utils.native import LazyOps, build_extension
 
 __all__ = [
     "RMSNorm",
@@ -60,52 +59,17 @@ __all__ = [
 
 # ----------------------------------------------------------------------------------------
 # Native CPU kernels: C++ in csrc/selective_scan.cpp (layout and vectorisation notes at its
-# top), compiled lazily with torch.utils.cpp_extension.load, so compiler errors point at
-# lines of that file. It ships as package data (pyproject.toml).
+# top), compiled lazily by robodreamer.utils.native.build_extension (torch.utils.cpp_extension.load),
+# so compiler errors point at lines of that file. It ships as package data (pyproject.toml).
 # ----------------------------------------------------------------------------------------
 
 _NATIVE_VERSION = 18
 _NATIVE_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "selective_scan.cpp")
 
 
-def _cpu_isa_flags() -> tuple[str, list[str]]:
-    """Pick vector ISA flags this CPU supports (the build name carries the level, so a
-    shared cache never hands an AVX-512 binary to a CPU without it)."""
-    flags: set[str] = set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    break
-    except OSError:
-        pass
-    if {"avx512f", "avx512vl", "avx512bw", "avx512dq", "fma", "avx2"} <= flags:
-        return "avx512", ["-mavx512f", "-mavx512vl", "-mavx512bw", "-mavx512dq", "-mavx2", "-mfma",
-                          "-mprefer-vector-width=512"]
-    if {"avx2", "fma"} <= flags:
-        return "avx2", ["-mavx2", "-mfma"]
-    return "base", []
-
-
 def _build_native():
-    from torch.utils.cpp_extension import load
-
-    if not os.path.isfile(_NATIVE_SOURCE):
-        raise FileNotFoundError(f"kernel source {_NATIVE_SOURCE} is missing (package data not installed?)")
-    isa, isa_flags = _cpu_isa_flags()
-    name = f"robodreamer_ssm_v{_NATIVE_VERSION}_{isa}"
-    cflags = ["-O3", "-fopenmp", "-fno-trapping-math", "-fno-math-errno", *isa_flags]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        load(
-            name,
-            sources=[_NATIVE_SOURCE],
-            extra_cflags=cflags,
-            extra_ldflags=["-fopenmp"],
-            is_python_module=False,
-            verbose=False,
-        )
+    build_extension("robodreamer_ssm", _NATIVE_VERSION, [_NATIVE_SOURCE],
+                    cflags=["-O3", "-fopenmp", "-fno-trapping-math", "-fno-math-errno"], ldflags=["-fopenmp"])
     ops = torch.ops.robodreamer_ssm
     with torch.inference_mode(False), torch.enable_grad():
         _self_test(ops)

@@ -1,1 +1,2 @@
-"""Training infrastructure: run logging, checkpoints, and the teacher / student loops."""
+"""Training infrastructure: run logging, checkpoints, the two stages' policies, the loop they share, the
+teacher's curricula and the teacher / student stages."""

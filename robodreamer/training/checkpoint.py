@@ -185,23 +185,6 @@ def checkpoint_kind(payload: dict) -> str:
     raise ValueError("checkpoint holds neither a teacher nor a student config")
 
 
-def load_policy(path: str | Path):
-    """Any policy checkpoint (``teacher.pt``, ``student.pt``, ``latest.pt``) -> ``(policy, cfg, kind)``.
-
-    ``policy`` is the TemporalPolicy in eval mode with gradients off; ``kind`` is "teacher"
-    (440-d clean privileged tokens) or "student" (154-d policy tokens). Loads with
-    ``weights_only=True`` (:func:`safe_load`).
-    """
-    payload = load_payload(path)
-    kind = checkpoint_kind(payload)
-    if kind == "teacher":
-        from robodreamer.training.teacher import teacher_from_payload as build
-    else:
-        from robodreamer.training.student import student_from_payload as build
-    policy, cfg = build(payload, path)
-    return policy, cfg, kind
-
-
 def _plain(value, where: str):
     """``value`` with numpy arrays as tensors and numpy scalars as numbers; anything that is not
     a tensor, plain container, number, string or None is a ValueError naming ``where``."""

@@ -157,6 +157,10 @@ class TeacherConfig(StageConfig):
     """curriculum: once final_std_start of the budget is spent the action std is set to this and learned on (None: the learned std throughout)"""
     final_std_start: float = 0.85
     """share of the budget at which final_std applies (std 0.3 read 0.94-1.00 success against 0.19-0.72 with the learned ~0.47)"""
+    final_anchor_xy_termination: float | None = None
+    """m; curriculum: once final_anchor_xy_start of the budget is spent the training drift termination tightens to this (None: anchor_xy_termination throughout)"""
+    final_anchor_xy_start: float = 0.85
+    """share of the budget at which final_anchor_xy_termination applies"""
     eval_every: int = 100
     """iterations between cheap clean evaluations (frame-0 starts, every termination), logged as eval/* (0: off)"""
     eval_episodes: int = 16
@@ -175,6 +179,14 @@ class TeacherConfig(StageConfig):
             raise ValueError(f"TeacherConfig.final_std must be in (0, 10) (or None: the learned std), got {self.final_std}")
         if not 0.0 <= self.final_std_start <= 1.0:
             raise ValueError(f"TeacherConfig.final_std_start must be in [0, 1], got {self.final_std_start}")
+        if self.final_anchor_xy_termination is not None:
+            if not self.final_anchor_xy_termination > 0:
+                raise ValueError("TeacherConfig.final_anchor_xy_termination must be > 0 m (or None: off), "
+                                 f"got {self.final_anchor_xy_termination}")
+            _check_switch_fraction(self, "final_anchor_xy_start", "the drift-termination curriculum",
+                                   "final_anchor_xy_termination=None: anchor_xy_termination throughout")
+        elif not 0.0 <= self.final_anchor_xy_start <= 1.0:
+            raise ValueError(f"TeacherConfig.final_anchor_xy_start must be in [0, 1], got {self.final_anchor_xy_start}")
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
 

@@ -152,8 +152,9 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
                    train_only: bool = False) -> dict:
     """Train and evaluate experiment ``name`` (see EXPERIMENTS) on ``clips``; write its table."""
     from robodreamer.benchmarks.policy_bench import policy_macs
-    from robodreamer.training.student import distill_student, load_student
-    from robodreamer.training.teacher import load_teacher, train_teacher
+    from robodreamer.training.policies import load_student, load_teacher
+    from robodreamer.training.student import distill_student
+    from robodreamer.training.teacher import train_teacher
 
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose from {sorted(EXPERIMENTS)}")

@@ -30,8 +30,9 @@ from robodreamer.evaluation.protocols import EvalConfig, evaluate
 
 MAIN_JOB_PROTOCOLS = ("clean", "mask")  # the full set: robodreamer evaluate (docs/evaluation.md)
 from robodreamer.training.config import StudentConfig, TeacherConfig, preset
-from robodreamer.training.student import distill_student, load_student, make_student_policy
-from robodreamer.training.teacher import load_teacher, train_teacher
+from robodreamer.training.policies import load_student, load_teacher, make_student_policy
+from robodreamer.training.student import distill_student
+from robodreamer.training.teacher import train_teacher
 
 POLICIES = ("untrained", "pd_replay", "teacher", "student_masked", "student_unmasked")
 PHASES = ("teacher", "student_masked", "student_unmasked")

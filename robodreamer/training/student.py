@@ -1,4 +1,4 @@
-"""Stage II: distil a student from the frozen teacher with DAgger under masking (method.md §4).
+"""Stage II: distil a student from the frozen teacher with DAgger under masking (docs/method.md §4).
 
 The student (trained from scratch) acts on a window of noisy 154-d policy tokens whose
 trailing slots are masked at random (``ContinuousMasking``: per episode rho ~ U(0, c), each
@@ -6,6 +6,9 @@ step an activated env masks its last m ~ U{1..m_max} slots). The frozen teacher 
 step from its clean privileged window (``TeacherRelabel``); with probability beta (decaying to
 0) the teacher's action is executed instead (DAgger's mixing). The loss is the per-position
 MSE to the teacher's labels + λ·consistency (next clean observation).
+
+The student policy and its loaders are in ``robodreamer.training.policies``, the loop both
+stages run in ``robodreamer.training.stage``.
 """
 
 from __future__ import annotations
@@ -22,15 +25,9 @@ from robodreamer import keys
 from robodreamer.training.checkpoint import load_checkpoint, save_checkpoint
 from robodreamer.training.config import StudentConfig
 from robodreamer.training.logger import RunLogger
-from robodreamer.training.teacher import env_statistics, make_env_config, run_stage_loop, stage_summary, teacher_in_keys
-
-
-def make_student_policy(cfg: StudentConfig):
-    from robodreamer.modules import TemporalPolicy
-    from robodreamer.training.config import backbone_kwargs
-
-    return TemporalPolicy(154, backbone=cfg.backbone, role="student", window=cfg.history, mask_scope=cfg.mask_scope,
-                          d_model=getattr(cfg, "d_model", None), backbone_kwargs=backbone_kwargs(cfg))
+from robodreamer.training.policies import load_teacher, make_student_policy, teacher_in_keys
+from robodreamer.training.stage import (PolicyAverage, budget_progress, env_statistics, make_adam, make_env_config,
+                                        run_stage_loop, stage_summary)
 
 
 def make_student_env(cfg: StudentConfig, teacher_history: int):
@@ -100,8 +97,6 @@ def student_lr(cfg: StudentConfig, it: int, elapsed_s: float) -> float:
     """The student's learning rate after ``it`` iterations and ``elapsed_s`` seconds:
     ``cfg.lr`` falling linearly to ``cfg.lr_final`` over the budget (``budget_progress``),
     ``cfg.lr`` throughout when ``lr_final`` is None."""
-    from robodreamer.training.teacher import budget_progress
-
     if cfg.lr_final is None:
         return cfg.lr
     frac = min(1.0, budget_progress(cfg, it, elapsed_s))
@@ -118,7 +113,6 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     from robodreamer.collectors.storage import DaggerCollector
     from robodreamer.modules import make_policy_module
     from robodreamer.objectives import DistillationLoss, minibatch_update
-    from robodreamer.training.teacher import PolicyAverage, load_teacher, make_adam
 
     run_dir = Path(run_dir)
     torch.manual_seed(cfg.seed)
@@ -190,22 +184,3 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     save_checkpoint(run_dir / "student.pt", modules={"policy": deployed}, optimizer=None, config=cfg, step=it,
                     extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)})
     return stage_summary(logger.rows, it, env_steps, elapsed)
-
-
-def student_from_payload(payload: dict, path: str | Path):
-    """The student TemporalPolicy (eval mode) and its config from a loaded checkpoint payload."""
-    from robodreamer.training.checkpoint import config_from_dict, load_module_state
-
-    cfg = config_from_dict(StudentConfig, payload["config"], path)
-    policy = make_student_policy(cfg)
-    load_module_state(policy, payload, "policy", path)
-    policy.eval().requires_grad_(False)
-    return policy, cfg
-
-
-def load_student(path: str | Path):
-    """The student TemporalPolicy of a ``student.pt`` / ``latest.pt`` checkpoint (eval mode) and its
-    config; loads with ``weights_only=True``."""
-    from robodreamer.training.checkpoint import load_payload
-
-    return student_from_payload(load_payload(path), path)

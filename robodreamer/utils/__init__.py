@@ -1,1 +1,1 @@
-"""Small shared helpers (quaternion math, torch thread counts)."""
+"""Small shared helpers (quaternion math, torch thread counts, building and loading the C++ kernels)."""

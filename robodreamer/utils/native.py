@@ -1,10 +1,13 @@
-"""Lazy, once-per-process loading of the project's C++ op namespaces (the Mamba kernel in
-``robodreamer.modules.mamba``, the env's fused terms in ``robodreamer.envs.fused``).
+"""Building and lazily loading the project's C++ op namespaces: the Mamba kernel
+(``robodreamer.modules.mamba``) and the env kernel (``robodreamer.envs.kernel``, which the
+env's fused terms and its native physics step use).
 
-Each kernel is compiled on first use by ``torch.utils.cpp_extension.load`` and checked by a
-self-test; if the build or the test fails, or its switch variable is set to 0 / false / off /
-no, the loader holds None and the reason, warns once (not for the switch), and the caller
-uses its pure-PyTorch path.
+:func:`build_extension` compiles and loads one op library with ``torch.utils.cpp_extension.load``
+(cached in ``TORCH_EXTENSIONS_DIR``), with the vector ISA flags of this CPU
+(:func:`cpu_isa_flags`) in its flags and its name. :class:`LazyOps` builds a namespace on first
+use and checks it by a self-test; if the build or the test fails, or its switch variable is set
+to 0 / false / off / no, the loader holds None and the reason, warns once (not for the switch),
+and the caller uses its pure-PyTorch path.
 """
 
 from __future__ import annotations
@@ -12,28 +15,96 @@ from __future__ import annotations
 import os
 import threading
 import warnings
-from typing import Any, Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 _OFF = ("0", "false", "off", "no")
+
+
+def cpu_isa_flags() -> tuple[str, list[str]]:
+    """Pick vector ISA flags this CPU supports (the build name carries the level, so a
+    shared cache never hands an AVX-512 binary to a CPU without it)."""
+    flags: set[str] = set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    if {"avx512f", "avx512vl", "avx512bw", "avx512dq", "fma", "avx2"} <= flags:
+        return "avx512", ["-mavx512f", "-mavx512vl", "-mavx512bw", "-mavx512dq", "-mavx2", "-mfma",
+                          "-mprefer-vector-width=512"]
+    if {"avx2", "fma"} <= flags:
+        return "avx2", ["-mavx2", "-mfma"]
+    return "base", []
+
+
+def build_extension(stem: str, version: int, sources: Sequence[str], *, cflags: Sequence[str],
+                    ldflags: Sequence[str] | None = None, include_paths: Sequence[str] | None = None,
+                    headers: Sequence[str] = ()) -> None:
+    """Compile (once per source change; cached) and load the op library
+    ``{stem}_v{version}_{isa}``, its ops registered under ``torch.ops``.
+
+    Args:
+        stem, version: the library's name; bump ``version`` when a change the build cache does
+            not see (a header) changes an op.
+        sources: the ``.cpp`` files. headers: further files that must exist (checked, not compiled).
+        cflags: compiler flags; this CPU's ISA flags (:func:`cpu_isa_flags`) are appended.
+        ldflags, include_paths: linker flags and include directories (None: none).
+
+    Raises:
+        FileNotFoundError: a source or header is missing (package data not installed).
+        Exception: whatever the compiler or the loader raises.
+    """
+    from torch.utils.cpp_extension import load
+
+    for path in (*sources, *headers):
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"kernel source {path} is missing (package data not installed?)")
+    isa, isa_flags = cpu_isa_flags()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        load(
+            f"{stem}_v{version}_{isa}",
+            sources=list(sources),
+            extra_cflags=[*cflags, *isa_flags],
+            extra_ldflags=None if ldflags is None else list(ldflags),
+            extra_include_paths=None if include_paths is None else list(include_paths),
+            is_python_module=False,
+            verbose=False,
+        )
+
+
+class OpsUnavailable(RuntimeError):
+    """Raised by a :class:`LazyOps` build whose prerequisite (another loader's namespace) is
+    unavailable and has said why: the loader records the reason without warning a second time."""
 
 
 class LazyOps:
     """A C++ op namespace built by ``build()`` on the first :meth:`get`, thread-safe.
 
     Args:
-        build: compiles, loads and self-tests the kernel; returns the op namespace.
+        build: compiles and loads the kernel (and may test it); returns the op namespace.
         switch: environment variable that turns the kernel off (e.g. ``ROBODREAMER_NATIVE_SSM``).
         unavailable: the warning when the build fails, after "robodreamer: " and before the reason.
+        check: the self-test, run once after a successful build; it raises if the namespace
+            computes something wrong. While it runs, :meth:`get` in its thread returns the
+            namespace under test, so the check can exercise the very objects that fetch their
+            ops through :meth:`get` (other threads wait for the verdict).
 
     Attributes:
         ops: the namespace after a successful :meth:`get`, else None.
         error: why it is None (None before the first :meth:`get` and on success).
     """
 
-    def __init__(self, build: Callable[[], Any], switch: str, unavailable: str):
-        self._build, self.switch, self.unavailable = build, switch, unavailable
+    def __init__(self, build: Callable[[], Any], switch: str, unavailable: str,
+                 check: Callable[[], None] | None = None):
+        self._build, self.switch, self.unavailable, self._check = build, switch, unavailable, check
         self._lock = threading.Lock()
         self._tried = False
+        self._under_test: tuple[int, Any] | None = None  # (the checking thread, the namespace it checks)
         self.ops: Any = None
         self.error: str | None = None
 
@@ -41,6 +112,9 @@ class LazyOps:
         """The op namespace, building it on the first call; None if unavailable."""
         if self._tried:
             return self.ops
+        under_test = self._under_test
+        if under_test is not None and under_test[0] == threading.get_ident():
+            return under_test[1]  # the check's own objects ask for the namespace it checks
         with self._lock:
             if self._tried:
                 return self.ops
@@ -48,7 +122,17 @@ class LazyOps:
                 self.error = f"disabled by {self.switch}"
             else:
                 try:
-                    self.ops = self._build()
+                    ops = self._build()
+                    if self._check is not None:
+                        self._under_test = (threading.get_ident(), ops)
+                        try:
+                            self._check()
+                        finally:
+                            self._under_test = None
+                    self.ops = ops
+                except OpsUnavailable as e:  # a prerequisite's loader has warned
+                    self.ops = None
+                    self.error = str(e)
                 except Exception as e:  # compiler or ninja missing, self-test, ...
                     self.ops = None
                     text = str(e).strip()

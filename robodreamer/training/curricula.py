@@ -1,0 +1,151 @@
+"""The teacher's curricula: what changes in the training env or the policy as the stage's
+budget is spent (``robodreamer.training.stage.budget_progress``).
+
+- :class:`EasyStartCurriculum`: easy starts for the first ``easy_fraction`` of the budget;
+- :class:`RandomizationCurriculum`: the nominal model for the first ``dr_start``, then domain
+  randomisation;
+- :class:`ActionStdCurriculum`: the exploration std set to ``final_std`` at ``final_std_start``;
+- :class:`DriftTerminationCurriculum`: the training drift termination tightened to
+  ``final_anchor_xy_termination`` at ``final_anchor_xy_start``;
+- :func:`apply_static_curricula`: the env of a curriculum that never switches (``easy_fraction``
+  / ``dr_start`` of 1), which multi-process collectors' workers build.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from robodreamer.training.config import TeacherConfig
+from robodreamer.training.stage import budget_progress
+
+
+def apply_static_curricula(cfg: TeacherConfig, env_cfg) -> None:
+    """Give the training env config ``env_cfg`` the task of the curricula that never switch:
+    ``easy_fraction`` >= 1 trains with easy starts for the whole budget (no reset noise, no
+    end-effector termination), ``dr_start`` >= 1 in the nominal model. 0 is the configured task
+    from the start; a switch inside the budget is the curricula's (single collector only)."""
+    if cfg.dr_start >= 1.0:
+        env_cfg.events.domain_randomization.enabled = False
+    if cfg.easy_fraction >= 1.0:
+        env_cfg.events.reset_noise.enabled = False
+        env_cfg.terminations.end_effector = False
+
+
+class EasyStartCurriculum:
+    """Easy starts for the first ``cfg.easy_fraction`` of the budget, then the configured task.
+
+    While easy, the training env writes the reference state at reset without perturbation and
+    only the anchor height / orientation terms end an episode (docs/experiment_log.md, "2026-12-13, commit 03d1dd5": with the
+    paper's starts an untrained policy falls before it learns anything). Afterwards the env
+    runs ``cfg.reset_noise`` / ``cfg.end_effector_termination`` (the paper's task by default),
+    so the final policy has met the terminations and starts that evaluation applies. Progress
+    is the larger of ``it / iterations`` and ``elapsed / max_minutes``. ``env`` is the
+    training env of this process (None with multi-process collectors: no curriculum).
+    """
+
+    def __init__(self, cfg: TeacherConfig, env):
+        self.cfg, self.easy = cfg, None
+        self.base = getattr(env, "base_env", env)
+
+    def progress(self, it: int, elapsed_s: float) -> float:
+        return budget_progress(self.cfg, it, elapsed_s)
+
+    def update(self, it: int, elapsed_s: float) -> dict[str, float]:
+        """Set the env's task for the coming iteration; returns ``{"curriculum/easy": 0 or 1}``."""
+        if self.base is None or self.cfg.easy_fraction <= 0:
+            return {}
+        easy = self.progress(it, elapsed_s) < self.cfg.easy_fraction
+        if easy != self.easy:
+            env_cfg = self.base.cfg
+            env_cfg.events.reset_noise.enabled = False if easy else self.cfg.reset_noise
+            env_cfg.terminations.end_effector = False if easy else self.cfg.end_effector_termination
+            if self.easy is not None:
+                print(f"[teacher] curriculum: easy starts end at iteration {it}; training on the configured task from now on")
+            self.easy = easy
+        return {"curriculum/easy": float(easy)}
+
+
+class RandomizationCurriculum:
+    """The nominal model for the first ``cfg.dr_start`` of the budget, then start-up domain
+    randomisation (when ``cfg.domain_randomization``): new world parameters for every env at
+    the switch (``G1TrackingEnv.set_domain_randomization``). Progress as in
+    :class:`EasyStartCurriculum`. ``dr_start`` 0 and 1 never switch: the env is built
+    randomised / nominal (:func:`apply_static_curricula`). Measured in docs/training.md ("Which
+    randomisation term holds the teacher back").
+    """
+
+    def __init__(self, cfg: TeacherConfig, env):
+        self.cfg, self.randomized = cfg, None
+        self.base = getattr(env, "base_env", env)
+
+    def update(self, it: int, elapsed_s: float) -> dict[str, float]:
+        """Set the env's worlds for the coming iteration; returns ``{"curriculum/dr": 0 or 1}``."""
+        cfg = self.cfg
+        if self.base is None or not 0 < cfg.dr_start < 1 or not cfg.domain_randomization:
+            return {}
+        on = budget_progress(cfg, it, elapsed_s) >= cfg.dr_start
+        if on != self.randomized:
+            self.base.set_domain_randomization(on)
+            if on and self.randomized is not None:
+                print(f"[teacher] curriculum: domain randomisation starts at iteration {it}")
+            self.randomized = on
+        return {"curriculum/dr": float(on)}
+
+
+class ActionStdCurriculum:
+    """The exploration std set to ``cfg.final_std`` once ``cfg.final_std_start`` of the budget
+    is spent (progress as in :class:`EasyStartCurriculum`), once per run: every entry of the
+    policy's ``log_std`` becomes ``log(final_std)``, and PPO learns it on from there.
+
+    The CPU teacher's learned std stays near its initial 0.5 (0.47 after 530 iterations);
+    setting it to 0.3 at the end of a main-job teacher took its clean evaluation from
+    0.19-0.72 to 0.94-1.00 within 20-40 iterations (docs/experiment_log.md, "2026-12-15, commit 47655a3").
+    ``applied`` is saved in ``latest.pt``, so a resumed run does not set it twice.
+    """
+
+    def __init__(self, cfg: TeacherConfig, policy, applied: bool = False):
+        self.cfg, self.policy, self.applied = cfg, policy, applied
+
+    def update(self, it: int, elapsed_s: float) -> dict[str, float]:
+        """Set the std if the switch point is reached; returns ``{"curriculum/final_std": 0 or 1}``."""
+        cfg = self.cfg
+        if cfg.final_std is None:
+            return {}
+        if not self.applied and budget_progress(cfg, it, elapsed_s) >= cfg.final_std_start:
+            with torch.no_grad():
+                self.policy.log_std.fill_(math.log(cfg.final_std))
+            print(f"[teacher] curriculum: action std set to {cfg.final_std} at iteration {it}")
+            self.applied = True
+        return {"curriculum/final_std": float(self.applied)}
+
+
+class DriftTerminationCurriculum:
+    """The training drift termination (the torso's horizontal distance from the clip's, m)
+    tightened from ``cfg.anchor_xy_termination`` to ``cfg.final_anchor_xy_termination`` once
+    ``cfg.final_anchor_xy_start`` of the budget is spent (progress as in
+    :class:`EasyStartCurriculum`). The loose end lets a young policy live long enough to learn
+    the gait; the tight one then ends the episodes that lag the clip's travel. Stateless: the
+    threshold follows from the progress, so a resumed run sets the same one. ``env`` is the
+    training env of this process (None with multi-process collectors: no curriculum).
+    """
+
+    def __init__(self, cfg: TeacherConfig, env):
+        self.cfg, self.threshold = cfg, "unset"
+        self.base = getattr(env, "base_env", env)
+
+    def update(self, it: int, elapsed_s: float) -> dict[str, float]:
+        """Set the env's drift threshold for the coming iteration; returns
+        ``{"curriculum/drift_m": threshold}`` (0: no drift termination)."""
+        cfg = self.cfg
+        if self.base is None or cfg.final_anchor_xy_termination is None:
+            return {}
+        final = budget_progress(cfg, it, elapsed_s) >= cfg.final_anchor_xy_start
+        threshold = cfg.final_anchor_xy_termination if final else cfg.anchor_xy_termination
+        if threshold != self.threshold:
+            self.base.cfg.terminations.anchor_xy_threshold = threshold
+            if final and self.threshold != "unset":
+                print(f"[teacher] curriculum: drift termination tightened to {threshold} m at iteration {it}")
+            self.threshold = threshold
+        return {"curriculum/drift_m": float(threshold or 0.0)}

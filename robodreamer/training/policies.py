@@ -1,0 +1,86 @@
+"""The two stages' policies: how each is built from its config, what the teacher reads, and how
+either is rebuilt from a checkpoint.
+
+- :func:`make_teacher_policy` / :func:`make_student_policy`: the TemporalPolicy of a
+  ``TeacherConfig`` (440-d clean policy + privileged tokens) / ``StudentConfig`` (154-d policy
+  tokens); :func:`teacher_in_keys`: the window keys the teacher reads.
+- :func:`teacher_from_payload` / :func:`student_from_payload`: the frozen policy and its config
+  from a loaded checkpoint payload; :func:`load_teacher` / :func:`load_student` from a file;
+  :func:`load_policy`: either, by the checkpoint's kind.
+
+Every load goes through ``robodreamer.training.checkpoint`` (``weights_only=True``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from robodreamer import keys
+from robodreamer.training.checkpoint import checkpoint_kind, config_from_dict, load_module_state, load_payload
+from robodreamer.training.config import StudentConfig, TeacherConfig, backbone_kwargs
+
+#: the teacher's token: the 154-d policy observation and the 286-d privileged observation
+TEACHER_OBS_DIM = 154 + 286
+
+
+def make_teacher_policy(cfg: TeacherConfig):
+    from robodreamer.modules import TemporalPolicy
+
+    return TemporalPolicy(TEACHER_OBS_DIM, backbone=cfg.backbone, role="teacher", window=cfg.history,
+                          d_model=cfg.d_model, init_log_std=cfg.init_log_std,
+                          backbone_kwargs=backbone_kwargs(cfg), reference_action=cfg.reference_action)
+
+
+def make_student_policy(cfg: StudentConfig):
+    from robodreamer.modules import TemporalPolicy
+
+    return TemporalPolicy(154, backbone=cfg.backbone, role="student", window=cfg.history, mask_scope=cfg.mask_scope,
+                          d_model=cfg.d_model, backbone_kwargs=backbone_kwargs(cfg))
+
+
+def teacher_in_keys() -> list:
+    return [keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID]
+
+
+def teacher_from_payload(payload: dict, path: str | Path):
+    """The frozen teacher TemporalPolicy and its config from a loaded checkpoint payload."""
+    cfg = config_from_dict(TeacherConfig, payload["config"], path)
+    policy = make_teacher_policy(cfg)
+    load_module_state(policy, payload, "policy", path)
+    policy.eval().requires_grad_(False)
+    return policy, cfg
+
+
+def student_from_payload(payload: dict, path: str | Path):
+    """The student TemporalPolicy (eval mode) and its config from a loaded checkpoint payload."""
+    cfg = config_from_dict(StudentConfig, payload["config"], path)
+    policy = make_student_policy(cfg)
+    load_module_state(policy, payload, "policy", path)
+    policy.eval().requires_grad_(False)
+    return policy, cfg
+
+
+def load_teacher(path: str | Path):
+    """The frozen teacher TemporalPolicy of a ``teacher.pt`` (or ``latest.pt``) checkpoint, and its
+    config; loads with ``weights_only=True``."""
+    return teacher_from_payload(load_payload(path), path)
+
+
+def load_student(path: str | Path):
+    """The student TemporalPolicy of a ``student.pt`` / ``latest.pt`` checkpoint (eval mode) and its
+    config; loads with ``weights_only=True``."""
+    return student_from_payload(load_payload(path), path)
+
+
+def load_policy(path: str | Path):
+    """Any policy checkpoint (``teacher.pt``, ``student.pt``, ``latest.pt``) -> ``(policy, cfg, kind)``.
+
+    ``policy`` is the TemporalPolicy in eval mode with gradients off; ``kind`` is "teacher"
+    (440-d clean privileged tokens) or "student" (154-d policy tokens). Loads with
+    ``weights_only=True`` (``robodreamer.training.checkpoint.safe_load``).
+    """
+    payload = load_payload(path)
+    kind = checkpoint_kind(payload)
+    build = teacher_from_payload if kind == "teacher" else student_from_payload
+    policy, cfg = build(payload, path)
+    return policy, cfg, kind
