@@ -98,28 +98,39 @@ if __name__ == "__main__":
         print("usage: python tests/test_env_reference.py --record   (only for an intended change of the env's values)")
 
 
-def test_profile_timers_are_exclusive_of_nested_sections():
+def test_profile_timers_are_exclusive_of_nested_sections(monkeypatch):
     """The env profile's timers (robodreamer.benchmarks.env_profile) charge a nested call to
-    its own section only: outer = 30 ms of its own + a 20 ms inner call."""
-    import time
+    its own section only: outer = 30 ms of its own + a 20 ms inner call, twice, and a second
+    inner call of 5 ms made outside ``outer``. The timers read ``time.perf_counter`` of their
+    module, here a simulated clock that moves only when the work says so: no wall-clock bound
+    for load to break, and the sections' exclusive times are exact."""
+    import types
 
-    from robodreamer.benchmarks.env_profile import _Timers
+    import robodreamer.benchmarks.env_profile as env_profile
+
+    clock = types.SimpleNamespace(now=100.0)
+    monkeypatch.setattr(env_profile, "time", types.SimpleNamespace(perf_counter=lambda: clock.now))
 
     class Work:
-        def inner(self):
-            time.sleep(0.02)
+        def inner(self, seconds=0.02):
+            clock.now += seconds
 
         def outer(self):
-            time.sleep(0.03)
+            clock.now += 0.01
             self.inner()
+            clock.now += 0.02  # after the nested call: still outer's own time
 
-    w, timers = Work(), _Timers()
+    w, timers = Work(), env_profile._Timers()
     timers.wrap(w, "inner", "inner")
     timers.wrap(w, "outer", "outer")
     w.outer()
+    w.outer()
+    w.inner(0.005)
     ex = timers.exclusive()
-    assert 0.02 <= ex["inner"] < 0.028
-    assert 0.03 <= ex["outer"] < 0.038
+    assert ex == pytest.approx({"inner": 0.045, "outer": 0.06}, abs=1e-9)
+    assert dict(timers.total) == pytest.approx({"inner": 0.045, "outer": 0.1}, abs=1e-9)  # outer's total includes inner
+    timers.clear()
+    assert timers.exclusive() == {}
 
 
 def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):

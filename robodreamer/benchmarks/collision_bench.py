@@ -40,7 +40,6 @@ def measure(collision: str, n: int = 64, steps: int = 100) -> dict:
     key = m.key("knees_bent").id
     mujoco.mj_resetDataKeyframe(m, d, key)
     mujoco.mj_forward(m, d)
-    ncon, nefc = d.ncon, d.nefc
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     s = np.empty(mujoco.mj_stateSize(m, spec))
     mujoco.mj_getState(m, d, s, spec)
@@ -53,6 +52,14 @@ def measure(collision: str, n: int = 64, steps: int = 100) -> dict:
     rate_random = _rate(m, init, rand, nthread)
     rate_stand = _rate(m, init, still, nthread)
 
+    # contacts / constraint rows standing: the keyframe's feet start above the floor, so settle
+    # 0.2 s with PD held at the default pose first
+    mujoco.mj_resetDataKeyframe(m, d, key)
+    d.ctrl[:] = C.DEFAULT_JOINT_POS
+    while d.time < 0.2:
+        mujoco.mj_step(m, d)
+    ncon, nefc = d.ncon, d.nefc
+
     # self-collision: left shoulder roll strongly inwards, elbow bent -> arm into torso
     mujoco.mj_resetDataKeyframe(m, d, key)
     d.qpos[7 + C.JOINT_NAMES.index("left_shoulder_roll_joint")] = -1.2
@@ -64,10 +71,10 @@ def measure(collision: str, n: int = 64, steps: int = 100) -> dict:
         if m.geom_bodyid[c.geom1] != 0 and m.geom_bodyid[c.geom2] != 0
     ]
 
-    # mean contacts / constraint rows over 2 s of random targets (one world, Python loop)
+    # mean contacts / constraint rows over (at most) 2 s of random targets (one world, Python loop)
     mujoco.mj_resetDataKeyframe(m, d, key)
     cons, rows = [], []
-    for t in range(100):
+    for t in range(min(100, steps)):
         d.ctrl[:] = rand[0, 4 * t]
         for _ in range(4):
             mujoco.mj_step(m, d)
