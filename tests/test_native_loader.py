@@ -3,7 +3,9 @@ check, the reason it is unavailable."""
 
 from __future__ import annotations
 
+import contextlib
 import threading
+import time
 import warnings
 
 import pytest
@@ -11,21 +13,47 @@ import pytest
 from robodreamer.utils.native import LazyOps
 
 
-def test_builds_once_even_from_several_threads():
-    calls = []
+def _build_from_threads(lazy: LazyOps, n: int = 8) -> None:
+    """``n`` threads call ``lazy.get()`` at the same moment (a barrier releases them together)."""
+    barrier = threading.Barrier(n)
 
-    def build():
-        calls.append(1)
-        return "ops"
+    def call():
+        barrier.wait()
+        lazy.get()
 
-    lazy = LazyOps(build, "ROBODREAMER_TEST_KERNEL", "test kernel unavailable")
-    threads = [threading.Thread(target=lazy.get) for _ in range(8)]
+    threads = [threading.Thread(target=call) for _ in range(n)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
+
+
+def _slow_counting_build(calls: list):
+    def build():
+        calls.append(1)
+        time.sleep(0.05)  # a build takes time: the other threads arrive while it runs
+        return "ops"
+
+    return build
+
+
+def test_builds_once_even_from_several_threads():
+    calls = []
+    lazy = LazyOps(_slow_counting_build(calls), "ROBODREAMER_TEST_KERNEL", "test kernel unavailable")
+    _build_from_threads(lazy)
     assert lazy.get() == "ops" and lazy.status() == "ok" and lazy.error is None
     assert len(calls) == 1
+
+
+def test_without_its_lock_the_loader_builds_several_times():
+    """The test above can fail: the same threads against a loader whose lock does nothing build
+    more than once."""
+    calls = []
+    lazy = LazyOps(_slow_counting_build(calls), "ROBODREAMER_TEST_KERNEL", "test kernel unavailable")
+    lazy._lock = contextlib.nullcontext()
+    _build_from_threads(lazy)
+    assert lazy.get() == "ops"
+    assert len(calls) > 1
 
 
 def test_a_failed_build_warns_once_and_reports_its_reason():
