@@ -25,7 +25,14 @@ if __name__ == "__main__":
     ap.add_argument("--resume", action="store_true")
     args = ap.parse_args()
     # remote workers cannot switch the env mid-run: randomised, with every termination, from the start
-    cfg = preset("teacher", args.preset, collector="ray", num_workers=args.workers, ray_address=args.address, dr_start=0.0,
-                 easy_fraction=0.0)
+    cfg = preset(
+        "teacher",
+        args.preset,
+        collector="ray",
+        num_workers=args.workers,
+        ray_address=args.address,
+        dr_start=0.0,
+        easy_fraction=0.0,
+    )
     # Edit here, e.g.: cfg.num_envs = 256; cfg.num_threads = 4  (physics threads = CPUs reserved per worker)
     print(train_teacher(cfg, args.run_dir, resume=args.resume))

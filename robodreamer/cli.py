@@ -1,21 +1,21 @@
 """The ``robodreamer`` command: one entry point, one subcommand per job.
 
-    robodreamer main [--run-dir D] [--preset cpu|paper|smoke] [--resume]  # teacher -> students -> evaluation
-    (every --clip / --clips takes a built-in name, a file, a folder, a glob, a motions.json or a comma list)
-    robodreamer train-teacher [--preset cpu|paper|smoke] [--set k=v ...]  # stage I: PPO + consistency
-    robodreamer distill --teacher T.pt [--preset ...] [--no-masking]       # stage II: DAgger under masking
-    robodreamer evaluate CKPT [CKPT ...] [--protocols clean mask ...] [--clips A B] [--out DIR]  # report + plots
-    robodreamer experiment NAME [--scale cpu|paper|smoke] [--clips A B] [--teacher CLIP=PATH]  # a paper table
-    robodreamer rollout [--clip NAME] [--policy pd_replay|zero] ...   # env rollout + tracking metrics
-    robodreamer convert-motion IN OUT [--input-fps F] [--layout L]     # CSV / GMR pkl / npz (file, folder, glob) -> canonical npz
-    robodreamer inspect-motion FILE_OR_BUILTIN_OR_FOLDER                # fps, ranges, motion filter (folder: index table)
-    robodreamer export CKPT [--format onnx|torchscript] [--mode windowed|recurrent] [--out PATH]  # deployable model
-    robodreamer convert-checkpoint OLD NEW --trust                     # an old checkpoint -> the safe format
-    robodreamer play POLICY [--mode plain|chunk:K|refine|recurrent] [--latency-ms L] [--dropout P]  # 50 Hz sim run
-    robodreamer benchmark env [--json PATH]                             # env vs physics ceiling
-    robodreamer benchmark policy [--json PATH] [--quick]                # backbone latency table
-    robodreamer benchmark collector [--workers 2] [--num-envs 64]      # single vs MultiSync / MultiAsync
-    robodreamer benchmark warp [--device cuda] [--widths 1024 4096]     # MuJoCo Warp vs C MuJoCo steps/s
+robodreamer main [--run-dir D] [--preset cpu|paper|smoke] [--resume]  # teacher -> students -> evaluation
+(every --clip / --clips takes a built-in name, a file, a folder, a glob, a motions.json or a comma list)
+robodreamer train-teacher [--preset cpu|paper|smoke] [--set k=v ...]  # stage I: PPO + consistency
+robodreamer distill --teacher T.pt [--preset ...] [--no-masking]       # stage II: DAgger under masking
+robodreamer evaluate CKPT [CKPT ...] [--protocols clean mask ...] [--clips A B] [--out DIR]  # report + plots
+robodreamer experiment NAME [--scale cpu|paper|smoke] [--clips A B] [--teacher CLIP=PATH]  # a paper table
+robodreamer rollout [--clip NAME] [--policy pd_replay|zero] ...   # env rollout + tracking metrics
+robodreamer convert-motion IN OUT [--input-fps F] [--layout L]     # CSV / GMR pkl / npz (file, folder, glob) -> canonical npz
+robodreamer inspect-motion FILE_OR_BUILTIN_OR_FOLDER                # fps, ranges, motion filter (folder: index table)
+robodreamer export CKPT [--format onnx|torchscript] [--mode windowed|recurrent] [--out PATH]  # deployable model
+robodreamer convert-checkpoint OLD NEW --trust                     # an old checkpoint -> the safe format
+robodreamer play POLICY [--mode plain|chunk:K|refine|recurrent] [--latency-ms L] [--dropout P]  # 50 Hz sim run
+robodreamer benchmark env [--json PATH]                             # env vs physics ceiling
+robodreamer benchmark policy [--json PATH] [--quick]                # backbone latency table
+robodreamer benchmark collector [--workers 2] [--num-envs 64]      # single vs MultiSync / MultiAsync
+robodreamer benchmark warp [--device cuda] [--widths 1024 4096]     # MuJoCo Warp vs C MuJoCo steps/s
 """
 
 from __future__ import annotations
@@ -36,7 +36,9 @@ def _cmd_rollout(args: argparse.Namespace) -> int:
     clip = args.clip or DEFAULT_CLIP
     policies = {"pd_replay": PDReplayPolicy, "zero": ZeroPolicy}
     names = list(policies) if args.policy == "all" else [args.policy]
-    print(f"G1 tracking rollout: clip '{clip}', {args.num_envs} envs x 1 episode (<= {args.seconds:g} s), evaluation preset")
+    print(
+        f"G1 tracking rollout: clip '{clip}', {args.num_envs} envs x 1 episode (<= {args.seconds:g} s), evaluation preset"
+    )
     results = {}
     for name in names:
         cfg = G1TrackingConfig.evaluation(num_envs=args.num_envs, seed=args.seed)
@@ -74,15 +76,25 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     entries = load_entries(args.checkpoints, args.names, args.baselines or [])
     clips = args.clips or [entries[0].clip or DEFAULT_CLIP]  # clip specs; the suite expands them
     first = expand_clip_items(clips)[0][1]  # fail fast on a bad spec; the masking-event figure's clip
-    cfg = EvalConfig(clip=first, num_envs=args.episodes, seed=args.seed, episode_s=args.seconds,
-                     mask_prob=args.mask_prob, mask_len=args.mask_len, blackout_len=args.blackout_len,
-                     blackout_prob=args.blackout_prob, starts=args.starts)
+    cfg = EvalConfig(
+        clip=first,
+        num_envs=args.episodes,
+        seed=args.seed,
+        episode_s=args.seconds,
+        mask_prob=args.mask_prob,
+        mask_len=args.mask_len,
+        blackout_len=args.blackout_len,
+        blackout_prob=args.blackout_prob,
+        starts=args.starts,
+    )
     if args.set:
         from robodreamer.training.config import apply_overrides
 
         apply_overrides(cfg, args.set)  # e.g. sim2sim.kp_scale=0.8: a variant of the perturbed simulator
-    print(f"evaluate: {len(entries)} policies x {len(protocols)} protocols x {len(expand_clip_items(clips))} clips, "
-          f"{cfg.num_envs} episodes each (<= {cfg.episode_s:g} s)")
+    print(
+        f"evaluate: {len(entries)} policies x {len(protocols)} protocols x {len(expand_clip_items(clips))} clips, "
+        f"{cfg.num_envs} episodes each (<= {cfg.episode_s:g} s)"
+    )
     suite = run_suite(entries, protocols, clips, cfg)
     if not args.no_event:
         suite["event"] = masking_event_traces(entries, first, cfg, start=args.event_start, length=args.event_len)
@@ -110,17 +122,28 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     for spec in clips:  # fail fast on a bad clip spec (each item trains one policy)
         _check_clip_spec(spec)
     out = args.out or f"runs/experiments/{args.name}"
-    run_experiment(args.name, out, clips, scale=args.scale, teachers=teachers, variants=args.variants,
-                   set_student=args.set_student or [], set_teacher=args.set_teacher or [], episodes=args.episodes,
-                   train_only=args.train_only)
+    run_experiment(
+        args.name,
+        out,
+        clips,
+        scale=args.scale,
+        teachers=teachers,
+        variants=args.variants,
+        set_student=args.set_student or [],
+        set_teacher=args.set_teacher or [],
+        episodes=args.episodes,
+        train_only=args.train_only,
+    )
     return 0
 
 
 #: the training presets of robodreamer.training.config.PRESETS (kept literal: the CLI's help must
 #: not import torch; tests/test_cli.py holds the two equal)
 PRESET_NAMES = ("cpu", "cpu-real", "cpu-multi", "paper", "smoke")
-CLIP_HELP = ("built-in clip name, motion file, folder, glob (quoted), motions.json index or comma list of these; "
-             "several clips train one policy (default: the built-in default clip)")
+CLIP_HELP = (
+    "built-in clip name, motion file, folder, glob (quoted), motions.json index or comma list of these; "
+    "several clips train one policy (default: the built-in default clip)"
+)
 
 
 def _check_clip_spec(spec: str | None) -> None:
@@ -148,7 +171,9 @@ def resolve_preset(preset_name: str | None, clip: str | None) -> str:
 def _picked_preset(args: argparse.Namespace) -> str:
     name = resolve_preset(args.preset, getattr(args, "clip", None))
     if args.preset is None:
-        print(f"preset: {name} ({'motion files' if name == 'cpu-real' else 'built-in clips'}; --preset chooses another)")
+        print(
+            f"preset: {name} ({'motion files' if name == 'cpu-real' else 'built-in clips'}; --preset chooses another)"
+        )
     return name
 
 
@@ -209,8 +234,10 @@ def _cmd_convert_checkpoint(args: argparse.Namespace) -> int:
     from robodreamer.training.checkpoint import convert_checkpoint
 
     if not args.trust:
-        raise ValueError(f"converting loads {args.old} with weights_only=False, which runs any code it holds; "
-                         "pass --trust if you trust its author")
+        raise ValueError(
+            f"converting loads {args.old} with weights_only=False, which runs any code it holds; "
+            "pass --trust if you trust its author"
+        )
     print(f"wrote {convert_checkpoint(args.old, args.new)} (loads with weights_only=True)")
     return 0
 
@@ -219,18 +246,36 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
     if args.what == "env":
         from robodreamer.benchmarks.env_bench import run
 
-        run(num_envs=args.num_envs, steps=args.steps, repeats=args.repeats, motion=args.clip, json_path=args.json,
-            scaling=tuple(args.scaling), collection_batches=args.collection_batches)
+        run(
+            num_envs=args.num_envs,
+            steps=args.steps,
+            repeats=args.repeats,
+            motion=args.clip,
+            json_path=args.json,
+            scaling=tuple(args.scaling),
+            collection_batches=args.collection_batches,
+        )
     elif args.what == "collector":
         from robodreamer.benchmarks.collector_bench import run
 
-        run(num_envs=args.num_envs, steps=args.batch_steps, workers=args.workers, repeats=args.repeats, clip=args.clip,
-            json_path=args.json)
+        run(
+            num_envs=args.num_envs,
+            steps=args.batch_steps,
+            workers=args.workers,
+            repeats=args.repeats,
+            clip=args.clip,
+            json_path=args.json,
+        )
     elif args.what == "warp":
         from robodreamer.benchmarks.warp_bench import run
 
-        run(widths=tuple(args.widths), device=args.device, steps=args.batch_steps, cpu_widths=tuple(args.cpu_widths),
-            json_path=args.json)
+        run(
+            widths=tuple(args.widths),
+            device=args.device,
+            steps=args.batch_steps,
+            cpu_widths=tuple(args.cpu_widths),
+            json_path=args.json,
+        )
     else:
         from robodreamer.benchmarks.policy_bench import run
 
@@ -239,24 +284,34 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="robodreamer", description="RoboDreamer: robust humanoid motion tracking (TorchRL + MuJoCo).")
+    parser = argparse.ArgumentParser(
+        prog="robodreamer", description="RoboDreamer: robust humanoid motion tracking (TorchRL + MuJoCo)."
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    presets = ("default: cpu for built-in clips, cpu-real for motion files; cpu (learns on a 2-core CPU), cpu-real (real retargeted human motion: walking, jogging; a "
-               "one-hour main job), cpu-multi (one policy for all built-in clips, a 2-hour main job), "
-               "paper (4096 envs, paper hyper-parameters), smoke (seconds, for tests)")
+    presets = (
+        "default: cpu for built-in clips, cpu-real for motion files; cpu (learns on a 2-core CPU), cpu-real "
+        "(real retargeted human motion: walking, jogging; a "
+        "one-hour main job), cpu-multi (one policy for all built-in clips, a 2-hour main job), "
+        "paper (4096 envs, paper hyper-parameters), smoke (seconds, for tests)"
+    )
     p = sub.add_parser("main", help="the whole pipeline on a built-in clip: teacher, students, evaluation, report")
     p.add_argument("--run-dir", default="runs/main")
     p.add_argument("--preset", default=None, choices=list(PRESET_NAMES), help=presets)
     p.add_argument("--clip", default=None, help=CLIP_HELP)
     p.add_argument("--resume", action="store_true", help="skip finished phases, continue an interrupted one")
-    p.add_argument("--seed", type=int, default=None, help="seed of the teacher and both students (default: the preset's, 0)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="seed of the teacher and both students (default: the preset's, 0)"
+    )
     p.add_argument("--set-teacher", nargs="*", metavar="KEY=VALUE", help="teacher config overrides, e.g. ppo.lr=3e-4")
     p.add_argument("--set-student", nargs="*", metavar="KEY=VALUE", help="student config overrides, e.g. mask_prob=0.3")
     p.set_defaults(func=_cmd_main)
 
     for name, kind, fn in (("train-teacher", "teacher", _cmd_train_teacher), ("distill", "student", _cmd_distill)):
-        p = sub.add_parser(name, help=f"stage {'I: PPO + consistency teacher' if kind == 'teacher' else 'II: DAgger student under masking'}")
+        p = sub.add_parser(
+            name,
+            help=f"stage {'I: PPO + consistency teacher' if kind == 'teacher' else 'II: DAgger student under masking'}",
+        )
         p.add_argument("--preset", default=None, choices=list(PRESET_NAMES), help=presets)
         p.add_argument("--run-dir", default=f"runs/{kind}")
         p.add_argument("--backbone", default=None, choices=["mamba", "mlp", "transformer", "gru", "lstm"])
@@ -270,19 +325,38 @@ def build_parser() -> argparse.ArgumentParser:
 
     from robodreamer.evaluation.suite import DEFAULT_PROTOCOLS
 
-    p = sub.add_parser("evaluate", help="evaluate checkpoints under sensing/simulator protocols: JSON + markdown + plots")
+    p = sub.add_parser(
+        "evaluate", help="evaluate checkpoints under sensing/simulator protocols: JSON + markdown + plots"
+    )
     p.add_argument("checkpoints", nargs="*", help="teacher.pt / student.pt / latest.pt files")
     p.add_argument("--names", nargs="*", default=None, help="display names, one per checkpoint (default: run folder)")
-    p.add_argument("--baselines", nargs="*", default=None, choices=["pd_replay", "zero", "windowed_pd_replay"],
-                   help="hand-built policies to add")
-    p.add_argument("--protocols", nargs="+", default=list(DEFAULT_PROTOCOLS),
-                   help="clean | mask[:C[:M]] | blackout[:M[@S,..]] | chunk:K | refine | sim2sim | push")
-    p.add_argument("--starts", default="exact", choices=["exact", "field"],
-                   help="episode starts: exact (the clip's first frame as it is) or field (mjlab's evaluation: the reset "
-                        "pose, velocity and joint perturbation on)")
-    p.add_argument("--clips", nargs="*", default=None,
-                   help="clip specs (built-in names, files, folders, globs, motions.json, comma lists); every clip "
-                        "is reported on its own and pooled (default: the training clip spec)")
+    p.add_argument(
+        "--baselines",
+        nargs="*",
+        default=None,
+        choices=["pd_replay", "zero", "windowed_pd_replay"],
+        help="hand-built policies to add",
+    )
+    p.add_argument(
+        "--protocols",
+        nargs="+",
+        default=list(DEFAULT_PROTOCOLS),
+        help="clean | mask[:C[:M]] | blackout[:M[@S,..]] | chunk:K | refine | sim2sim | push",
+    )
+    p.add_argument(
+        "--starts",
+        default="exact",
+        choices=["exact", "field"],
+        help="episode starts: exact (the clip's first frame as it is) or field (mjlab's evaluation: the reset "
+        "pose, velocity and joint perturbation on)",
+    )
+    p.add_argument(
+        "--clips",
+        nargs="*",
+        default=None,
+        help="clip specs (built-in names, files, folders, globs, motions.json, comma lists); every clip "
+        "is reported on its own and pooled (default: the training clip spec)",
+    )
     p.add_argument("--episodes", type=int, default=32, help="episodes per policy, protocol and clip")
     p.add_argument("--seconds", type=float, default=10.0, help="episode length (s)")
     p.add_argument("--seed", type=int, default=1234)
@@ -290,9 +364,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mask-len", type=int, default=5, help="mask protocol: m_max")
     p.add_argument("--blackout-len", type=int, default=10, help="blackout protocol: m (control steps)")
     p.add_argument("--blackout-prob", type=float, default=0.02, help="blackout protocol: start probability per step")
-    p.add_argument("--set", nargs="*", default=None, metavar="KEY=VALUE",
-                   help="EvalConfig overrides, e.g. sim2sim.kp_scale=0.8 sim2sim.delay_substeps=(2,4) "
-                        "sim2sim.integrator=implicitfast observation_noise=False (docs/evaluation.md)")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        default=None,
+        metavar="KEY=VALUE",
+        help="EvalConfig overrides, e.g. sim2sim.kp_scale=0.8 sim2sim.delay_substeps=(2,4) "
+        "sim2sim.integrator=implicitfast observation_noise=False (docs/evaluation.md)",
+    )
     p.add_argument("--event-start", type=int, default=50, help="masking-event figure: blackout start step")
     p.add_argument("--event-len", type=int, default=10, help="masking-event figure: blackout length (steps)")
     p.add_argument("--no-event", action="store_true", help="skip the masking-event figure")
@@ -304,13 +383,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     from robodreamer.training.experiments import EXPERIMENTS
 
-    p = sub.add_parser("experiment", help="train + evaluate one of the paper's comparisons, write its table (recipes/README.md)")
+    p = sub.add_parser(
+        "experiment", help="train + evaluate one of the paper's comparisons, write its table (recipes/README.md)"
+    )
     p.add_argument("name", choices=sorted(EXPERIMENTS))
-    p.add_argument("--scale", default="cpu", choices=["cpu", "paper", "smoke"],
-                   help="cpu: shared teacher per clip, 40-iteration students; paper: the paper's budgets")
-    p.add_argument("--clips", nargs="*", default=None,
-                   help="one training unit per item, each a clip spec (a folder / glob / comma list / motions.json "
-                        "trains one policy on all its clips); default: arm_wave squat")
+    p.add_argument(
+        "--scale",
+        default="cpu",
+        choices=["cpu", "paper", "smoke"],
+        help="cpu: shared teacher per clip, 40-iteration students; paper: the paper's budgets",
+    )
+    p.add_argument(
+        "--clips",
+        nargs="*",
+        default=None,
+        help="one training unit per item, each a clip spec (a folder / glob / comma list / motions.json "
+        "trains one policy on all its clips); default: arm_wave squat",
+    )
     p.add_argument("--teacher", nargs="*", metavar="CLIP=PATH", help="reuse a trained teacher for a clip")
     p.add_argument("--variants", nargs="*", default=None, help="only these rows")
     p.add_argument("--episodes", type=int, default=None, help="evaluation episodes per variant, protocol and clip")
@@ -321,7 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_experiment)
 
     p = sub.add_parser("rollout", help="roll a reference policy on a built-in clip and print tracking metrics")
-    p.add_argument("--clip", default=None, help="built-in clip name or motion file (default: the built-in default clip)")
+    p.add_argument(
+        "--clip", default=None, help="built-in clip name or motion file (default: the built-in default clip)"
+    )
     p.add_argument("--policy", default="all", choices=["all", "pd_replay", "zero"])
     p.add_argument("--num-envs", type=int, default=16)
     p.add_argument("--seconds", type=float, default=10.0, help="episode length (s)")
@@ -339,17 +430,21 @@ def build_parser() -> argparse.ArgumentParser:
     # Each subpackage registers its own subcommands (motion: convert/inspect-motion, deploy:
     # export/play) so that `python -m robodreamer.motion` can reuse them; the two add_commands
     # share argparse's shape, not logic: their arguments and handlers differ.
-    from robodreamer.motion.cli import add_commands as add_motion_commands
     from robodreamer.deploy.cli import add_commands as add_deploy_commands
+    from robodreamer.motion.cli import add_commands as add_motion_commands
 
     add_motion_commands(sub)
     add_deploy_commands(sub)
 
-    p = sub.add_parser("results", help="results files of main-job runs (docs/results/*.json) and the README tables rendered from them")
+    p = sub.add_parser(
+        "results", help="results files of main-job runs (docs/results/*.json) and the README tables rendered from them"
+    )
     rsub = p.add_subparsers(dest="results_command", required=True)
     q = rsub.add_parser("add", help="write a results file from a run's summary.json")
     q.add_argument("summary", metavar="SUMMARY", help="a main job's summary.json")
-    q.add_argument("--name", required=True, help="the results file's name (docs/results/NAME.json) and its README block")
+    q.add_argument(
+        "--name", required=True, help="the results file's name (docs/results/NAME.json) and its README block"
+    )
     q.add_argument("--commit", required=True, help="the commit the run was made at")
     q.add_argument("--date", required=True, help="the run's date, YYYY-MM-DD")
     q.add_argument("--machine", default="2-core CPU", help="the machine, in words")
@@ -367,15 +462,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the records here")
     p.add_argument("--num-envs", type=int, default=64, help="env: number of worlds")
     p.add_argument("--steps", type=int, default=200, help="env: control steps per repeat")
-    p.add_argument("--repeats", type=int, default=3, help="env: paired rounds of env, ceiling and both collections (medians of the per-round ratios reported)")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="env: paired rounds of env, ceiling and both collections (medians of the per-round ratios reported)",
+    )
     p.add_argument("--clip", default=None, help="env: motion clip")
-    p.add_argument("--scaling", type=int, nargs="*", default=[16, 64, 256, 1024], help="env: widths of the per-N table (none: skip)")
-    p.add_argument("--collection-batches", type=int, default=8, help="env: timed batches of each training collection (0: skip)")
+    p.add_argument(
+        "--scaling",
+        type=int,
+        nargs="*",
+        default=[16, 64, 256, 1024],
+        help="env: widths of the per-N table (none: skip)",
+    )
+    p.add_argument(
+        "--collection-batches", type=int, default=8, help="env: timed batches of each training collection (0: skip)"
+    )
     p.add_argument("--quick", action="store_true", help="policy: small batches (smoke test)")
     p.add_argument("--workers", type=int, default=2, help="collector: worker processes (num-envs in all)")
-    p.add_argument("--batch-steps", type=int, default=24, help="collector: steps per env per batch; warp: control steps timed")
+    p.add_argument(
+        "--batch-steps", type=int, default=24, help="collector: steps per env per batch; warp: control steps timed"
+    )
     p.add_argument("--widths", type=int, nargs="+", default=[1024, 2048, 4096], help="warp: numbers of worlds")
-    p.add_argument("--cpu-widths", type=int, nargs="+", default=[64, 256, 1024, 4096], help="warp: C-backend widths (best kept)")
+    p.add_argument(
+        "--cpu-widths", type=int, nargs="+", default=[64, 256, 1024, 4096], help="warp: C-backend widths (best kept)"
+    )
     p.add_argument("--device", default="cuda", help="warp: Warp device (cpu for a small smoke run)")
     p.set_defaults(func=_cmd_benchmark)
     return parser
@@ -385,7 +497,9 @@ def _cmd_results_add(args: argparse.Namespace) -> int:
     from robodreamer.evaluation.results_tables import results_from_summary
 
     summary = json.loads(Path(args.summary).read_text())
-    res = results_from_summary(summary, commit=args.commit, date=args.date, machine=args.machine, command=args.run_command)
+    res = results_from_summary(
+        summary, commit=args.commit, date=args.date, machine=args.machine, command=args.run_command
+    )
     out = Path(args.results_dir) / f"{args.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")

@@ -9,8 +9,12 @@ POLICY_OBS = "policy"  # (N, 154) actor observation, no state estimation (docs/t
 PRIVILEGED_OBS = "privileged"  # (N, 286) critic / teacher observation, never noisy
 TEACHER_OBS = "teacher_obs"  # (N, 440) clean policy obs ++ privileged obs: one teacher token
 REWARD = "reward"  # (N, 1) sum of weighted terms, scaled by dt
-REWARD_TERMS = "reward_terms"  # (N, 9) unweighted reward terms, columns envs.REWARD_TERM_NAMES (envs.reward_term_columns names them)
-METRICS = "metrics"  # (N, 12) per-step tracking errors (SI units) and flags, columns envs.ENV_METRICS (envs.metric_columns)
+REWARD_TERMS = (
+    "reward_terms"  # (N, 9) unweighted reward terms, columns envs.REWARD_TERM_NAMES (named by reward_term_columns)
+)
+METRICS = (
+    "metrics"  # (N, 12) per-step tracking errors (SI units) and flags, columns envs.ENV_METRICS (envs.metric_columns)
+)
 DONE, TERMINATED, TRUNCATED = "done", "terminated", "truncated"  # (N, 1) bool
 ACTION = "action"  # (N, 29) raw policy action (before scale / offset)
 

@@ -57,7 +57,7 @@ def test_causality(name):
         y = b(x * v[..., None], v)
         for j in (0, 4, 10):
             x2 = x.clone()
-            x2[:, j + 1:] += torch.randn_like(x2[:, j + 1:])
+            x2[:, j + 1 :] += torch.randn_like(x2[:, j + 1 :])
             y2 = b(x2 * v[..., None], v)
             assert torch.allclose(y2[:, : j + 1], y[:, : j + 1], atol=1e-5), (name, j)
             assert not torch.allclose(y2[:, j + 1], y[:, j + 1], atol=1e-4)

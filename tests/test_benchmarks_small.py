@@ -37,9 +37,18 @@ def one_thread():
 # --------------------------------------------------------------------------------------
 # collision_bench
 # --------------------------------------------------------------------------------------
-COLLISION_KEYS = {"collision", "ngeom_colliding", "ncon_standing", "nefc_standing", "steps_per_s_random",
-                  "ncon_random_mean", "nefc_random_mean", "steps_per_s_standing", "self_contacts_arm_in_torso",
-                  "upright_s_default_targets"}
+COLLISION_KEYS = {
+    "collision",
+    "ngeom_colliding",
+    "ncon_standing",
+    "nefc_standing",
+    "steps_per_s_random",
+    "ncon_random_mean",
+    "nefc_random_mean",
+    "steps_per_s_standing",
+    "self_contacts_arm_in_torso",
+    "upright_s_default_targets",
+}
 
 
 def test_collision_bench_measures_both_collision_sets():
@@ -105,8 +114,16 @@ def test_motion_bench_convert_record(tmp_path, capsys):
     clips, minutes = 2, 0.05
     rec = run_convert(clips=clips, minutes=minutes, workers=(1, 2), json_path=str(path))
     assert json.loads(path.read_text()) == json.loads(json.dumps(rec))  # the record written is the one returned
-    assert {"clips", "minutes_per_clip", "frames_per_clip_30fps", "cpu_count", "loadavg_before", "loadavg_after",
-            "runs", "one_clip_s"} <= set(rec)
+    assert {
+        "clips",
+        "minutes_per_clip",
+        "frames_per_clip_30fps",
+        "cpu_count",
+        "loadavg_before",
+        "loadavg_after",
+        "runs",
+        "one_clip_s",
+    } <= set(rec)
     assert rec["clips"] == clips and rec["frames_per_clip_30fps"] == 90  # 0.05 min at 30 fps
     one = rec["one_clip_s"]
     assert all(positive(one[k]) for k in ("read_resample_fk", "filter", "write"))
@@ -138,7 +155,10 @@ def test_motion_bench_library_record(tmp_path):
         assert r["bytes_per_frame"] == pytest.approx(r["tensor_mb"] * 2**20 / r["frames"], rel=1e-12)
         assert 0 < r["rss_before_mb"] <= r["rss_peak_mb"] and r["rss_after_mb"] <= r["rss_peak_mb"]
     # the same dataset whichever way it is named
-    assert (rec["index"]["frames"], rec["index"]["bytes_per_frame"]) == (rec["folder"]["frames"], rec["folder"]["bytes_per_frame"])
+    assert (rec["index"]["frames"], rec["index"]["bytes_per_frame"]) == (
+        rec["folder"]["frames"],
+        rec["folder"]["bytes_per_frame"],
+    )
     # about 10 s of motion per built-in clip at the slowest warp: 50 Hz frames match the hours within a frame per clip
     assert abs(rec["index"]["frames"] - rec["motion_hours"] * 3600 * 50) <= 2 * rec["files"]
 
@@ -150,11 +170,29 @@ def test_collector_bench_run_records_rates_and_ratios(tmp_path, capsys, one_thre
     from robodreamer.benchmarks.collector_bench import run
 
     num_envs, steps, repeats = 4, 4, 2
-    rec = run(num_envs=num_envs, steps=steps, batches=1, warmup=0, workers=2, repeats=repeats,
-              json_path=str(tmp_path / "collector.json"), modes=("single", "single-1t"))
+    rec = run(
+        num_envs=num_envs,
+        steps=steps,
+        batches=1,
+        warmup=0,
+        workers=2,
+        repeats=repeats,
+        json_path=str(tmp_path / "collector.json"),
+        modes=("single", "single-1t"),
+    )
     assert json.loads((tmp_path / "collector.json").read_text()) == json.loads(json.dumps(rec))
-    assert {"num_envs", "steps", "batches", "warmup", "workers", "repeats", "clip", "single_baseline_steps_per_s",
-            "single_drift", "records"} <= set(rec)
+    assert {
+        "num_envs",
+        "steps",
+        "batches",
+        "warmup",
+        "workers",
+        "repeats",
+        "clip",
+        "single_baseline_steps_per_s",
+        "single_drift",
+        "records",
+    } <= set(rec)
     records = rec["records"]
     assert [r["mode"] for r in records] == ["single", "single-1t", "single"]  # single first and last
     for r in records:
@@ -167,14 +205,16 @@ def test_collector_bench_run_records_rates_and_ratios(tmp_path, capsys, one_thre
     assert rec["single_baseline_steps_per_s"] == pytest.approx((first + last) / 2, rel=1e-12)
     assert rec["single_drift"] == pytest.approx(last / first - 1.0, rel=1e-12) and math.isfinite(rec["single_drift"])
     for r in records:
-        assert r["ratio_vs_single"] == pytest.approx(r["env_steps_per_s"] / rec["single_baseline_steps_per_s"], rel=1e-12)
+        assert r["ratio_vs_single"] == pytest.approx(
+            r["env_steps_per_s"] / rec["single_baseline_steps_per_s"], rel=1e-12
+        )
     # the two single runs average to the baseline: their ratios sum to 2
     assert records[0]["ratio_vs_single"] + records[-1]["ratio_vs_single"] == pytest.approx(2.0, rel=1e-12)
     out = capsys.readouterr().out
     table = [line.split() for line in out.splitlines() if re.match(r"  single(-1t)? +1 ", line)]
     assert [row[0] for row in table] == ["single", "single-1t", "single"]
     # after the batch shape "[4, 4]": start-up s, env-steps/s, x single
-    cells = [row[next(i for i, t in enumerate(row) if t.endswith("]")) + 1:][:3] for row in table]
+    cells = [row[next(i for i, t in enumerate(row) if t.endswith("]")) + 1 :][:3] for row in table]
     assert [float(c[2]) for c in cells] == pytest.approx([r["ratio_vs_single"] for r in records], abs=0.006)
     assert [float(c[1]) for c in cells] == pytest.approx([r["env_steps_per_s"] for r in records], abs=0.51)
     assert "single baseline = mean of the first and last single runs; drift between them" in out

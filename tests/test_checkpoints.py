@@ -37,7 +37,9 @@ class _CreatesAFile:
 
 def _malicious(path: Path, target: Path, kind: str = "teacher") -> Path:
     cfg = dataclasses.asdict(preset(kind, "smoke"))
-    torch.save({"modules": {"policy": {}}, "config": cfg, "step": 1, "extra": {"kind": kind, "x": _CreatesAFile(target)}}, path)
+    torch.save(
+        {"modules": {"policy": {}}, "config": cfg, "step": 1, "extra": {"kind": kind, "x": _CreatesAFile(target)}}, path
+    )
     return path
 
 
@@ -62,7 +64,9 @@ def test_a_malicious_checkpoint_is_refused_by_every_loader(tmp_path):
     target = tmp_path / "pwned"
     evil = _malicious(tmp_path / "evil.pt", target)
     for load in (load_policy, load_teacher, load_student, load_checkpoint, load_backend):
-        with pytest.raises(UnsafeCheckpointError, match=r"refused to load .*evil\.pt: it needs the global builtins\.exec"):
+        with pytest.raises(
+            UnsafeCheckpointError, match=r"refused to load .*evil\.pt: it needs the global builtins\.exec"
+        ):
             load(evil)
     assert not target.exists()
 
@@ -81,15 +85,45 @@ def test_every_cli_command_refuses_a_malicious_checkpoint_in_one_line(tmp_path, 
     smoke = ["--preset", "smoke", "--set", "wandb='disabled'"]
     commands = [
         ["evaluate", str(evil), "--episodes", "1", "--seconds", "0.2", "--no-plots", "--out", str(tmp_path / "ev")],
-        ["evaluate", str(student_evil), "--episodes", "1", "--seconds", "0.2", "--no-plots", "--out", str(tmp_path / "ev")],
+        [
+            "evaluate",
+            str(student_evil),
+            "--episodes",
+            "1",
+            "--seconds",
+            "0.2",
+            "--no-plots",
+            "--out",
+            str(tmp_path / "ev"),
+        ],
         ["export", str(evil), "--out", str(tmp_path / "x.onnx")],
         ["play", str(evil), "--seconds", "0.2", "--no-realtime"],
         ["distill", "--teacher", str(evil), "--run-dir", str(tmp_path / "d"), *smoke],
         ["train-teacher", "--run-dir", str(tmp_path / "t"), "--resume", *smoke],
         ["distill", "--teacher", str(evil), "--run-dir", str(tmp_path / "s"), "--resume", *smoke],
-        ["main", "--run-dir", str(tmp_path / "m"), "--preset", "smoke", "--resume", "--set-teacher", "wandb='disabled'"],
-        ["experiment", "masking", "--scale", "smoke", "--clips", "stand", "--teacher", f"stand={evil}", "--train-only",
-         "--out", str(tmp_path / "e")],
+        [
+            "main",
+            "--run-dir",
+            str(tmp_path / "m"),
+            "--preset",
+            "smoke",
+            "--resume",
+            "--set-teacher",
+            "wandb='disabled'",
+        ],
+        [
+            "experiment",
+            "masking",
+            "--scale",
+            "smoke",
+            "--clips",
+            "stand",
+            "--teacher",
+            f"stand={evil}",
+            "--train-only",
+            "--out",
+            str(tmp_path / "e"),
+        ],
     ]
     for argv in commands:
         assert main(argv) == 2, argv
@@ -104,9 +138,17 @@ def test_old_checkpoints_convert_only_with_trust(tmp_path, capsys):
     old = tmp_path / "old.pt"
     cfg = dataclasses.asdict(preset("student", "smoke"))
     # the format written before the safe one: numpy's RNG state as its tuple with an ndarray
-    torch.save({"modules": {"policy": net.state_dict()}, "optimizer": None, "config": cfg, "step": 3,
-                "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
-                "extra": {"env_steps": np.int64(96), "kind": "student"}}, old)
+    torch.save(
+        {
+            "modules": {"policy": net.state_dict()},
+            "optimizer": None,
+            "config": cfg,
+            "step": 3,
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+            "extra": {"env_steps": np.int64(96), "kind": "student"},
+        },
+        old,
+    )
     with pytest.raises(UnsafeCheckpointError, match="numpy"):
         load_checkpoint(old)
     with pytest.raises(ValueError, match="to a new path"):
@@ -126,10 +168,14 @@ def test_old_checkpoints_convert_only_with_trust(tmp_path, capsys):
 
 def test_checkpoint_rng_streams_are_tensors_and_continue(tmp_path):
     net = torch.nn.Linear(3, 2)
-    path = save_checkpoint(tmp_path / "c.pt", modules={"net": net}, optimizer=None, config=preset("teacher", "smoke"), step=2)
+    path = save_checkpoint(
+        tmp_path / "c.pt", modules={"net": net}, optimizer=None, config=preset("teacher", "smoke"), step=2
+    )
     expected = (torch.rand(3), np.random.rand(3), random.random(), np.random.randn())
     payload = torch.load(path, weights_only=True)
-    assert isinstance(payload["rng"]["numpy"]["keys"], torch.Tensor) and isinstance(payload["rng"]["python"]["state"], torch.Tensor)
+    assert isinstance(payload["rng"]["numpy"]["keys"], torch.Tensor) and isinstance(
+        payload["rng"]["python"]["state"], torch.Tensor
+    )
     torch.rand(7), np.random.rand(7), random.random()
     load_checkpoint(path)
     got = (torch.rand(3), np.random.rand(3), random.random(), np.random.randn())
@@ -138,8 +184,13 @@ def test_checkpoint_rng_streams_are_tensors_and_continue(tmp_path):
 
 
 def test_truncated_or_foreign_files_give_one_line_errors(tmp_path):
-    good = save_checkpoint(tmp_path / "c.pt", modules={"net": torch.nn.Linear(3, 2)}, optimizer=None,
-                           config=preset("teacher", "smoke"), step=1)
+    good = save_checkpoint(
+        tmp_path / "c.pt",
+        modules={"net": torch.nn.Linear(3, 2)},
+        optimizer=None,
+        config=preset("teacher", "smoke"),
+        step=1,
+    )
     torn = tmp_path / "torn.pt"
     torn.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(ValueError, match="not a readable checkpoint"):
@@ -149,8 +200,10 @@ def test_truncated_or_foreign_files_give_one_line_errors(tmp_path):
         load_policy(tmp_path / "list.pt")
     # a safe file whose weights do not fit its config
     cfg = dataclasses.asdict(preset("teacher", "smoke", d_model=16))
-    torch.save({"modules": {"policy": {"action_head.bias": torch.zeros(3)}}, "config": cfg, "extra": {"kind": "teacher"}},
-               tmp_path / "misfit.pt")
+    torch.save(
+        {"modules": {"policy": {"action_head.bias": torch.zeros(3)}}, "config": cfg, "extra": {"kind": "teacher"}},
+        tmp_path / "misfit.pt",
+    )
     with pytest.raises(ValueError, match=r"module 'policy' does not fit its config"):
         load_policy(tmp_path / "misfit.pt")
     with pytest.raises(ValueError, match="has no module 'net'"):
@@ -191,8 +244,12 @@ def test_every_checkpoint_kind_we_write_loads_with_weights_only(tmp_path):
     scfg = preset("student", "smoke", iterations=1, d_model=16, wandb="disabled")
     distill_student(scfg, tmp_path / "t" / "teacher.pt", tmp_path / "s")
     frames = tcfg.num_envs * tcfg.steps_per_env
-    for path, kind, cfg in (("t/teacher.pt", "teacher", tcfg), ("t/latest.pt", "teacher", tcfg),
-                            ("s/student.pt", "student", scfg), ("s/latest.pt", "student", scfg)):
+    for path, kind, cfg in (
+        ("t/teacher.pt", "teacher", tcfg),
+        ("t/latest.pt", "teacher", tcfg),
+        ("s/student.pt", "student", scfg),
+        ("s/latest.pt", "student", scfg),
+    ):
         payload = torch.load(tmp_path / path, weights_only=True)
         assert payload["step"] == 1 and payload["extra"]["env_steps"] == frames, path
         assert payload["config"] == dataclasses.asdict(cfg), path
@@ -236,11 +293,23 @@ def test_a_killed_teacher_run_resumes_cleanly(tmp_path):
 
     run = tmp_path / "run"
     its, every = 6, 2
-    args = ["train-teacher", "--run-dir", str(run), "--preset", "smoke",
-            "--set", f"iterations={its}", f"save_every={every}", "d_model=16", "wandb='disabled'"]
+    args = [
+        "train-teacher",
+        "--run-dir",
+        str(run),
+        "--preset",
+        "smoke",
+        "--set",
+        f"iterations={its}",
+        f"save_every={every}",
+        "d_model=16",
+        "wandb='disabled'",
+    ]
     frames = 4 * 8  # smoke: num_envs x steps_per_env
     # 1. killed during the checkpoint write of iteration 4: latest.pt stays the complete one of iteration 2
-    proc = subprocess.run([sys.executable, "-c", _TORN_SAVE, "4", *args], env=_env(), capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", _TORN_SAVE, "4", *args], env=_env(), capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     assert (run / "latest.pt.tmp").is_file() and _latest(run)["step"] == 2
     saved = _latest(run)
@@ -254,8 +323,13 @@ def test_a_killed_teacher_run_resumes_cleanly(tmp_path):
     kill_seed = int(os.environ.get("ROBODREAMER_KILL_SEED", "0"))
     kill_after = random.Random(kill_seed).randint(3, its - 1)
     print(f"SIGKILL after iteration {kill_after} (ROBODREAMER_KILL_SEED={kill_seed})")
-    proc = subprocess.Popen([sys.executable, "-c", "from robodreamer.cli import main; main()", *args, "--resume"],
-                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "from robodreamer.cli import main; main()", *args, "--resume"],
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     out = []
     for line in proc.stdout:
         out.append(line)
@@ -269,8 +343,13 @@ def test_a_killed_teacher_run_resumes_cleanly(tmp_path):
     step = _latest(run)["step"]
     assert step in (2, 4) and kill_after - step < every + 1, (kill_after, step)  # lose at most save_every iterations
     # 3. resumed to the end
-    proc = subprocess.run([sys.executable, "-c", "from robodreamer.cli import main; main()", *args, "--resume"],
-                          env=_env(), capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", "from robodreamer.cli import main; main()", *args, "--resume"],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, (kill_after, proc.stdout[-2000:] + proc.stderr[-2000:])
     assert f"at iteration {step}" in proc.stdout
     final = _latest(run)
@@ -298,7 +377,9 @@ def test_a_killed_teacher_run_resumes_cleanly(tmp_path):
     for i, state in final["optimizer"]["state"].items():
         for k, v in state.items():
             assert torch.equal(v, again["optimizer"]["state"][i][k]), (i, k)
-    assert [g["lr"] for g in again["optimizer"]["param_groups"]] == [g["lr"] for g in final["optimizer"]["param_groups"]]
+    assert [g["lr"] for g in again["optimizer"]["param_groups"]] == [
+        g["lr"] for g in final["optimizer"]["param_groups"]
+    ]
     assert _read_steps(run)[0] == list(range(1, its + 1))
 
 
@@ -333,7 +414,9 @@ def test_a_killed_student_run_resumes_cleanly(tmp_path, monkeypatch):
     student_mod.distill_student(cfg, teacher, run, resume=True)
     final = _latest(run)
     frames = cfg.num_envs * cfg.steps_per_env
-    assert final["step"] == 4 and final["extra"]["env_steps"] == 4 * frames and final["extra"]["teacher"] == str(teacher)
+    assert (
+        final["step"] == 4 and final["extra"]["env_steps"] == 4 * frames and final["extra"]["teacher"] == str(teacher)
+    )
     assert _read_steps(run) == ([1, 2, 3, 4], [1, 2, 3, 4])
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["beta"] for r in rows] == pytest.approx([0.75, 0.5, 0.25, 0.0])  # the DAgger schedule went on from 2

@@ -17,7 +17,7 @@ def test_rollout_prints_metrics_and_writes_json(tmp_path, capsys):
     assert "pd_replay" in text and "E_mpkpe" in text and "(<= 0.4 s)" in text
     res = json.loads(out.read_text())["results"]
     assert set(res) == {"pd_replay", "zero"}
-    for name, r in res.items():
+    for r in res.values():
         # 0.4 s at 50 Hz = 20 steps; standing still does not fall in that time
         assert r["episode_length"] == 20.0 and r["success_rate"] == 1.0 and r["num_episodes"] == 2
         assert 1.0 < r["mpkpe_mm"] < 100.0  # millimetres: a settling stand is off by centimetres, not metres
@@ -54,7 +54,9 @@ def test_bad_motion_file_gives_exit_code_2_and_one_line(tmp_path, capsys):
 
 
 def test_console_script_help_lists_subcommands():
-    out = subprocess.run([sys.executable, "-m", "robodreamer.cli", "--help"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "robodreamer.cli", "--help"], capture_output=True, text=True, check=True
+    ).stdout
     for cmd in ("rollout", "convert-motion", "inspect-motion", "benchmark"):
         assert cmd in out
 

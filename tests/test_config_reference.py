@@ -15,7 +15,8 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "config.md"
 
 def test_docs_config_md_is_the_current_render():
     assert DOC.read_text() == render(), (
-        "docs/config.md is out of date: python -m robodreamer.training.config_reference > docs/config.md")
+        "docs/config.md is out of date: python -m robodreamer.training.config_reference > docs/config.md"
+    )
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
@@ -45,6 +46,23 @@ def test_class_defaults_are_the_cpu_preset():
 
 def test_paper_preset_has_the_papers_numbers():
     teacher, student = config.preset("teacher", "paper"), config.preset("student", "paper")
-    assert (teacher.num_envs, teacher.steps_per_env, teacher.history, teacher.ppo.epochs, teacher.ppo.lr) == (4096, 24, 35, 5, 1e-3)
-    assert (teacher.ppo.entropy_coeff, teacher.ppo.desired_kl, teacher.max_minutes, teacher.d_model) == (0.01, 0.01, None, None)
-    assert (student.num_envs, student.history, student.epochs, student.mask_prob, student.mask_len) == (4096, 35, 5, 0.5, 5)
+    assert (teacher.num_envs, teacher.steps_per_env, teacher.history, teacher.ppo.epochs, teacher.ppo.lr) == (
+        4096,
+        24,
+        35,
+        5,
+        1e-3,
+    )
+    assert (teacher.ppo.entropy_coeff, teacher.ppo.desired_kl, teacher.max_minutes, teacher.d_model) == (
+        0.01,
+        0.01,
+        None,
+        None,
+    )
+    assert (student.num_envs, student.history, student.epochs, student.mask_prob, student.mask_len) == (
+        4096,
+        35,
+        5,
+        0.5,
+        5,
+    )

@@ -16,8 +16,13 @@ def _env():
 
 
 def test_drift_termination_tightens_exactly_at_its_switch_point():
-    cfg = TeacherConfig(iterations=10, max_minutes=None, anchor_xy_termination=0.5, final_anchor_xy_termination=0.25,
-                        final_anchor_xy_start=0.5)
+    cfg = TeacherConfig(
+        iterations=10,
+        max_minutes=None,
+        anchor_xy_termination=0.5,
+        final_anchor_xy_termination=0.25,
+        final_anchor_xy_start=0.5,
+    )
     env = _env()
     cur = DriftTerminationCurriculum(cfg, env)
     seen = []
@@ -30,8 +35,13 @@ def test_drift_termination_tightens_exactly_at_its_switch_point():
 
 def test_drift_termination_follows_env_steps_and_is_stateless_on_resume():
     # 64 envs x 24 steps = 1536 env steps per iteration; the switch at 0.8 of 15360 is iteration 8
-    cfg = TeacherConfig(iterations=1000, max_env_steps=15360, anchor_xy_termination=None, final_anchor_xy_termination=0.3,
-                        final_anchor_xy_start=0.8)
+    cfg = TeacherConfig(
+        iterations=1000,
+        max_env_steps=15360,
+        anchor_xy_termination=None,
+        final_anchor_xy_termination=0.3,
+        final_anchor_xy_start=0.8,
+    )
     env = _env()
     assert DriftTerminationCurriculum(cfg, env).update(7, 1e9)["curriculum/drift_m"] == 0.0  # off before: None
     assert env.base_env.cfg.terminations.anchor_xy_threshold is None
@@ -49,13 +59,24 @@ def test_drift_termination_off_without_a_final_threshold_or_env():
     assert DriftTerminationCurriculum(cfg, SimpleNamespace(base_env=None)).update(10**6, 1e9) == {}
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    ({"final_anchor_xy_termination": 0.0}, "final_anchor_xy_termination must be > 0"),
-    ({"final_anchor_xy_termination": 0.25, "final_anchor_xy_start": 1.5}, "final_anchor_xy_start must be in"),
-    ({"final_anchor_xy_start": -0.1}, "final_anchor_xy_start must be in"),
-    ({"final_anchor_xy_termination": 0.25, "collector": "multisync", "num_workers": 2, "easy_fraction": 0.0,
-      "dr_start": 0.0}, "needs collector='single'"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"final_anchor_xy_termination": 0.0}, "final_anchor_xy_termination must be > 0"),
+        ({"final_anchor_xy_termination": 0.25, "final_anchor_xy_start": 1.5}, "final_anchor_xy_start must be in"),
+        ({"final_anchor_xy_start": -0.1}, "final_anchor_xy_start must be in"),
+        (
+            {
+                "final_anchor_xy_termination": 0.25,
+                "collector": "multisync",
+                "num_workers": 2,
+                "easy_fraction": 0.0,
+                "dr_start": 0.0,
+            },
+            "needs collector='single'",
+        ),
+    ],
+)
 def test_drift_termination_config_is_checked(kwargs, match):
     with pytest.raises(ValueError, match=match):
         TeacherConfig(**kwargs)

@@ -12,6 +12,7 @@ import copy
 
 import pytest
 import torch
+from helpers import LastLocScale, TinyTemporal
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
@@ -19,8 +20,6 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import TransformedEnv, check_env_specs
 from torchrl.modules import IndependentNormal, ProbabilisticActor
 from torchrl.weight_update import SharedMemWeightSyncScheme
-
-from helpers import LastLocScale, TinyTemporal
 
 from robodreamer import keys
 from robodreamer.collectors import (
@@ -42,11 +41,17 @@ TEACHER_IN = [keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID]
 
 
 def make_actor(obs_dim, in_keys):
-    backbone = TensorDictModule(TinyTemporal(obs_dim, A, D_POL, action_scale=0.1), in_keys=in_keys, out_keys=[keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS])
+    backbone = TensorDictModule(
+        TinyTemporal(obs_dim, A, D_POL, action_scale=0.1),
+        in_keys=in_keys,
+        out_keys=[keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS],
+    )
     head = TensorDictModule(LastLocScale(A, 0.1), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
     return ProbabilisticActor(
-        TensorDictSequential(backbone, head), in_keys=[keys.LOC, keys.SCALE],
-        distribution_class=IndependentNormal, return_log_prob=True,
+        TensorDictSequential(backbone, head),
+        in_keys=[keys.LOC, keys.SCALE],
+        distribution_class=IndependentNormal,
+        return_log_prob=True,
     )
 
 
@@ -59,14 +64,19 @@ def make_modules(seed=0, real=False):
 
     small = dict(d_model=16, window=H, backbone_kwargs={"d_state": 4})
     student = make_ppo_actor(TemporalPolicy(D_POL, A, backbone="mamba", role="student", **small), in_keys=STUDENT_IN)
-    teacher = make_policy_module(TemporalPolicy(D_TEACH, A, backbone="mamba", role="teacher", **small), in_keys=TEACHER_IN)
+    teacher = make_policy_module(
+        TemporalPolicy(D_TEACH, A, backbone="mamba", role="teacher", **small), in_keys=TEACHER_IN
+    )
     return student, teacher
 
 
 def make_env(num_envs=2, seed=0):
     """Module-level factory (picklable for spawned collector workers)."""
     cfg = G1TrackingConfig(
-        num_envs=num_envs, seed=seed, num_threads=1, observation_noise=True,
+        num_envs=num_envs,
+        seed=seed,
+        num_threads=1,
+        observation_noise=True,
         terminations=TerminationConfig(episode_length_s=0.16),  # 8 control steps: resets inside every batch
     )
     return TransformedEnv(G1TrackingEnv(cfg, "arm_wave"), make_dagger_transforms(H, max_prob=0.5, max_len=3))
@@ -217,7 +227,7 @@ def test_beta_schedule():
     exp = BetaSchedule(0.8, 10, "exponential")
     vals = [exp(i) for i in range(12)]
     assert vals[0] == 0.8 and all(x > y for x, y in zip(vals[:10], vals[1:10])) and vals[10] == vals[11] == 0.0
-    assert vals[9] == pytest.approx(0.8 * 0.01 ** 0.9)
+    assert vals[9] == pytest.approx(0.8 * 0.01**0.9)
     assert BetaSchedule(0.5, 3, "step").value(2) == 0.5 and BetaSchedule(0.5, 3, "step").value(3) == 0.0
     assert BetaSchedule(0.3, 3, "constant").value(100) == 0.3
     assert BetaSchedule(1.0, 4, "linear", beta_final=0.2).value(2) == pytest.approx(0.6)
@@ -243,7 +253,9 @@ def test_env_specs_and_label_history_resets():
         td.set("_reset", torch.tensor([[True], [False]]))
         out = env.reset(td)
         assert not out[TEACHER_ACTION_WINDOW_VALID][0].any() and not out[TEACHER_ACTION_WINDOW][0].any()
-        assert torch.equal(out[TEACHER_ACTION_WINDOW][1], win[1]) and torch.equal(out[TEACHER_ACTION_WINDOW_VALID][1], valid[1])
+        assert torch.equal(out[TEACHER_ACTION_WINDOW][1], win[1]) and torch.equal(
+            out[TEACHER_ACTION_WINDOW_VALID][1], valid[1]
+        )
     finally:
         env.close()
 
@@ -301,8 +313,15 @@ def test_dagger_collector_stores_the_windows_once():
             batches[cls] = [next(it) for _ in range(2)]
         finally:
             col.shutdown()
-    windows = [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK, keys.TEACHER_WINDOW,
-               keys.TEACHER_WINDOW_VALID, TEACHER_ACTION_WINDOW, TEACHER_ACTION_WINDOW_VALID]
+    windows = [
+        keys.POLICY_WINDOW,
+        keys.POLICY_WINDOW_VALID,
+        keys.POLICY_WINDOW_MASK,
+        keys.TEACHER_WINDOW,
+        keys.TEACHER_WINDOW_VALID,
+        TEACHER_ACTION_WINDOW,
+        TEACHER_ACTION_WINDOW_VALID,
+    ]
     loss = DistillationLoss(student)
     for full, compact in zip(batches[Collector], batches[DaggerCollector]):
         stored = set(compact.keys(True, True))
@@ -339,8 +358,12 @@ def test_multisync_collector_dagger():
     frozen = copy.deepcopy(student)
     # atomic shared-memory sync: workers see new weights only after update_policy_weights_()
     col = MultiSyncCollector(
-        [make_env, make_env], policy, frames_per_batch=2 * 2 * 12, total_frames=-1,
-        create_env_kwargs=[{"seed": 0}, {"seed": 1}], auto_register_policy_transforms=False,
+        [make_env, make_env],
+        policy,
+        frames_per_batch=2 * 2 * 12,
+        total_frames=-1,
+        create_env_kwargs=[{"seed": 0}, {"seed": 1}],
+        auto_register_policy_transforms=False,
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
     )
     try:

@@ -30,7 +30,9 @@ def _missing(name: str) -> bool:
 
 
 ONNX_MISSING = [m for m in ("onnx", "onnxruntime", "onnxscript") if _missing(m)]
-needs_onnx = pytest.mark.skipif(bool(ONNX_MISSING), reason=f"{', '.join(ONNX_MISSING)} not installed: pip install 'robodreamer[export]'")
+needs_onnx = pytest.mark.skipif(
+    bool(ONNX_MISSING), reason=f"{', '.join(ONNX_MISSING)} not installed: pip install 'robodreamer[export]'"
+)
 FORMATS = [pytest.param("onnx", marks=needs_onnx), "torchscript"]  # TorchScript needs no extra: it always runs
 ort = None if "onnxruntime" in ONNX_MISSING else importlib.import_module("onnxruntime")
 H = 8
@@ -101,8 +103,12 @@ def _windows(D, B=4, seed=0):
     window = torch.randn(B, H, D, generator=g) * 3.0
     valid = torch.ones(B, H, dtype=torch.bool)
     mask = torch.zeros(B, H, dtype=torch.bool)
-    rows = {0: ("valid", slice(0, 5)), 2: ("valid", slice(0, H - 1)),  # 3 steps / 1 step into an episode
-            1: ("mask", slice(H - 2, H)), 3: ("mask", slice(2, 3))}  # trailing (chunking-like) / interior (dropout)
+    rows = {
+        0: ("valid", slice(0, 5)),
+        2: ("valid", slice(0, H - 1)),  # 3 steps / 1 step into an episode
+        1: ("mask", slice(H - 2, H)),
+        3: ("mask", slice(2, 3)),
+    }  # trailing (chunking-like) / interior (dropout)
     for r, (what, sl) in rows.items():
         if r < B:
             (valid if what == "valid" else mask)[r, sl] = what == "mask"
@@ -121,15 +127,18 @@ def _reference(ckpt, window, valid, mask):
 def _run_windowed(path, fmt, window, valid, mask):
     if fmt == "onnx":
         sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        return sess.run(None, {"window": window.numpy(), "valid": valid.float().numpy(), "mask": mask.float().numpy()})[0]
+        return sess.run(None, {"window": window.numpy(), "valid": valid.float().numpy(), "mask": mask.float().numpy()})[
+            0
+        ]
     module = jit_load(path)
     with torch.no_grad():
         return module(window, valid.float(), mask.float()).numpy()
 
 
 @pytest.mark.parametrize("fmt", FORMATS)
-@pytest.mark.parametrize("name", ["student_mamba", "student_mlp", "teacher_mamba", "student_gru", "student_lstm",
-                                  "student_transformer"])
+@pytest.mark.parametrize(
+    "name", ["student_mamba", "student_mlp", "teacher_mamba", "student_gru", "student_lstm", "student_transformer"]
+)
 def test_windowed_export_matches_pytorch(ckpts, exported, name, fmt):
     path = exported(name, fmt)
     D = 154 if name.startswith("student") else 440
@@ -142,7 +151,9 @@ def test_windowed_export_matches_pytorch(ckpts, exported, name, fmt):
     # the batch dimension is dynamic
     for B in (1, 7):
         w, v, m = _windows(D, B=B, seed=B)
-        np.testing.assert_allclose(_run_windowed(path, fmt, w, v, m), _reference(ckpts[name], w, v, m), atol=1e-5, rtol=1e-5)
+        np.testing.assert_allclose(
+            _run_windowed(path, fmt, w, v, m), _reference(ckpts[name], w, v, m), atol=1e-5, rtol=1e-5
+        )
 
 
 @needs_onnx
@@ -223,8 +234,15 @@ def test_metadata_sidecar_and_embedded(ckpts, exported):
 def test_runner_on_exported_models_matches_checkpoint(ckpts, exported):
     """The runner's inference modes give the same actions on an ONNX export as on the checkpoint."""
     g = np.random.default_rng(0)
-    states = [RobotState(timestamp=0.02 * k, step=k, fresh=bool(k == 0 or g.random() > 0.25),
-                         policy_obs=g.normal(size=154).astype(np.float32)) for k in range(3 * H)]
+    states = [
+        RobotState(
+            timestamp=0.02 * k,
+            step=k,
+            fresh=bool(k == 0 or g.random() > 0.25),
+            policy_obs=g.normal(size=154).astype(np.float32),
+        )
+        for k in range(3 * H)
+    ]
     states = [s if s.fresh else RobotState(timestamp=s.timestamp, step=s.step, fresh=False) for s in states]
     for mode in ("plain", "chunk:3", "refine"):
         actions = {}

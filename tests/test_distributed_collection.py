@@ -30,7 +30,9 @@ def test_config_fields_validate():
         preset("teacher", "smoke", num_workers=2)
     with pytest.raises(ValueError, match="num_workers must be >= 1"):
         preset("teacher", "smoke", collector="ray", num_workers=0)
-    cfg = apply_overrides(preset("student", "cpu"), ["collector='multiasync'", "num_workers=4", "ray_address='10.0.0.1:6379'"])
+    cfg = apply_overrides(
+        preset("student", "cpu"), ["collector='multiasync'", "num_workers=4", "ray_address='10.0.0.1:6379'"]
+    )
     assert (cfg.collector, envs_per_worker(cfg), cfg.ray_address) == ("multiasync", 16, "10.0.0.1:6379")
 
 
@@ -50,8 +52,13 @@ def test_single_collector_hands_out_each_batch_once_and_never_rewrites_it():
             col, _ = make_collector(cfg, make_teacher_env, policy, env=env)
             assert col.return_same_td and not col._use_buffers
         else:
-            col = Collector(env, policy, frames_per_batch=cfg.num_envs * cfg.steps_per_env, total_frames=-1,
-                            auto_register_policy_transforms=False)
+            col = Collector(
+                env,
+                policy,
+                frames_per_batch=cfg.num_envs * cfg.steps_per_env,
+                total_frames=-1,
+                auto_register_policy_transforms=False,
+            )
         try:
             it = iter(col)
             first = next(it)
@@ -82,7 +89,12 @@ def test_ray_address_resolution(monkeypatch):
 def test_worker_env_factory():
     cfg = preset("teacher", "smoke", collector="multisync", num_workers=2, seed=5)
     factory = pickle.loads(pickle.dumps(WorkerEnvFactory(make_teacher_env, cfg, 1)))
-    assert (factory.cfg.num_envs, factory.cfg.seed, factory.cfg.collector, factory.cfg.num_workers) == (2, 6, "single", 1)
+    assert (factory.cfg.num_envs, factory.cfg.seed, factory.cfg.collector, factory.cfg.num_workers) == (
+        2,
+        6,
+        "single",
+        1,
+    )
     assert factory.cfg.num_threads == worker_threads(cfg) >= 1
     state = torch.random.get_rng_state()
     env = factory()  # in the creating process: the global generator is left alone
@@ -93,7 +105,10 @@ def test_worker_env_factory():
     finally:
         env.close()
     ray_cfg = preset("teacher", "smoke", collector="ray", num_workers=2)
-    assert worker_threads(ray_cfg) == 1 and worker_threads(preset("teacher", "smoke", collector="ray", num_workers=2, num_threads=3)) == 3
+    assert (
+        worker_threads(ray_cfg) == 1
+        and worker_threads(preset("teacher", "smoke", collector="ray", num_workers=2, num_threads=3)) == 3
+    )
 
 
 def _loc(actor, batch) -> torch.Tensor:
@@ -173,16 +188,20 @@ def test_cli_dispatches_collector_benchmark(monkeypatch):
 
     seen = {}
     monkeypatch.setattr(bench, "run", lambda **kw: seen.update(kw))
-    assert main(["benchmark", "collector", "--workers", "4", "--num-envs", "32", "--batch-steps", "12", "--repeats", "2"]) == 0
+    assert (
+        main(["benchmark", "collector", "--workers", "4", "--num-envs", "32", "--batch-steps", "12", "--repeats", "2"])
+        == 0
+    )
     assert (seen["workers"], seen["num_envs"], seen["steps"], seen["repeats"]) == (4, 32, 12, 2)
 
 
 def test_weight_sync_uses_schemes_and_no_updater_subclass_of_ours():
     """The filtered TorchRL deprecation warnings are about TorchRL's own classes only: no
     RoboDreamer class subclasses WeightUpdaterBase (its warning would not be filtered)."""
+    from torchrl.collectors.weight_update import WeightUpdaterBase
+
     import robodreamer.collectors  # noqa: F401  (imports torchrl.collectors and our collector code)
     import robodreamer.collectors.distributed  # noqa: F401
-    from torchrl.collectors.weight_update import WeightUpdaterBase
 
     def subclasses(cls):
         for sub in cls.__subclasses__():

@@ -12,8 +12,15 @@ from torchrl.envs import check_env_specs
 
 from robodreamer import keys
 from robodreamer.assets import g1_constants as C
-from robodreamer.envs import (ENV_METRICS, REWARD_TERM_NAMES, G1TrackingConfig, G1TrackingEnv, metric_columns, policy_noise_scale,
-                              reward_term_columns)
+from robodreamer.envs import (
+    ENV_METRICS,
+    REWARD_TERM_NAMES,
+    G1TrackingConfig,
+    G1TrackingEnv,
+    metric_columns,
+    policy_noise_scale,
+    reward_term_columns,
+)
 from robodreamer.envs.mdp import observations as O
 from robodreamer.envs.mdp import rewards as R
 from robodreamer.envs.mdp.metrics import tracking_metrics
@@ -79,7 +86,13 @@ def test_perfect_tracking_gives_unit_rewards_and_zero_errors(env):
     env.set_robot_to_reference()
     robot, ref = env.robot_state(), env.reference_state()
     terms = R.compute_rewards(
-        env.cfg.rewards, robot, ref, torch.zeros(4, 29), torch.zeros(4, 29), env.soft_limits, torch.zeros(4, dtype=torch.long)
+        env.cfg.rewards,
+        robot,
+        ref,
+        torch.zeros(4, 29),
+        torch.zeros(4, 29),
+        env.soft_limits,
+        torch.zeros(4, dtype=torch.long),
     )
     for name in TRACKING_TERMS:
         torch.testing.assert_close(terms[name], torch.ones(4), atol=1e-5, rtol=0)
@@ -88,7 +101,9 @@ def test_perfect_tracking_gives_unit_rewards_and_zero_errors(env):
     for name, value in metrics.items():
         assert torch.all(value.abs() < 1e-4), (name, value)
     # the anchor orientation observation is the identity's 6D
-    torch.testing.assert_close(O.motion_anchor_ori_b(robot, ref), torch.tensor([[1.0, 0, 0, 1, 0, 0]]).expand(4, 6), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        O.motion_anchor_ori_b(robot, ref), torch.tensor([[1.0, 0, 0, 1, 0, 0]]).expand(4, 6), atol=1e-5, rtol=0
+    )
     torch.testing.assert_close(O.motion_anchor_pos_b(robot, ref), torch.zeros(4, 3), atol=1e-5, rtol=0)
     assert not any(t.any() for t in compute_terminations(env.cfg.terminations, robot, ref).values())
 
@@ -119,8 +134,15 @@ def test_each_tracking_reward_is_exp_minus_one_at_an_error_of_sigma(env):
         "body_ang_vel": {"body_ang_vel_w": robot.body_ang_vel_w + cfg.body_ang_vel_sigma * x},
     }
     for term, edit in edits.items():
-        terms = R.compute_rewards(cfg, dataclasses.replace(robot, **edit), ref, torch.zeros(4, 29), torch.zeros(4, 29),
-                                  env.soft_limits, torch.zeros(4, dtype=torch.long))
+        terms = R.compute_rewards(
+            cfg,
+            dataclasses.replace(robot, **edit),
+            ref,
+            torch.zeros(4, 29),
+            torch.zeros(4, 29),
+            env.soft_limits,
+            torch.zeros(4, dtype=torch.long),
+        )
         torch.testing.assert_close(terms[term], torch.full((4,), math.exp(-1)), atol=1e-5, rtol=0)
         for other in ("body_lin_vel", "body_ang_vel") if term in ("body_pos", "body_ori") else ("body_pos", "body_ori"):
             torch.testing.assert_close(terms[other], torch.ones(4), atol=1e-5, rtol=0)
@@ -129,11 +151,17 @@ def test_each_tracking_reward_is_exp_minus_one_at_an_error_of_sigma(env):
     pos[:, C.ANCHOR_BODY_ID] += cfg.anchor_pos_sigma * x
     quat[:, C.ANCHOR_BODY_ID] = _rotated(quat[:, C.ANCHOR_BODY_ID], cfg.anchor_ori_sigma)
     moved = dataclasses.replace(robot, body_pos_w=pos, body_quat_w=quat)
-    torch.testing.assert_close(R.anchor_pos(moved, ref, cfg.anchor_pos_sigma), torch.full((4,), math.exp(-1)), atol=1e-5, rtol=0)
-    torch.testing.assert_close(R.anchor_ori(moved, ref, cfg.anchor_ori_sigma), torch.full((4,), math.exp(-1)), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        R.anchor_pos(moved, ref, cfg.anchor_pos_sigma), torch.full((4,), math.exp(-1)), atol=1e-5, rtol=0
+    )
+    torch.testing.assert_close(
+        R.anchor_ori(moved, ref, cfg.anchor_ori_sigma), torch.full((4,), math.exp(-1)), atol=1e-5, rtol=0
+    )
     # twice sigma in position gives exp(-4): the error is squared
     far = dataclasses.replace(robot, body_pos_w=robot.body_pos_w + 2 * cfg.body_pos_sigma * x)
-    torch.testing.assert_close(R.body_pos(far, ref, cfg.body_pos_sigma), torch.full((4,), math.exp(-4)), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        R.body_pos(far, ref, cfg.body_pos_sigma), torch.full((4,), math.exp(-4)), atol=1e-5, rtol=0
+    )
 
 
 def test_penalty_terms_at_known_errors():
@@ -154,13 +182,21 @@ def test_penalty_terms_at_known_errors():
 def test_tracking_metrics_are_in_metres_and_radians(env):
     """A 5 cm body offset reads 0.05 (m, not 50 mm); a 0.1 rad joint offset reads 0.1 (rad)."""
     robot, ref = _tracked_state(env)
-    off = dataclasses.replace(robot, body_pos_w=robot.body_pos_w + torch.tensor([0.03, 0.0, 0.04]),
-                              joint_pos=robot.joint_pos + 0.1, body_lin_vel_w=robot.body_lin_vel_w + torch.tensor([0.3, 0.4, 7.0]))
+    off = dataclasses.replace(
+        robot,
+        body_pos_w=robot.body_pos_w + torch.tensor([0.03, 0.0, 0.04]),
+        joint_pos=robot.joint_pos + 0.1,
+        body_lin_vel_w=robot.body_lin_vel_w + torch.tensor([0.3, 0.4, 7.0]),
+    )
     m = tracking_metrics(off, ref)
     for name, expected in (("mpkpe", 0.05), ("r_mpkpe", 0.05), ("anchor_pos", 0.05), ("mpjpe", 0.1), ("vel", 0.5)):
         torch.testing.assert_close(m[name], torch.full((4,), expected), atol=1e-5, rtol=0, msg=name)
-    torch.testing.assert_close(tracking_metrics(dataclasses.replace(robot, body_quat_w=_rotated(robot.body_quat_w, 0.25)), ref)["anchor_ori"],
-                               torch.full((4,), 0.25), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        tracking_metrics(dataclasses.replace(robot, body_quat_w=_rotated(robot.body_quat_w, 0.25)), ref)["anchor_ori"],
+        torch.full((4,), 0.25),
+        atol=1e-5,
+        rtol=0,
+    )
 
 
 def test_forced_self_contact_is_counted_and_penalised(env):
@@ -176,7 +212,9 @@ def test_forced_self_contact_is_counted_and_penalised(env):
     assert count[0] >= 2 and torch.all(count[1:] == 0), count
     terms = {k: v.squeeze(-1) for k, v in reward_term_columns(nxt).items()}
     no_contact = dict(terms, undesired_contacts=torch.zeros(4))
-    penalty = R.total_reward(env.cfg.rewards, terms, env.cfg.step_dt) - R.total_reward(env.cfg.rewards, no_contact, env.cfg.step_dt)
+    penalty = R.total_reward(env.cfg.rewards, terms, env.cfg.step_dt) - R.total_reward(
+        env.cfg.rewards, no_contact, env.cfg.step_dt
+    )
     torch.testing.assert_close(penalty, env.cfg.rewards.undesired_contacts_weight * env.cfg.step_dt * count)
 
 
@@ -370,7 +408,11 @@ def test_action_to_pd_target_and_delay():
     prev = env.prev_target.clone()
     a = torch.ones(2, 29)
     targets = torch.from_numpy(env._pd_targets(a)).float()
-    expected = torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32) + torch.tensor(C.ACTION_SCALE, dtype=torch.float32) - env.encoder_bias
+    expected = (
+        torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32)
+        + torch.tensor(C.ACTION_SCALE, dtype=torch.float32)
+        - env.encoder_bias
+    )
     torch.testing.assert_close(targets[0], expected[0].expand(4, 29))
     torch.testing.assert_close(targets[1, :2], prev[1].expand(2, 29))  # delayed 2 substeps = 10 ms
     torch.testing.assert_close(targets[1, 2:], expected[1].expand(2, 29))
@@ -424,7 +466,12 @@ def test_adaptive_sampler_moves_starts_towards_failures():
     frames = s.sample(torch.zeros(2000, dtype=torch.long), torch.Generator().manual_seed(0))
     in_bin = ((frames * 11) // 500 == 5).float().mean()
     assert in_bin > 0.85 and frames.min() >= 0 and frames.max() <= 499
-    assert torch.all(AdaptiveStartSampler(SamplingConfig(mode="start"), lengths).sample(torch.zeros(5, dtype=torch.long), torch.Generator()) == 0)
+    assert torch.all(
+        AdaptiveStartSampler(SamplingConfig(mode="start"), lengths).sample(
+            torch.zeros(5, dtype=torch.long), torch.Generator()
+        )
+        == 0
+    )
 
 
 def test_domain_randomisation_gives_each_world_its_parameters():
@@ -435,7 +482,9 @@ def test_domain_randomisation_gives_each_world_its_parameters():
     assert len(set(frictions)) == 3 and all(0.3 <= f <= 1.2 for f in frictions)
     torso = env.model.body("torso_link").id
     offsets = np.stack([m.body_ipos[torso] - env.model.body_ipos[torso] for m in models])
-    assert np.all(np.abs(offsets[:, 0]) <= 0.025) and np.all(np.abs(offsets[:, 1:]) <= 0.05) and np.abs(offsets).sum() > 0
+    assert (
+        np.all(np.abs(offsets[:, 0]) <= 0.025) and np.all(np.abs(offsets[:, 1:]) <= 0.05) and np.abs(offsets).sum() > 0
+    )
     assert torch.all(env.encoder_bias.abs() <= 0.01) and env.encoder_bias.abs().sum() > 0
     env.close()
     nominal = make_env(2)
@@ -457,19 +506,37 @@ def test_reset_noise_draws_equal_one_draw_per_component():
         dv, dw = ev.sample_root_velocity(cfg.lin_vel_xy, cfg.lin_vel_z, cfg.ang_vel_xy, cfg.ang_vel_z, n, g)
         after = torch.rand(3, generator=g)
         g = torch.Generator().manual_seed(11)
-        one = [ev._uniform((-a, a), (n,), g) for a in (cfg.pos_xy, cfg.pos_xy, cfg.pos_z, cfg.roll_pitch, cfg.roll_pitch,
-                                                       cfg.yaw, cfg.lin_vel_xy, cfg.lin_vel_xy, cfg.lin_vel_z,
-                                                       cfg.ang_vel_xy, cfg.ang_vel_xy, cfg.ang_vel_z)]
+        one = [
+            ev._uniform((-a, a), (n,), g)
+            for a in (
+                cfg.pos_xy,
+                cfg.pos_xy,
+                cfg.pos_z,
+                cfg.roll_pitch,
+                cfg.roll_pitch,
+                cfg.yaw,
+                cfg.lin_vel_xy,
+                cfg.lin_vel_xy,
+                cfg.lin_vel_z,
+                cfg.ang_vel_xy,
+                cfg.ang_vel_xy,
+                cfg.ang_vel_z,
+            )
+        ]
         assert torch.equal(dp, torch.stack(one[:3], -1))
         assert torch.equal(dq, quat_from_euler_xyz(*one[3:6]))
         assert torch.equal(dv, torch.stack(one[6:9], -1)) and torch.equal(dw, torch.stack(one[9:], -1))
         assert torch.equal(after, torch.rand(3, generator=g))  # the generator advanced by exactly 12 n draws
-        assert dp[:, :2].abs().max() <= cfg.pos_xy and dp[:, 2].abs().max() <= cfg.pos_z and dw[:, 2].abs().max() <= cfg.ang_vel_z
+        assert (
+            dp[:, :2].abs().max() <= cfg.pos_xy
+            and dp[:, 2].abs().max() <= cfg.pos_z
+            and dw[:, 2].abs().max() <= cfg.ang_vel_z
+        )
 
 
 def test_push_changes_root_velocity_on_schedule():
     env = make_env(2)
-    td = env.reset()
+    env.reset()
     env.push_timer[:] = torch.tensor([1, 1000])
     before = env.physics.qvel[:, :3].copy()
     env._apply_pushes()
@@ -484,6 +551,7 @@ def test_random_first_time_out_spreads_the_first_episode_and_keeps_the_rest():
     """Without terminations every env times out after max_episode_steps; with
     random_first_time_out the first time-outs fall on random steps in [1, max], and every
     later episode lasts exactly max_episode_steps again."""
+
     def time_outs(random_first: bool) -> list[list[int]]:
         cfg = G1TrackingConfig(num_envs=8, seed=3)
         cfg.terminations.enabled = False
@@ -494,7 +562,9 @@ def test_random_first_time_out_spreads_the_first_episode_and_keeps_the_rest():
         ends = [[] for _ in range(8)]
         td = e.reset()
         for t in range(1, 31):
-            stepped, td = e.step_and_maybe_reset(td.set(keys.ACTION, torch.zeros(8, C.NUM_JOINTS)))  # resets the done envs
+            stepped, td = e.step_and_maybe_reset(
+                td.set(keys.ACTION, torch.zeros(8, C.NUM_JOINTS))
+            )  # resets the done envs
             for i in stepped["next", keys.TRUNCATED].reshape(8).nonzero().flatten().tolist():
                 ends[i].append(t)
         e.close()

@@ -81,7 +81,9 @@ def test_fixed_seed_rollout_equals_recorded_reference(fused):
         assert g.shape == r.shape, name
         scale = 1.0 + np.abs(r)
         err = np.abs(g - r) / scale
-        assert err.max() < 1e-4, f"{name}: max relative deviation {err.max():.2e} at {np.unravel_index(err.argmax(), err.shape)}"
+        assert err.max() < 1e-4, (
+            f"{name}: max relative deviation {err.max():.2e} at {np.unravel_index(err.argmax(), err.shape)}"
+        )
 
 
 def record() -> None:
@@ -143,8 +145,28 @@ def test_env_benchmark_record_holds_the_ratios_and_the_per_n_table(tmp_path):
     from robodreamer.cli import main
 
     path = tmp_path / "env.json"
-    assert main(["benchmark", "env", "--num-envs", "4", "--steps", "6", "--repeats", "3", "--scaling", "2", "4",
-                 "--collection-batches", "1", "--json", str(path)]) == 0
+    assert (
+        main(
+            [
+                "benchmark",
+                "env",
+                "--num-envs",
+                "4",
+                "--steps",
+                "6",
+                "--repeats",
+                "3",
+                "--scaling",
+                "2",
+                "4",
+                "--collection-batches",
+                "1",
+                "--json",
+                str(path),
+            ]
+        )
+        == 0
+    )
     rec = json.loads(path.read_text())
     assert rec["num_envs"] == 4 and rec["repeats"] == 3
     assert rec["env_torch_threads"] == 1 and rec["collect_threads"] == 1  # as the env and the training loop run

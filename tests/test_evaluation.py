@@ -99,15 +99,19 @@ def test_masking_and_chunking_hurt_a_policy_without_mask_training():
         assert rep["smoothness"] > clean["smoothness"], name  # and the actions jump
     # a 10-step blackout from step 15: the joint error during it grows, identical before it
     cfg = EvalConfig(clip=clip, **SHORT)
-    traces = [torch.tensor(evaluate("windowed_pd_replay", None, p, cfg, history=10, record_trace=("mpjpe",))
-                           .trace["mpjpe"]).mean(1) for p in ("clean", "blackout:10@15")]
+    traces = [
+        torch.tensor(
+            evaluate("windowed_pd_replay", None, p, cfg, history=10, record_trace=("mpjpe",)).trace["mpjpe"]
+        ).mean(1)
+        for p in ("clean", "blackout:10@15")
+    ]
     assert torch.equal(traces[0][:15], traces[1][:15])
     assert traces[1][16:26].mean() > traces[0][16:26].mean() + 0.005  # rad (0.0097 measured)
 
 
 def test_sim2sim_perturbs_the_simulator():
-    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
     from robodreamer.assets import g1_constants as C
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
 
     cfg = G1TrackingConfig.evaluation(num_envs=1)
     s = Sim2SimConfig()
@@ -155,8 +159,14 @@ def _tiny_student_checkpoint(path):
     from robodreamer.training.policies import make_student_policy
 
     cfg = StudentConfig(history=6, mask_len=3, clip="stand")
-    save_checkpoint(path, modules={"policy": make_student_policy(cfg)}, optimizer=None, config=cfg, step=0,
-                    extra={"kind": "student"})
+    save_checkpoint(
+        path,
+        modules={"policy": make_student_policy(cfg)},
+        optimizer=None,
+        config=cfg,
+        step=0,
+        extra={"kind": "student"},
+    )
     return path
 
 
@@ -166,10 +176,35 @@ def test_cli_evaluate_checkpoint_and_video(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop("MUJOCO_GL", None)
     proc = subprocess.run(
-        [sys.executable, "-m", "robodreamer.cli", "evaluate", str(ckpt), "--names", "student", "--baselines", "pd_replay",
-         "--episodes", "2", "--seconds", "0.3", "--protocols", "clean", "chunk:2", "refine", "--no-event",
-         "--out", str(out), "--video", str(out / "roll.gif")],
-        capture_output=True, text=True, env=env, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "robodreamer.cli",
+            "evaluate",
+            str(ckpt),
+            "--names",
+            "student",
+            "--baselines",
+            "pd_replay",
+            "--episodes",
+            "2",
+            "--seconds",
+            "0.3",
+            "--protocols",
+            "clean",
+            "chunk:2",
+            "refine",
+            "--no-event",
+            "--out",
+            str(out),
+            "--video",
+            str(out / "roll.gif"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     data = json.loads((out / "results.json").read_text())
     assert set(data["results"]["student"]) == {"clean", "chunk:2", "refine"}
@@ -226,10 +261,28 @@ def test_cli_evaluate_set_changes_the_perturbed_simulator(tmp_path, capsys):
     records it, and an unknown field is one clear error."""
     from robodreamer.cli import main
 
-    common = ["evaluate", "--baselines", "pd_replay", "--protocols", "sim2sim", "--clips", "squat", "--episodes", "2",
-              "--seconds", "0.4", "--no-event", "--no-plots"]
+    common = [
+        "evaluate",
+        "--baselines",
+        "pd_replay",
+        "--protocols",
+        "sim2sim",
+        "--clips",
+        "squat",
+        "--episodes",
+        "2",
+        "--seconds",
+        "0.4",
+        "--no-event",
+        "--no-plots",
+    ]
     assert main(common + ["--out", str(tmp_path / "default")]) == 0
-    assert main(common + ["--out", str(tmp_path / "soft"), "--set", "sim2sim.kp_scale=0.3", "sim2sim.delay_substeps=(0,0)"]) == 0
+    assert (
+        main(
+            common + ["--out", str(tmp_path / "soft"), "--set", "sim2sim.kp_scale=0.3", "sim2sim.delay_substeps=(0,0)"]
+        )
+        == 0
+    )
     default, soft = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("default", "soft"))
     assert default["config"]["sim2sim"]["kp_scale"] == 0.9 and soft["config"]["sim2sim"]["kp_scale"] == 0.3
     assert soft["config"]["sim2sim"]["delay_substeps"] in ([0, 0], (0, 0))
@@ -341,7 +394,7 @@ def test_push_protocol_kicks_the_root_within_range_at_the_interval(protocol):
         delta = base.physics.qvel[:, :6] - before
         quat = base.physics.qpos[:, 3:7]
         for i in np.flatnonzero(abs(delta).max(1) > 0):
-            kicks.append((step["t"], i, delta[i, :3], quat_rotate(quat[i:i + 1], delta[i:i + 1, 3:6])[0]))
+            kicks.append((step["t"], i, delta[i, :3], quat_rotate(quat[i : i + 1], delta[i : i + 1, 3:6])[0]))
 
     base._apply_pushes = recording
     try:

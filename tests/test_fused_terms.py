@@ -29,7 +29,9 @@ def model():
 
 @pytest.fixture(scope="module")
 def terms(model):
-    return F.FusedTerms(model, 0.02, np.array([0.03, 0.0, 0.1]), np.asarray(C.DEFAULT_JOINT_POS), soft_joint_limits(model))
+    return F.FusedTerms(
+        model, 0.02, np.array([0.03, 0.0, 0.1]), np.asarray(C.DEFAULT_JOINT_POS), soft_joint_limits(model)
+    )
 
 
 def _inputs(n, seed):
@@ -44,8 +46,12 @@ def _inputs(n, seed):
 @pytest.mark.parametrize("n", [1, 37])
 @pytest.mark.parametrize(
     "term_cfg",
-    [TerminationConfig(), TerminationConfig(anchor_xy_threshold=0.4), TerminationConfig(enabled=False),
-     TerminationConfig(end_effector=False, anchor_height_threshold=0.6)],
+    [
+        TerminationConfig(),
+        TerminationConfig(anchor_xy_threshold=0.4),
+        TerminationConfig(enabled=False),
+        TerminationConfig(end_effector=False, anchor_height_threshold=0.6),
+    ],
     ids=["default", "xy_drift", "disabled", "no_end_effector"],
 )
 def test_kernel_equals_torch_terms_on_random_states(terms, n, term_cfg):
@@ -72,8 +78,9 @@ def test_perfect_track_scores_one_and_zero_errors(terms):
     robot.joint_pos = torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32).expand(5, 29).clone()  # within limits
     for f in F.FRAME_FIELDS:
         setattr(frames, f, getattr(robot, f).clone())
-    t, reward, fails, metrics = terms.score(robot, frames, action, action, torch.zeros(5, dtype=torch.long),
-                                            RewardConfig(), TerminationConfig())
+    t, reward, fails, metrics = terms.score(
+        robot, frames, action, action, torch.zeros(5, dtype=torch.long), RewardConfig(), TerminationConfig()
+    )
     torch.testing.assert_close(t[:, :6], torch.ones(5, 6), atol=1e-6, rtol=0)
     assert torch.equal(t[:, 6:], torch.zeros(5, 3))  # no action change, within the limits, no contacts
     torch.testing.assert_close(reward, torch.full((5,), 0.02 * 5.0))  # dt x (1 + 1 + 1 + 1 + 0.5 + 0.5)
@@ -98,8 +105,12 @@ def test_read_robot_equals_mujoco_kinematics(model, terms):
     qvel = rng.normal(size=(n, 35))
     state = terms.read_robot(qpos, qvel)
     xpos, xquat, lin, ang = BodyKinematics(model).forward(qpos, qvel)
-    for a, b in ((state.body_pos_w, xpos), (state.body_quat_w, xquat), (state.body_lin_vel_w, lin),
-                 (state.body_ang_vel_w, ang)):
+    for a, b in (
+        (state.body_pos_w, xpos),
+        (state.body_quat_w, xquat),
+        (state.body_lin_vel_w, lin),
+        (state.body_ang_vel_w, ang),
+    ):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
     d = mujoco.MjData(model)
     d.qpos[:], d.qvel[:] = qpos[2], qvel[2]
@@ -112,7 +123,8 @@ def test_read_robot_equals_mujoco_kinematics(model, terms):
     torch.testing.assert_close(state.root_ang_vel_b, torch.from_numpy(qvel[:, 3:6]).float())
     imu = torch.tensor([0.03, 0.0, 0.1])
     v_b = quat_apply_inverse(state.body_quat_w[:, 0], state.body_lin_vel_w[:, 0]) + torch.cross(
-        state.root_ang_vel_b, imu.expand(n, 3), dim=-1)
+        state.root_ang_vel_b, imu.expand(n, 3), dim=-1
+    )
     torch.testing.assert_close(state.root_lin_vel_b, v_b, atol=1e-6, rtol=1e-6)
 
 
@@ -129,8 +141,10 @@ def test_reference_rows_read_the_library_tables_as_get_frames_gathers_them(terms
     frame_ids = torch.tensor([0, 3, 10_000, -2, 57, 120, 1])
     rows = F.ReferenceRows(lib.all_frames(), clip_ids, frame_ids, lib.starts, lib.lengths)
     gathered = lib.get_frames(clip_ids, frame_ids)
-    for a, b in zip(terms.score(robot, rows, action, last, contacts, RewardConfig(), TerminationConfig()),
-                    terms.score(robot, gathered, action, last, contacts, RewardConfig(), TerminationConfig())):
+    for a, b in zip(
+        terms.score(robot, rows, action, last, contacts, RewardConfig(), TerminationConfig()),
+        terms.score(robot, gathered, action, last, contacts, RewardConfig(), TerminationConfig()),
+    ):
         assert torch.equal(a, b)
     for a, b in zip(terms.observe(robot, rows, last, bias), terms.observe(robot, gathered, last, bias)):
         assert torch.equal(a, b)
@@ -138,7 +152,9 @@ def test_reference_rows_read_the_library_tables_as_get_frames_gathers_them(terms
     with pytest.raises(RuntimeError, match=r"clip id 2 of world 1 is not in \[0, 2\)"):
         terms.observe(robot, bad, last, bias)
     with pytest.raises(RuntimeError, match="one value per world"):
-        terms.score(robot, rows._replace(frame_ids=frame_ids[:3]), action, last, contacts, RewardConfig(), TerminationConfig())
+        terms.score(
+            robot, rows._replace(frame_ids=frame_ids[:3]), action, last, contacts, RewardConfig(), TerminationConfig()
+        )
 
 
 def test_bad_inputs_raise_a_clear_error(terms):
@@ -152,8 +168,13 @@ def test_bad_inputs_raise_a_clear_error(terms):
     with pytest.raises(ValueError, match="needs the G1 model"):
         import mujoco
 
-        F.FusedTerms(mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>"), 0.02, np.zeros(3),
-                     np.zeros(29), np.zeros((29, 2)))
+        F.FusedTerms(
+            mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>"),
+            0.02,
+            np.zeros(3),
+            np.zeros(29),
+            np.zeros((29, 2)),
+        )
 
 
 def test_a_reward_config_with_other_terms_is_refused(terms):
@@ -174,8 +195,10 @@ def test_env_paths_agree_step_by_step():
     output key agrees at every step (random actions: falls, partial resets, pushes, DR, noise)."""
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
 
-    envs = [G1TrackingEnv(G1TrackingConfig(num_envs=6, seed=2, observation_noise=True, num_threads=1, fused_terms=f))
-            for f in (True, False)]
+    envs = [
+        G1TrackingEnv(G1TrackingConfig(num_envs=6, seed=2, observation_noise=True, num_threads=1, fused_terms=f))
+        for f in (True, False)
+    ]
     assert envs[0].fused is not None and envs[1].fused is None
     tds = [e.reset() for e in envs]
     g = torch.Generator().manual_seed(0)
@@ -193,7 +216,7 @@ def test_env_paths_agree_step_by_step():
             if x.dtype == torch.bool:
                 assert torch.equal(x, y), key
             else:
-                torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5, msg=lambda m: f"{key}: {m}")
+                torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5, msg=lambda m, key=key: f"{key}: {m}")
         dones += int(outs[1][keys.DONE].sum())
     assert dones >= 3  # partial resets were exercised
     for e in envs:
@@ -227,10 +250,17 @@ def test_kernel_can_be_switched_off():
     env = G1TrackingEnv(G1TrackingConfig(num_envs=2, fused_terms=False))
     assert env.fused is None
     env.close()
-    code = ("from robodreamer.envs import fused, G1TrackingEnv, G1TrackingConfig; "
-            "assert not fused.fused_available(); print(fused.fused_status()); "
-            "assert G1TrackingEnv(G1TrackingConfig(num_envs=2)).fused is None")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={**os.environ, "ROBODREAMER_FUSED_ENV": "0"}, timeout=300)
+    code = (
+        "from robodreamer.envs import fused, G1TrackingEnv, G1TrackingConfig; "
+        "assert not fused.fused_available(); print(fused.fused_status()); "
+        "assert G1TrackingEnv(G1TrackingConfig(num_envs=2)).fused is None"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "ROBODREAMER_FUSED_ENV": "0"},
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr
     assert "disabled by ROBODREAMER_FUSED_ENV" in res.stdout

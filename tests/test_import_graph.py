@@ -84,7 +84,7 @@ def find_cycle(graph: dict[str, set[str]], nodes: set[str] | None = None) -> lis
         path.append(node)
         for nxt in sorted(graph.get(node, ()) & nodes):
             if state.get(nxt) == 1:
-                return path[path.index(nxt):] + [nxt]
+                return path[path.index(nxt) :] + [nxt]
             if nxt not in state:
                 cycle = visit(nxt)
                 if cycle:
@@ -147,6 +147,10 @@ def test_no_import_cycle_inside(graph, package):
 
 
 def test_the_env_imports_no_policy_training_evaluation_or_collector_code(graph):
-    bad = sorted(f"{m} imports {d}" for m in subpackage(graph, "robodreamer.envs") for d in graph[m]
-                 if any(d == f or d.startswith(f + ".") for f in ENV_FORBIDDEN))
+    bad = sorted(
+        f"{m} imports {d}"
+        for m in subpackage(graph, "robodreamer.envs")
+        for d in graph[m]
+        if any(d == f or d.startswith(f + ".") for f in ENV_FORBIDDEN)
+    )
     assert not bad, "robodreamer.envs depends on code above it: " + "; ".join(bad)

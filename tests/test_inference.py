@@ -153,7 +153,9 @@ def test_refined_policy_matches_manual():
     torch.testing.assert_close(r["action"].reshape(-1, 2), expected, rtol=0, atol=1e-6)
     assert (v2[:, -3:].sum(-1) < 3).any() and (v2[:, -3:].sum(-1) == 3).any()  # both cases occur
     with pytest.raises(ValueError):
-        RefinedPolicy(pol, "hist", "hist_valid")(TensorDict(hist=window[:, :2], hist_valid=valid[:, :2], batch_size=[4]))
+        RefinedPolicy(pol, "hist", "hist_valid")(
+            TensorDict(hist=window[:, :2], hist_valid=valid[:, :2], batch_size=[4])
+        )
 
 
 class MambaStandIn(nn.Module):

@@ -73,8 +73,12 @@ def test_quaternion_helpers_match_mujoco():
     for angle in (1e-4, 0.3, 3.0):
         axis = torch.tensor(v[:5] / np.linalg.norm(v[:5], axis=1, keepdims=True))
         dq = torch.cat((torch.full((5, 1), np.cos(angle / 2), dtype=torch.float64), np.sin(angle / 2) * axis), dim=-1)
-        torch.testing.assert_close(quat_error_angle(quat_mul(dq, tq[:5]), tq[:5]), torch.full((5,), angle, dtype=torch.float64),
-                                   rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(
+            quat_error_angle(quat_mul(dq, tq[:5]), tq[:5]),
+            torch.full((5,), angle, dtype=torch.float64),
+            rtol=1e-9,
+            atol=1e-12,
+        )
     back = matrix_to_quat(quat_to_matrix(tq))
     sign = torch.sign((back * tq).sum(-1, keepdim=True))
     torch.testing.assert_close(back * sign, tq)

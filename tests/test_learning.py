@@ -134,7 +134,9 @@ class GaussianHead(nn.Module):
 
 
 def make_actor_critic(hidden: int = 32, init_std: float = 0.5):
-    head = TensorDictModule(GaussianHead(hidden=hidden, init_std=init_std), in_keys=[OBS], out_keys=[keys.LOC, keys.SCALE])
+    head = TensorDictModule(
+        GaussianHead(hidden=hidden, init_std=init_std), in_keys=[OBS], out_keys=[keys.LOC, keys.SCALE]
+    )
     actor = ProbabilisticActor(
         head,
         in_keys=[keys.LOC, keys.SCALE],
@@ -144,7 +146,9 @@ def make_actor_critic(hidden: int = 32, init_std: float = 0.5):
         return_log_prob=True,
         log_prob_key=keys.ACTION_LOG_PROB,
     )
-    critic = ValueOperator(MLP(in_features=DIM, out_features=1, num_cells=[hidden, hidden], activation_class=nn.Tanh), in_keys=[OBS])
+    critic = ValueOperator(
+        MLP(in_features=DIM, out_features=1, num_cells=[hidden, hidden], activation_class=nn.Tanh), in_keys=[OBS]
+    )
     return actor, critic
 
 
@@ -172,8 +176,17 @@ def zero_policy(td):
 # --------------------------------------------------------------------------------------
 # the training loop under test
 # --------------------------------------------------------------------------------------
-def train(seed: int = 0, iterations: int = 20, num_envs: int = 64, lr: float = 3e-3, min_lr: float = 1e-5,
-          max_lr: float = 1e-2, desired_kl: float = 0.01, epochs: int = 4, minibatches: int = 4):
+def train(
+    seed: int = 0,
+    iterations: int = 20,
+    num_envs: int = 64,
+    lr: float = 3e-3,
+    min_lr: float = 1e-5,
+    max_lr: float = 1e-2,
+    desired_kl: float = 0.01,
+    epochs: int = 4,
+    minibatches: int = 4,
+):
     """PPO with the project's loss and update on ``PointMassEnv``; returns
     ``(mean reward before, after, optimum, zero-action baseline, log)``."""
     torch.manual_seed(seed)
@@ -185,16 +198,30 @@ def train(seed: int = 0, iterations: int = 20, num_envs: int = 64, lr: float = 3
     zero, _ = evaluate(zero_policy)
     env = PointMassEnv(num_envs)
     env.set_seed(seed)
-    collector = Collector(env, actor, frames_per_batch=num_envs * HORIZON, total_frames=iterations * num_envs * HORIZON,
-                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=num_envs * HORIZON,
+        total_frames=iterations * num_envs * HORIZON,
+        exploration_type=ExplorationType.RANDOM,
+        auto_register_policy_transforms=False,
+    )
     gen = torch.Generator().manual_seed(seed)
     log = []
     try:
         for batch in collector:
             assert batch.batch_size == (num_envs, HORIZON)
             compute_advantages(loss, batch)
-            stats = ppo_update(loss, optim, batch, epochs=epochs, minibatches=minibatches, max_grad_norm=1.0,
-                               lr_schedule=sched, generator=gen)
+            stats = ppo_update(
+                loss,
+                optim,
+                batch,
+                epochs=epochs,
+                minibatches=minibatches,
+                max_grad_norm=1.0,
+                lr_schedule=sched,
+                generator=gen,
+            )
             collector.update_policy_weights_()
             log.append({"reward": float(batch["next", keys.REWARD].mean()), "kl": stats["kl"], "lr": stats["lr"]})
     finally:
@@ -253,8 +280,10 @@ def test_ppo_learns_point_mass(one_thread):
     before, after, optimum, zero, log = train(seed=0)
     elapsed = time.perf_counter() - t0
     gap_before, gap_after = optimum - before, optimum - after
-    print(f"before {before:.4f} after {after:.4f} optimum {optimum:.4f} zero {zero:.4f} "
-          f"closed {1 - gap_after / gap_before:.2f} ({elapsed:.1f} s)")
+    print(
+        f"before {before:.4f} after {after:.4f} optimum {optimum:.4f} zero {zero:.4f} "
+        f"closed {1 - gap_after / gap_before:.2f} ({elapsed:.1f} s)"
+    )
     assert gap_before > 0.1  # the untrained policy is far from the optimum
     assert after >= before + MARGIN * gap_before
     assert after >= zero + ZERO_MARGIN

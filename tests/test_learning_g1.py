@@ -45,15 +45,38 @@ import torch
 from robodreamer.training.config import preset
 
 ITERATIONS, WINDOW = 70, 15
-TEACHER = dict(clip="stand", num_envs=16, steps_per_env=24, iterations=ITERATIONS, history=4, backbone="gru", d_model=32,
-               seed=0, wandb="disabled", save_every=1000, reset_noise=False, end_effector_termination=False,
-               pushes=False, domain_randomization=False,
-               ppo=dict(epochs=4, minibatches=4, lr=1e-3, desired_kl=0.05, critic_lr=1e-3, entropy_coeff=0.0,
-                        normalizer_warmup=True))
+TEACHER = dict(
+    clip="stand",
+    num_envs=16,
+    steps_per_env=24,
+    iterations=ITERATIONS,
+    history=4,
+    backbone="gru",
+    d_model=32,
+    seed=0,
+    wandb="disabled",
+    save_every=1000,
+    reset_noise=False,
+    end_effector_termination=False,
+    pushes=False,
+    domain_randomization=False,
+    ppo=dict(
+        epochs=4, minibatches=4, lr=1e-3, desired_kl=0.05, critic_lr=1e-3, entropy_coeff=0.0, normalizer_warmup=True
+    ),
+)
 REWARD_RATIO = 1.15  # measured 1.22-1.28 (3 seeds), 1.06-1.07 without learning
 
-STUDENT = dict(clip="stand", num_envs=16, steps_per_env=24, iterations=20, backbone="gru", d_model=32, seed=0,
-               wandb="disabled", save_every=1000)
+STUDENT = dict(
+    clip="stand",
+    num_envs=16,
+    steps_per_env=24,
+    iterations=20,
+    backbone="gru",
+    d_model=32,
+    seed=0,
+    wandb="disabled",
+    save_every=1000,
+)
 DISTILL_FACTOR = 3.0  # measured 5.2-6.0 (3 seeds), 0.88 without learning
 
 
@@ -93,11 +116,13 @@ def test_ppo_teacher_raises_the_training_reward_on_stand(stand_teacher):
     assert rows[0]["normalizer_warmup"] == 1.0 and "kl" not in rows[0]  # the first batch only fed the normalisers
     rewards = [r["reward"] for r in rows]
     assert all(math.isfinite(x) for x in rewards)
-    early = sum(rewards[1:1 + WINDOW]) / WINDOW
+    early = sum(rewards[1 : 1 + WINDOW]) / WINDOW
     late = sum(rewards[-WINDOW:]) / WINDOW
     lengths = [r["episode_length"] for r in rows if "episode_length" in r]
-    print(f"reward {early:.4f} -> {late:.4f} (x{late / early:.3f}); episode length "
-          f"{sum(lengths[1:1 + WINDOW]) / WINDOW:.1f} -> {sum(lengths[-WINDOW:]) / WINDOW:.1f}")
+    print(
+        f"reward {early:.4f} -> {late:.4f} (x{late / early:.3f}); episode length "
+        f"{sum(lengths[1 : 1 + WINDOW]) / WINDOW:.1f} -> {sum(lengths[-WINDOW:]) / WINDOW:.1f}"
+    )
     assert early > 0
     assert late >= REWARD_RATIO * early, (early, late)
     # the update ran: a finite KL, a rate kept within the KL rule's bounds, the exploration std learned
@@ -122,4 +147,6 @@ def test_dagger_student_lowers_its_distillation_loss(stand_teacher, tmp_path):
     print(f"loss_distill {first:.5f} -> {last:.5f} (/{first / last:.2f})")
     assert first >= DISTILL_FACTOR * last, (first, last)
     # DAgger's mixing decayed linearly from beta0 = 1 over beta_iterations
-    assert [r["beta"] for r in rows] == pytest.approx([max(0.0, 1.0 - s / cfg.beta_iterations) for s in range(1, cfg.iterations + 1)])
+    assert [r["beta"] for r in rows] == pytest.approx(
+        [max(0.0, 1.0 - s / cfg.beta_iterations) for s in range(1, cfg.iterations + 1)]
+    )

@@ -194,16 +194,34 @@ def test_leading_invalid_slots_equal_shorter_window(scan):
 
 def test_state_dict_keys_follow_mamba_ssm():
     m = M.Mamba(64, n_layers=2, d_state=16, d_conv=4, expand=1)
-    per_layer = ["norm.weight", "mixer.A_log", "mixer.D", "mixer.in_proj.weight", "mixer.conv1d.weight",
-                 "mixer.conv1d.bias", "mixer.x_proj.weight", "mixer.dt_proj.weight", "mixer.dt_proj.bias",
-                 "mixer.out_proj.weight"]
+    per_layer = [
+        "norm.weight",
+        "mixer.A_log",
+        "mixer.D",
+        "mixer.in_proj.weight",
+        "mixer.conv1d.weight",
+        "mixer.conv1d.bias",
+        "mixer.x_proj.weight",
+        "mixer.dt_proj.weight",
+        "mixer.dt_proj.bias",
+        "mixer.out_proj.weight",
+    ]
     expected = {f"layers.{i}.{k}" for i in range(2) for k in per_layer} | {"norm_f.weight"}
     sd = m.state_dict()
     assert set(sd) == expected
     di, R, N = 64, math.ceil(64 / 16), 16
-    shapes = {"mixer.in_proj.weight": (2 * di, 64), "mixer.conv1d.weight": (di, 1, 4), "mixer.conv1d.bias": (di,),
-              "mixer.x_proj.weight": (R + 2 * N, di), "mixer.dt_proj.weight": (di, R), "mixer.dt_proj.bias": (di,),
-              "mixer.A_log": (di, N), "mixer.D": (di,), "mixer.out_proj.weight": (64, di), "norm.weight": (64,)}
+    shapes = {
+        "mixer.in_proj.weight": (2 * di, 64),
+        "mixer.conv1d.weight": (di, 1, 4),
+        "mixer.conv1d.bias": (di,),
+        "mixer.x_proj.weight": (R + 2 * N, di),
+        "mixer.dt_proj.weight": (di, R),
+        "mixer.dt_proj.bias": (di,),
+        "mixer.A_log": (di, N),
+        "mixer.D": (di,),
+        "mixer.out_proj.weight": (64, di),
+        "norm.weight": (64,),
+    }
     for k, s in shapes.items():
         assert tuple(sd[f"layers.1.{k}"].shape) == s, k
     assert m.layers[0].mixer.in_proj.bias is None and m.layers[0].mixer.x_proj.bias is None
@@ -226,13 +244,14 @@ def test_dt_init_range():
     # log-uniform spread: a quarter of the samples within each quarter of the log range
     q = torch.log10(dt)
     assert abs(((q > -3) & (q < -2.5)).float().mean().item() - 0.25) < 0.1
-    bound = mix.dt_rank ** -0.5
+    bound = mix.dt_rank**-0.5
     w = mix.dt_proj.weight.detach()
     assert w.abs().max() <= bound and w.abs().max() > 0.9 * bound
     # floor: dt_min below the floor is clamped up to it
     mix2 = M.MambaMixer(256, dt_min=1e-6, dt_max=1e-5, dt_init_floor=1e-4)
-    assert torch.allclose(F.softplus(mix2.dt_proj.bias.detach().double()), torch.full((256,), 1e-4, dtype=torch.float64),
-                          rtol=1e-4)
+    assert torch.allclose(
+        F.softplus(mix2.dt_proj.bias.detach().double()), torch.full((256,), 1e-4, dtype=torch.float64), rtol=1e-4
+    )
 
 
 def test_A_log_and_D_init():
@@ -276,9 +295,11 @@ def test_inference_path_sees_weight_updates():
 
 
 def test_clean_fallback_without_native():
-    code = ("import torch; from robodreamer.modules import mamba as M; "
-            "m = M.Mamba(16, 2); x = torch.randn(2, 5, 16, requires_grad=True); y = m(x); y.sum().backward(); "
-            "assert not M.native_available(); print(M.native_status())")
+    code = (
+        "import torch; from robodreamer.modules import mamba as M; "
+        "m = M.Mamba(16, 2); x = torch.randn(2, 5, 16, requires_grad=True); y = m(x); y.sum().backward(); "
+        "assert not M.native_available(); print(M.native_status())"
+    )
     env = {**os.environ, "ROBODREAMER_NATIVE_SSM": "0"}
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

@@ -284,7 +284,9 @@ def test_qpos_npz_is_rebuilt_by_fk_and_resampled(tmp_path, wave):
     # joint velocities are central differences on the 50 Hz grid, not the stored 99s
     central = (clip.joint_pos[2:].astype(np.float64) - clip.joint_pos[:-2]) / (2 * DT)
     np.testing.assert_allclose(clip.joint_vel[1:-1], central, atol=1e-4)
-    np.testing.assert_allclose(clip.body_lin_vel_w[1:-1, 0], (clip.body_pos_w[2:, 0] - clip.body_pos_w[:-2, 0]) / (2 * DT), atol=1e-4)
+    np.testing.assert_allclose(
+        clip.body_lin_vel_w[1:-1, 0], (clip.body_pos_w[2:, 0] - clip.body_pos_w[:-2, 0]) / (2 * DT), atol=1e-4
+    )
     # joint trajectory still close to the 50 Hz original (10 fps lerp of a 0.5 Hz wave)
     assert np.abs(clip.joint_pos - wave.joint_pos[: clip.num_frames]).max() < 0.05
     # regenerated body data is the FK of the joint data, never the stored zeros / qvel
@@ -482,7 +484,7 @@ def test_single_leg_stands_two_seconds_on_each_foot_over_its_support():
         assert len(starts) == 1 and (ends - starts).max() * DT >= 2.0  # one lift of >= 2 s
         assert bottom[:, sl].min(axis=1).max() > 0.08
         # while on one foot the CoM projection stays within 3 cm of that foot's support polygon
-        assert report.support_distance[starts[0]:ends[0]].max() < 0.03
+        assert report.support_distance[starts[0] : ends[0]].max() < 0.03
 
 
 def test_crouch_goes_deeper_than_squat():
@@ -697,7 +699,15 @@ def test_cli_convert_and_inspect(tmp_path, capsys, wave):
     args = _parser().parse_args(["inspect-motion", "squat"])
     assert args.func(args) == 0
     text = capsys.readouterr().out
-    for needle in ("fps: 50", "frames: 501", "left_knee_joint", "root travel xy", "root height", "motion filter", "keep"):
+    for needle in (
+        "fps: 50",
+        "frames: 501",
+        "left_knee_joint",
+        "root travel xy",
+        "root height",
+        "motion filter",
+        "keep",
+    ):
         assert needle in text
     args = _parser().parse_args(["inspect-motion", str(out)])
     assert args.func(args) == 0
@@ -728,4 +738,7 @@ def test_reference_penetration_measures_what_a_clip_asks_of_the_collision_set():
     low = stand.qpos()
     low[:, 2] -= 0.03
     sunk = reference_penetration(clip_from_qpos(low, 50.0, "sunk"))
-    assert 0.02 < sunk.floor_depth.min() and sunk.floor_depth.max() < 0.05, (sunk.floor_depth.min(), sunk.floor_depth.max())
+    assert 0.02 < sunk.floor_depth.min() and sunk.floor_depth.max() < 0.05, (
+        sunk.floor_depth.min(),
+        sunk.floor_depth.max(),
+    )

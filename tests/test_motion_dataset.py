@@ -53,7 +53,9 @@ def test_folder_conversion_with_a_broken_file_converts_the_rest(tmp_path, raw_fo
     assert "4 motion files: 3 converted, 0 up to date, 1 failed" in text
     assert "| failed file | error |" in text and "broken.csv" in text
     # the converted clip equals a direct load of the source
-    np.testing.assert_array_equal(load_motion(out / "wave.npz").joint_pos, load_motion(raw_folder / "wave.csv").joint_pos)
+    np.testing.assert_array_equal(
+        load_motion(out / "wave.npz").joint_pos, load_motion(raw_folder / "wave.csv").joint_pos
+    )
 
 
 def test_up_to_date_outputs_are_skipped(tmp_path, raw_folder):
@@ -61,8 +63,12 @@ def test_up_to_date_outputs_are_skipped(tmp_path, raw_folder):
     convert_dataset(raw_folder, out, workers=1, progress=False)
     mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*.npz")}
     rep = convert_dataset(raw_folder, out, workers=1, progress=False)
-    assert {r.name: r.status for r in rep.results} == {"broken": "failed", "stand_gmr": "skipped",
-                                                       "sub/squat": "skipped", "wave": "skipped"}
+    assert {r.name: r.status for r in rep.results} == {
+        "broken": "failed",
+        "stand_gmr": "skipped",
+        "sub/squat": "skipped",
+        "wave": "skipped",
+    }
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*.npz")} == mtimes
     assert [e["name"] for e in read_index(out / INDEX_NAME)["clips"]] == ["stand_gmr", "sub/squat", "wave"]
     # a newer source, or other options, convert again
@@ -78,8 +84,9 @@ def test_up_to_date_outputs_are_skipped(tmp_path, raw_folder):
 def test_glob_conversion_and_comma_list(tmp_path, raw_folder):
     rep = convert_dataset(str(raw_folder / "**" / "*.npz"), tmp_path / "g", workers=1, progress=False)
     assert [(r.name, r.status) for r in rep.results] == [("sub/squat", "converted")]
-    rep = convert_dataset(f"{raw_folder / 'wave.csv'},{raw_folder / 'stand_gmr.pkl'}", tmp_path / "c", workers=1,
-                          progress=False)
+    rep = convert_dataset(
+        f"{raw_folder / 'wave.csv'},{raw_folder / 'stand_gmr.pkl'}", tmp_path / "c", workers=1, progress=False
+    )
     assert [r.name for r in rep.results] == ["wave", "stand_gmr"] and not rep.failed
     with pytest.raises(MotionFormatError, match="matches no motion files"):
         convert_dataset(str(tmp_path / "nothing*.csv"), tmp_path / "x", progress=False)
@@ -103,7 +110,9 @@ def test_library_from_index_equals_library_from_folder(tmp_path, raw_folder):
     _assert_same_library(folder_lib, MotionLibrary(str(out / "**" / "*.npz")))
     comma = ",".join(str(out / f) for f in ("stand_gmr.npz", "sub/squat.npz", "wave.npz"))
     assert MotionLibrary(comma).names == ("stand_gmr", "squat", "wave")  # single files: their stems
-    assert expand_clip_spec(str(out / INDEX_NAME)) == [str(out / f) for f in ("stand_gmr.npz", "sub/squat.npz", "wave.npz")]
+    assert expand_clip_spec(str(out / INDEX_NAME)) == [
+        str(out / f) for f in ("stand_gmr.npz", "sub/squat.npz", "wave.npz")
+    ]
     # per-clip weights from the index; an explicit weights argument wins
     data = json.loads((out / INDEX_NAME).read_text())
     data["clips"][1]["weight"] = 3.0
@@ -126,7 +135,7 @@ def test_library_from_index_equals_library_from_folder(tmp_path, raw_folder):
 def test_library_memory_is_held_once(tmp_path):
     lib = MotionLibrary(["walk", "squat"])
     assert lib.nbytes == lib.total_frames * 448 * 4
-    for c, s, n in zip(lib.clips, lib.starts.tolist(), lib.lengths.tolist()):
+    for c in lib.clips:
         assert np.shares_memory(c.body_pos_w, lib._data["body_pos_w"].numpy())
         np.testing.assert_array_equal(c.joint_pos, builtin_clip(c.name).joint_pos)
         assert not c.joint_pos.flags.writeable

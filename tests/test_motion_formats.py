@@ -153,8 +153,14 @@ def test_full_qpos_npz_detected_by_shape_and_content(tmp_path, walk, key, order)
     T = len(q)
     path = tmp_path / f"walk_{key}_{order}.npz"
     # qvel (T, 35) and body arrays of another body set (23 bodies, wrong values) ride along
-    np.savez(path, **{key: q}, qvel=np.full((T, 35), 9.0), body_pos_w=np.zeros((T, 23, 3)),
-             body_names=np.array([f"b{i}" for i in range(23)]), fps=np.array(50.0))
+    np.savez(
+        path,
+        **{key: q},
+        qvel=np.full((T, 35), 9.0),
+        body_pos_w=np.zeros((T, 23, 3)),
+        body_names=np.array([f"b{i}" for i in range(23)]),
+        fps=np.array(50.0),
+    )
     clip = load_motion(path)
     _assert_same_clip(clip, ref, joint_tol=1e-6, pos_tol=1e-5)
     np.testing.assert_allclose(clip.joint_pos, walk.joint_pos, atol=1e-6)
@@ -166,8 +172,14 @@ def test_full_qpos_npz_detected_by_shape_and_content(tmp_path, walk, key, order)
 def test_root_plus_dof_npz_and_layout_option(tmp_path, wave):
     q, ref = _yawed(wave, -2.0)
     path = tmp_path / "split.npz"
-    np.savez(path, root_pos=q[:, :3], root_rot=wxyz_to_xyzw(q[:, 3:7]), dof_pos=q[:, 7:], fps=np.array([50.0]),
-             local_body_pos=np.ones((len(q), 12, 3)))
+    np.savez(
+        path,
+        root_pos=q[:, :3],
+        root_rot=wxyz_to_xyzw(q[:, 3:7]),
+        dof_pos=q[:, 7:],
+        fps=np.array([50.0]),
+        local_body_pos=np.ones((len(q), 12, 3)),
+    )
     _assert_same_clip(load_motion(path), ref, joint_tol=1e-6, pos_tol=1e-5)
     _assert_same_clip(load_motion(path, layout="root+dof", quat_order="xyzw"), ref, joint_tol=1e-6, pos_tol=1e-5)
     with pytest.raises(MotionFormatError, match="missing keys"):
@@ -189,7 +201,9 @@ def test_ambiguous_layouts_raise_the_named_error(tmp_path, wave, walk):
     for needle in ("ambiguous layout", "'joint_pos'", "'qpos'", f"({len(a)}, 36)", "--layout qpos:"):
         assert needle in msg, msg
     _assert_same_clip(load_motion(path, layout="qpos:qpos"), wave, joint_tol=1e-6, pos_tol=1e-5)
-    np.testing.assert_allclose(load_motion(path, layout="qpos:joint_pos").joint_pos, walk.joint_pos[: len(a)], atol=1e-6)
+    np.testing.assert_allclose(
+        load_motion(path, layout="qpos:joint_pos").joint_pos, walk.joint_pos[: len(a)], atol=1e-6
+    )
     with pytest.raises(MotionFormatError, match="names key 'q'"):
         load_motion(path, layout="qpos:q")
     # the same trajectory stored twice is not ambiguous
@@ -248,9 +262,18 @@ def _whole_body_tracking_npz(path, q, order: str, pelvis_quat: bool) -> None:
     names = [f"link_{i}" for i in range(51)]
     names[3] = "pelvis" if pelvis_quat else "hips"
     body_quat[:, 3] = q[:, 3:7]
-    np.savez(path, joint_pos=stored, joint_vel=np.full((T, 35), 0.3), body_pos_w=np.zeros((T, 51, 3)),
-             body_quat_w=body_quat, body_lin_vel_w=np.zeros((T, 51, 3)), body_ang_vel_w=np.zeros((T, 51, 3)),
-             body_names=np.array(names), joint_names=np.array(C.JOINT_NAMES), fps=np.array(50.0))
+    np.savez(
+        path,
+        joint_pos=stored,
+        joint_vel=np.full((T, 35), 0.3),
+        body_pos_w=np.zeros((T, 51, 3)),
+        body_quat_w=body_quat,
+        body_lin_vel_w=np.zeros((T, 51, 3)),
+        body_ang_vel_w=np.zeros((T, 51, 3)),
+        body_names=np.array(names),
+        joint_names=np.array(C.JOINT_NAMES),
+        fps=np.array(50.0),
+    )
 
 
 @pytest.mark.parametrize("order", ["wxyz", "xyzw"])
@@ -277,7 +300,9 @@ def test_whole_body_tracking_npz_with_a_bent_over_pelvis_loads_in_auto_mode(tmp_
         load_motion(tmp_path / "no_pelvis.npz")
     msg = str(err.value)
     assert "cannot tell the order of 'joint_pos' columns 3:7" in msg and "\n" not in msg, msg
-    assert "--quat-order wxyz or --quat-order xyzw" in msg and "+0.75 read as w,x,y,z, +0.75 read as x,y,z,w" in msg, msg
+    assert "--quat-order wxyz or --quat-order xyzw" in msg and "+0.75 read as w,x,y,z, +0.75 read as x,y,z,w" in msg, (
+        msg
+    )
     _assert_same_clip(load_motion(tmp_path / "no_pelvis.npz", quat_order=order), ref0, joint_tol=1e-6, pos_tol=1e-5)
 
 

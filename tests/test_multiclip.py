@@ -13,8 +13,13 @@ from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
 
 
 def _sampler(mode="adaptive", weights=(0.5, 0.25, 0.25), **kw) -> AdaptiveStartSampler:
-    return AdaptiveStartSampler(SamplingConfig(mode=mode, **kw), torch.tensor([300, 500, 400]), fps=50.0,
-                                clip_weights=torch.tensor(weights), names=("a", "b", "hard"))
+    return AdaptiveStartSampler(
+        SamplingConfig(mode=mode, **kw),
+        torch.tensor([300, 500, 400]),
+        fps=50.0,
+        clip_weights=torch.tensor(weights),
+        names=("a", "b", "hard"),
+    )
 
 
 def _run(s: AdaptiveStartSampler, steps: int, fail_clip: int | None, fail_frame: int, gen) -> None:
@@ -44,7 +49,9 @@ def test_failures_on_one_clip_raise_its_sampling_mass_and_its_failed_bin():
     assert int(bins.argmax()) == s.bin_of(torch.tensor([2]), torch.tensor([160])).item() == 3
     assert float(bins[3]) > 0.5
     stats = s.stats()
-    assert stats["clip_mass/hard"] == pytest.approx(float(p[2])) and stats["clip_fail_rate/hard"] == pytest.approx(1.0, rel=1e-4)
+    assert stats["clip_mass/hard"] == pytest.approx(float(p[2])) and stats["clip_fail_rate/hard"] == pytest.approx(
+        1.0, rel=1e-4
+    )
     assert stats["clip_mass/a"] == pytest.approx(0.15, rel=1e-5) and stats["clip_fail_rate/a"] == 0.0
     assert 0 < stats["clip_entropy"] < 1 and stats["clip_top1_prob"] == pytest.approx(float(p.max()))
 
@@ -123,8 +130,11 @@ def test_clip_specs_reach_the_env(tmp_path):
     for name in ("squat", "arm_wave"):
         save_motion(builtin_clip(name), tmp_path / "clips" / f"{name}.npz")
     cfg = G1TrackingConfig(num_envs=2, seed=0)
-    for spec, names in (("stand,walk", ("stand", "walk")), (str(tmp_path / "clips"), ("arm_wave", "squat")),
-                        (str(tmp_path / "clips" / "*.npz"), ("arm_wave", "squat"))):
+    for spec, names in (
+        ("stand,walk", ("stand", "walk")),
+        (str(tmp_path / "clips"), ("arm_wave", "squat")),
+        (str(tmp_path / "clips" / "*.npz"), ("arm_wave", "squat")),
+    ):
         env = G1TrackingEnv(cfg, spec)
         assert env.motion.names == names and env.sampler.names == names
         env.close()
@@ -150,7 +160,6 @@ def test_multi_clip_teacher_and_student_smoke_run(tmp_path):
 
 def test_suite_expands_clip_specs_reports_per_clip_and_pooled(tmp_path):
     from robodreamer.evaluation.protocols import EvalConfig
-    from robodreamer.evaluation.rollout import EpisodeStats
     from robodreamer.evaluation.suite import PolicyEntry, run_suite, write_report
 
     cfg = EvalConfig(num_envs=2, episode_s=0.2)
@@ -164,8 +173,9 @@ def test_suite_expands_clip_specs_reports_per_clip_and_pooled(tmp_path):
     assert "## Clip `squat`" in md
     # dozens of clips: one compact per-clip table instead of a section each
     many = dict(suite, clips=[f"c{i}" for i in range(12)])
-    many["results"] = {"pd": {"clean": {"overall": rec["overall"],
-                                        "per_clip": {f"c{i}": rec["per_clip"]["stand"] for i in range(12)}}}}
+    many["results"] = {
+        "pd": {"clean": {"overall": rec["overall"], "per_clip": {f"c{i}": rec["per_clip"]["stand"] for i in range(12)}}}
+    }
     md = (write_report(many, tmp_path / "many", plots=False)["markdown"]).read_text()
     assert "## Per clip (12 clips)" in md and "## Clip `c3`" not in md
     assert md.count("| pd | clean |") == 1 + 12
@@ -176,7 +186,9 @@ def test_cli_rejects_a_bad_clip_spec_at_once(capsys):
 
     assert main(["train-teacher", "--preset", "smoke", "--clip", "no_such_clip,stand"]) == 2
     err = capsys.readouterr().err
-    assert "no_such_clip" in err and "not a motion file, folder, glob" in err and "\n" == err[-1] and err.count("\n") == 1
+    assert (
+        "no_such_clip" in err and "not a motion file, folder, glob" in err and "\n" == err[-1] and err.count("\n") == 1
+    )
 
 
 def test_clip_spec_labels_and_items(tmp_path):
@@ -204,7 +216,11 @@ def test_cpu_multi_preset_trains_on_every_builtin_clip():
     assert t.iterations * 0.1 > 60 * t.max_minutes and s.iterations * 0.1 > 60 * s.max_minutes
     student_cpu = preset("student", "cpu")
     assert (s.history, s.minibatches, s.lr_final, s.policy_average) == (
-        student_cpu.history, student_cpu.minibatches, student_cpu.lr_final, student_cpu.policy_average)
+        student_cpu.history,
+        student_cpu.minibatches,
+        student_cpu.lr_final,
+        student_cpu.policy_average,
+    )
 
 
 @pytest.mark.parametrize("mode", ["adaptive", "uniform"])

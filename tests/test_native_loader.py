@@ -64,7 +64,10 @@ def test_a_failed_build_warns_once_and_reports_its_reason():
         raise RuntimeError("compiler exploded\nerror: no g++ found")
 
     lazy = LazyOps(build, "ROBODREAMER_TEST_KERNEL", "test kernel unavailable; using the slow path")
-    with pytest.warns(RuntimeWarning, match=r"robodreamer: test kernel unavailable; using the slow path \(RuntimeError: error: no g\+\+ found\)"):
+    with pytest.warns(
+        RuntimeWarning,
+        match=r"robodreamer: test kernel unavailable; using the slow path \(RuntimeError: error: no g\+\+ found\)",
+    ):
         assert lazy.get() is None
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a second call neither rebuilds nor warns
@@ -85,8 +88,9 @@ def test_the_switch_turns_the_kernel_off_without_building(monkeypatch, value):
 
 def test_the_check_sees_the_namespace_under_test_and_a_failed_check_disables_it():
     seen = []
-    lazy = LazyOps(lambda: "ops", "ROBODREAMER_TEST_KERNEL", "test kernel unavailable",
-                   check=lambda: seen.append(lazy.get()))  # the check's objects fetch their ops through get
+    lazy = LazyOps(
+        lambda: "ops", "ROBODREAMER_TEST_KERNEL", "test kernel unavailable", check=lambda: seen.append(lazy.get())
+    )  # the check's objects fetch their ops through get
     assert lazy.get() == "ops" and seen == ["ops"]
 
     def wrong():

@@ -9,20 +9,19 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import LastLocScale, TinyTemporal
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-from helpers import LastLocScale, TinyTemporal
-
 from robodreamer import keys
 from robodreamer.objectives import (
+    TEACHER_ACTION_WINDOW,
+    TEACHER_ACTION_WINDOW_VALID,
     ConsistencyLoss,
     DistillationLoss,
     KLAdaptiveLR,
-    TEACHER_ACTION_WINDOW,
-    TEACHER_ACTION_WINDOW_VALID,
     TeacherLoss,
     compute_advantages,
     consistency_loss,
@@ -162,7 +161,9 @@ def test_consistency_zero_when_perfect_and_alignment():
 
 def test_consistency_loss_module():
     policy = tiny_temporal()
-    module = TensorDictModule(policy, [keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID], [keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS])
+    module = TensorDictModule(
+        policy, [keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID], [keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS]
+    )
     actor, _ = make_actor(tiny_temporal())
     td = make_batch(actor).reshape(-1)
     loss = ConsistencyLoss(module, coeff=2.0)
@@ -170,7 +171,11 @@ def test_consistency_loss_module():
     assert set(out.keys()) == {"loss_consistency", "consistency"}
     pred = module(td.clone(False))[keys.PRED_NEXT_OBS]
     expected = consistency_loss(
-        pred, td[keys.TEACHER_WINDOW], td[keys.TEACHER_WINDOW_VALID], td["next", keys.TEACHER_OBS], ~td["next", keys.DONE]
+        pred,
+        td[keys.TEACHER_WINDOW],
+        td[keys.TEACHER_WINDOW_VALID],
+        td["next", keys.TEACHER_OBS],
+        ~td["next", keys.DONE],
     )
     assert torch.allclose(out["consistency"], expected) and torch.allclose(out["loss_consistency"], 2 * expected)
     out["loss_consistency"].backward()
@@ -180,9 +185,16 @@ def test_consistency_loss_module():
         loss(td.exclude("next"))
     assert torch.isfinite(ConsistencyLoss(module, use_last_position=False)(td.exclude("next"))["consistency"])
     # without a module the stored prediction is used
-    assert torch.allclose(ConsistencyLoss()(td)["consistency"], consistency_loss(
-        td[keys.PRED_NEXT_OBS], td[keys.TEACHER_WINDOW], td[keys.TEACHER_WINDOW_VALID],
-        td["next", keys.TEACHER_OBS], ~td["next", keys.DONE]))
+    assert torch.allclose(
+        ConsistencyLoss()(td)["consistency"],
+        consistency_loss(
+            td[keys.PRED_NEXT_OBS],
+            td[keys.TEACHER_WINDOW],
+            td[keys.TEACHER_WINDOW_VALID],
+            td["next", keys.TEACHER_OBS],
+            ~td["next", keys.DONE],
+        ),
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -257,8 +269,13 @@ def test_teacher_loss_terms_and_shapes():
     assert out["mean_ratio"].item() == pytest.approx(1.0, abs=1e-5)
     # the consistency term is L_cons on this forward's prediction
     pred = make_actor(policy)[1](flat.clone(False))[keys.PRED_NEXT_OBS]
-    exp = consistency_loss(pred, flat[keys.TEACHER_WINDOW], flat[keys.TEACHER_WINDOW_VALID],
-                           flat["next", keys.TEACHER_OBS], ~flat["next", keys.DONE])
+    exp = consistency_loss(
+        pred,
+        flat[keys.TEACHER_WINDOW],
+        flat[keys.TEACHER_WINDOW_VALID],
+        flat["next", keys.TEACHER_OBS],
+        ~flat["next", keys.DONE],
+    )
     assert torch.allclose(out["loss_consistency"], exp, atol=1e-6)
     total = total_loss(out)
     assert torch.allclose(total, sum(out[k] for k in out.keys() if k.startswith("loss_")))
@@ -324,7 +341,17 @@ def test_ppo_update_decreases_total_loss():
     stats = ppo_update(loss, opt, batch, epochs=5, minibatches=4, max_grad_norm=1.0, lr_schedule=sched, generator=g)
     after = full_loss()
     assert after < before
-    for k in ("loss_objective", "loss_critic", "loss_entropy", "loss_consistency", "loss", "grad_norm", "kl", "lr", "lr_next"):
+    for k in (
+        "loss_objective",
+        "loss_critic",
+        "loss_entropy",
+        "loss_consistency",
+        "loss",
+        "grad_norm",
+        "kl",
+        "lr",
+        "lr_next",
+    ):
         assert k in stats
     assert stats["kl"] > 0 and stats["lr"] == 3e-3
     assert stats["kl"] == pytest.approx(policy_kl(loss, batch), rel=1e-5)
@@ -363,7 +390,10 @@ def distill_batch(B=5, h=L, seed=4):
             keys.TEACHER_ACTION: win[:, -1, :A].clone(),
             keys.TEACHER_WINDOW: torch.randn(B, h, D_TOK, generator=g),
             keys.TEACHER_WINDOW_VALID: valid.clone(),
-            "next": {keys.TEACHER_OBS: torch.randn(B, D_TOK, generator=g), keys.DONE: torch.zeros(B, 1, dtype=torch.bool)},
+            "next": {
+                keys.TEACHER_OBS: torch.randn(B, D_TOK, generator=g),
+                keys.DONE: torch.zeros(B, 1, dtype=torch.bool),
+            },
         },
         batch_size=[B],
     )
@@ -371,7 +401,8 @@ def distill_batch(B=5, h=L, seed=4):
 
 def replay_student():
     return TensorDictModule(
-        Replay(), [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK],
+        Replay(),
+        [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK],
         [keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS],
     )
 
@@ -384,7 +415,9 @@ def test_distillation_zero_when_student_equals_teacher():
     assert DistillationLoss(student, positions="last", lambda_cons=0.0)(td)["loss_distill"].item() == 0.0
     # labels at invalid slots (before the episode start) are ignored
     td2 = td.clone()
-    td2[TEACHER_ACTION_WINDOW] = torch.where(td[TEACHER_ACTION_WINDOW_VALID].unsqueeze(-1), td[TEACHER_ACTION_WINDOW], 1e3)
+    td2[TEACHER_ACTION_WINDOW] = torch.where(
+        td[TEACHER_ACTION_WINDOW_VALID].unsqueeze(-1), td[TEACHER_ACTION_WINDOW], 1e3
+    )
     assert DistillationLoss(student, lambda_cons=0.0)(td2)["loss_distill"].item() == 0.0
     # ... but a valid (even masked) slot is supervised: exact value
     td3 = td.clone()
@@ -393,14 +426,17 @@ def test_distillation_zero_when_student_equals_teacher():
     got = DistillationLoss(student, lambda_cons=0.0)(td3)["loss_distill"].item()
     assert got == pytest.approx(4.0 * td.batch_size[0] / n_valid)
     td3[keys.TEACHER_ACTION] += 2.0
-    assert DistillationLoss(student, positions="last", lambda_cons=0.0)(td3)["loss_distill"].item() == pytest.approx(4.0)
+    assert DistillationLoss(student, positions="last", lambda_cons=0.0)(td3)["loss_distill"].item() == pytest.approx(
+        4.0
+    )
 
 
 def test_distillation_consistency_and_gradients():
     torch.manual_seed(0)
     policy = tiny_temporal()
     student = TensorDictModule(
-        policy, [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK],
+        policy,
+        [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK],
         [keys.ACTION_SEQUENCE, keys.PRED_NEXT_OBS],
     )
     td = distill_batch()
@@ -408,8 +444,13 @@ def test_distillation_consistency_and_gradients():
     out = loss(td)
     assert out["loss_distill"].item() > 0
     pred = student(td.clone(False))[keys.PRED_NEXT_OBS]
-    exp = consistency_loss(pred, td[keys.TEACHER_WINDOW], td[keys.TEACHER_WINDOW_VALID], td["next", keys.TEACHER_OBS],
-                           ~td["next", keys.DONE])
+    exp = consistency_loss(
+        pred,
+        td[keys.TEACHER_WINDOW],
+        td[keys.TEACHER_WINDOW_VALID],
+        td["next", keys.TEACHER_OBS],
+        ~td["next", keys.DONE],
+    )
     assert torch.allclose(out["consistency"], exp) and torch.allclose(out["loss_consistency"], 0.5 * exp)
     # lambda_cons is the consistency module's coefficient: setting it rescales the term
     assert loss.lambda_cons == 0.5 == loss.consistency.coeff
@@ -434,8 +475,9 @@ def test_teacher_loss_with_temporal_policy(backbone):
 
     torch.manual_seed(0)
     extra = {"backbone_kwargs": {"d_state": 4}} if backbone == "mamba" else {}
-    policy = TemporalPolicy(obs_dim=D_TOK, action_dim=A, backbone=backbone, role="teacher", d_model=16,
-                            pred_obs_dim=P, window=L, **extra)
+    policy = TemporalPolicy(
+        obs_dim=D_TOK, action_dim=A, backbone=backbone, role="teacher", d_model=16, pred_obs_dim=P, window=L, **extra
+    )
     actor = make_ppo_actor(policy, in_keys=[keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID])
     critic = make_critic(privileged_dim=D_PRIV, policy_dim=0, hidden=(32,))
     loss = TeacherLoss(actor, critic, consistency=ConsistencyLoss(target_transform=lambda x: 0.5 * x))
@@ -450,8 +492,13 @@ def test_teacher_loss_with_temporal_policy(backbone):
     assert torch.allclose(loss._get_cur_log_prob(flat)[0], flat[keys.ACTION_LOG_PROB], atol=1e-5)
     with torch.no_grad():
         pred = policy(flat[keys.TEACHER_WINDOW], flat[keys.TEACHER_WINDOW_VALID])[1]
-    exp = consistency_loss(pred, 0.5 * flat[keys.TEACHER_WINDOW], flat[keys.TEACHER_WINDOW_VALID],
-                           0.5 * flat["next", keys.TEACHER_OBS], ~flat["next", keys.DONE])
+    exp = consistency_loss(
+        pred,
+        0.5 * flat[keys.TEACHER_WINDOW],
+        flat[keys.TEACHER_WINDOW_VALID],
+        0.5 * flat["next", keys.TEACHER_OBS],
+        ~flat["next", keys.DONE],
+    )
     assert torch.allclose(out["consistency"], exp, atol=1e-6)
     out["loss_consistency"].backward()
     assert policy.obs_head.weight.grad.abs().sum() > 0 and policy.token_proj.weight.grad.abs().sum() > 0
@@ -533,10 +580,12 @@ def test_gae_time_out_bootstraps_and_termination_does_not():
 def test_clipped_surrogate_by_hand():
     # actor: N(loc = last slot of the input sequence, scale = 1), one action dim
     head = TensorDictModule(LastLocScale(1, 1.0), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
-    actor = ProbabilisticActor(head, in_keys=[keys.LOC, keys.SCALE], distribution_class=IndependentNormal,
-                               return_log_prob=True)
-    loss = TeacherLoss(actor, make_critic(), lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.2,
-                       advantage_normalization="none")
+    actor = ProbabilisticActor(
+        head, in_keys=[keys.LOC, keys.SCALE], distribution_class=IndependentNormal, return_log_prob=True
+    )
+    loss = TeacherLoss(
+        actor, make_critic(), lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.2, advantage_normalization="none"
+    )
     c = 0.5 * torch.log(torch.tensor(2 * torch.pi)).item()
     # sample 0: a = 1, loc = 0 -> log p = -0.5 - c; sample 1: a = 0, loc = 0 -> log p = -c
     # stored log-probs make the ratios r = 1.5 and 1.1
@@ -562,8 +611,9 @@ def test_clipped_surrogate_by_hand():
     assert out["loss_objective"].item() == pytest.approx(-(1.2 - 0.55) / 2, abs=1e-5)  # -0.325
     assert "loss_entropy" not in out.keys() and out["loss_consistency"].item() == 0.0
     # a looser clip leaves sample 0 unclipped: -(1.5 - 0.55) / 2
-    loose = TeacherLoss(actor, make_critic(), lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.6,
-                        advantage_normalization="none")
+    loose = TeacherLoss(
+        actor, make_critic(), lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.6, advantage_normalization="none"
+    )
     assert loose(batch)["loss_objective"].item() == pytest.approx(-(1.5 - 0.55) / 2, abs=1e-5)
     # stored loc / scale equal the current ones: exact KL 0
     assert out["kl_exact"].item() == pytest.approx(0.0, abs=1e-7)
@@ -633,8 +683,16 @@ def test_ppo_update_adapts_the_rate_per_minibatch():
     batch = compute_advantages(loss, make_batch(actor, B=4, T=4))
     opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
     sched = RecordingKLAdaptiveLR(opt)
-    stats = ppo_update(loss, opt, batch, epochs=1, minibatches=2, lr_schedule=sched, kl_adapt="minibatch",
-                       generator=torch.Generator().manual_seed(0))
+    stats = ppo_update(
+        loss,
+        opt,
+        batch,
+        epochs=1,
+        minibatches=2,
+        lr_schedule=sched,
+        kl_adapt="minibatch",
+        generator=torch.Generator().manual_seed(0),
+    )
     assert len(sched.calls) == 2  # one adaptation per minibatch step, none after the iteration
     assert sched.calls[0] == (0.0, 1e-3)
     assert stats["lr"] == 1e-3 and stats["lr_next"] == sched.lr == opt.param_groups[0]["lr"]
@@ -647,8 +705,16 @@ def test_ppo_update_adapts_the_rate_per_minibatch():
     assert loss(batch.reshape(-1))["kl_exact"].item() == pytest.approx(54.0, rel=1e-5)
     opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
     sched = RecordingKLAdaptiveLR(opt)
-    stats = ppo_update(loss, opt, batch, epochs=1, minibatches=2, lr_schedule=sched, kl_adapt="minibatch",
-                       generator=torch.Generator().manual_seed(0))
+    stats = ppo_update(
+        loss,
+        opt,
+        batch,
+        epochs=1,
+        minibatches=2,
+        lr_schedule=sched,
+        kl_adapt="minibatch",
+        generator=torch.Generator().manual_seed(0),
+    )
     assert sched.calls[0][0] == pytest.approx(54.0, rel=1e-5)
     assert len(sched.calls) == 2 and all(kl > 0.02 for kl, _ in sched.calls)
     assert [lr for _, lr in sched.calls] == [pytest.approx(1e-3 / 1.5), pytest.approx(1e-3 / 1.5**2)]
@@ -662,8 +728,16 @@ def test_ppo_update_adapts_the_rate_per_minibatch():
     batch[keys.LOC] = batch[keys.LOC] + 3.0
     opt = torch.optim.Adam(loss.parameters(), lr=1e-3)
     sched = RecordingKLAdaptiveLR(opt)
-    stats = ppo_update(loss, opt, batch, epochs=1, minibatches=2, lr_schedule=sched, kl_adapt="iteration",
-                       generator=torch.Generator().manual_seed(0))
+    stats = ppo_update(
+        loss,
+        opt,
+        batch,
+        epochs=1,
+        minibatches=2,
+        lr_schedule=sched,
+        kl_adapt="iteration",
+        generator=torch.Generator().manual_seed(0),
+    )
     assert len(sched.calls) == 1 and stats["lr_next"] == pytest.approx(1e-3 / 1.5)
 
     with pytest.raises(ValueError, match="kl_adapt"):
@@ -687,8 +761,9 @@ def test_minibatch_update_samples_per_epoch_draws_that_many_distinct_samples():
     data = TensorDict({"i": torch.arange(40), "x": torch.randn(40)}, [40])
     module = Recorder()
     opt = torch.optim.SGD(module.parameters(), lr=1e-3)
-    stats = minibatch_update(module, opt, data, epochs=3, minibatches=2, samples_per_epoch=10,
-                             generator=torch.Generator().manual_seed(0))
+    stats = minibatch_update(
+        module, opt, data, epochs=3, minibatches=2, samples_per_epoch=10, generator=torch.Generator().manual_seed(0)
+    )
     assert [len(s) for s in seen] == [5] * 6  # 3 epochs x 2 minibatches of 10 / 2
     for epoch in range(3):
         drawn = seen[2 * epoch] + seen[2 * epoch + 1]

@@ -14,8 +14,9 @@ from robodreamer.envs import fused as F
 from robodreamer.envs import physics
 from robodreamer.envs.physics import MujocoBatch, WorldParams, random_start_states
 
-pytestmark = pytest.mark.skipif(physics.native_step_ops() is None,
-                                reason=f"env kernel unavailable: {physics.native_step_status()}")
+pytestmark = pytest.mark.skipif(
+    physics.native_step_ops() is None, reason=f"env kernel unavailable: {physics.native_step_status()}"
+)
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +25,10 @@ def model():
 
 
 def _pair(model, n, threads=(2, 2), params=None):
-    batches = [MujocoBatch(model, n, num_threads=threads[0], native=True),
-               MujocoBatch(model, n, num_threads=threads[1], native=False)]
+    batches = [
+        MujocoBatch(model, n, num_threads=threads[0], native=True),
+        MujocoBatch(model, n, num_threads=threads[1], native=False),
+    ]
     assert batches[0].native and not batches[1].native
     for b in batches:
         b.set_params(params)
@@ -33,8 +36,11 @@ def _pair(model, n, threads=(2, 2), params=None):
 
 
 def _random_params(n, rng):
-    return WorldParams(foot_friction=rng.uniform(0.3, 1.2, n), restitution_dampratio=rng.uniform(0.5, 1.0, n),
-                       torso_com_offset=rng.uniform(-0.05, 0.05, (n, 3)))
+    return WorldParams(
+        foot_friction=rng.uniform(0.3, 1.2, n),
+        restitution_dampratio=rng.uniform(0.5, 1.0, n),
+        torso_com_offset=rng.uniform(-0.05, 0.05, (n, 3)),
+    )
 
 
 @pytest.mark.parametrize("n, threads", [(11, (1, 2)), (11, (2, 1)), (11, (3, 2)), (1, (4, 2))])
@@ -135,8 +141,10 @@ def test_env_on_either_physics_path_gives_the_same_outputs():
     every step (random actions: falls, partial resets, divergence-free pushes, DR, noise)."""
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
 
-    envs = [G1TrackingEnv(G1TrackingConfig(num_envs=6, seed=4, observation_noise=True, num_threads=2,
-                                           native_physics=flag)) for flag in (True, False)]
+    envs = [
+        G1TrackingEnv(G1TrackingConfig(num_envs=6, seed=4, observation_noise=True, num_threads=2, native_physics=flag))
+        for flag in (True, False)
+    ]
     assert envs[0].physics.native and not envs[1].physics.native
     tds = [e.reset() for e in envs]
     g = torch.Generator().manual_seed(0)

@@ -138,7 +138,7 @@ def test_dropouts_become_exactly_the_masked_slots(student_ckpt):
     backend = Spy(policy, cfg, kind)
     robot = MujocoRobot("arm_wave", dropout=rate, seed=3)
     runner = Runner(backend, robot, mode="plain", realtime=False, record=True)
-    current, slots = [], []
+    current = []
     try:
         for _ in range(3):
             ep = runner.run_episode(seconds=1.0)
@@ -149,7 +149,7 @@ def test_dropouts_become_exactly_the_masked_slots(student_ckpt):
             np.testing.assert_array_equal(masks[:, -1], dropped)  # exactly the dropped steps are masked ...
             for k in range(ep.steps):  # ... and stay masked while they are in the window
                 lo = max(0, k - H + 1)
-                np.testing.assert_array_equal(masks[k, H - (k - lo + 1):], dropped[lo: k + 1])
+                np.testing.assert_array_equal(masks[k, H - (k - lo + 1) :], dropped[lo : k + 1])
                 assert not masks[k][~valid[k]].any()
             current.append(masks[:, -1])
     finally:
@@ -258,7 +258,7 @@ def _shifted_window(states, masked: int):
         win[0, first + j] = torch.from_numpy(s.policy_obs)
     valid[0, first:] = True
     mask = torch.zeros(1, H, dtype=torch.bool)
-    mask[0, H - masked:] = True
+    mask[0, H - masked :] = True
     return win, valid, mask
 
 
@@ -307,8 +307,26 @@ def test_cli_export_and_play(student_ckpt, tmp_path, capsys):
     assert main(["export", str(student_ckpt), "--format", "torchscript", "--out", str(out)]) == 0
     assert out.is_file() and (tmp_path / "s.ts.json").is_file()
     rep_path = tmp_path / "rep.json"
-    assert main(["play", str(out), "--mode", "chunk:2", "--seconds", "0.2", "--no-realtime", "--latency-ms", "30",
-                 "--dropout", "0.1", "--json", str(rep_path)]) == 0
+    assert (
+        main(
+            [
+                "play",
+                str(out),
+                "--mode",
+                "chunk:2",
+                "--seconds",
+                "0.2",
+                "--no-realtime",
+                "--latency-ms",
+                "30",
+                "--dropout",
+                "0.1",
+                "--json",
+                str(rep_path),
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "E_mpkpe" in text and "chunk:2" in text
     rep = json.loads(rep_path.read_text())

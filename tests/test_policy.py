@@ -8,8 +8,15 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from robodreamer import keys as K
-from robodreamer.modules import (RunningNorm, TemporalPolicy, make_acting_module, make_critic, make_policy_module,
-                                make_ppo_actor, make_ppo_collection_actor)
+from robodreamer.modules import (
+    RunningNorm,
+    TemporalPolicy,
+    make_acting_module,
+    make_critic,
+    make_policy_module,
+    make_ppo_actor,
+    make_ppo_collection_actor,
+)
 
 L, OBS = 12, 154
 
@@ -141,11 +148,11 @@ def test_recurrent_step_matches_windows():
         # the window ending at t with earlier slots invalid (episode start) gives the same action
         for t in (0, 4, 5, 7):
             win = torch.zeros(2, L, OBS)
-            win[:, L - t - 1:] = obs[:, : t + 1]
+            win[:, L - t - 1 :] = obs[:, : t + 1]
             valid = torch.zeros(2, L, dtype=torch.bool)
-            valid[:, L - t - 1:] = True
+            valid[:, L - t - 1 :] = True
             mask = torch.zeros(2, L, dtype=torch.bool)
-            mask[:, L - t - 1:] = masked[:, : t + 1]
+            mask[:, L - t - 1 :] = masked[:, : t + 1]
             aw, _ = p(win, valid, mask)
             assert torch.allclose(aw[:, -1], steps[t], atol=1e-5), t
         a_seq, _, st_w = p.encode_with_state(obs, torch.ones(2, T, dtype=torch.bool), masked)
@@ -165,7 +172,9 @@ def test_reference_action_is_a_residual_on_the_reference_and_matches_in_every_pa
     ref = _policy(reference_action=True)
     ref.load_state_dict(plain.state_dict())  # the same weights: only the prior differs
     w, valid, mask = _batch(3)
-    prior = (w[..., :29] - torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32)) / torch.tensor(C.ACTION_SCALE, dtype=torch.float32)
+    prior = (w[..., :29] - torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32)) / torch.tensor(
+        C.ACTION_SCALE, dtype=torch.float32
+    )
     keep = (valid & ~mask).unsqueeze(-1)
     with torch.no_grad():
         a_plain, o_plain = plain(w, valid, mask)
@@ -252,8 +261,9 @@ def test_deterministic_module_keys():
     # teacher-style: two in_keys, no masking
     t = TemporalPolicy(440, backbone="mamba", role="teacher", window=L)
     tmod = make_policy_module(t, in_keys=[K.TEACHER_WINDOW, K.TEACHER_WINDOW_VALID])
-    ttd = TensorDict({K.TEACHER_WINDOW: torch.randn(4, L, 440), K.TEACHER_WINDOW_VALID: torch.ones(4, L, dtype=bool)},
-                     batch_size=[4])
+    ttd = TensorDict(
+        {K.TEACHER_WINDOW: torch.randn(4, L, 440), K.TEACHER_WINDOW_VALID: torch.ones(4, L, dtype=bool)}, batch_size=[4]
+    )
     out = tmod(ttd)
     assert out[K.ACTION].shape == (4, 29)
     with torch.no_grad():  # the unmasked teacher: its last-slot action mean on the clean window
@@ -363,8 +373,9 @@ def test_benchmark_quick_smoke(tmp_path):
     from robodreamer.modules.backbones import param_count
 
     path = tmp_path / "b.json"
-    recs = run(str(path), quick=True, backbones=("mamba", "gru"), roles=("student",), include_fallback=False,
-               verbose=False)
+    recs = run(
+        str(path), quick=True, backbones=("mamba", "gru"), roles=("student",), include_fallback=False, verbose=False
+    )
     assert path.exists()
     names = {r["name"] for r in recs}
     assert {"mamba_student", "mamba_student_step", "gru_student", "gru256_ref"} <= names
@@ -375,7 +386,9 @@ def test_benchmark_quick_smoke(tmp_path):
             assert r["latency_b1_ms"] > 0 and r["throughput_b256"] > 0 and r["flops"] > 0
     by_name = {r["name"]: r for r in recs}
     # the known sizes: the backbone table of docs/mamba_performance.md and 2 x the analytic MACs
-    assert by_name["mamba_student"]["backbone_params"] == 116_864 and by_name["gru_student"]["backbone_params"] == 117_117
+    assert (
+        by_name["mamba_student"]["backbone_params"] == 116_864 and by_name["gru_student"]["backbone_params"] == 117_117
+    )
     for bb in ("mamba", "gru"):
         pol = TemporalPolicy(154, 29, backbone=bb, role="student", window=35)
         assert by_name[f"{bb}_student"]["params"] == param_count(pol)
@@ -398,7 +411,9 @@ def test_training_update_benchmark_uses_the_cpu_preset_sizes():
     recs = measure_training_updates(cfg, torch.Generator().manual_seed(0), verbose=False)
     assert [r["window"] for r in recs] == [tc.history, 1, 35]
     batch = tc.num_envs * tc.steps_per_env // tc.ppo.minibatches
-    assert all(r["minibatch"] == batch and r["updates_per_iteration"] == tc.ppo.epochs * tc.ppo.minibatches for r in recs)
+    assert all(
+        r["minibatch"] == batch and r["updates_per_iteration"] == tc.ppo.epochs * tc.ppo.minibatches for r in recs
+    )
     assert recs[0]["params"] == param_count(make_teacher_policy(tc))
     for r in recs:
         assert r["update_s_per_iteration"] == pytest.approx(r["minibatch_s"] * r["updates_per_iteration"])

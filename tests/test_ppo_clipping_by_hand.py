@@ -17,12 +17,11 @@ import math
 
 import pytest
 import torch
+from helpers import LastLocScale
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
-
-from helpers import LastLocScale
 
 from robodreamer import keys
 from robodreamer.objectives.ppo import TeacherLoss
@@ -34,8 +33,9 @@ C = 0.5 * math.log(2 * math.pi)  # log N(a | loc, 1) = -(a - loc)^2 / 2 - C
 def make_actor():
     """N(loc = last slot of the action sequence, scale = 1), one action dim."""
     head = TensorDictModule(LastLocScale(1, 1.0), in_keys=[keys.ACTION_SEQUENCE], out_keys=[keys.LOC, keys.SCALE])
-    return ProbabilisticActor(head, in_keys=[keys.LOC, keys.SCALE], distribution_class=IndependentNormal,
-                              return_log_prob=True)
+    return ProbabilisticActor(
+        head, in_keys=[keys.LOC, keys.SCALE], distribution_class=IndependentNormal, return_log_prob=True
+    )
 
 
 def make_value_critic(values):
@@ -69,7 +69,8 @@ def make_batch(old_values, targets, ratios=None, advantages=None, seq=None):
 # sample | V_old | V (new) | R    | (R - V)^2 | V clipped (e 0.2) | (R - V_clip)^2 | charged | d charged / dV
 #   0    |  0.0  |  1.0    |  2.0 | 1.00      | 0.2               | 3.24           | 3.24    | 0   (past the clip, towards R)
 #   1    |  0.0  |  1.0    |  0.5 | 0.25      | 0.2               | 0.09           | 0.25    | 2 (1.0 - 0.5) = 1.0
-#   2    |  1.0  |  0.5    |  1.5 | 1.00      | 0.8               | 0.49           | 1.00    | 2 (0.5 - 1.5) = -2.0 (past, away from R)
+#   2    |  1.0  |  0.5    |  1.5 | 1.00      | 0.8               | 0.49           | 1.00    | 2 (0.5 - 1.5) = -2.0
+# (past, away from R)
 #   3    |  0.0  |  0.1    |  1.0 | 0.81      | 0.1 (inside)      | 0.81           | 0.81    | 2 (0.1 - 1.0) = -1.8
 #   4    |  1.0  |  0.5    | -1.0 | 2.25      | 0.8               | 3.24           | 3.24    | 0   (past the clip, down towards R)
 OLD = [0.0, 0.0, 1.0, 0.0, 1.0]
@@ -79,8 +80,15 @@ TARGET = [2.0, 0.5, 1.5, 1.0, -1.0]
 
 def test_clipped_value_loss_by_hand():
     critic, net = make_value_critic(NEW)
-    loss = TeacherLoss(make_actor(), critic, lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.2, critic_coeff=0.5,
-                       advantage_normalization="none")
+    loss = TeacherLoss(
+        make_actor(),
+        critic,
+        lambda_cons=0.0,
+        entropy_coeff=0.0,
+        clip_epsilon=0.2,
+        critic_coeff=0.5,
+        advantage_normalization="none",
+    )
     out = loss(make_batch(OLD, TARGET))
     charged = torch.tensor([3.24, 0.25, 1.00, 0.81, 3.24])
     # mean 8.54 / 5 = 1.708, times critic_coeff 0.5 = 0.854
@@ -99,15 +107,31 @@ def test_value_clip_as_a_float_and_off():
     # clip_value=0.5: sample 0's V_clip = 0.5 -> (2 - 0.5)^2 = 2.25 > 1.0; sample 1: 0.5 -> 0 < 0.25;
     # sample 2: V - V_old = -0.5 is inside -> 1.0; sample 3 -> 0.81; sample 4: V_clip = 0.5 = V -> 2.25
     critic, _ = make_value_critic(NEW)
-    loose = TeacherLoss(make_actor(), critic, lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.2, clip_value=0.5,
-                        critic_coeff=1.0, advantage_normalization="none")
+    loose = TeacherLoss(
+        make_actor(),
+        critic,
+        lambda_cons=0.0,
+        entropy_coeff=0.0,
+        clip_epsilon=0.2,
+        clip_value=0.5,
+        critic_coeff=1.0,
+        advantage_normalization="none",
+    )
     out = loose(make_batch(OLD, TARGET))
     assert out["loss_critic"].item() == pytest.approx((2.25 + 0.25 + 1.0 + 0.81 + 2.25) / 5, abs=1e-6)  # 1.312
     assert out["value_clip_fraction"].item() == pytest.approx(0.4, abs=1e-7)  # samples 0 and 1 (|dV| = 1 > 0.5)
     # clip_value=False: the plain squared error (1 + 0.25 + 1 + 0.81 + 2.25) / 5
     critic, _ = make_value_critic(NEW)
-    plain = TeacherLoss(make_actor(), critic, lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=0.2, clip_value=False,
-                        critic_coeff=1.0, advantage_normalization="none")
+    plain = TeacherLoss(
+        make_actor(),
+        critic,
+        lambda_cons=0.0,
+        entropy_coeff=0.0,
+        clip_epsilon=0.2,
+        clip_value=False,
+        critic_coeff=1.0,
+        advantage_normalization="none",
+    )
     out = plain(make_batch(OLD, TARGET))
     assert out["loss_critic"].item() == pytest.approx(5.31 / 5, abs=1e-6)
     assert "value_clip_fraction" not in out.keys()
@@ -116,8 +140,9 @@ def test_value_clip_as_a_float_and_off():
 def test_negative_advantage_below_the_clip_is_one_minus_epsilon_times_a_with_zero_gradient():
     eps = 0.2
     critic, _ = make_value_critic([0.0] * 5)
-    loss = TeacherLoss(make_actor(), critic, lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=eps,
-                       advantage_normalization="none")
+    loss = TeacherLoss(
+        make_actor(), critic, lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=eps, advantage_normalization="none"
+    )
     # sample | r   | A    | r A   | clip(r) A        | min    | clipped branch chosen?
     #   0    | 0.5 | -1.0 | -0.5  | 0.8 x -1 = -0.8  | -0.8   | yes: (1 - eps) A, no gradient
     #   1    | 0.5 | +1.0 | +0.5  | 0.8              | +0.5   | no (r A is smaller)
@@ -133,8 +158,9 @@ def test_negative_advantage_below_the_clip_is_one_minus_epsilon_times_a_with_zer
     assert out["loss_objective"].item() == pytest.approx(0.5, abs=1e-6)
     # the objective of sample 0 alone is exactly (1 - eps) A
     one_critic, _ = make_value_critic([0.0])
-    one_loss = TeacherLoss(make_actor(), one_critic, lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=eps,
-                           advantage_normalization="none")
+    one_loss = TeacherLoss(
+        make_actor(), one_critic, lambda_cons=0.0, entropy_coeff=0.0, clip_epsilon=eps, advantage_normalization="none"
+    )
     one = one_loss(make_batch([0.0], [0.0], [0.5], [-1.0]))
     assert one["loss_objective"].item() == pytest.approx(-(1 - eps) * -1.0, abs=1e-6)
     # log-weights clamped: samples 0, 1 (0.5 < 0.8), 2 (1.5 > 1.2) and 3 (0.6 < 0.8), not 4

@@ -17,7 +17,9 @@ import torch
 
 from robodreamer import keys
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray not installed: pip install 'robodreamer[ray]'")
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="ray not installed: pip install 'robodreamer[ray]'"
+)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +74,9 @@ def test_ray_collector_trains_and_ships_weights(local_ray, monkeypatch):
         assert not torch.allclose(b1[keys.TEACHER_OBS][0, :, 0], b1[keys.TEACHER_OBS][1, :, 0])  # seeded apart
         # each remote collector returns consecutive steps: obs_{t+1} = next obs_t unless the episode ended
         cont = ~b1["next", keys.DONE][..., :-1, :].expand(-1, -1, -1, b1[keys.TEACHER_OBS].shape[-1])
-        torch.testing.assert_close(b1[keys.TEACHER_OBS][..., 1:, :][cont], b1["next", keys.TEACHER_OBS][..., :-1, :][cont])
+        torch.testing.assert_close(
+            b1[keys.TEACHER_OBS][..., 1:, :][cont], b1["next", keys.TEACHER_OBS][..., :-1, :][cont]
+        )
         assert cont.any()
         # one training step (PPO + consistency) and the normaliser update, as train_teacher does
         compute_advantages(loss, b1)

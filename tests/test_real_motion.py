@@ -8,7 +8,6 @@ import math
 import warnings
 
 import numpy as np
-import pytest
 
 from robodreamer.motion import load_motion
 from robodreamer.motion.io import FK_CHECK_TOL
@@ -45,7 +44,7 @@ def test_main_job_smoke_on_a_real_clip_writes_per_clip_rows(tmp_path, real_motio
     ecfg = EvalConfig(clip=clip, num_envs=4, episode_s=1.0, mask_prob=scfg.mask_prob, mask_len=scfg.mask_len)
     run_main_job(tmp_path, tcfg, scfg, ecfg, parallel_students=False)
     summary = json.loads((tmp_path / "summary.json").read_text())
-    (label, rows), = summary["per_clip"].items()
+    ((label, rows),) = summary["per_clip"].items()
     assert label in clip and rows == summary["results"]
     assert set(rows) == {"untrained", "pd_replay", "teacher", "student_masked", "student_unmasked"}
     clean = rows["teacher"]["clean"]

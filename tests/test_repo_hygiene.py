@@ -22,7 +22,12 @@ RULES = (
     ("work session", re.compile(r"\bsession\b", re.IGNORECASE), (), re.compile(r"self\.session\b|InferenceSession")),
     ("outside tracker", re.compile(r"\bissues? ?#?\d+", re.IGNORECASE), (), None),
     ("path outside the repo", re.compile(r"\.\./shared|\bshared/(docs|paper|data)\b"), ("tests/conftest.py",), None),
-    ("document outside the repo", re.compile(r"tracking_spec|perf_anchors|torchrl_notes|(?<![/\w(\[])method\.md"), (), None),
+    (
+        "document outside the repo",
+        re.compile(r"tracking_spec|perf_anchors|torchrl_notes|(?<![/\w(\[])method\.md"),
+        (),
+        None,
+    ),
 )
 
 
@@ -31,8 +36,16 @@ def tracked_files() -> list[Path]:
         out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
         names = out.split()
     except (OSError, subprocess.CalledProcessError):  # not a git checkout (an unpacked sdist): walk the tree
-        names = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*") if p.is_file() and ".venv" not in p.parts and ".git" not in p.parts]
-    return [ROOT / n for n in names if Path(n).suffix in TEXT_SUFFIXES and (ROOT / n).is_file() and n != "tests/test_repo_hygiene.py"]
+        names = [
+            str(p.relative_to(ROOT))
+            for p in ROOT.rglob("*")
+            if p.is_file() and ".venv" not in p.parts and ".git" not in p.parts
+        ]
+    return [
+        ROOT / n
+        for n in names
+        if Path(n).suffix in TEXT_SUFFIXES and (ROOT / n).is_file() and n != "tests/test_repo_hygiene.py"
+    ]
 
 
 def violations(path: Path, text: str, rel: str) -> list[str]:
@@ -48,10 +61,14 @@ def violations(path: Path, text: str, rel: str) -> list[str]:
 
 
 def test_the_rules_catch_what_they_name():
-    bad = 'x = 1  # measured in session 12\nsee issue 13\nread ../shared/docs/x.md\nsee perf_anchors §5\n'
-    good = 'self.session = ort.InferenceSession(path)\n# 2026-12-23, commit 3a424e3\nsee docs/method.md\n'
+    bad = "x = 1  # measured in session 12\nsee issue 13\nread ../shared/docs/x.md\nsee perf_anchors §5\n"
+    good = "self.session = ort.InferenceSession(path)\n# 2026-12-23, commit 3a424e3\nsee docs/method.md\n"
     assert [v.split("[")[1].split("]")[0] for v in violations(Path("x.py"), bad, "x.py")] == [
-        "work session", "outside tracker", "path outside the repo", "document outside the repo"]
+        "work session",
+        "outside tracker",
+        "path outside the repo",
+        "document outside the repo",
+    ]
     assert violations(Path("x.py"), good, "x.py") == []
 
 

@@ -13,22 +13,35 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _row(success, mpkpe, drift=float("nan"), drift_n=0):
-    return {"num_episodes": 32, "success_rate": success, "success_rate_ci": 0.05, "episode_length": 500.0,
-            "mpkpe_mm": mpkpe, "mpkpe_mm_ci": 2.25, "r_mpkpe_mm": mpkpe / 2, "end_xy_error_m": drift,
-            "end_xy_episodes": drift_n, "mpjpe": 1.0}
+    return {
+        "num_episodes": 32,
+        "success_rate": success,
+        "success_rate_ci": 0.05,
+        "episode_length": 500.0,
+        "mpkpe_mm": mpkpe,
+        "mpkpe_mm_ci": 2.25,
+        "r_mpkpe_mm": mpkpe / 2,
+        "end_xy_error_m": drift,
+        "end_xy_episodes": drift_n,
+        "mpjpe": 1.0,
+    }
 
 
 def _summary():
     rows = {"clean": _row(1.0, 19.24, 0.123, 32), "mask": _row(0.5, 40.0)}
-    return {"results": {p: rows for p in ("teacher", "student_masked", "student_unmasked", "pd_replay")},
-            "config": {"teacher": {"seed": 1, "clip": "/somewhere/walk.npz"}},
-            "teacher_training": {"iterations": 10, "env_steps": 15360},
-            "wall_clock_s": {"teacher": 60.0, "student_masked": 30.0, "student_unmasked": 30.0, "total_this_call": 93.0},
-            "verdict": {"label": "tracks"}}
+    return {
+        "results": {p: rows for p in ("teacher", "student_masked", "student_unmasked", "pd_replay")},
+        "config": {"teacher": {"seed": 1, "clip": "/somewhere/walk.npz"}},
+        "teacher_training": {"iterations": 10, "env_steps": 15360},
+        "wall_clock_s": {"teacher": 60.0, "student_masked": 30.0, "student_unmasked": 30.0, "total_this_call": 93.0},
+        "verdict": {"label": "tracks"},
+    }
 
 
 def test_results_file_keeps_the_figures_and_provenance():
-    res = results_from_summary(_summary(), commit="abc1234", date="2026-12-24", machine="2-core CPU", command="robodreamer main")
+    res = results_from_summary(
+        _summary(), commit="abc1234", date="2026-12-24", machine="2-core CPU", command="robodreamer main"
+    )
     assert (res["seed"], res["clip"], res["wall_clock_min"], res["verdict"]) == (1, "walk.npz", 1.6, "tracks")
     assert res["stages"]["teacher"] == {"iterations": 10, "env_steps": 15360, "minutes": 1.0}
     assert set(res["results"]) == {"teacher", "student_masked", "student_unmasked"}  # no baselines
@@ -37,7 +50,9 @@ def test_results_file_keeps_the_figures_and_provenance():
 
 
 def test_table_rows_hold_the_values():
-    res = results_from_summary(_summary(), commit="abc1234", date="2026-12-24", machine="2-core CPU", command="robodreamer main")
+    res = results_from_summary(
+        _summary(), commit="abc1234", date="2026-12-24", machine="2-core CPU", command="robodreamer main"
+    )
     table = render_table(res).splitlines()
     assert table[0] == "Commit `abc1234`, 2026-12-24, 2-core CPU, seed 1, 1.6 min: `robodreamer main`; verdict: tracks"
     assert table[4] == "| teacher | clean | 1.00 ± 0.05 | 19.2 ± 2.2 | 9.6 | 0.12 | 32 |"
@@ -63,10 +78,14 @@ def test_update_markdown_rewrites_only_the_blocks(tmp_path):
 
 
 def test_the_repos_results_blocks_are_current():
-    files = [p for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "recipes" / "README.md"]
-             if p.is_file() and blocks(p.read_text())]
+    files = [
+        p
+        for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "recipes" / "README.md"]
+        if p.is_file() and blocks(p.read_text())
+    ]
     assert ROOT / "README.md" in files, "the README's headline tables are rendered from docs/results"
     for path in files:
         text = path.read_text()
         assert update_markdown(text, ROOT / "docs" / "results") == text, (
-            f"{path.name} is out of date: robodreamer results render {path.relative_to(ROOT)}")
+            f"{path.name} is out of date: robodreamer results render {path.relative_to(ROOT)}"
+        )

@@ -39,11 +39,16 @@ class FirstStepSnapshots:
             if self._armed:
                 self._armed = False
                 sd = opt.state_dict()
-                self.snapshots.append({
-                    "params": [p.detach().clone() for g in opt.param_groups for p in g["params"]],
-                    "state": {i: {k: v.clone() if torch.is_tensor(v) else v for k, v in s.items()} for i, s in sd["state"].items()},
-                    "param_groups": [dict(g) for g in sd["param_groups"]],
-                })
+                self.snapshots.append(
+                    {
+                        "params": [p.detach().clone() for g in opt.param_groups for p in g["params"]],
+                        "state": {
+                            i: {k: v.clone() if torch.is_tensor(v) else v for k, v in s.items()}
+                            for i, s in sd["state"].items()
+                        },
+                        "param_groups": [dict(g) for g in sd["param_groups"]],
+                    }
+                )
             return real_step(opt, *args, **kwargs)
 
         monkeypatch.setattr(torch.optim.Adam, "step", step)
@@ -83,14 +88,17 @@ def _assert_params_are_the_saved_ones(params, saved: dict):
         names = [n for n, t in saved.items() if t.shape == p.shape and t.dtype == p.dtype and torch.equal(t, p)]
         assert names, f"optimised tensor {i} {tuple(p.shape)} is none of the checkpoint's tensors"
         matched.update(names)
-    assert sum(p.numel() for p in params) == sum(t.numel() for n, t in saved.items()
-                                                  if t.is_floating_point() and "obs_norm." not in n)
+    assert sum(p.numel() for p in params) == sum(
+        t.numel() for n, t in saved.items() if t.is_floating_point() and "obs_norm." not in n
+    )
 
 
 def _assert_optimizer_state_is(snapshot, saved_optim):
     assert snapshot["param_groups"] == saved_optim["param_groups"]
     # (a parameter that never gets a gradient, the teacher's unused mask token, has no Adam state)
-    assert snapshot["state"].keys() == saved_optim["state"].keys() and 0 < len(snapshot["state"]) <= len(snapshot["params"])
+    assert snapshot["state"].keys() == saved_optim["state"].keys() and 0 < len(snapshot["state"]) <= len(
+        snapshot["params"]
+    )
     for i, state in saved_optim["state"].items():
         assert state.keys() == snapshot["state"][i].keys(), i
         for k, v in state.items():
@@ -130,7 +138,11 @@ def test_a_resumed_teacher_starts_from_exactly_the_saved_parameters_optimizer_an
     assert [r["env_steps"] for r in rows[n:]] == [frames * s for s in range(n + 1, n + m + 1)]
     final = torch.load(run / "latest.pt", weights_only=True)
     for mod in ("policy", "critic"):  # the normalisers counted on from the saved count
-        key = "obs_norm.count" if mod == "policy" else next(k for k in final["modules"][mod] if k.endswith("obs_norm.count"))
+        key = (
+            "obs_norm.count"
+            if mod == "policy"
+            else next(k for k in final["modules"][mod] if k.endswith("obs_norm.count"))
+        )
         assert int(saved["modules"][mod][key]) == n * frames
         assert int(final["modules"][mod][key]) == (n + m) * frames, mod
 
@@ -147,12 +159,24 @@ def test_a_resumed_student_starts_from_exactly_the_saved_parameters_and_optimize
     from robodreamer.training.student import distill_student
     from robodreamer.training.teacher import train_teacher
 
-    train_teacher(preset("teacher", "smoke", iterations=1, backbone="gru", d_model=16, wandb="disabled"), tmp_path / "teacher")
+    train_teacher(
+        preset("teacher", "smoke", iterations=1, backbone="gru", d_model=16, wandb="disabled"), tmp_path / "teacher"
+    )
     teacher = tmp_path / "teacher" / "teacher.pt"
     n, m = 2, 1
     snaps = FirstStepSnapshots(monkeypatch)
-    cfg = preset("student", "smoke", iterations=n, backbone="gru", d_model=16, wandb="disabled", save_every=1, lr=1e-3, lr_final=1e-4,
-                 beta_iterations=4)
+    cfg = preset(
+        "student",
+        "smoke",
+        iterations=n,
+        backbone="gru",
+        d_model=16,
+        wandb="disabled",
+        save_every=1,
+        lr=1e-3,
+        lr_final=1e-4,
+        beta_iterations=4,
+    )
     frames = cfg.num_envs * cfg.steps_per_env
     run = tmp_path / "student"
     snaps.arm()

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from robodreamer.assets import G1ModelConfig, g1_constants as C, load_g1_model
+from robodreamer.assets import G1ModelConfig, load_g1_model
+from robodreamer.assets import g1_constants as C
 from robodreamer.assets.statics import STANDING_PELVIS_HEIGHT, standing_statics
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from conftest import REQUIRE_ALL_ENV
 
-SAMPLE = '''
+SAMPLE = """
 import pytest
 
 @pytest.mark.skipif(True, reason="frobnicator not installed")
@@ -17,15 +17,15 @@ def test_needs_an_extra():
 
 def test_plain():
     pass
-'''
-MODULE_SKIP = '''
+"""
+MODULE_SKIP = """
 import pytest
 
 pytest.importorskip("frobnicator_module_that_does_not_exist", reason="frobnicator extra missing")
 
 def test_never_collected():
     pass
-'''
+"""
 
 
 def _run(tmp_path, require: str | None, files: dict[str, str]):
@@ -35,8 +35,13 @@ def _run(tmp_path, require: str | None, files: dict[str, str]):
     env = {k: v for k, v in os.environ.items() if k != REQUIRE_ALL_ENV}
     if require is not None:
         env[REQUIRE_ALL_ENV] = require
-    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", str(tmp_path)],
-                          cwd=tmp_path, env=env, capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", str(tmp_path)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
 
 
 def test_skips_stay_skips_locally_and_list_their_reason(tmp_path):

@@ -63,9 +63,9 @@ def test_env_steps_and_resets_at_its_torch_threads(two_threads, monkeypatch):
 
 
 def test_stage_loop_collects_at_collect_threads_and_updates_at_the_process_count(two_threads):
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
     from robodreamer.training.config import preset
     from robodreamer.training.stage import run_stage_loop
-    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
 
     env = G1TrackingEnv(G1TrackingConfig(num_envs=2), "stand")
     batch = env.rollout(2, break_when_any_done=False)  # a (2, 2) batch with every key the loop logs

@@ -18,7 +18,9 @@ def test_checkpoint_roundtrip_restores_modules_optimizer_and_rng(tmp_path):
     net(torch.randn(4, 3)).sum().backward()
     opt.step()
     cfg = preset("teacher", "smoke")
-    path = save_checkpoint(tmp_path / "c.pt", modules={"net": net}, optimizer=opt, config=cfg, step=7, extra={"env_steps": 3})
+    path = save_checkpoint(
+        tmp_path / "c.pt", modules={"net": net}, optimizer=opt, config=cfg, step=7, extra={"env_steps": 3}
+    )
     expected_draw = torch.rand(3)
     net2 = torch.nn.Linear(3, 2)
     opt2 = torch.optim.Adam(net2.parameters(), lr=1e-3)
@@ -46,7 +48,9 @@ def test_config_presets_and_overrides_validate():
     with pytest.raises(ValueError, match="preset"):
         preset("teacher", "huge")
     assert preset("student", "cpu").minibatches == 16
-    with pytest.raises(ValueError, match=r"minibatches=16 is more than the 8 samples of an iteration \(num_envs=4 x steps_per_env=2\)"):
+    with pytest.raises(
+        ValueError, match=r"minibatches=16 is more than the 8 samples of an iteration \(num_envs=4 x steps_per_env=2\)"
+    ):
         preset("student", "cpu", num_envs=4, steps_per_env=2)
     with pytest.raises(ValueError, match=r"ppo.minibatches=4 is more than the 2 samples"):
         preset("teacher", "cpu", num_envs=1, steps_per_env=2)
@@ -56,9 +60,9 @@ def test_config_presets_and_overrides_validate():
 
 @pytest.mark.slow
 def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeypatch):
+    from robodreamer.evaluation.protocols import EvalConfig
     from robodreamer.training.pipeline import run_main_job
     from robodreamer.training.teacher import train_teacher
-    from robodreamer.evaluation.protocols import EvalConfig
 
     run = tmp_path / "teacher"
     cfg = preset("teacher", "smoke", iterations=1)
@@ -71,7 +75,10 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeyp
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2]
     second = torch.load(run / "latest.pt", weights_only=True)
-    changed = [not torch.equal(first["modules"]["policy"][k], second["modules"]["policy"][k]) for k in first["modules"]["policy"]]
+    changed = [
+        not torch.equal(first["modules"]["policy"][k], second["modules"]["policy"][k])
+        for k in first["modules"]["policy"]
+    ]
     assert any(changed)  # the resumed run trained further
     # ... from the saved state, not from a re-initialisation (which would count one batch and one
     # iteration's Adam steps): the normalisers and Adam's step counts went on from the checkpoint's.
@@ -92,13 +99,27 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeyp
     main = tmp_path / "main"
     monkeypatch.setattr(pipeline, "distill_student", killed)
     with pytest.raises(KeyboardInterrupt):
-        run_main_job(main, preset("teacher", "smoke"), preset("student", "smoke"), EvalConfig(num_envs=2, episode_s=0.4, mask_len=3),
-                     parallel_students=False)
+        run_main_job(
+            main,
+            preset("teacher", "smoke"),
+            preset("student", "smoke"),
+            EvalConfig(num_envs=2, episode_s=0.4, mask_len=3),
+            parallel_students=False,
+        )
     monkeypatch.undo()
-    teacher_bytes, teacher_log = (main / "teacher" / "teacher.pt").read_bytes(), (main / "teacher" / "metrics.jsonl").read_text()
+    teacher_bytes, teacher_log = (
+        (main / "teacher" / "teacher.pt").read_bytes(),
+        (main / "teacher" / "metrics.jsonl").read_text(),
+    )
     assert json.loads((main / "summary.json").read_text())["teacher_training"]["iterations"] == 2
-    summary = run_main_job(main, preset("teacher", "smoke"), preset("student", "smoke"),
-                           EvalConfig(num_envs=2, episode_s=0.4, mask_len=3), resume=True, parallel_students=True)
+    summary = run_main_job(
+        main,
+        preset("teacher", "smoke"),
+        preset("student", "smoke"),
+        EvalConfig(num_envs=2, episode_s=0.4, mask_len=3),
+        resume=True,
+        parallel_students=True,
+    )
     # the resumed job kept the finished teacher (not retrained) and its phase summary
     assert (main / "teacher" / "teacher.pt").read_bytes() == teacher_bytes
     assert (main / "teacher" / "metrics.jsonl").read_text() == teacher_log
@@ -124,8 +145,10 @@ def test_students_side_by_side_equal_the_students_one_after_the_other(tmp_path):
 
     train_teacher(preset("teacher", "smoke", iterations=1), tmp_path / "teacher")
     teacher = tmp_path / "teacher" / "teacher.pt"
-    students = {"masked": preset("student", "smoke", num_threads=1),
-                "unmasked": preset("student", "smoke", num_threads=1, masking=False)}
+    students = {
+        "masked": preset("student", "smoke", num_threads=1),
+        "unmasked": preset("student", "smoke", num_threads=1, masking=False),
+    }
     out = distill_in_parallel(students, teacher, tmp_path / "parallel", threads=1)
     assert set(out) == {"masked", "unmasked"}
     threads = torch.get_num_threads()
@@ -134,11 +157,19 @@ def test_students_side_by_side_equal_the_students_one_after_the_other(tmp_path):
         for name, cfg in students.items():
             summary, wall = out[name]
             serial = distill_student(cfg, teacher, tmp_path / "serial" / name)
-            assert (summary["iterations"], summary["env_steps"]) == (serial["iterations"], serial["env_steps"]) == (
-                cfg.iterations, cfg.iterations * cfg.num_envs * cfg.steps_per_env)
+            assert (
+                (summary["iterations"], summary["env_steps"])
+                == (serial["iterations"], serial["env_steps"])
+                == (cfg.iterations, cfg.iterations * cfg.num_envs * cfg.steps_per_env)
+            )
             assert wall >= summary["wall_clock_s"] > 0
-            rows = [[json.loads(x)["loss_distill"] for x in (tmp_path / run / name / "metrics.jsonl").read_text().splitlines()]
-                    for run in ("parallel", "serial")]
+            rows = [
+                [
+                    json.loads(x)["loss_distill"]
+                    for x in (tmp_path / run / name / "metrics.jsonl").read_text().splitlines()
+                ]
+                for run in ("parallel", "serial")
+            ]
             assert rows[0] == rows[1] and len(rows[0]) == cfg.iterations
             side = torch.load(tmp_path / "parallel" / name / "student.pt", weights_only=True)["modules"]["policy"]
             one = torch.load(tmp_path / "serial" / name / "student.pt", weights_only=True)["modules"]["policy"]
@@ -160,11 +191,18 @@ def test_stage_configs_select_the_physics_backend():
     assert (env_cfg.physics_backend, env_cfg.warp_device) == ("warp", "cuda:1")
     assert make_env_config(TeacherConfig(), 8, 0).physics_backend == "mujoco"
     assert make_env_config(StudentConfig(random_first_time_out=True), 8, 0).terminations.random_first_time_out
-    assert not make_env_config(StudentConfig(random_first_time_out=True), 8, 0, evaluation=True).terminations.random_first_time_out
+    assert not make_env_config(
+        StudentConfig(random_first_time_out=True), 8, 0, evaluation=True
+    ).terminations.random_first_time_out
     assert not make_env_config(TeacherConfig(), 8, 0).terminations.random_first_time_out  # off by default
     # the drift termination is training-only: evaluation keeps the task's height-only check
     assert make_env_config(TeacherConfig(anchor_xy_termination=0.5), 8, 0).terminations.anchor_xy_threshold == 0.5
-    assert make_env_config(TeacherConfig(anchor_xy_termination=0.5), 8, 0, evaluation=True).terminations.anchor_xy_threshold is None
+    assert (
+        make_env_config(
+            TeacherConfig(anchor_xy_termination=0.5), 8, 0, evaluation=True
+        ).terminations.anchor_xy_threshold
+        is None
+    )
     assert make_env_config(TeacherConfig(), 8, 0).terminations.anchor_xy_threshold is None  # off by default
     with pytest.raises(ValueError, match="anchor_xy_termination must be > 0"):
         StudentConfig(anchor_xy_termination=-1.0)
@@ -178,7 +216,14 @@ def test_stage_configs_select_the_physics_backend():
 # main-job report: verdict, masking sentence, learning curves (no training: a fake run_dir)
 # --------------------------------------------------------------------------------------
 def _result(success, length, mpkpe, ci=None):
-    r = {"success_rate": success, "episode_length": length, "mpkpe_mm": mpkpe, "mpjpe": 10.0, "vel": 0.1, "yaw_vel": 0.2}
+    r = {
+        "success_rate": success,
+        "episode_length": length,
+        "mpkpe_mm": mpkpe,
+        "mpjpe": 10.0,
+        "vel": 0.1,
+        "yaw_vel": 0.2,
+    }
     if ci is not None:
         r["mpkpe_mm_ci"] = ci
     return r
@@ -186,8 +231,10 @@ def _result(success, length, mpkpe, ci=None):
 
 def fake_summary(teacher_success, teacher_length=500.0, masked_mpkpe=60.0, unmasked_mpkpe=80.0, teacher_mpkpe=45.0):
     results = {
-        "teacher": {"clean": _result(teacher_success, teacher_length, teacher_mpkpe),
-                    "mask": _result(teacher_success, teacher_length, teacher_mpkpe + 5.0)},
+        "teacher": {
+            "clean": _result(teacher_success, teacher_length, teacher_mpkpe),
+            "mask": _result(teacher_success, teacher_length, teacher_mpkpe + 5.0),
+        },
         "student_masked": {"clean": _result(0.8, 450.0, 55.0), "mask": _result(0.75, 430.0, masked_mpkpe, ci=4.2)},
         "student_unmasked": {"clean": _result(0.85, 460.0, 52.0), "mask": _result(0.6, 400.0, unmasked_mpkpe, ci=5.1)},
     }
@@ -209,8 +256,15 @@ def write_metrics(path, rows, torn_tail=None):
 def teacher_rows(n=4, with_eval=True):
     rows = []
     for i in range(1, n + 1):
-        row = {"step": i, "env_steps": 250_000 * i, "episode_length": 10.0 * i, "reward": 0.1 * i,
-               "metrics/mpkpe": 0.2 / i, "lr": 1e-3 / i, "kl": 0.01 * i}
+        row = {
+            "step": i,
+            "env_steps": 250_000 * i,
+            "episode_length": 10.0 * i,
+            "reward": 0.1 * i,
+            "metrics/mpkpe": 0.2 / i,
+            "lr": 1e-3 / i,
+            "kl": 0.01 * i,
+        }
         if with_eval and i % 2 == 0:
             row["eval/success_rate"] = 0.25 * i
         rows.append(row)
@@ -225,12 +279,21 @@ def test_report_warns_when_the_teacher_did_not_learn(tmp_path):
     summary = fake_summary(teacher_success=0.0, teacher_length=37.5)
     write_report(tmp_path, summary, plots=False)
     report = (tmp_path / "report.md").read_text()
-    assert summary["verdict"] == {"label": "falls", "teacher_tracks": False, "teacher_clean_success": 0.0, "threshold": 0.5,
-                                  "teacher_clean_mpkpe_mm": 45.0, "mpkpe_threshold_mm": 100.0,
-                                  "teacher_end_xy_error_m": None, "drift_threshold_m": 0.3}
+    assert summary["verdict"] == {
+        "label": "falls",
+        "teacher_tracks": False,
+        "teacher_clean_success": 0.0,
+        "threshold": 0.5,
+        "teacher_clean_mpkpe_mm": 45.0,
+        "mpkpe_threshold_mm": 100.0,
+        "teacher_end_xy_error_m": None,
+        "drift_threshold_m": 0.3,
+    }
     lines = report.splitlines()
     warning = next(line for line in lines if line.startswith("WARNING: the teacher falls"))
-    assert lines.index(warning) < lines.index(next(line for line in lines if line.startswith("| policy")))  # near the top
+    assert lines.index(warning) < lines.index(
+        next(line for line in lines if line.startswith("| policy"))
+    )  # near the top
     assert "0.00" in warning and "0.50" in warning and "37.5 of 500 steps" in warning
     assert "inherit a falling teacher" in warning and "The teacher tracks" not in report
     # just below the threshold is still a failure; at the threshold it tracks
@@ -250,9 +313,16 @@ def test_report_says_the_teacher_tracks(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "The teacher tracks: clean success 0.95, E_mpkpe 45.0 mm." in report
     assert "WARNING" not in report and "falls" not in report
-    assert summary["verdict"] == {"label": "tracks", "teacher_tracks": True, "teacher_clean_success": 0.95, "threshold": 0.5,
-                                  "teacher_clean_mpkpe_mm": 45.0, "mpkpe_threshold_mm": 100.0,
-                                  "teacher_end_xy_error_m": None, "drift_threshold_m": 0.3}
+    assert summary["verdict"] == {
+        "label": "tracks",
+        "teacher_tracks": True,
+        "teacher_clean_success": 0.95,
+        "threshold": 0.5,
+        "teacher_clean_mpkpe_mm": 45.0,
+        "mpkpe_threshold_mm": 100.0,
+        "teacher_end_xy_error_m": None,
+        "drift_threshold_m": 0.3,
+    }
     assert verdict_line(summary) == "The teacher tracks: clean success 0.95, E_mpkpe 45.0 mm."
     # the table is still there, with the values
     assert "| teacher | clean | 0.95 | 500.0 | 45.0 |" in report
@@ -295,10 +365,14 @@ def test_verdict_reads_the_torsos_drift_at_the_clips_end(tmp_path):
     summary["results"]["teacher"]["clean"]["end_xy_error_m"] = 0.31
     line = verdict_line(summary)
     assert summary["verdict"]["label"] == "survives but drifts" and summary["verdict"]["teacher_end_xy_error_m"] == 0.31
-    assert line.startswith("WARNING: the teacher survives but drifts") and "torso 0.31 m off the reference at the clip's end" in line
+    assert (
+        line.startswith("WARNING: the teacher survives but drifts")
+        and "torso 0.31 m off the reference at the clip's end" in line
+    )
     summary["results"]["teacher"]["clean"]["end_xy_error_m"] = 0.3
-    assert verdict_line(summary) == ("The teacher tracks: clean success 0.97, E_mpkpe 60.0 mm, torso 0.30 m off the "
-                                     "reference at the clip's end.")
+    assert verdict_line(summary) == (
+        "The teacher tracks: clean success 0.97, E_mpkpe 60.0 mm, torso 0.30 m off the reference at the clip's end."
+    )
     summary["results"]["teacher"]["clean"]["end_xy_error_m"] = float("nan")  # no episode got to the end
     assert verdict_line(summary) == "The teacher tracks: clean success 0.97, E_mpkpe 60.0 mm."
 
@@ -317,7 +391,9 @@ def test_report_masking_sentence_direction_ci_and_success(tmp_path):
     # masked student better: 60 vs 80 mm is 25.0 % lower
     summary = fake_summary(teacher_success=0.95, masked_mpkpe=60.0, unmasked_mpkpe=80.0)
     write_report(tmp_path, summary, plots=False)
-    sentence = next(line for line in (tmp_path / "report.md").read_text().splitlines() if line.startswith("Under test-time masking"))
+    sentence = next(
+        line for line in (tmp_path / "report.md").read_text().splitlines() if line.startswith("Under test-time masking")
+    )
     assert "25.0 % lower" in sentence and "higher" not in sentence
     # without per-episode values: no CI, no crash
     no_ci = masking_sentence(_result(0.5, 300.0, 70.0), _result(0.4, 250.0, 70.0))
@@ -331,8 +407,10 @@ def test_plot_curves_writes_a_png_and_survives_a_torn_line(tmp_path, monkeypatch
 
     assert [_millions(x) for x in (0, 500_000, 1_000_000, 2_500_000, 12_000_000)] == ["0", "0.5M", "1M", "2.5M", "12M"]
     write_metrics(tmp_path / "teacher", teacher_rows(), torn_tail='{"step": 5, "env_steps": 1250000, "rew')
-    student = [{"step": i, "env_steps": 100_000 * i, "episode_length": 20.0 * i, "reward": 0.2, "metrics/mpkpe": 0.1}
-               for i in (1, 2, 3)]
+    student = [
+        {"step": i, "env_steps": 100_000 * i, "episode_length": 20.0 * i, "reward": 0.2, "metrics/mpkpe": 0.1}
+        for i in (1, 2, 3)
+    ]
     write_metrics(tmp_path / "student_masked", student, torn_tail="\n   \n")
     rows = _read_metrics(tmp_path / "teacher" / "metrics.jsonl")
     assert [r["step"] for r in rows] == [1, 2, 3, 4]  # the torn last line is skipped
@@ -407,13 +485,21 @@ def test_plot_curves_without_periodic_evaluation(tmp_path):
 def test_stage_config_task_options_reach_the_training_env_but_not_evaluation():
     from robodreamer.training.stage import make_env_config
 
-    cfg = preset("teacher", "cpu", reset_noise=False, end_effector_termination=False, start_sampling="uniform",
-                 first_frame_prob=0.25)
+    cfg = preset(
+        "teacher",
+        "cpu",
+        reset_noise=False,
+        end_effector_termination=False,
+        start_sampling="uniform",
+        first_frame_prob=0.25,
+    )
     env_cfg = make_env_config(cfg, 4, 0)
     assert not env_cfg.events.reset_noise.enabled and not env_cfg.terminations.end_effector
     assert env_cfg.sampling.mode == "uniform" and env_cfg.sampling.first_frame_prob == 0.25
     default = make_env_config(preset("teacher", "paper"), 4, 0)
-    assert default.events.reset_noise.enabled and default.terminations.end_effector and default.sampling.mode == "adaptive"
+    assert (
+        default.events.reset_noise.enabled and default.terminations.end_effector and default.sampling.mode == "adaptive"
+    )
     ev = make_env_config(cfg, 4, 0, evaluation=True)  # evaluation keeps frame-0 starts and every termination
     assert ev.sampling.mode == "start" and ev.terminations.end_effector and not ev.events.reset_noise.enabled
     assert ev.sampling.first_frame_prob == 0.0
@@ -569,8 +655,16 @@ def test_teacher_warmup_curriculum_and_periodic_evaluation_run(tmp_path):
     from robodreamer.training.policies import make_teacher_policy
     from robodreamer.training.teacher import train_teacher
 
-    cfg = preset("teacher", "smoke", iterations=3, d_model=16, easy_fraction=0.5, eval_every=2, eval_episodes=2,
-                 ppo={"normalizer_warmup": True, "critic_lr": 1e-3})
+    cfg = preset(
+        "teacher",
+        "smoke",
+        iterations=3,
+        d_model=16,
+        easy_fraction=0.5,
+        eval_every=2,
+        eval_episodes=2,
+        ppo={"normalizer_warmup": True, "critic_lr": 1e-3},
+    )
     torch.manual_seed(cfg.seed)
     initial = make_teacher_policy(cfg).state_dict()
     cfg.iterations = 1
@@ -639,7 +733,9 @@ def test_teacher_with_policy_average_deploys_the_average_and_resumes_it(tmp_path
     again = torch.load(tmp_path / "latest.pt", weights_only=True)["modules"]
     # resumed: avg3 = 0.5 * avg2 + 0.5 * policy3 (the average was restored, not restarted)
     w = "action_head.weight"
-    assert torch.allclose(again["policy_average"][w], 0.5 * latest["policy_average"][w] + 0.5 * again["policy"][w], atol=1e-7)
+    assert torch.allclose(
+        again["policy_average"][w], 0.5 * latest["policy_average"][w] + 0.5 * again["policy"][w], atol=1e-7
+    )
 
     # the student stage deploys its average the same way
     from robodreamer.training.student import distill_student
@@ -726,7 +822,10 @@ def test_student_with_replay_trains_on_the_last_batches(tmp_path):
     train_teacher(preset("teacher", "smoke", iterations=1), tmp_path / "teacher")
     cfg = preset("student", "smoke", iterations=3, replay_batches=2)
     n = cfg.num_envs * cfg.steps_per_env
-    for name, c, expected in (("replay", cfg, [n, 2 * n, 2 * n]), ("newest", preset("student", "smoke", iterations=3), [n] * 3)):
+    for name, c, expected in (
+        ("replay", cfg, [n, 2 * n, 2 * n]),
+        ("newest", preset("student", "smoke", iterations=3), [n] * 3),
+    ):
         distill_student(c, tmp_path / "teacher" / "teacher.pt", tmp_path / name)
         rows = [json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
         assert [r["replay_samples"] for r in rows] == expected
@@ -752,11 +851,16 @@ def test_env_step_budget_drives_the_curricula_and_stops_the_stage(tmp_path):
     with pytest.raises(ValueError, match="max_env_steps=16 is less than one iteration's 32"):
         preset("teacher", "smoke", max_env_steps=16)
 
-    out = train_teacher(preset("teacher", "smoke", iterations=100, d_model=16, max_env_steps=96, max_minutes=None), tmp_path)
+    out = train_teacher(
+        preset("teacher", "smoke", iterations=100, d_model=16, max_env_steps=96, max_minutes=None), tmp_path
+    )
     assert (out["iterations"], out["env_steps"]) == (3, 96)
     rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in rows] == [32, 64, 96]
     # resumed at its budget it collects nothing more
-    out = train_teacher(preset("teacher", "smoke", iterations=100, d_model=16, max_env_steps=96, max_minutes=None), tmp_path,
-                        resume=True)
+    out = train_teacher(
+        preset("teacher", "smoke", iterations=100, d_model=16, max_env_steps=96, max_minutes=None),
+        tmp_path,
+        resume=True,
+    )
     assert (out["iterations"], out["env_steps"]) == (3, 96)

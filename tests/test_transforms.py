@@ -379,10 +379,11 @@ def test_valid_key_and_validation():
     with pytest.raises(ValueError):
         HistoryWindow(window=0)
     too_long = TransformedEnv(
-        CounterEnv((2,)), Compose(HistoryWindow("observation", "hist", window=3), ContinuousMasking("hist", "m", max_len=4))
+        CounterEnv((2,)),
+        Compose(HistoryWindow("observation", "hist", window=3), ContinuousMasking("hist", "m", max_len=4)),
     )
     with pytest.raises(ValueError):
-        too_long.observation_spec
+        _ = too_long.observation_spec
     assert HistoryWindow().in_keys == [keys.POLICY_OBS]
     assert HistoryWindow().out_keys == [keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID]
     assert ContinuousMasking().mask_key == keys.POLICY_WINDOW_MASK
@@ -410,7 +411,9 @@ def test_collector_batch_matches_transform():
     env = TransformedEnv(
         CounterEnv(batch, schedules(batch, 30, 0.2)), Compose(HistoryWindow("observation", "hist", window=5), rec)
     )
-    col = Collector(env, None, frames_per_batch=steps * 3, total_frames=steps * 6, auto_register_policy_transforms=False)
+    col = Collector(
+        env, None, frames_per_batch=steps * 3, total_frames=steps * 6, auto_register_policy_transforms=False
+    )
     try:
         batches = [b.clone() for b in col]
     finally:
@@ -444,7 +447,9 @@ def test_g1_noise_ranges():
 @given(hw=st.floats(0.0, 2.0), steps=st.integers(1, 8), seed=st.integers(0, 2**31))
 def test_observation_noise(hw, steps, seed):
     noise = ObservationNoise("observation", [((0, 1), 0.0), (2, hw)], out_key="noisy", seed=seed)
-    env = TransformedEnv(CounterEnv((4,), schedules((4,), 8, 0.3)), Compose(noise, HistoryWindow("noisy", "hist", window=3)))
+    env = TransformedEnv(
+        CounterEnv((4,), schedules((4,), 8, 0.3)), Compose(noise, HistoryWindow("noisy", "hist", window=3))
+    )
     r = env.rollout(steps, break_when_any_done=False)
     for root in ((), ("next",)):
         clean, noisy = r[(*root, "observation")], r[(*root, "noisy")]
@@ -475,7 +480,7 @@ def test_observation_noise_dense_switch_and_validation():
     with pytest.raises(ValueError):
         ObservationNoise("observation", [((0, 2), -0.1)])
     with pytest.raises(ValueError):
-        TransformedEnv(CounterEnv((2,)), ObservationNoise("observation", g1_policy_noise_ranges())).observation_spec
+        _ = TransformedEnv(CounterEnv((2,)), ObservationNoise("observation", g1_policy_noise_ranges())).observation_spec
 
 
 # --------------------------------------------------------------------------------------
@@ -543,7 +548,7 @@ def test_blackout_schedule_and_switch():
     env = make_env((2,), None, h=6, max_prob=0.0, max_len=1, blackout=sb)
     r = env.rollout(18, break_when_any_done=False)
     table = check_blackout(r, "hist_mask", "hist_mask_dropped")
-    for (idx, ep), steps in table.items():
+    for steps in table.values():
         assert sorted(s for s, d in steps.items() if d) == [2, 3, 4, 9, 10]
     # a dropped step stays masked while it moves through the window
     m = r["hist_mask"][0]

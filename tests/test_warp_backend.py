@@ -26,7 +26,8 @@ from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
 
 _MISSING = [m for m in ("warp", "mujoco_warp") if importlib.util.find_spec(m) is None]
 pytestmark = pytest.mark.skipif(
-    bool(_MISSING), reason=f"MuJoCo Warp backend not installed ({', '.join(_MISSING)} missing): pip install 'robodreamer[warp]'"
+    bool(_MISSING),
+    reason=f"MuJoCo Warp backend not installed ({', '.join(_MISSING)} missing): pip install 'robodreamer[warp]'",
 )
 
 N, STEPS = 6, 25
@@ -94,7 +95,9 @@ def test_rollout_matches_c_mujoco(envs):
             tds[name] = e.step(tds[name])
         nc, nw = tds["c"]["next"], tds["warp"]["next"]
         # env.step does not reset: a world that terminates keeps being simulated by both backends
-        assert torch.equal(nc[keys.TERMINATED], nw[keys.TERMINATED]) and torch.equal(nc[keys.TRUNCATED], nw[keys.TRUNCATED])
+        assert torch.equal(nc[keys.TERMINATED], nw[keys.TERMINATED]) and torch.equal(
+            nc[keys.TRUNCATED], nw[keys.TRUNCATED]
+        )
         terminated += int(nc[keys.TERMINATED].sum())
         assert not w.physics.diverged.any() and w.physics.overflow_count == 0
         np.testing.assert_array_equal(c.physics.contact_count, w.physics.contact_count)
@@ -104,7 +107,9 @@ def test_rollout_matches_c_mujoco(envs):
             worst[key] = max(worst[key], max_diff(nc[key], nw[key]))
         dr_effect = max(dr_effect, max_diff(c.physics.qvel, nominal.physics.qvel))
         tds = {name: step_mdp(td) for name, td in tds.items()}
-    print(f"max |warp - C| over {STEPS} steps: {worst}; DR effect on qvel {dr_effect:.3g}; terminated world-steps {terminated}")
+    print(
+        f"max |warp - C| over {STEPS} steps: {worst}; DR effect on qvel {dr_effect:.3g}; terminated world-steps {terminated}"
+    )
     for name, tol in TOL.items():
         assert worst[name] < tol, f"{name}: max |warp - C| = {worst[name]:.3g} over {STEPS} steps (tolerance {tol})"
     np.testing.assert_allclose(c.physics.state[:, 0], w.physics.state[:, 0], atol=1e-5)  # time advanced alike
@@ -130,7 +135,9 @@ def test_one_step_from_same_state(envs):
 def test_warp_benchmark_runs_on_cpu(capsys):
     from robodreamer.cli import main
 
-    assert main(["benchmark", "warp", "--device", "cpu", "--widths", "4", "--cpu-widths", "4", "--batch-steps", "2"]) == 0
+    assert (
+        main(["benchmark", "warp", "--device", "cpu", "--widths", "4", "--cpu-widths", "4", "--batch-steps", "2"]) == 0
+    )
     out = capsys.readouterr().out
     rows = [line.split() for line in out.splitlines() if line.strip().startswith(("mujoco ", "warp "))]
     assert [r[0] for r in rows] == ["mujoco", "warp"] and float(rows[0][4]) > 0 and float(rows[1][4]) > 0

@@ -50,8 +50,11 @@ class StandingStatics:
     action: np.ndarray
 
 
-def standing_statics(model: mujoco.MjModel | None = None, joint_pos: np.ndarray | None = None,
-                     pelvis_height: float = STANDING_PELVIS_HEIGHT) -> StandingStatics:
+def standing_statics(
+    model: mujoco.MjModel | None = None,
+    joint_pos: np.ndarray | None = None,
+    pelvis_height: float = STANDING_PELVIS_HEIGHT,
+) -> StandingStatics:
     """Solve the static equilibrium of the G1 standing upright at ``joint_pos`` (default: the
     knees-bent default pose) with its pelvis at ``pelvis_height`` (see the module docstring)."""
     if model is None:

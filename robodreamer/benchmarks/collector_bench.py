@@ -44,7 +44,9 @@ def _student_env(cfg):
     return make_student_env(cfg, cfg.history)
 
 
-def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, workers: int, clip: str, repeats: int) -> dict:
+def measure(
+    mode: str, num_envs: int, steps: int, batches: int, warmup: int, workers: int, clip: str, repeats: int
+) -> dict:
     """Start-up seconds and env-steps/s of ``repeats`` timed windows for one collector mode."""
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.collectors.storage import DaggerCollector
@@ -56,8 +58,17 @@ def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, wor
     one_thread = mode == "single-1t"
     kind = "single" if one_thread else mode
     n_workers = 1 if kind == "single" else workers
-    cfg = preset("student", "cpu", clip=clip, num_envs=num_envs, steps_per_env=steps, collector=kind,
-                 num_workers=n_workers, wandb="disabled", num_threads=1 if one_thread else None)
+    cfg = preset(
+        "student",
+        "cpu",
+        clip=clip,
+        num_envs=num_envs,
+        steps_per_env=steps,
+        collector=kind,
+        num_workers=n_workers,
+        wandb="disabled",
+        num_threads=1 if one_thread else None,
+    )
     policy = make_policy_module(make_student_policy(cfg))
     load_before = loadavg()
     threads = torch.get_num_threads()
@@ -87,14 +98,32 @@ def measure(mode: str, num_envs: int, steps: int, batches: int, warmup: int, wor
     from robodreamer.collectors.distributed import worker_threads
 
     physics_threads = (cfg.num_threads or os.cpu_count() or 1) if kind == "single" else worker_threads(cfg)
-    return {"mode": mode, "workers": n_workers, "envs_per_worker": num_envs // n_workers, "history": cfg.history, "batch_shape": shape,
-            "threads_per_process": f"{physics_threads} physics / {1 if one_thread or kind != 'single' else threads} torch",
-            "startup_s": startup_s, "env_steps_per_s": float(np.median(rates)), "env_steps_per_s_all": rates,
-            "loadavg_before": load_before, "loadavg_after": loadavg()}
+    return {
+        "mode": mode,
+        "workers": n_workers,
+        "envs_per_worker": num_envs // n_workers,
+        "history": cfg.history,
+        "batch_shape": shape,
+        "threads_per_process": f"{physics_threads} physics / {1 if one_thread or kind != 'single' else threads} torch",
+        "startup_s": startup_s,
+        "env_steps_per_s": float(np.median(rates)),
+        "env_steps_per_s_all": rates,
+        "loadavg_before": load_before,
+        "loadavg_after": loadavg(),
+    }
 
 
-def run(num_envs: int = 64, steps: int = 24, batches: int = 4, warmup: int = 1, workers: int = 2, repeats: int = 3,
-        clip: str | None = None, json_path: str | None = None, modes: tuple[str, ...] = MODES) -> dict:
+def run(
+    num_envs: int = 64,
+    steps: int = 24,
+    batches: int = 4,
+    warmup: int = 1,
+    workers: int = 2,
+    repeats: int = 3,
+    clip: str | None = None,
+    json_path: str | None = None,
+    modes: tuple[str, ...] = MODES,
+) -> dict:
     """Measure every mode (``single`` first and last) and print rates and ratios vs ``single``."""
     from robodreamer.motion import DEFAULT_CLIP
 
@@ -106,19 +135,36 @@ def run(num_envs: int = 64, steps: int = 24, batches: int = 4, warmup: int = 1, 
     first, last = records[0], records[-1]
     base = 0.5 * (first["env_steps_per_s"] + last["env_steps_per_s"])
     drift = last["env_steps_per_s"] / first["env_steps_per_s"] - 1.0
-    print(f"Collection: student env ({num_envs} envs in all, {steps} steps per batch, clip '{clip}'), student-sized Mamba "
-          f"(history {records[0]['history']}), {batches} batches per timed window x {repeats} (median), torch {torch.__version__}")
-    print(f"  {'mode':<11} {'workers':>7} {'envs/w':>6} {'threads/process':>20} {'batch':>12} {'start-up s':>10} {'env-steps/s':>12} "
-          f"{'x single':>9}  loadavg before -> after")
+    print(
+        f"Collection: student env ({num_envs} envs in all, {steps} steps per batch, clip '{clip}'), student-sized Mamba "
+        f"(history {records[0]['history']}), {batches} batches per timed window x {repeats} (median), torch {torch.__version__}"
+    )
+    print(
+        f"  {'mode':<11} {'workers':>7} {'envs/w':>6} {'threads/process':>20} {'batch':>12} {'start-up s':>10} "
+        f"{'env-steps/s':>12} "
+        f"{'x single':>9}  loadavg before -> after"
+    )
     for r in records:
         r["ratio_vs_single"] = r["env_steps_per_s"] / base
-        print(f"  {r['mode']:<11} {r['workers']:>7} {r['envs_per_worker']:>6} {r['threads_per_process']:>20} "
-              f"{str(list(r['batch_shape'])):>12} "
-              f"{r['startup_s']:>10.1f} {r['env_steps_per_s']:>12.0f} {r['ratio_vs_single']:>9.2f}  "
-              f"{r['loadavg_before']} -> {r['loadavg_after']}")
+        print(
+            f"  {r['mode']:<11} {r['workers']:>7} {r['envs_per_worker']:>6} {r['threads_per_process']:>20} "
+            f"{str(list(r['batch_shape'])):>12} "
+            f"{r['startup_s']:>10.1f} {r['env_steps_per_s']:>12.0f} {r['ratio_vs_single']:>9.2f}  "
+            f"{r['loadavg_before']} -> {r['loadavg_after']}"
+        )
     print(f"  single baseline = mean of the first and last single runs; drift between them {100 * drift:+.1f} %")
-    rec = {"num_envs": num_envs, "steps": steps, "batches": batches, "warmup": warmup, "workers": workers, "repeats": repeats,
-           "clip": clip, "single_baseline_steps_per_s": base, "single_drift": drift, "records": records}
+    rec = {
+        "num_envs": num_envs,
+        "steps": steps,
+        "batches": batches,
+        "warmup": warmup,
+        "workers": workers,
+        "repeats": repeats,
+        "clip": clip,
+        "single_baseline_steps_per_s": base,
+        "single_drift": drift,
+        "records": records,
+    }
     return write_record(rec, json_path)
 
 

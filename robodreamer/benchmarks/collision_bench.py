@@ -107,13 +107,16 @@ def main() -> None:
     rows = [measure(c) for c in ("primitive", "mesh")]
     for r in rows:
         print(
-            f"{r['collision']:9s} colliders {r['ngeom_colliding']:3d}  standing ncon {r['ncon_standing']:2d} nefc {r['nefc_standing']:3d}  "
+            f"{r['collision']:9s} colliders {r['ngeom_colliding']:3d}  standing ncon {r['ncon_standing']:2d} "
+            f"nefc {r['nefc_standing']:3d}  "
             f"rate standing {r['steps_per_s_standing']:6.0f}/s  random {r['steps_per_s_random']:6.0f}/s "
             f"(ncon {r['ncon_random_mean']:.1f}, nefc {r['nefc_random_mean']:.0f})  "
             f"upright (PD at default) {r['upright_s_default_targets']:.2f} s"
         )
         print(f"          self-contacts with the arm pushed into the torso: {r['self_contacts_arm_in_torso']}")
-    print(f"ratio primitive/mesh, standing: {rows[0]['steps_per_s_standing'] / rows[1]['steps_per_s_standing']:.2f}, random: {rows[0]['steps_per_s_random'] / rows[1]['steps_per_s_random']:.2f}")
+    standing = rows[0]["steps_per_s_standing"] / rows[1]["steps_per_s_standing"]
+    random_ = rows[0]["steps_per_s_random"] / rows[1]["steps_per_s_random"]
+    print(f"ratio primitive/mesh, standing: {standing:.2f}, random: {random_:.2f}")
 
 
 if __name__ == "__main__":

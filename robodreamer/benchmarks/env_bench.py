@@ -24,7 +24,8 @@ steps them through the env's own physics call with the kinematics of the new sta
 ``ratio_to_physics_call`` (env / it), the share the rest of our code (RSI, terms, TorchRL)
 leaves. The same call is also timed inside the env's own timed rollouts (``physics_in_env_share``
 of the ceiling: the env's ratio cannot exceed it, whatever the rest costs; ``ratio_to_physics_in_env``,
-the share of the env's step spent in it). A fourth, the **TorchRL floor**, is ``env.rollout`` of an ``EnvBase`` with the env's specs and
+the share of the env's step spent in it). A fourth, the **TorchRL floor**, is ``env.rollout`` of an ``EnvBase`` with
+the env's specs and
 output keys that computes nothing (its steps copy preallocated zeros; worlds end at the env's rate
 under random actions, so TorchRL's partial-reset merge runs as often): with the physics call it
 gives ``ratio_bound``, the most any TorchRL env that makes that call once per control step can
@@ -216,7 +217,7 @@ class _CeilingTimer:
         elapsed, done = 0.0, 0
         while done < steps:
             state, ctrl = self._start_states(), self._controls()
-            chunks = [np.ascontiguousarray(ctrl[:, k * self.dec:(k + 1) * self.dec]) for k in range(self.segment)]
+            chunks = [np.ascontiguousarray(ctrl[:, k * self.dec : (k + 1) * self.dec]) for k in range(self.segment)]
             for chunk in chunks:
                 t0 = time.perf_counter()
                 call(state, chunk)
@@ -232,8 +233,16 @@ class _CeilingTimer:
         sens_out = np.empty((self.n, self.dec, self.env.model.nsensordata))
 
         def call(state, chunk):
-            self.runner.rollout(self.models, self.datas, state, chunk, nstep=self.dec, skip_checks=True,
-                                state=state_out, sensordata=sens_out)
+            self.runner.rollout(
+                self.models,
+                self.datas,
+                state,
+                chunk,
+                nstep=self.dec,
+                skip_checks=True,
+                state=state_out,
+                sensordata=sens_out,
+            )
             state[:] = state_out[:, -1]
 
         return self._time_control_steps(steps, call)
@@ -286,11 +295,15 @@ class _CollectionTimer:
             from robodreamer.training.student import make_dagger_collection_policy, make_student_env
 
             collector_class = DaggerCollector
-            cfg = preset("student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed)
+            cfg = preset(
+                "student", "cpu", clip=motion, num_envs=num_envs, collector="single", wandb="disabled", seed=seed
+            )
             make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
             teacher = make_teacher_policy(tcfg).eval().requires_grad_(False)
             policy = make_dagger_collection_policy(make_student_policy(cfg), teacher, beta=cfg.beta0)
-        self.collector, self.env = make_collector(cfg, make_env, policy, env=make_env(cfg), collector_class=collector_class)
+        self.collector, self.env = make_collector(
+            cfg, make_env, policy, env=make_env(cfg), collector_class=collector_class
+        )
         self.threads = cfg.collect_threads  # the torch intra-op threads the training loop collects with
         self._it = iter(self.collector)
         self._next()  # warm-up (first forward passes, kernel self-test)
@@ -310,7 +323,9 @@ class _CollectionTimer:
         self.env.close()
 
 
-def measure_env(num_envs: int, steps: int, motion: str, repeats: int, seed: int = 0) -> tuple[list[float], object, float]:
+def measure_env(
+    num_envs: int, steps: int, motion: str, repeats: int, seed: int = 0
+) -> tuple[list[float], object, float]:
     """``repeats`` timed random-action rollouts of the full env: (rates, the env, its mean episode length)."""
     timer = _EnvTimer(num_envs, motion, seed)
     rates = [timer.time(steps) for _ in range(repeats)]
@@ -323,7 +338,11 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     a round (a slow spell of a shared machine hits both sides of it) and the median over rounds is
     reported. The ceiling's segment is the env's mean episode in the first round."""
     env_t = _EnvTimer(num_envs, motion)
-    colls = {stage: _CollectionTimer(stage, num_envs, motion) for stage in ("teacher", "student")} if collection_batches > 0 else {}
+    colls = (
+        {stage: _CollectionTimer(stage, num_envs, motion) for stage in ("teacher", "student")}
+        if collection_batches > 0
+        else {}
+    )
     ceil_t, floor_t, rows = None, None, []
     for _ in range(rounds):
         row = {"env": env_t.time(steps)}
@@ -347,8 +366,11 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     from robodreamer.envs.physics import native_step_status
 
     env_terms = "fused kernel" if env_t.env.fused is not None else f"PyTorch terms ({fused_status()})"
-    env_physics = ("native step_worlds" if getattr(env_t.env.physics, "native", False)
-                   else f"mujoco.rollout ({native_step_status()})")
+    env_physics = (
+        "native step_worlds"
+        if getattr(env_t.env.physics, "native", False)
+        else f"mujoco.rollout ({native_step_status()})"
+    )
     collect_threads = next(iter(colls.values())).threads if colls else None
     env_t.env.close()
 
@@ -359,14 +381,26 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     ceil_all = [r["ceiling"] for r in rows]
     env_rate, ceil_rate = median(env_all), median(ceil_all)
     ratio_all = [e / c for e, c in zip(env_all, ceil_all)]
-    rec = {"num_envs": num_envs, "steps": steps, "threads": threads, "env_torch_threads": env_torch_threads,
-           "collect_threads": collect_threads, "env_terms": env_terms,
-           "env_physics": env_physics, "env_steps_per_s": env_rate, "ceiling_steps_per_s": ceil_rate,
-           "ratio": median(ratio_all),
-           "env_us_per_env_step": 1e6 / env_rate, "ceiling_us_per_env_step": 1e6 / ceil_rate,
-           "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate, "mean_episode_steps_random_actions": env_t.mean_episode_steps,
-           "env_steps_per_s_all": env_all, "ceiling_steps_per_s_all": ceil_all,
-           "ratio_all": ratio_all}
+    rec = {
+        "num_envs": num_envs,
+        "steps": steps,
+        "threads": threads,
+        "env_torch_threads": env_torch_threads,
+        "collect_threads": collect_threads,
+        "env_terms": env_terms,
+        "env_physics": env_physics,
+        "env_steps_per_s": env_rate,
+        "ceiling_steps_per_s": ceil_rate,
+        "ratio": median(ratio_all),
+        "env_us_per_env_step": 1e6 / env_rate,
+        "ceiling_us_per_env_step": 1e6 / ceil_rate,
+        "overhead_us_per_env_step": 1e6 / env_rate - 1e6 / ceil_rate,
+        "mean_episode_steps_random_actions": env_t.mean_episode_steps,
+        "env_steps_per_s_all": env_all,
+        "ceiling_steps_per_s_all": ceil_all,
+        "ratio_all": ratio_all,
+    }
+
     def reference(name):
         """A reference timed in the same rounds: its rate, its share of the ceiling
         (``{name}_share``) and env / it (``ratio_to_{name}``), per round and as medians."""
@@ -405,8 +439,15 @@ def measure_paired(num_envs: int, steps: int, motion: str, rounds: int, collecti
     return rec
 
 
-def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | None = None, json_path: str | None = None,
-        scaling: tuple[int, ...] = (16, 64, 256, 1024), collection_batches: int = 8) -> dict:
+def run(
+    num_envs: int = 64,
+    steps: int = 200,
+    repeats: int = 3,
+    motion: str | None = None,
+    json_path: str | None = None,
+    scaling: tuple[int, ...] = (16, 64, 256, 1024),
+    collection_batches: int = 8,
+) -> dict:
     """Measure and print; returns the record written to ``json_path``.
 
     ``num_envs`` is the headline width (env, ceiling and both collections, in ``repeats``
@@ -417,8 +458,10 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
     from robodreamer.motion import DEFAULT_CLIP
 
     if repeats < 1 or steps < 1 or num_envs < 1 or collection_batches < 0:
-        raise ValueError(f"benchmark env needs num_envs, steps and repeats >= 1 and collection_batches >= 0, "
-                         f"got {num_envs}, {steps}, {repeats}, {collection_batches}")
+        raise ValueError(
+            f"benchmark env needs num_envs, steps and repeats >= 1 and collection_batches >= 0, "
+            f"got {num_envs}, {steps}, {repeats}, {collection_batches}"
+        )
     motion = motion or DEFAULT_CLIP
     load_before = loadavg(1)
 
@@ -427,52 +470,90 @@ def run(num_envs: int = 64, steps: int = 200, repeats: int = 3, motion: str | No
 
     head = measure_paired(num_envs, steps, motion, repeats, collection_batches)
     rec = {"steps": steps, "repeats": repeats, "motion": motion, "torch_threads": torch.get_num_threads(), **head}
-    print(f"G1TrackingEnv, {num_envs} envs, {repeats} paired rounds (env {steps} control steps, ceiling, "
-          f"{collection_batches} batches of each collection), motion '{motion}', "
-          f"{head['threads']} physics threads, torch threads: {head['env_torch_threads']} in the env, "
-          f"{head['collect_threads']} in the collections, {torch.get_num_threads()} in the process; env terms: "
-          f"{head['env_terms']}; env physics: {head['env_physics']}; medians over rounds, per round in brackets")
-    print(f"  full env (obs, rewards, terminations, DR, pushes): {head['env_steps_per_s']:10.0f} env-steps/s   {rounded(head['env_steps_per_s_all'])}")
-    print(f"  physics ceiling (mujoco.rollout, all cores)      : {head['ceiling_steps_per_s']:10.0f} env-steps/s   {rounded(head['ceiling_steps_per_s_all'])}")
-    print(f"  (ceiling rolled in segments of {int(round(head['mean_episode_steps_random_actions']))} control steps = the env's mean episode under random actions)")
-    print(f"  ratio env / ceiling                              : {head['ratio']:10.2f}   (target >= 0.8)   "
-          f"{[round(r, 2) for r in head['ratio_all']]}")
-    print(f"  per-step ceiling (one rollout call per control step): {head['per_step_ceiling_steps_per_s']:7.0f} env-steps/s, "
-          f"{head['per_step_ceiling_share']:.2f} of the ceiling   {[round(r, 2) for r in head['per_step_ceiling_share_all']]}")
-    print(f"  ratio env / per-step ceiling (our code's share)  : {head['ratio_to_per_step_ceiling']:10.2f}   "
-          f"{[round(r, 2) for r in head['ratio_to_per_step_ceiling_all']]}")
-    print(f"  env's physics call + kinematics ({head['env_physics'].split(' (')[0]}): {head['physics_call_steps_per_s']:7.0f} "
-          f"env-steps/s, {head['physics_call_share']:.2f} of the ceiling   {[round(r, 2) for r in head['physics_call_share_all']]}")
-    print(f"  ratio env / that call (the rest of our code's share): {head['ratio_to_physics_call']:7.2f}   "
-          f"{[round(r, 2) for r in head['ratio_to_physics_call_all']]}")
-    print(f"  the same call timed inside the env's rollouts     : {head['physics_in_env_steps_per_s']:10.0f} env-steps/s, "
-          f"{head['physics_in_env_share']:.2f} of the ceiling (the env's ratio cannot exceed it)   "
-          f"{[round(r, 2) for r in head['physics_in_env_share_all']]}")
-    print(f"  share of the env's step spent in that call       : {head['ratio_to_physics_in_env']:10.2f}   "
-          f"{[round(r, 2) for r in head['ratio_to_physics_in_env_all']]}")
-    print(f"  TorchRL floor (env.rollout of an env with these specs that computes nothing): "
-          f"{head['framework_floor_us_per_env_step']:.1f} us per env-step")
-    print(f"  ratio bound (the physics call + that floor, nothing else): {head['ratio_bound']:6.2f}   "
-          f"{[round(r, 2) for r in head['ratio_bound_all']]}")
-    for prefix, what in (("collection", "teacher collection (env + window + Mamba actor)"),
-                         ("student_collection", "student DAgger collection (+ frozen teacher)")):
+    print(
+        f"G1TrackingEnv, {num_envs} envs, {repeats} paired rounds (env {steps} control steps, ceiling, "
+        f"{collection_batches} batches of each collection), motion '{motion}', "
+        f"{head['threads']} physics threads, torch threads: {head['env_torch_threads']} in the env, "
+        f"{head['collect_threads']} in the collections, {torch.get_num_threads()} in the process; env terms: "
+        f"{head['env_terms']}; env physics: {head['env_physics']}; medians over rounds, per round in brackets"
+    )
+    print(
+        f"  full env (obs, rewards, terminations, DR, pushes): {head['env_steps_per_s']:10.0f} env-steps/s   "
+        f"{rounded(head['env_steps_per_s_all'])}"
+    )
+    print(
+        f"  physics ceiling (mujoco.rollout, all cores)      : {head['ceiling_steps_per_s']:10.0f} env-steps/s  "
+        f" {rounded(head['ceiling_steps_per_s_all'])}"
+    )
+    print(
+        f"  (ceiling rolled in segments of {int(round(head['mean_episode_steps_random_actions']))} control "
+        "steps = the env's mean episode under random actions)"
+    )
+    print(
+        f"  ratio env / ceiling                              : {head['ratio']:10.2f}   (target >= 0.8)   "
+        f"{[round(r, 2) for r in head['ratio_all']]}"
+    )
+    print(
+        f"  per-step ceiling (one rollout call per control step): {head['per_step_ceiling_steps_per_s']:7.0f} env-steps/s, "
+        f"{head['per_step_ceiling_share']:.2f} of the ceiling   {[round(r, 2) for r in head['per_step_ceiling_share_all']]}"
+    )
+    print(
+        f"  ratio env / per-step ceiling (our code's share)  : {head['ratio_to_per_step_ceiling']:10.2f}   "
+        f"{[round(r, 2) for r in head['ratio_to_per_step_ceiling_all']]}"
+    )
+    print(
+        f"  env's physics call + kinematics ({head['env_physics'].split(' (')[0]}): {head['physics_call_steps_per_s']:7.0f} "
+        f"env-steps/s, {head['physics_call_share']:.2f} of the ceiling   {[round(r, 2) for r in head['physics_call_share_all']]}"
+    )
+    print(
+        f"  ratio env / that call (the rest of our code's share): {head['ratio_to_physics_call']:7.2f}   "
+        f"{[round(r, 2) for r in head['ratio_to_physics_call_all']]}"
+    )
+    print(
+        f"  the same call timed inside the env's rollouts     : {head['physics_in_env_steps_per_s']:10.0f} env-steps/s, "
+        f"{head['physics_in_env_share']:.2f} of the ceiling (the env's ratio cannot exceed it)   "
+        f"{[round(r, 2) for r in head['physics_in_env_share_all']]}"
+    )
+    print(
+        f"  share of the env's step spent in that call       : {head['ratio_to_physics_in_env']:10.2f}   "
+        f"{[round(r, 2) for r in head['ratio_to_physics_in_env_all']]}"
+    )
+    print(
+        f"  TorchRL floor (env.rollout of an env with these specs that computes nothing): "
+        f"{head['framework_floor_us_per_env_step']:.1f} us per env-step"
+    )
+    print(
+        f"  ratio bound (the physics call + that floor, nothing else): {head['ratio_bound']:6.2f}   "
+        f"{[round(r, 2) for r in head['ratio_bound_all']]}"
+    )
+    for prefix, what in (
+        ("collection", "teacher collection (env + window + Mamba actor)"),
+        ("student_collection", "student DAgger collection (+ frozen teacher)"),
+    ):
         if f"{prefix}_ratio" in head:
-            print(f"  {what:49s}: {head[f'{prefix}_steps_per_s']:10.0f} env-steps/s   ratio to the env "
-                  f"{head[f'{prefix}_ratio']:.2f} (target >= 0.7)   {[round(r, 2) for r in head[f'{prefix}_ratio_all']]}")
+            print(
+                f"  {what:49s}: {head[f'{prefix}_steps_per_s']:10.0f} env-steps/s   ratio to the env "
+                f"{head[f'{prefix}_ratio']:.2f} (target >= 0.7)   {[round(r, 2) for r in head[f'{prefix}_ratio_all']]}"
+            )
     rec["scaling"] = []
     for n in scaling:
         row = head if n == num_envs else measure_paired(n, max(20, steps * 64 // n), motion, repeats)
         rec["scaling"].append({k: v for k, v in row.items() if not k.endswith("_all") and "collection" not in k})
     if rec["scaling"]:
-        print("  width | env steps/s | ceiling steps/s | ratio | per-step ceiling share | env / per-step ceiling |"
-              " physics call share | env / physics call | physics in env share | ratio bound | us per env-step: env / ceiling / overhead / TorchRL floor")
+        print(
+            "  width | env steps/s | ceiling steps/s | ratio | per-step ceiling share | env / per-step ceiling |"
+            " physics call share | env / physics call | physics in env share | ratio bound | us per env-step: "
+            "env / ceiling / overhead / TorchRL floor"
+        )
         for r in rec["scaling"]:
-            print(f"  {r['num_envs']:5d} | {r['env_steps_per_s']:11.0f} | {r['ceiling_steps_per_s']:15.0f} | {r['ratio']:5.2f} |"
-                  f" {r['per_step_ceiling_share']:22.2f} | {r['ratio_to_per_step_ceiling']:22.2f} |"
-                  f" {r['physics_call_share']:18.2f} | {r['ratio_to_physics_call']:18.2f} |"
-                  f" {r['physics_in_env_share']:20.2f} | {r['ratio_bound']:11.2f} |"
-                  f" {r['env_us_per_env_step']:7.1f} / {r['ceiling_us_per_env_step']:7.1f} / {r['overhead_us_per_env_step']:7.1f}"
-                  f" / {r['framework_floor_us_per_env_step']:7.1f}")
+            print(
+                f"  {r['num_envs']:5d} | {r['env_steps_per_s']:11.0f} | {r['ceiling_steps_per_s']:15.0f} | {r['ratio']:5.2f} |"
+                f" {r['per_step_ceiling_share']:22.2f} | {r['ratio_to_per_step_ceiling']:22.2f} |"
+                f" {r['physics_call_share']:18.2f} | {r['ratio_to_physics_call']:18.2f} |"
+                f" {r['physics_in_env_share']:20.2f} | {r['ratio_bound']:11.2f} |"
+                f" {r['env_us_per_env_step']:7.1f} / {r['ceiling_us_per_env_step']:7.1f} / {r['overhead_us_per_env_step']:7.1f}"
+                f" / {r['framework_floor_us_per_env_step']:7.1f}"
+            )
     rec["loadavg_before"], rec["loadavg_after"] = load_before, loadavg(1)
     print(f"  loadavg before/after: {load_before} / {rec['loadavg_after']}")
     return write_record(rec, json_path)

@@ -14,7 +14,8 @@ is its ``score``, which computes rewards, terminations and metrics in one call (
 read 0); ``--torch-terms`` profiles the PyTorch terms instead. With the native physics step (the
 default, ``robodreamer.envs.physics``) and the kernel's terms, ``physics`` includes the
 kinematics of the new states, read in the same threaded pass (``kinematics`` is then only the
-rows re-read after resets); ``--rollout-physics`` steps through ``mujoco.rollout`` instead. ``other`` is what no timer covers: TorchRL's step / reset machinery and the
+rows re-read after resets); ``--rollout-physics`` steps through ``mujoco.rollout`` instead. ``other`` is what no
+timer covers: TorchRL's step / reset machinery and the
 collector. The tables in ``docs/env_design.md`` ("Where the time goes") were made with it.
 Policies are freshly initialised: the cost of a forward pass does not depend on the weights.
 """
@@ -27,8 +28,19 @@ import time
 
 import torch
 
-SECTIONS = ("physics", "kinematics", "observations", "rewards", "terminations", "metrics", "resets", "env_step",
-            "transforms", "policy", "teacher_label")
+SECTIONS = (
+    "physics",
+    "kinematics",
+    "observations",
+    "rewards",
+    "terminations",
+    "metrics",
+    "resets",
+    "env_step",
+    "transforms",
+    "policy",
+    "teacher_label",
+)
 
 
 class _Timers:
@@ -64,8 +76,9 @@ class _Timers:
         self.nested.clear()
 
 
-def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused: bool = True,
-        native_physics: bool = True) -> dict[str, float]:
+def run(
+    batches: int = 8, clip: str | None = None, stage: str = "teacher", fused: bool = True, native_physics: bool = True
+) -> dict[str, float]:
     """Profile ``batches`` collection batches of ``stage`` ("teacher": PPO collection,
     "student": DAgger collection); returns ms per control step by section ("teacher_label"
     is the frozen teacher's forward inside DAgger's relabelling, 0 for the teacher stage).
@@ -123,8 +136,12 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
         timers.wrap(base.fused, "read_robot", "kinematics")
         timers.wrap(base.fused, "score", "rewards")  # rewards, terminations and metrics in one call
     timers.wrap(base, "_observe", "observations")
-    for fn, label_name in (("compute_rewards", "rewards"), ("total_reward", "rewards"),
-                           ("compute_terminations", "terminations"), ("tracking_metrics", "metrics")):
+    for fn, label_name in (
+        ("compute_rewards", "rewards"),
+        ("total_reward", "rewards"),
+        ("compute_terminations", "terminations"),
+        ("tracking_metrics", "metrics"),
+    ):
         timers.wrap(env_module, fn, label_name)  # the env module's own references, so the env's calls are timed
     timers.wrap(base, "_reset", "resets")
     timers.wrap(base, "_step", "env_step")
@@ -150,8 +167,10 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
     out["total"] = 1e3 * wall / steps
     terms = "fused kernel" if base.fused is not None else "PyTorch terms"
     physics = "native step_worlds" if base.physics.native else "mujoco.rollout"
-    print(f"{stage} collection, {cfg.num_envs} envs x {cfg.steps_per_env} steps, {batches} batches, "
-          f"1 physics + 1 torch thread, {terms}, {physics}")
+    print(
+        f"{stage} collection, {cfg.num_envs} envs x {cfg.steps_per_env} steps, {batches} batches, "
+        f"1 physics + 1 torch thread, {terms}, {physics}"
+    )
     for k, v in out.items():
         print(f"  {k:13s} {v:7.2f} ms per control step")
     print(f"  env-steps/s   {cfg.num_envs * steps / wall:7.0f}")
@@ -160,5 +179,9 @@ def run(batches: int = 8, clip: str | None = None, stage: str = "teacher", fused
 
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    run(int(args[0]) if args else 8, stage="student" if "--student" in sys.argv[1:] else "teacher",
-        fused="--torch-terms" not in sys.argv[1:], native_physics="--rollout-physics" not in sys.argv[1:])
+    run(
+        int(args[0]) if args else 8,
+        stage="student" if "--student" in sys.argv[1:] else "teacher",
+        fused="--torch-terms" not in sys.argv[1:],
+        native_physics="--rollout-physics" not in sys.argv[1:],
+    )

@@ -93,15 +93,23 @@ def lafan_like_csvs(out_dir: Path, clips: int, minutes: float, fps: float = 30.0
     return paths
 
 
-def run_convert(clips: int = 8, minutes: float = 4.0, workers: tuple[int, ...] = (1, 2), json_path: str | None = None) -> dict:
+def run_convert(
+    clips: int = 8, minutes: float = 4.0, workers: tuple[int, ...] = (1, 2), json_path: str | None = None
+) -> dict:
     from robodreamer.motion import load_motion, motion_filter, save_motion
     from robodreamer.motion.dataset import convert_dataset
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         srcs = lafan_like_csvs(tmp / "src", clips, minutes)
-        rec = {"clips": clips, "minutes_per_clip": minutes, "frames_per_clip_30fps": int(minutes * 1800),
-               "cpu_count": os.cpu_count(), "loadavg_before": loadavg(), "runs": []}
+        rec = {
+            "clips": clips,
+            "minutes_per_clip": minutes,
+            "frames_per_clip_30fps": int(minutes * 1800),
+            "cpu_count": os.cpu_count(),
+            "loadavg_before": loadavg(),
+            "runs": [],
+        }
         # one clip, timed by phase (warm: the FK model is built first)
         load_motion(srcs[0])
         t0 = time.perf_counter()
@@ -111,14 +119,26 @@ def run_convert(clips: int = 8, minutes: float = 4.0, workers: tuple[int, ...] =
         t2 = time.perf_counter()
         save_motion(clip, tmp / "one.npz")
         t3 = time.perf_counter()
-        rec["one_clip_s"] = {"read_resample_fk": t1 - t0, "filter": t2 - t1, "write": t3 - t2,
-                             "frames_50hz": clip.num_frames}
+        rec["one_clip_s"] = {
+            "read_resample_fk": t1 - t0,
+            "filter": t2 - t1,
+            "write": t3 - t2,
+            "frames_50hz": clip.num_frames,
+        }
         for w in workers:
             rep = convert_dataset(tmp / "src", tmp / f"out{w}", workers=w, progress=False)
             assert not rep.failed, rep.summary()
-            rec["runs"].append({"workers": w, "wall_s": rep.wall_s, "clips_per_s": clips / rep.wall_s,
-                                "realtime_factor": clips * minutes * 60 / rep.wall_s})
-            print(f"  workers {w}: {clips} clips of {minutes:g} min in {rep.wall_s:.1f} s = {clips / rep.wall_s:.2f} clips/s")
+            rec["runs"].append(
+                {
+                    "workers": w,
+                    "wall_s": rep.wall_s,
+                    "clips_per_s": clips / rep.wall_s,
+                    "realtime_factor": clips * minutes * 60 / rep.wall_s,
+                }
+            )
+            print(
+                f"  workers {w}: {clips} clips of {minutes:g} min in {rep.wall_s:.1f} s = {clips / rep.wall_s:.2f} clips/s"
+            )
         rec["loadavg_after"] = loadavg()
     print(json.dumps(rec, indent=2))
     return write_record(rec, json_path)
@@ -138,8 +158,11 @@ def synthetic_sources(out_dir: Path, hours: float) -> tuple[int, float]:
         for name, q in base.items():
             for mirrored in (False, True):
                 # stored at 50 r fps: played r times as fast (time warp by 1 / r)
-                np.savez(out_dir / f"{name}_w{k:02d}{'_m' if mirrored else ''}.npz",
-                         qpos=mirror_qpos(q) if mirrored else q, fps=np.array(50.0 * r))
+                np.savez(
+                    out_dir / f"{name}_w{k:02d}{'_m' if mirrored else ''}.npz",
+                    qpos=mirror_qpos(q) if mirrored else q,
+                    fps=np.array(50.0 * r),
+                )
                 files += 1
                 seconds += (len(q) - 1) / (50.0 * r)
     return files, seconds
@@ -167,11 +190,22 @@ def run_library(hours: float = 1.0, json_path: str | None = None, keep: str | No
         files, seconds = synthetic_sources(root / "src", hours)
         rep = convert_dataset(root / "src", root / "lib", progress=False)
         assert not rep.failed, rep.summary()
-        rec = {"files": files, "motion_hours": seconds / 3600, "convert_wall_s": rep.wall_s, "convert_workers": rep.workers,
-               "convert_clips_per_s": files / rep.wall_s, "loadavg": loadavg()}
+        rec = {
+            "files": files,
+            "motion_hours": seconds / 3600,
+            "convert_wall_s": rep.wall_s,
+            "convert_workers": rep.workers,
+            "convert_clips_per_s": files / rep.wall_s,
+            "loadavg": loadavg(),
+        }
         for label, spec in (("index", root / "lib" / INDEX_NAME), ("folder", root / "lib")):
-            out = subprocess.run([sys.executable, "-c", _LOAD_SNIPPET, str(spec)], capture_output=True, text=True,
-                                 env={**os.environ, "OMP_NUM_THREADS": "1"}, check=True)
+            out = subprocess.run(
+                [sys.executable, "-c", _LOAD_SNIPPET, str(spec)],
+                capture_output=True,
+                text=True,
+                env={**os.environ, "OMP_NUM_THREADS": "1"},
+                check=True,
+            )
             rec[label] = json.loads(out.stdout.strip().splitlines()[-1])
             rec[label]["bytes_per_frame"] = rec[label]["tensor_mb"] * 2**20 / rec[label]["frames"]
     print(json.dumps(rec, indent=2))

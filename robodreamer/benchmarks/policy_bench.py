@@ -130,9 +130,16 @@ def _fwd_bwd(policy: TemporalPolicy, batch: int, micro: int, obs_dim: int, gen: 
 
 
 def _measure_model(name, policy, role, obs_dim, cfg, gen, fwd_bwd=True, fwd_bwd_batch=None):
-    rec = {"kind": "model", "name": name, "role": role, "backbone": policy.backbone_name,
-           "params": param_count(policy), "backbone_params": param_count(policy.backbone),
-           "flops": 2 * policy_macs(policy), "window": WINDOW}
+    rec = {
+        "kind": "model",
+        "name": name,
+        "role": role,
+        "backbone": policy.backbone_name,
+        "params": param_count(policy),
+        "backbone_params": param_count(policy.backbone),
+        "flops": 2 * policy_macs(policy),
+        "window": WINDOW,
+    }
     policy.eval()
     w1, v1, m1 = _inputs(1, obs_dim, role == "student", gen)
     v1[:] = True
@@ -178,9 +185,19 @@ def _measure_update(name, policy, window: int, batch: int, updates: int, cfg, ge
     with _threads(cfg["threads"]):
         med, mn = _time(fn, cfg["min_time"], cfg["repeats"], warmup=2)
     policy.eval()
-    return {"kind": "update", "name": name, "role": policy.role, "backbone": policy.backbone_name,
-            "params": param_count(policy), "window": window, "minibatch": batch, "minibatch_s": med,
-            "minibatch_min_s": mn, "updates_per_iteration": updates, "update_s_per_iteration": med * updates}
+    return {
+        "kind": "update",
+        "name": name,
+        "role": policy.role,
+        "backbone": policy.backbone_name,
+        "params": param_count(policy),
+        "window": window,
+        "minibatch": batch,
+        "minibatch_s": med,
+        "minibatch_min_s": mn,
+        "updates_per_iteration": updates,
+        "update_s_per_iteration": med * updates,
+    }
 
 
 def measure_training_updates(cfg, gen, verbose: bool = True) -> list[dict]:
@@ -196,7 +213,11 @@ def measure_training_updates(cfg, gen, verbose: bool = True) -> list[dict]:
     updates = tc.ppo.epochs * tc.ppo.minibatches
     models = (
         (f"cpu_teacher_{tc.backbone}_d{tc.d_model}_h{tc.history}", make_teacher_policy(tc), tc.history),
-        ("cpu_teacher_mlp_h1", make_teacher_policy(preset("teacher", "cpu", backbone="mlp", history=1, d_model=None)), 1),
+        (
+            "cpu_teacher_mlp_h1",
+            make_teacher_policy(preset("teacher", "cpu", backbone="mlp", history=1, d_model=None)),
+            1,
+        ),
         ("paper_teacher_mamba_d256_h35", make_teacher_policy(preset("teacher", "paper")), 35),
     )
     out = []
@@ -204,29 +225,44 @@ def measure_training_updates(cfg, gen, verbose: bool = True) -> list[dict]:
         rec = _measure_update(name, pol, window, batch, updates, cfg, gen)
         out.append(rec)
         if verbose:
-            print(f"  {name}: minibatch of {batch} windows {1e3 * rec['minibatch_s']:.1f} ms, "
-                  f"{updates} per iteration = {rec['update_s_per_iteration']:.2f} s", flush=True)
+            print(
+                f"  {name}: minibatch of {batch} windows {1e3 * rec['minibatch_s']:.1f} ms, "
+                f"{updates} per iteration = {rec['update_s_per_iteration']:.2f} s",
+                flush=True,
+            )
     mlp = out[1]["minibatch_s"]
     for rec in out:
         rec["ratio_to_mlp"] = rec["minibatch_s"] / mlp
     if verbose:
-        print("  update cost relative to the MLP control (same run): "
-              + ", ".join(f"{r['name']} {r['ratio_to_mlp']:.2f}x" for r in out), flush=True)
+        print(
+            "  update cost relative to the MLP control (same run): "
+            + ", ".join(f"{r['name']} {r['ratio_to_mlp']:.2f}x" for r in out),
+            flush=True,
+        )
     return out
 
 
 def _measure_step(name, policy, role, obs_dim, cfg, gen):
-    rec = {"kind": "step", "name": name, "role": role, "backbone": policy.backbone_name,
-           "params": param_count(policy), "backbone_params": param_count(policy.backbone),
-           "flops": 2 * step_macs(policy), "window": 1, "fwd_bwd_s": None, "fwd_bwd_min_s": None,
-           "fwd_bwd_batch": None}
+    rec = {
+        "kind": "step",
+        "name": name,
+        "role": role,
+        "backbone": policy.backbone_name,
+        "params": param_count(policy),
+        "backbone_params": param_count(policy.backbone),
+        "flops": 2 * step_macs(policy),
+        "window": 1,
+        "fwd_bwd_s": None,
+        "fwd_bwd_min_s": None,
+        "fwd_bwd_batch": None,
+    }
     policy.eval()
     with torch.inference_mode():
-        for B, key, threads in ((1, "latency_b1", 1), (256, "throughput_b256", cfg["threads"])):
+        for B, threads in ((1, 1), (256, cfg["threads"])):
             obs = torch.randn(B, obs_dim, generator=gen)
             state = policy.init_state(B)
             with _threads(threads):
-                med, mn = _time(lambda: policy.step(obs, state), cfg["min_time"], cfg["repeats"])
+                med, mn = _time(lambda obs=obs, state=state: policy.step(obs, state), cfg["min_time"], cfg["repeats"])
             if B == 1:
                 rec["latency_b1_ms"], rec["latency_b1_min_ms"] = med * 1e3, mn * 1e3
             else:
@@ -239,17 +275,21 @@ def _fmt(v, spec):
 
 
 def _print_table(records):
-    hdr = (f"{'name':<28} {'params':>9} {'bb params':>9} {'GFLOP':>7} {'b1 ms':>7} {'b1 min':>7} "
-           f"{'win/s b256':>10} {'fwd+bwd s':>9} {'(batch)':>7}")
+    hdr = (
+        f"{'name':<28} {'params':>9} {'bb params':>9} {'GFLOP':>7} {'b1 ms':>7} {'b1 min':>7} "
+        f"{'win/s b256':>10} {'fwd+bwd s':>9} {'(batch)':>7}"
+    )
     print(hdr)
     print("-" * len(hdr))
     for r in records:
         if r["kind"] not in ("model", "step"):
             continue
-        print(f"{r['name']:<28} {r['params'] / 1e6:>8.3f}M {r['backbone_params'] / 1e6:>8.3f}M "
-              f"{r['flops'] / 1e9:>7.4f} {_fmt(r['latency_b1_ms'], '7.3f')} {_fmt(r['latency_b1_min_ms'], '7.3f')} "
-              f"{_fmt(r['throughput_b256'], '10.0f')} {_fmt(r['fwd_bwd_s'], '9.3f')} "
-              f"{_fmt(r['fwd_bwd_batch'], '7d')}")
+        print(
+            f"{r['name']:<28} {r['params'] / 1e6:>8.3f}M {r['backbone_params'] / 1e6:>8.3f}M "
+            f"{r['flops'] / 1e9:>7.4f} {_fmt(r['latency_b1_ms'], '7.3f')} {_fmt(r['latency_b1_min_ms'], '7.3f')} "
+            f"{_fmt(r['throughput_b256'], '10.0f')} {_fmt(r['fwd_bwd_s'], '9.3f')} "
+            f"{_fmt(r['fwd_bwd_batch'], '7d')}"
+        )
 
 
 def _paired(fa, fb, rounds: int, min_time: float = 0.0):
@@ -275,8 +315,18 @@ def _targets(by_name, paired):
     out = []
 
     def add(name, value, threshold, passed, ratio, note, **extra):
-        out.append({"kind": "target", "name": name, "value": value, "threshold": threshold, "passed": bool(passed),
-                    "ratio": ratio, "note": note, **extra})
+        out.append(
+            {
+                "kind": "target",
+                "name": name,
+                "value": value,
+                "threshold": threshold,
+                "passed": bool(passed),
+                "ratio": ratio,
+                "note": note,
+                **extra,
+            }
+        )
 
     s = by_name.get("mamba_student")
     if s:
@@ -288,18 +338,38 @@ def _targets(by_name, paired):
         pr = paired.get("b256")
         if pr:  # decided on the interleaved measurement
             ratio = 1.0 / pr[2]
-            add("student batch-256 throughput >= same-run GRU-256 1-layer", 256 / pr[0], 256 / pr[1], ratio >= 1.0,
-                ratio, "windows/s, interleaved rounds; ratio = mamba / gru256_ref", table_ratio=v / thr)
+            add(
+                "student batch-256 throughput >= same-run GRU-256 1-layer",
+                256 / pr[0],
+                256 / pr[1],
+                ratio >= 1.0,
+                ratio,
+                "windows/s, interleaved rounds; ratio = mamba / gru256_ref",
+                table_ratio=v / thr,
+            )
         else:
-            add("student batch-256 throughput >= same-run GRU-256 1-layer", v, thr, v >= thr, v / thr,
-                "windows/s; ratio = mamba / gru256_ref")
+            add(
+                "student batch-256 throughput >= same-run GRU-256 1-layer",
+                v,
+                thr,
+                v >= thr,
+                v / thr,
+                "windows/s; ratio = mamba / gru256_ref",
+            )
     t, g = by_name.get("mamba_teacher"), by_name.get("gru_teacher")
     if t and g and t["fwd_bwd_s"] is not None and g["fwd_bwd_s"] is not None:
         pr = paired.get("fwd_bwd")
         name = f"teacher fwd+bwd (batch {t['fwd_bwd_batch']}) <= 2x same-run equal-param GRU"
         if pr:
-            add(name, pr[0], 2 * pr[1], pr[2] <= 2.0, pr[2], "s, interleaved rounds; ratio = mamba / gru_teacher",
-                table_ratio=t["fwd_bwd_s"] / g["fwd_bwd_s"])
+            add(
+                name,
+                pr[0],
+                2 * pr[1],
+                pr[2] <= 2.0,
+                pr[2],
+                "s, interleaved rounds; ratio = mamba / gru_teacher",
+                table_ratio=t["fwd_bwd_s"] / g["fwd_bwd_s"],
+            )
         else:
             v, thr = t["fwd_bwd_s"], 2 * g["fwd_bwd_s"]
             add(name, v, thr, v <= thr, v / g["fwd_bwd_s"], "s; ratio = mamba / gru_teacher")
@@ -314,9 +384,18 @@ def _targets(by_name, paired):
     return out
 
 
-def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 4096, micro_batch: int = 512,
-        include_fallback: bool = True, backbones=BACKBONE_NAMES, roles=("teacher", "student"),
-        seed: int = 0, verbose: bool = True, paired_rounds: int = 3) -> list[dict]:
+def run(
+    json_path: str | None = None,
+    quick: bool = False,
+    fwd_bwd_batch: int = 4096,
+    micro_batch: int = 512,
+    include_fallback: bool = True,
+    backbones=BACKBONE_NAMES,
+    roles=("teacher", "student"),
+    seed: int = 0,
+    verbose: bool = True,
+    paired_rounds: int = 3,
+) -> list[dict]:
     """Run the benchmark; print the table and the target checks; optionally write JSON."""
     cfg = {
         "threads": torch.get_num_threads(),
@@ -328,12 +407,24 @@ def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 
     }
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    meta = {"kind": "meta", "name": "meta", "loadavg_start": loadavg(None), "threads": cfg["threads"],
-            "torch": torch.__version__, "cpu": platform.processor() or platform.machine(),
-            "native_kernel": native_status(), "quick": quick, "cpu_count": os.cpu_count(), **cfg}
+    meta = {
+        "kind": "meta",
+        "name": "meta",
+        "loadavg_start": loadavg(None),
+        "threads": cfg["threads"],
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "native_kernel": native_status(),
+        "quick": quick,
+        "cpu_count": os.cpu_count(),
+        **cfg,
+    }
     if verbose:
-        print(f"policy benchmark: loadavg {meta['loadavg_start']} | threads {cfg['threads']} | native kernel: "
-              f"{meta['native_kernel']} | quick={quick}", flush=True)
+        print(
+            f"policy benchmark: loadavg {meta['loadavg_start']} | threads {cfg['threads']} | native kernel: "
+            f"{meta['native_kernel']} | quick={quick}",
+            flush=True,
+        )
     records: list[dict] = []
     keep: dict[str, TemporalPolicy] = {}
     for role in roles:
@@ -345,23 +436,37 @@ def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 
             if (bb, role) in (("mamba", "student"), ("mamba", "teacher"), ("gru", "teacher")):
                 keep[rec["name"]] = pol
             if verbose:
-                print(f"  {rec['name']}: b1 {rec['latency_b1_ms']:.3f} ms, {rec['throughput_b256']:.0f} win/s, "
-                      f"fwd+bwd {_fmt(rec['fwd_bwd_s'], '.3f')} s", flush=True)
+                print(
+                    f"  {rec['name']}: b1 {rec['latency_b1_ms']:.3f} ms, {rec['throughput_b256']:.0f} win/s, "
+                    f"fwd+bwd {_fmt(rec['fwd_bwd_s'], '.3f')} s",
+                    flush=True,
+                )
             if bb == "mamba":
                 srec = _measure_step(f"mamba_{role}_step", pol, role, obs_dim, cfg, gen)
                 records.append(srec)
                 if include_fallback:
                     pol.backbone.scan = "torch"
-                    frec = _measure_model(f"mamba_{role}_torchscan", pol, role, obs_dim, cfg, gen,
-                                          fwd_bwd=not quick, fwd_bwd_batch=min(512, cfg["fwd_bwd_batch"]))
+                    frec = _measure_model(
+                        f"mamba_{role}_torchscan",
+                        pol,
+                        role,
+                        obs_dim,
+                        cfg,
+                        gen,
+                        fwd_bwd=not quick,
+                        fwd_bwd_batch=min(512, cfg["fwd_bwd_batch"]),
+                    )
                     frec["note"] = "pure-PyTorch fallback scan (no native kernel); fwd+bwd at batch 512"
                     records.append(frec)
                     pol.backbone.scan = "fast"
         if role == "student":
-            ref = TemporalPolicy(obs_dim, ACTION_DIM, backbone="gru", role=role, window=WINDOW,
-                                 backbone_kwargs={"hidden_size": 256})
+            ref = TemporalPolicy(
+                obs_dim, ACTION_DIM, backbone="gru", role=role, window=WINDOW, backbone_kwargs={"hidden_size": 256}
+            )
             rec = _measure_model("gru256_ref", ref, role, obs_dim, cfg, gen)
-            rec["note"] = "GRU-256 1-layer, the baseline of 2026-12-13 (commit 03d1dd5), as a full policy on student tokens"
+            rec["note"] = (
+                "GRU-256 1-layer, the baseline of 2026-12-13 (commit 03d1dd5), as a full policy on student tokens"
+            )
             records.append(rec)
             keep["gru256_ref"] = ref
     if "teacher" in roles:
@@ -372,8 +477,9 @@ def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 
         wb, vb, mb = _inputs(256, ROLES["student"]["obs_dim"], True, gen)
         a, b = keep["mamba_student"].eval(), keep["gru256_ref"].eval()
         with torch.inference_mode(), _threads(cfg["threads"]):
-            paired["b256"] = _paired(lambda: a(wb, vb, mb), lambda: b(wb, vb, mb), 2 * paired_rounds + 1,
-                                     cfg["min_time"])
+            paired["b256"] = _paired(
+                lambda: a(wb, vb, mb), lambda: b(wb, vb, mb), 2 * paired_rounds + 1, cfg["min_time"]
+            )
     if paired_rounds and not quick and "mamba_teacher" in keep and "gru_teacher" in keep:
         od = ROLES["teacher"]["obs_dim"]
         fa = _fwd_bwd(keep["mamba_teacher"].train(), cfg["fwd_bwd_batch"], cfg["micro_batch"], od, gen)
@@ -391,8 +497,10 @@ def run(json_path: str | None = None, quick: bool = False, fwd_bwd_batch: int = 
         print("\ntarget checks (same run):")
         for t in targets:
             extra = f"; table-only ratio {t['table_ratio']:.3f}" if "table_ratio" in t else ""
-            print(f"  [{'PASS' if t['passed'] else 'FAIL'}] {t['name']}: {t['value']:.4g} vs {t['threshold']:.4g} "
-                  f"(ratio {t['ratio']:.3f}; {t['note']}{extra})")
+            print(
+                f"  [{'PASS' if t['passed'] else 'FAIL'}] {t['name']}: {t['value']:.4g} vs {t['threshold']:.4g} "
+                f"(ratio {t['ratio']:.3f}; {t['note']}{extra})"
+            )
     out = records + targets + [meta]
     if json_path:
         d = os.path.dirname(os.path.abspath(json_path))

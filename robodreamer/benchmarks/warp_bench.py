@@ -29,15 +29,24 @@ from robodreamer.assets import g1_constants as C
 from robodreamer.benchmarks import loadavg, write_record
 
 
-def measure(backend: str, num_envs: int, steps: int, device: str = "cpu", warmup: int = 5, motion: str | None = None,
-            seed: int = 0) -> dict:
+def measure(
+    backend: str,
+    num_envs: int,
+    steps: int,
+    device: str = "cpu",
+    warmup: int = 5,
+    motion: str | None = None,
+    seed: int = 0,
+) -> dict:
     """One row: env and physics-only env-steps/s of ``backend`` at ``num_envs`` worlds."""
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
     from robodreamer.motion import DEFAULT_CLIP
 
     t0 = time.perf_counter()
-    env = G1TrackingEnv(G1TrackingConfig(num_envs=num_envs, seed=seed, physics_backend=backend, warp_device=device),
-                        motion or DEFAULT_CLIP)
+    env = G1TrackingEnv(
+        G1TrackingConfig(num_envs=num_envs, seed=seed, physics_backend=backend, warp_device=device),
+        motion or DEFAULT_CLIP,
+    )
     g = torch.Generator().manual_seed(seed)
 
     def policy(td):
@@ -65,13 +74,27 @@ def measure(backend: str, num_envs: int, steps: int, device: str = "cpu", warmup
     finally:
         env.close()
     frames = num_envs * steps
-    return {"backend": backend, "device": device if backend == "warp" else "cpu", "num_envs": num_envs, "steps": steps,
-            "setup_s": setup_s, "env_steps_per_s": frames / wall, "physics_steps_per_s": frames / max(physics_s[0], 1e-12),
-            "physics_share": physics_s[0] / wall, "threads": env.physics.num_threads}
+    return {
+        "backend": backend,
+        "device": device if backend == "warp" else "cpu",
+        "num_envs": num_envs,
+        "steps": steps,
+        "setup_s": setup_s,
+        "env_steps_per_s": frames / wall,
+        "physics_steps_per_s": frames / max(physics_s[0], 1e-12),
+        "physics_share": physics_s[0] / wall,
+        "threads": env.physics.num_threads,
+    }
 
 
-def run(widths: tuple[int, ...] = (1024, 2048, 4096), device: str = "cuda", steps: int = 24,
-        cpu_widths: tuple[int, ...] = (64, 256, 1024, 4096), warmup: int = 5, json_path: str | None = None) -> dict:
+def run(
+    widths: tuple[int, ...] = (1024, 2048, 4096),
+    device: str = "cuda",
+    steps: int = 24,
+    cpu_widths: tuple[int, ...] = (64, 256, 1024, 4096),
+    warmup: int = 5,
+    json_path: str | None = None,
+) -> dict:
     """Sweep the C backend over ``cpu_widths``, then Warp over ``widths``; print rates and ratios."""
     load_before = loadavg()
     c_rows = [measure("mujoco", n, steps, warmup=warmup) for n in cpu_widths]
@@ -82,15 +105,28 @@ def run(widths: tuple[int, ...] = (1024, 2048, 4096), device: str = "cuda", step
         r["env_ratio_vs_best_c"] = r["env_steps_per_s"] / best["env_steps_per_s"]
         r["physics_ratio_vs_best_c"] = r["physics_steps_per_s"] / best_phys
     print(f"G1TrackingEnv steps/s, {steps} timed control steps after {warmup} warm-up steps, random actions U(-1, 1)")
-    print(f"  {'backend':<8} {'device':<8} {'worlds':>6} {'setup s':>8} {'env-steps/s':>12} {'x best C':>8} "
-          f"{'physics-steps/s':>16} {'x best C':>8} {'physics %':>9}")
+    print(
+        f"  {'backend':<8} {'device':<8} {'worlds':>6} {'setup s':>8} {'env-steps/s':>12} {'x best C':>8} "
+        f"{'physics-steps/s':>16} {'x best C':>8} {'physics %':>9}"
+    )
     for r in c_rows + w_rows:
-        print(f"  {r['backend']:<8} {r['device']:<8} {r['num_envs']:>6} {r['setup_s']:>8.1f} {r['env_steps_per_s']:>12.0f} "
-              f"{r['env_ratio_vs_best_c']:>8.2f} {r['physics_steps_per_s']:>16.0f} {r['physics_ratio_vs_best_c']:>8.2f} "
-              f"{100 * r['physics_share']:>8.0f}%")
-    print(f"  best C width: {best['num_envs']} worlds on {best['threads']} threads; loadavg {load_before} -> {loadavg()}")
-    rec = {"device": device, "steps": steps, "warmup": warmup, "best_c_num_envs": best["num_envs"], "rows": c_rows + w_rows,
-           "loadavg_before": load_before, "loadavg_after": loadavg()}
+        print(
+            f"  {r['backend']:<8} {r['device']:<8} {r['num_envs']:>6} {r['setup_s']:>8.1f} {r['env_steps_per_s']:>12.0f} "
+            f"{r['env_ratio_vs_best_c']:>8.2f} {r['physics_steps_per_s']:>16.0f} {r['physics_ratio_vs_best_c']:>8.2f} "
+            f"{100 * r['physics_share']:>8.0f}%"
+        )
+    print(
+        f"  best C width: {best['num_envs']} worlds on {best['threads']} threads; loadavg {load_before} -> {loadavg()}"
+    )
+    rec = {
+        "device": device,
+        "steps": steps,
+        "warmup": warmup,
+        "best_c_num_envs": best["num_envs"],
+        "rows": c_rows + w_rows,
+        "loadavg_before": load_before,
+        "loadavg_after": loadavg(),
+    }
     return write_record(rec, json_path)
 
 

@@ -290,7 +290,9 @@ class TeacherLabelHistory(Transform):
         raise NotImplementedError(f"{type(self).__name__} is an online (env) transform")
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(window={self.window}, label_dim={self.label_dim}, window_key={self.window_key!r})"
+        return (
+            f"{type(self).__name__}(window={self.window}, label_dim={self.label_dim}, window_key={self.window_key!r})"
+        )
 
 
 def make_dagger_transforms(
@@ -315,8 +317,15 @@ def make_dagger_transforms(
 
     return Compose(
         HistoryWindow(keys.POLICY_OBS, keys.POLICY_WINDOW, window),
-        ContinuousMasking(keys.POLICY_WINDOW, keys.POLICY_WINDOW_MASK, max_prob=max_prob, max_len=max_len,
-                          enabled=masking, seed=seed, valid_key=keys.POLICY_WINDOW_VALID),
+        ContinuousMasking(
+            keys.POLICY_WINDOW,
+            keys.POLICY_WINDOW_MASK,
+            max_prob=max_prob,
+            max_len=max_len,
+            enabled=masking,
+            seed=seed,
+            valid_key=keys.POLICY_WINDOW_VALID,
+        ),
         HistoryWindow(keys.TEACHER_OBS, keys.TEACHER_WINDOW, window if teacher_window is None else teacher_window),
         TeacherLabelHistory(window),
     )

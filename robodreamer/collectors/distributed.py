@@ -34,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -67,8 +67,13 @@ class WorkerEnvFactory:
         self.make_env = make_env
         self.worker = int(worker)
         self.cfg = dataclasses.replace(
-            cfg, num_envs=envs_per_worker(cfg), seed=cfg.seed + self.worker, num_threads=worker_threads(cfg),
-            collector="single", num_workers=1, ray_address=None,
+            cfg,
+            num_envs=envs_per_worker(cfg),
+            seed=cfg.seed + self.worker,
+            num_threads=worker_threads(cfg),
+            collector="single",
+            num_workers=1,
+            ray_address=None,
         )
         self._creator_pid = os.getpid()
 
@@ -91,7 +96,8 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, **kwargs) 
 
     A local cluster is bound to the loopback interface only (127.0.0.1; Ray's own
     single-machine mode, which it otherwise uses only on macOS / Windows), starts no
-    dashboard and does not forward the workers' output (``kwargs`` override both). Returns True when this call started Ray, False when it was already running.
+    dashboard and does not forward the workers' output (``kwargs`` override both). Returns True when this call
+    started Ray, False when it was already running.
     """
     import ray
 
@@ -142,8 +148,15 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None, collector_class
         # it is (return_same_td=True): no batch is ever written again, and the default's second
         # copy (stack into a preallocated buffer, then clone it) is saved. docs/env_design.md,
         # "2026-12-22, commit 29db147".
-        return worker_class(env, policy, frames_per_batch=cfg.num_envs * steps, total_frames=-1,
-                            auto_register_policy_transforms=False, use_buffers=False, return_same_td=True), env
+        return worker_class(
+            env,
+            policy,
+            frames_per_batch=cfg.num_envs * steps,
+            total_frames=-1,
+            auto_register_policy_transforms=False,
+            use_buffers=False,
+            return_same_td=True,
+        ), env
     if env is not None:
         env.close()
     factories = [WorkerEnvFactory(make_env, cfg, i) for i in range(cfg.num_workers)]
@@ -153,8 +166,12 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None, collector_class
         cls = MultiSyncCollector if cfg.collector == "multisync" else MultiAsyncCollector
         frames = cfg.num_envs * steps if cfg.collector == "multisync" else epw * steps
         collector = cls(
-            factories, policy, frames_per_batch=frames, total_frames=-1,
-            auto_register_policy_transforms=False, collector_class=worker_class,
+            factories,
+            policy,
+            frames_per_batch=frames,
+            total_frames=-1,
+            auto_register_policy_transforms=False,
+            collector_class=worker_class,
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             num_threads=torch.get_num_threads(),  # this process keeps its threads for the update
         )
@@ -177,9 +194,15 @@ def make_collector(cfg, make_env: Callable, policy, *, env=None, collector_class
     # total_frames=-1 is documented as endless, but RayCollector 0.15's iterators test
     # `collected_frames < total_frames` and so stop at once: pass a frame count never reached
     collector = RayCollector(
-        factories, policy, frames_per_batch=cfg.num_envs * steps, total_frames=sys.maxsize, sync=True,
-        collector_class=worker_class, collector_kwargs={"auto_register_policy_transforms": False},
-        remote_configs={"num_cpus": cpus}, num_collectors=cfg.num_workers,
+        factories,
+        policy,
+        frames_per_batch=cfg.num_envs * steps,
+        total_frames=sys.maxsize,
+        sync=True,
+        collector_class=worker_class,
+        collector_kwargs={"auto_register_policy_transforms": False},
+        remote_configs={"num_cpus": cpus},
+        num_collectors=cfg.num_workers,
     )
     collector.update_policy_weights_()  # connect the weight sync before the first batch
     return collector, None

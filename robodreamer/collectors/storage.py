@@ -21,7 +21,7 @@ log reads and the clean observation the consistency loss reads.
 from __future__ import annotations
 
 import warnings
-from typing import Sequence
+from collections.abc import Sequence
 
 from tensordict.utils import NestedKey
 from torchrl.collectors import Collector
@@ -52,8 +52,11 @@ class CompactCollector(Collector):
         self._drop_next = tuple(("next", *k) if isinstance(k, tuple) else ("next", k) for k in drop)
         super().__init__(*args, **kwargs)
         if self._drop_next and getattr(self, "_compact_next_keys", None) != self._drop_next:
-            warnings.warn("this TorchRL's Collector has no compact_obs hook (_setup_compact_obs): the batches "
-                          f"store {[k[1:] for k in self._drop_next]} under 'next' as well", stacklevel=2)
+            warnings.warn(
+                "this TorchRL's Collector has no compact_obs hook (_setup_compact_obs): the batches "
+                f"store {[k[1:] for k in self._drop_next]} under 'next' as well",
+                stacklevel=2,
+            )
 
     def _setup_compact_obs(self, compact_obs: bool) -> None:  # TorchRL's hook, called from Collector.__init__
         self.compact_obs = bool(self._drop_next)
@@ -66,6 +69,14 @@ class DaggerCollector(CompactCollector):
     loss reads the root windows and ``("next", "teacher_obs")``; the training log reads the
     ``"next"`` rewards, dones, step counts and metrics, all still stored."""
 
-    drop_next_keys = (keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK, keys.TEACHER_WINDOW,
-                      keys.TEACHER_WINDOW_VALID, keys.TEACHER_ACTION_WINDOW, keys.TEACHER_ACTION_WINDOW_VALID,
-                      keys.CLEAN_WINDOW, keys.CLEAN_WINDOW_VALID)
+    drop_next_keys = (
+        keys.POLICY_WINDOW,
+        keys.POLICY_WINDOW_VALID,
+        keys.POLICY_WINDOW_MASK,
+        keys.TEACHER_WINDOW,
+        keys.TEACHER_WINDOW_VALID,
+        keys.TEACHER_ACTION_WINDOW,
+        keys.TEACHER_ACTION_WINDOW_VALID,
+        keys.CLEAN_WINDOW,
+        keys.CLEAN_WINDOW_VALID,
+    )

@@ -11,5 +11,17 @@ from robodreamer.deploy.export import export_policy, read_metadata
 from robodreamer.deploy.interfaces import MujocoRobot, ReplayRobot, RobotInterface, RobotState, UnitreeBridge
 from robodreamer.deploy.runner import Runner, format_report, load_backend, parse_mode, run_policy
 
-__all__ = ["export_policy", "read_metadata", "MujocoRobot", "ReplayRobot", "RobotInterface", "RobotState",
-           "UnitreeBridge", "Runner", "format_report", "load_backend", "parse_mode", "run_policy"]
+__all__ = [
+    "export_policy",
+    "read_metadata",
+    "MujocoRobot",
+    "ReplayRobot",
+    "RobotInterface",
+    "RobotState",
+    "UnitreeBridge",
+    "Runner",
+    "format_report",
+    "load_backend",
+    "parse_mode",
+    "run_policy",
+]

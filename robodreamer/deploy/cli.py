@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 
-def add_commands(subparsers: "argparse._SubParsersAction") -> None:
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
     """Add ``export`` and ``play`` to ``subparsers``."""
     exp = subparsers.add_parser(
         "export",
@@ -26,8 +26,12 @@ def add_commands(subparsers: "argparse._SubParsersAction") -> None:
     )
     exp.add_argument("checkpoint", metavar="CHECKPOINT", help="teacher.pt / student.pt / latest.pt")
     exp.add_argument("--format", default="onnx", choices=["onnx", "torchscript"])
-    exp.add_argument("--mode", default="windowed", choices=["windowed", "recurrent"],
-                     help="windowed: (window, valid, mask) -> actions per position; recurrent (Mamba): one step + state")
+    exp.add_argument(
+        "--mode",
+        default="windowed",
+        choices=["windowed", "recurrent"],
+        help="windowed: (window, valid, mask) -> actions per position; recurrent (Mamba): one step + state",
+    )
     exp.add_argument("--out", default=None, help="output file (default: CHECKPOINT's folder, <stem>.<mode>.onnx|.ts)")
     exp.add_argument("--verbose", action="store_true", help="show the exporter's output")
     exp.set_defaults(func=export_command)
@@ -43,8 +47,12 @@ def add_commands(subparsers: "argparse._SubParsersAction") -> None:
     play.add_argument("--mode", default="plain", help="plain | chunk:K | refine | recurrent (Mamba)")
     play.add_argument("--seconds", type=float, default=10.0, help="episode length limit (s)")
     play.add_argument("--episodes", type=int, default=1)
-    play.add_argument("--total-seconds", type=float, default=None,
-                      help="start further episodes until this much control time has run (timing runs)")
+    play.add_argument(
+        "--total-seconds",
+        type=float,
+        default=None,
+        help="start further episodes until this much control time has run (timing runs)",
+    )
     play.add_argument("--latency-ms", type=float, default=0.0, help="actuation latency (real G1: 18-30 ms)")
     play.add_argument("--jitter-ms", type=float, default=0.0, help="uniform +- jitter on each command's latency")
     play.add_argument("--dropout", type=float, default=0.0, help="probability that an observation is lost")
@@ -74,8 +82,10 @@ def export_command(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError, ImportError) as exc:
         print(f"export: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {out} ({meta['format']}, {meta['mode']}): {meta['kind']} {meta['backbone']}, history {meta['history']}, "
-          f"obs {meta['obs_dim']}, {meta['control_rate_hz']:g} Hz; metadata {out}.json")
+    print(
+        f"wrote {out} ({meta['format']}, {meta['mode']}): {meta['kind']} {meta['backbone']}, history {meta['history']}, "
+        f"obs {meta['obs_dim']}, {meta['control_rate_hz']:g} Hz; metadata {out}.json"
+    )
     return 0
 
 
@@ -87,9 +97,17 @@ def play_command(args: argparse.Namespace) -> int:
     try:
         backend = load_backend(args.policy, threads=args.threads)
         clip = args.clip or backend.metadata.get("clip") or "arm_wave"
-        robot = MujocoRobot(clip, latency_ms=args.latency_ms, jitter_ms=args.jitter_ms, dropout=args.dropout,
-                            seed=args.seed, episode_s=args.seconds, observation_noise=not args.no_noise,
-                            viewer=args.viewer, video_path=args.video)
+        robot = MujocoRobot(
+            clip,
+            latency_ms=args.latency_ms,
+            jitter_ms=args.jitter_ms,
+            dropout=args.dropout,
+            seed=args.seed,
+            episode_s=args.seconds,
+            observation_noise=not args.no_noise,
+            viewer=args.viewer,
+            video_path=args.video,
+        )
     except (ValueError, FileNotFoundError, RuntimeError, ImportError) as exc:
         print(f"play: {exc}", file=sys.stderr)
         return 2

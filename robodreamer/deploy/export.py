@@ -61,8 +61,17 @@ from torch import nn
 from robodreamer.assets import g1_constants as C
 from robodreamer.envs.mdp.observations import POLICY_OBS_DIM, POLICY_OBS_TERMS, PRIVILEGED_OBS_DIM
 
-__all__ = ["export_policy", "policy_metadata", "read_metadata", "FORMATS", "MODES", "METADATA_KEY",
-           "TORCHSCRIPT_EXTRA_FILE", "CONTROL_RATE_HZ", "PRIVILEGED_OBS_TERMS"]
+__all__ = [
+    "export_policy",
+    "policy_metadata",
+    "read_metadata",
+    "FORMATS",
+    "MODES",
+    "METADATA_KEY",
+    "TORCHSCRIPT_EXTRA_FILE",
+    "CONTROL_RATE_HZ",
+    "PRIVILEGED_OBS_TERMS",
+]
 
 FORMATS = ("onnx", "torchscript")
 MODES = ("windowed", "recurrent")
@@ -191,7 +200,8 @@ def policy_metadata(policy: nn.Module, cfg, kind: str, mode: str, fmt: str, chec
         "checkpoint": checkpoint,
         "observation": {
             "token": "student: the 154-d policy observation (noisy on the robot, as in training)"
-            if kind == "student" else "teacher: clean 154-d policy observation ++ 286-d privileged observation",
+            if kind == "student"
+            else "teacher: clean 154-d policy observation ++ 286-d privileged observation",
             "terms": [{"name": n, "dim": d} for n, d in terms],
             "window_order": "oldest first; the last slot is the current observation",
         },
@@ -202,30 +212,54 @@ def policy_metadata(policy: nn.Module, cfg, kind: str, mode: str, fmt: str, chec
         "kd": _floats(C.KD),
         "effort_limit": _floats(C.EFFORT_LIMIT),
         "action_convention": "joint_target[j] = default_joint_pos[j] + action_scale[j] * action[j] (rad, joint_names "
-                             "order), tracked by a PD loop tau = kp (target - q) - kd dq clamped to effort_limit; the "
-                             "raw action is not clipped and is what the 'actions' observation term repeats next step",
+        "order), tracked by a PD loop tau = kp (target - q) - kd dq clamped to effort_limit; the "
+        "raw action is not clipped and is what the 'actions' observation term repeats next step",
     }
     if mode == "windowed":
         meta["inputs"] = [
             {"name": "window", "shape": ["B", h, D], "dtype": "float32", "meaning": "raw observation tokens"},
-            {"name": "valid", "shape": ["B", h], "dtype": "float32",
-             "meaning": "1 = real slot, 0 = before the episode start (leading slots only)"},
+            {
+                "name": "valid",
+                "shape": ["B", h],
+                "dtype": "float32",
+                "meaning": "1 = real slot, 0 = before the episode start (leading slots only)",
+            },
             {"name": "mask", "shape": ["B", h], "dtype": "float32", "meaning": "1 = slot replaced by [M]"},
         ]
-        meta["outputs"] = [{"name": "actions", "shape": ["B", h, int(policy.action_dim)], "dtype": "float32",
-                            "meaning": "action mean per window position; [-1] = a_t"}]
+        meta["outputs"] = [
+            {
+                "name": "actions",
+                "shape": ["B", h, int(policy.action_dim)],
+                "dtype": "float32",
+                "meaning": "action mean per window position; [-1] = a_t",
+            }
+        ]
     else:
         spec = recurrent_state_spec(policy)
         meta["state"] = spec
         meta["inputs"] = [
             {"name": "obs", "shape": ["B", D], "dtype": "float32", "meaning": "current raw observation token"},
             {"name": "masked", "shape": ["B"], "dtype": "float32", "meaning": "1 = feed [M] instead of obs"},
-        ] + [{"name": s["name"], "shape": ["B", *s["shape"]], "dtype": "float32",
-              "meaning": "recurrent state (zeros at an episode start)"} for s in spec]
-        meta["outputs"] = [{"name": "action", "shape": ["B", int(policy.action_dim)], "dtype": "float32",
-                            "meaning": "a_t"}] + [
-            {"name": "new_" + s["name"], "shape": ["B", *s["shape"]], "dtype": "float32",
-             "meaning": "state to feed at the next step"} for s in spec]
+        ] + [
+            {
+                "name": s["name"],
+                "shape": ["B", *s["shape"]],
+                "dtype": "float32",
+                "meaning": "recurrent state (zeros at an episode start)",
+            }
+            for s in spec
+        ]
+        meta["outputs"] = [
+            {"name": "action", "shape": ["B", int(policy.action_dim)], "dtype": "float32", "meaning": "a_t"}
+        ] + [
+            {
+                "name": "new_" + s["name"],
+                "shape": ["B", *s["shape"]],
+                "dtype": "float32",
+                "meaning": "state to feed at the next step",
+            }
+            for s in spec
+        ]
     return meta
 
 
@@ -284,8 +318,9 @@ def _example_inputs(policy: nn.Module, h: int, mode: str, batch: int = 2):
     return (obs, masked, *states), names, ["action"] + ["new_" + s["name"] for s in spec]
 
 
-def export_policy(checkpoint: str | Path, out_path: str | Path, format: str = "onnx", mode: str = "windowed",
-                  verbose: bool = False) -> dict:
+def export_policy(
+    checkpoint: str | Path, out_path: str | Path, format: str = "onnx", mode: str = "windowed", verbose: bool = False
+) -> dict:
     """Export the policy of ``checkpoint`` to ``out_path``; returns the metadata written.
 
     Args:
@@ -312,8 +347,10 @@ def export_policy(checkpoint: str | Path, out_path: str | Path, format: str = "o
 
     policy, cfg, kind = load_policy(checkpoint)
     if mode == "recurrent" and not hasattr(policy.backbone, "step"):
-        raise ValueError(f"recurrent export needs a Mamba backbone; {checkpoint} has backbone {policy.backbone_name!r} "
-                         "(export it with mode='windowed')")
+        raise ValueError(
+            f"recurrent export needs a Mamba backbone; {checkpoint} has backbone {policy.backbone_name!r} "
+            "(export it with mode='windowed')"
+        )
     expected = POLICY_OBS_DIM if kind == "student" else POLICY_OBS_DIM + PRIVILEGED_OBS_DIM
     if policy.obs_dim != expected:
         raise ValueError(f"{kind} checkpoint with obs_dim {policy.obs_dim}, expected {expected}")
@@ -361,8 +398,19 @@ def _export_onnx(module, example, in_names, out_names, out_path: Path, text: str
     dynamic = {name: {0: batch} for name in in_names}
     if isinstance(module, RecurrentExport):  # forward(obs, masked, *states): varargs take a tuple of specs
         dynamic = {"obs": {0: batch}, "masked": {0: batch}, "states": tuple({0: batch} for _ in in_names[2:])}
-    torch.onnx.export(module, example, str(out_path), dynamo=True, input_names=in_names, output_names=out_names,
-                      dynamic_shapes=dynamic, external_data=False, optimize=True, verbose=False, report=False)
+    torch.onnx.export(
+        module,
+        example,
+        str(out_path),
+        dynamo=True,
+        input_names=in_names,
+        output_names=out_names,
+        dynamic_shapes=dynamic,
+        external_data=False,
+        optimize=True,
+        verbose=False,
+        report=False,
+    )
     model = onnx.load(str(out_path))
     del model.metadata_props[:]
     entry = model.metadata_props.add()

@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import abc
 import collections
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
@@ -120,7 +120,7 @@ class RobotInterface(abc.ABC):
     def timestamp(self) -> float:
         """Robot clock (s)."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (an optional hook: a robot with nothing to release keeps it)
         """Release the hardware / simulator (idempotent)."""
 
     def __enter__(self):
@@ -216,10 +216,22 @@ class MujocoRobot(RobotInterface):
     (``robodreamer.envs.mdp.metrics``), so the runner's averages match ``evaluate_policy``.
     """
 
-    def __init__(self, clip="arm_wave", latency_ms: float = 0.0, jitter_ms: float = 0.0, dropout: float = 0.0,
-                 seed: int = 0, episode_s: float = 10.0, observation_noise: bool = True,
-                 domain_randomization: bool = True, viewer: bool = False, video_path: str | None = None,
-                 video_fps: float = 25.0, video_size: tuple[int, int] = (360, 480), num_threads: int = 1):
+    def __init__(
+        self,
+        clip="arm_wave",
+        latency_ms: float = 0.0,
+        jitter_ms: float = 0.0,
+        dropout: float = 0.0,
+        seed: int = 0,
+        episode_s: float = 10.0,
+        observation_noise: bool = True,
+        domain_randomization: bool = True,
+        viewer: bool = False,
+        video_path: str | None = None,
+        video_fps: float = 25.0,
+        video_size: tuple[int, int] = (360, 480),
+        num_threads: int = 1,
+    ):
         if latency_ms < 0 or jitter_ms < 0:
             raise ValueError("latency_ms and jitter_ms must be >= 0")
         if not 0.0 <= dropout < 1.0:
@@ -298,8 +310,14 @@ class MujocoRobot(RobotInterface):
     def read_state(self) -> RobotState:
         if self._pending is None:  # read again without a step in between: nothing new
             last = self._last
-            return RobotState(timestamp=self.timestamp, step=self._step, fresh=False, metrics=dict(last.metrics),
-                              terminated=last.terminated, truncated=last.truncated)
+            return RobotState(
+                timestamp=self.timestamp,
+                step=self._step,
+                fresh=False,
+                metrics=dict(last.metrics),
+                terminated=last.terminated,
+                truncated=last.truncated,
+            )
         self._last, self._pending = self._pending, None
         return self._last
 
@@ -322,8 +340,14 @@ class MujocoRobot(RobotInterface):
         if keys.METRICS in td.keys():
             metrics = {k: float(v.reshape(-1)[0]) for k, v in metric_columns(td).items()}
         if not fresh:
-            return RobotState(timestamp=self.timestamp, step=self._step, fresh=False, metrics=metrics,
-                              terminated=terminated, truncated=truncated)
+            return RobotState(
+                timestamp=self.timestamp,
+                step=self._step,
+                fresh=False,
+                metrics=metrics,
+                terminated=terminated,
+                truncated=truncated,
+            )
         robot = self.env.robot_state()
         return RobotState(
             timestamp=self.timestamp,
@@ -334,7 +358,9 @@ class MujocoRobot(RobotInterface):
             base_quat=robot.body_quat_w[0, 0].numpy().astype(np.float64),
             base_ang_vel=robot.root_ang_vel_b[0].numpy().astype(np.float64),
             policy_obs=td.get(keys.POLICY_OBS)[0].numpy().astype(np.float32),
-            teacher_obs=td.get(keys.TEACHER_OBS)[0].numpy().astype(np.float32) if keys.TEACHER_OBS in td.keys() else None,
+            teacher_obs=td.get(keys.TEACHER_OBS)[0].numpy().astype(np.float32)
+            if keys.TEACHER_OBS in td.keys()
+            else None,
             metrics=metrics,
             terminated=terminated,
             truncated=truncated,
@@ -352,8 +378,10 @@ class _LiveViewer:
 
     def __init__(self, env):
         if not display_available():
-            raise RuntimeError("the live viewer needs a display (DISPLAY / WAYLAND_DISPLAY); use video_path for "
-                               "offscreen recording instead")
+            raise RuntimeError(
+                "the live viewer needs a display (DISPLAY / WAYLAND_DISPLAY); use video_path for "
+                "offscreen recording instead"
+            )
         import mujoco
         import mujoco.viewer
 
@@ -470,11 +498,13 @@ class UnitreeBridge(RobotInterface):
         except ImportError as exc:
             raise ImportError(
                 f"UnitreeBridge needs the Unitree SDK: pip install -e .[{SDK_EXTRA}] (PyPI package 'unitree-sdk2', "
-                "module 'unitree_sdk2py')") from exc
+                "module 'unitree_sdk2py')"
+            ) from exc
         raise RuntimeError(
             "UnitreeBridge is a stub: the rt/lowcmd / rt/lowstate mapping is documented in its docstring but was "
             f"never run on hardware (interface {network_interface!r}, domain {domain_id}); implement and test it on "
-            "a hanging robot first")
+            "a hanging robot first"
+        )
 
     # The abstract methods exist so the class documents the full interface; the constructor
     # never returns, so none of them can run.

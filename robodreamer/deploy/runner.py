@@ -54,8 +54,19 @@ from robodreamer.assets import g1_constants as C
 from robodreamer.deploy.interfaces import RobotInterface, RobotState
 from robodreamer.modules.inference import ChunkedPolicy, RecurrentMambaPolicy, RefinedPolicy
 
-__all__ = ["PolicyBackend", "TorchPolicyBackend", "OnnxPolicyBackend", "TorchScriptPolicyBackend", "load_backend",
-           "ExportedRecurrentPolicy", "parse_mode", "Runner", "run_policy", "format_report", "MODES_HELP"]
+__all__ = [
+    "PolicyBackend",
+    "TorchPolicyBackend",
+    "OnnxPolicyBackend",
+    "TorchScriptPolicyBackend",
+    "load_backend",
+    "ExportedRecurrentPolicy",
+    "parse_mode",
+    "Runner",
+    "run_policy",
+    "format_report",
+    "MODES_HELP",
+]
 
 MODES_HELP = "plain | chunk:K (K = 1..h) | refine | recurrent (Mamba)"
 WINDOW, VALID, MASK = "window", "window_valid", "window_mask"
@@ -156,9 +167,14 @@ class OnnxPolicyBackend(_ExportedBackend):
         self.input_names = [i.name for i in self.session.get_inputs()]
 
     def windowed(self, window, valid, mask):
-        out = self.session.run(None, {"window": np.ascontiguousarray(window.numpy(), dtype=np.float32),
-                                      "valid": valid.numpy().astype(np.float32),
-                                      "mask": mask.numpy().astype(np.float32)})[0]
+        out = self.session.run(
+            None,
+            {
+                "window": np.ascontiguousarray(window.numpy(), dtype=np.float32),
+                "valid": valid.numpy().astype(np.float32),
+                "mask": mask.numpy().astype(np.float32),
+            },
+        )[0]
         return torch.from_numpy(out)
 
     def step(self, obs, masked, state):
@@ -185,8 +201,9 @@ class TorchScriptPolicyBackend(_ExportedBackend):
 
     @torch.no_grad()
     def step(self, obs, masked, state):
-        out = self.module(torch.from_numpy(obs), torch.from_numpy(masked.astype(np.float32)),
-                          *[torch.from_numpy(s) for s in state])
+        out = self.module(
+            torch.from_numpy(obs), torch.from_numpy(masked.astype(np.float32)), *[torch.from_numpy(s) for s in state]
+        )
         return out[0].numpy(), [o.numpy() for o in out[1:]]
 
 
@@ -287,17 +304,28 @@ def make_controller(backend: PolicyBackend, mode: Mode) -> TensorDictModuleBase:
     """The inference-mode module for ``backend`` (td -> td writing ACTION)."""
     if not backend.supports(mode.name):
         if mode.name == "recurrent":
-            raise ValueError(f"recurrent mode needs a Mamba policy exported with mode='recurrent' (or its checkpoint); "
-                             f"got a {backend.format} {backend.metadata.get('mode', 'windowed')} {backend.backbone} policy")
-        raise ValueError(f"mode {mode} needs a windowed policy; this {backend.format} export is recurrent "
-                         "(use --mode recurrent, or export with --mode windowed)")
+            raise ValueError(
+                f"recurrent mode needs a Mamba policy exported with mode='recurrent' (or its checkpoint); "
+                f"got a {backend.format} {backend.metadata.get('mode', 'windowed')} {backend.backbone} policy"
+            )
+        raise ValueError(
+            f"mode {mode} needs a windowed policy; this {backend.format} export is recurrent "
+            "(use --mode recurrent, or export with --mode windowed)"
+        )
     if mode.name == "recurrent":
         return backend.recurrent_policy()
     fn = backend.windowed  # (window, valid, mask) -> actions: the contract the inference modules take
     if mode.name == "refine":
         return RefinedPolicy(fn, window_key=WINDOW, valid_key=VALID, mask_key=MASK, action_key=ACTION)
-    return ChunkedPolicy(fn, chunk_size=mode.chunk, window_key=WINDOW, valid_key=VALID, mask_key=MASK,
-                         action_key=ACTION, is_init_key=IS_INIT)
+    return ChunkedPolicy(
+        fn,
+        chunk_size=mode.chunk,
+        window_key=WINDOW,
+        valid_key=VALID,
+        mask_key=MASK,
+        action_key=ACTION,
+        is_init_key=IS_INIT,
+    )
 
 
 # ----------------------------------------------------------------------------------------
@@ -335,8 +363,12 @@ def _stats_ms(values) -> dict[str, float]:
     if len(values) == 0:
         return {"mean": float("nan"), "p50": float("nan"), "p99": float("nan"), "max": float("nan")}
     a = 1000.0 * np.asarray(values, dtype=np.float64)
-    return {"mean": float(a.mean()), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max())}
+    return {
+        "mean": float(a.mean()),
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+    }
 
 
 class Runner:
@@ -355,8 +387,16 @@ class Runner:
         record: keep a :class:`StepRecord` per step in each :class:`EpisodeResult`.
     """
 
-    def __init__(self, policy, robot: RobotInterface, mode: str = "plain", realtime: bool = True,
-                 control_dt: float | None = None, threads: int | None = 1, record: bool = False):
+    def __init__(
+        self,
+        policy,
+        robot: RobotInterface,
+        mode: str = "plain",
+        realtime: bool = True,
+        control_dt: float | None = None,
+        threads: int | None = 1,
+        record: bool = False,
+    ):
         self.threads = None if threads is None else int(threads)
         self.backend = load_backend(policy, threads=threads or 1)
         self.robot = robot
@@ -426,8 +466,17 @@ class Runner:
                 window[0, -1] = torch.from_numpy(np.asarray(tok, dtype=np.float32))
                 mask[0, -1] = False
             valid[0, -1] = True
-            td = TensorDict({WINDOW: window, VALID: valid, MASK: mask, OBS: window[:, -1], OBS_MASK: mask[:, -1:],
-                             IS_INIT: torch.tensor([[k == 0]])}, batch_size=[1])
+            td = TensorDict(
+                {
+                    WINDOW: window,
+                    VALID: valid,
+                    MASK: mask,
+                    OBS: window[:, -1],
+                    OBS_MASK: mask[:, -1:],
+                    IS_INIT: torch.tensor([[k == 0]]),
+                },
+                batch_size=[1],
+            )
             action = self.controller(td).get(ACTION)[0].numpy().astype(np.float64)
             q_target = self.targets(action)
             t2 = perf()
@@ -437,8 +486,9 @@ class Runner:
             res.io_s.append((t1 - t0) + (t3 - t2))
             res.steps += 1
             if self.record:
-                res.records.append(StepRecord(k, state.fresh, mask[0].numpy().copy(), valid[0].numpy().copy(),
-                                              action.copy(), state))
+                res.records.append(
+                    StepRecord(k, state.fresh, mask[0].numpy().copy(), valid[0].numpy().copy(), action.copy(), state)
+                )
             if self.realtime:
                 deadline += self.control_dt
                 now = perf()
@@ -458,7 +508,8 @@ class Runner:
             raise ValueError("episodes must be >= 1")
         self.episodes = []
         while len(self.episodes) < episodes or (
-                total_seconds is not None and sum(e.steps for e in self.episodes) * self.control_dt < total_seconds - 1e-9):
+            total_seconds is not None and sum(e.steps for e in self.episodes) * self.control_dt < total_seconds - 1e-9
+        ):
             self.episodes.append(self.run_episode(seconds))
         return self.report(seconds)
 
@@ -469,9 +520,20 @@ class Runner:
         work = [c + i for e in eps for c, i in zip(e.compute_s, e.io_s)]
         period = [x for e in eps for x in e.period_s]
         budget = self.control_dt
-        per_ep = [{"steps": e.steps, "seconds": e.steps * budget, "fell": e.terminated, "success": e.truncated and not e.terminated,
-                   "mpkpe_mm": 1000 * e.metrics["mpkpe"], "mpjpe": 1000 * e.metrics["mpjpe"], "vel": e.metrics["vel"],
-                   "yaw_vel": e.metrics["yaw_vel"], "dropped": e.dropped} for e in eps]
+        per_ep = [
+            {
+                "steps": e.steps,
+                "seconds": e.steps * budget,
+                "fell": e.terminated,
+                "success": e.truncated and not e.terminated,
+                "mpkpe_mm": 1000 * e.metrics["mpkpe"],
+                "mpjpe": 1000 * e.metrics["mpjpe"],
+                "vel": e.metrics["vel"],
+                "yaw_vel": e.metrics["yaw_vel"],
+                "dropped": e.dropped,
+            }
+            for e in eps
+        ]
 
         def agg(key):
             v = np.asarray([p[key] for p in per_ep], dtype=np.float64)
@@ -489,7 +551,9 @@ class Runner:
         robot = {k: getattr(self.robot, k) for k in ("latency_ms", "jitter_ms", "dropout") if hasattr(self.robot, k)}
         robot["dropped_fraction"] = sum(p["dropped"] for p in per_ep) / max(1, sum(p["steps"] for p in per_ep))
         return {
-            "policy": self.backend.metadata.get("checkpoint") if self.backend.format == "pytorch" else str(self.backend.path),
+            "policy": self.backend.metadata.get("checkpoint")
+            if self.backend.format == "pytorch"
+            else str(self.backend.path),
             "format": self.backend.format,
             "kind": self.backend.kind,
             "backbone": self.backend.backbone,
@@ -521,8 +585,16 @@ def _loadavg() -> list[float] | None:
         return None
 
 
-def run_policy(policy, robot: RobotInterface | None = None, mode: str = "plain", seconds: float = 10.0,
-               episodes: int = 1, realtime: bool = True, threads: int | None = 1, **robot_kwargs) -> dict:
+def run_policy(
+    policy,
+    robot: RobotInterface | None = None,
+    mode: str = "plain",
+    seconds: float = 10.0,
+    episodes: int = 1,
+    realtime: bool = True,
+    threads: int | None = 1,
+    **robot_kwargs,
+) -> dict:
     """Load ``policy``, run it on ``robot`` (default: a :class:`MujocoRobot` built from
     ``robot_kwargs``, on the policy's training clip) and return the report dict."""
     backend = load_backend(policy, threads=threads or 1)
@@ -546,7 +618,8 @@ def format_report(rep: dict) -> str:
     c, p, w = t["compute_ms"], t["period_ms"], t["work_ms"]
     lines = [
         f"policy {rep['policy']} ({rep['format']}, {rep['kind']}, {rep['backbone']}, h={rep['history']}), mode {rep['mode']}, "
-        f"{'real-time' if rep['realtime'] else 'as fast as possible'}, {rep['episodes']} episode(s) <= {rep['seconds_per_episode']:g} s",
+        f"{'real-time' if rep['realtime'] else 'as fast as possible'}, {rep['episodes']} episode(s) <= "
+        f"{rep['seconds_per_episode']:g} s",
         "robot: " + ", ".join(f"{k} {v:.3g}" for k, v in r.items()),
         f"{'timing (ms)':<22}{'mean':>8}{'p50':>8}{'p99':>8}{'max':>8}",
         f"{'  step compute':<22}{c['mean']:8.3f}{c['p50']:8.3f}{c['p99']:8.3f}{c['max']:8.3f}",

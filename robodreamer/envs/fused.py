@@ -43,8 +43,16 @@ from robodreamer.envs.mdp.state import RobotState
 from robodreamer.utils.native import LazyOps
 
 #: RobotState fields in the kernel's order (read_robot's outputs, observe's robot input).
-ROBOT_FIELDS = ("joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w",
-                "root_ang_vel_b", "root_lin_vel_b")
+ROBOT_FIELDS = (
+    "joint_pos",
+    "joint_vel",
+    "body_pos_w",
+    "body_quat_w",
+    "body_lin_vel_w",
+    "body_ang_vel_w",
+    "root_ang_vel_b",
+    "root_lin_vel_b",
+)
 #: Reference-frame fields in the kernel's order (a MotionFrames' attributes).
 FRAME_FIELDS = ("joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w")
 
@@ -99,8 +107,10 @@ class FusedTerms:
         if ops is None:
             raise RuntimeError(f"fused env kernel unavailable: {_TERMS.error}")
         if model.nq != 7 + C.NUM_JOINTS or model.nv != 6 + C.NUM_JOINTS or model.nbody != C.NUM_BODIES + 1:
-            raise ValueError(f"FusedTerms needs the G1 model (nq 36, nv 35, 31 bodies), got nq {model.nq}, "
-                             f"nv {model.nv}, nbody {model.nbody}")
+            raise ValueError(
+                f"FusedTerms needs the G1 model (nq 36, nv 35, 31 bodies), got nq {model.nq}, "
+                f"nv {model.nv}, nbody {model.nbody}"
+            )
         if np.any(model.body_rootid[1:] != 1):
             raise ValueError("FusedTerms needs every robot body to hang from body 1 (the pelvis)")
         self._ops = ops
@@ -126,15 +136,30 @@ class FusedTerms:
         call (a training curriculum edits them between iterations), rebuilt only when they change."""
         scale = self.step_dt if r.scale_by_dt else 1.0
         weights = r.weights()
-        reward = (r.body_pos_sigma, r.body_ori_sigma, r.body_lin_vel_sigma, r.body_ang_vel_sigma, r.anchor_pos_sigma,
-                  r.anchor_ori_sigma, *(scale * w for w in weights.values()))
-        term = (t.anchor_height_threshold, t.anchor_xy_threshold or 0.0, t.anchor_gravity_threshold,
-                t.end_effector_height_threshold, float(t.enabled), float(t.end_effector))
+        reward = (
+            r.body_pos_sigma,
+            r.body_ori_sigma,
+            r.body_lin_vel_sigma,
+            r.body_ang_vel_sigma,
+            r.anchor_pos_sigma,
+            r.anchor_ori_sigma,
+            *(scale * w for w in weights.values()),
+        )
+        term = (
+            t.anchor_height_threshold,
+            t.anchor_xy_threshold or 0.0,
+            t.anchor_gravity_threshold,
+            t.end_effector_height_threshold,
+            float(t.enabled),
+            float(t.end_effector),
+        )
         key = (reward, term, tuple(weights))
         if key != self._param_key:
             if tuple(weights) != REWARD_TERMS:
-                raise ValueError(f"the fused env kernel computes the reward terms {REWARD_TERMS}; this RewardConfig "
-                                 f"weighs {tuple(weights)}: use G1TrackingConfig(fused_terms=False)")
+                raise ValueError(
+                    f"the fused env kernel computes the reward terms {REWARD_TERMS}; this RewardConfig "
+                    f"weighs {tuple(weights)}: use G1TrackingConfig(fused_terms=False)"
+                )
             self._reward_tensor = torch.tensor(reward, dtype=torch.float64)
             self._term_tensor = torch.tensor(term, dtype=torch.float64)
             self._param_key = key
@@ -142,9 +167,15 @@ class FusedTerms:
 
     def read_robot(self, qpos: np.ndarray, qvel: np.ndarray) -> RobotState:
         """RobotState of worlds with states (qpos (n, 36), qvel (n, 35), float64)."""
-        out = self._ops.read_robot(self._fns, self.model._address, self.data._address, self._bufs,
-                                   torch.from_numpy(np.ascontiguousarray(qpos, dtype=np.float64)),
-                                   torch.from_numpy(np.ascontiguousarray(qvel, dtype=np.float64)), self.imu_offset)
+        out = self._ops.read_robot(
+            self._fns,
+            self.model._address,
+            self.data._address,
+            self._bufs,
+            torch.from_numpy(np.ascontiguousarray(qpos, dtype=np.float64)),
+            torch.from_numpy(np.ascontiguousarray(qvel, dtype=np.float64)),
+            self.imu_offset,
+        )
         return self.robot_state(out)
 
     @staticmethod
@@ -152,8 +183,16 @@ class FusedTerms:
         """RobotState from the eight tensors of ``read_robot`` / the native physics step (ROBOT_FIELDS order)."""
         return RobotState(**dict(zip(ROBOT_FIELDS, tensors)))
 
-    def score(self, robot: RobotState, frames, action: torch.Tensor, last_action: torch.Tensor,
-              contact_count: torch.Tensor, rewards, terminations):
+    def score(
+        self,
+        robot: RobotState,
+        frames,
+        action: torch.Tensor,
+        last_action: torch.Tensor,
+        contact_count: torch.Tensor,
+        rewards,
+        terminations,
+    ):
         """Rewards, terminations and metrics against reference ``frames``: N gathered frames (a
         MotionFrames) or a :class:`ReferenceRows` (the env's: the library's tables, read in place).
 
@@ -168,25 +207,51 @@ class FusedTerms:
             ``TERMINATION_TERMS`` order, metrics (N, 8) in ``METRIC_NAMES`` order.
         """
         reward_params, term_params = self._params(rewards, terminations)
-        return self._ops.score([getattr(robot, f) for f in FRAME_FIELDS], *self._reference(frames),
-                               action, last_action, self._limits, contact_count, reward_params, term_params,
-                               self._tracked, self._ee, C.ANCHOR_BODY_ID)
+        return self._ops.score(
+            [getattr(robot, f) for f in FRAME_FIELDS],
+            *self._reference(frames),
+            action,
+            last_action,
+            self._limits,
+            contact_count,
+            reward_params,
+            term_params,
+            self._tracked,
+            self._ee,
+            C.ANCHOR_BODY_ID,
+        )
 
     def observe(self, robot: RobotState, frames, last_action: torch.Tensor, encoder_bias: torch.Tensor):
         """Noise-free policy (N, 154) and privileged (N, 286) observations against ``frames`` (as in :meth:`score`)."""
-        return self._ops.observe([getattr(robot, f) for f in ROBOT_FIELDS], *self._reference(frames),
-                                 last_action, self._q0, encoder_bias, self._tracked, C.ANCHOR_BODY_ID)
+        return self._ops.observe(
+            [getattr(robot, f) for f in ROBOT_FIELDS],
+            *self._reference(frames),
+            last_action,
+            self._q0,
+            encoder_bias,
+            self._tracked,
+            C.ANCHOR_BODY_ID,
+        )
 
     def _reference(self, frames) -> tuple:
         """The kernel's reference arguments (tables, clip_ids, frame_ids, starts, lengths) of a
         :class:`ReferenceRows` or of N gathered frames (a MotionFrames: world k reads row k)."""
         if isinstance(frames, ReferenceRows):
-            return ([getattr(frames.tables, f) for f in FRAME_FIELDS], frames.clip_ids, frames.frame_ids,
-                    frames.starts, frames.lengths)
+            return (
+                [getattr(frames.tables, f) for f in FRAME_FIELDS],
+                frames.clip_ids,
+                frames.frame_ids,
+                frames.starts,
+                frames.lengths,
+            )
         n = frames.joint_pos.shape[0]
         if n not in self._identity_rows:
-            self._identity_rows[n] = (torch.zeros(n, dtype=torch.long), torch.arange(n), torch.zeros(1, dtype=torch.long),
-                                      torch.tensor([n]))
+            self._identity_rows[n] = (
+                torch.zeros(n, dtype=torch.long),
+                torch.arange(n),
+                torch.zeros(1, dtype=torch.long),
+                torch.tensor([n]),
+            )
         return ([getattr(frames, f) for f in FRAME_FIELDS], *self._identity_rows[n])
 
 
@@ -203,20 +268,32 @@ def _random_states(n: int, g: torch.Generator):
     def rnd(*shape, s=1.0):
         return torch.randn(*shape, generator=g) * s
 
-    frames = MotionFrames(joint_pos=rnd(n, 29), joint_vel=rnd(n, 29, s=3.0), body_pos_w=rnd(n, 30, 3, s=0.5),
-                          body_quat_w=unit(rnd(n, 30, 4)), body_lin_vel_w=rnd(n, 30, 3),
-                          body_ang_vel_w=rnd(n, 30, 3, s=2.0))
+    frames = MotionFrames(
+        joint_pos=rnd(n, 29),
+        joint_vel=rnd(n, 29, s=3.0),
+        body_pos_w=rnd(n, 30, 3, s=0.5),
+        body_quat_w=unit(rnd(n, 30, 4)),
+        body_lin_vel_w=rnd(n, 30, 3),
+        body_ang_vel_w=rnd(n, 30, 3, s=2.0),
+    )
     off = torch.rand(n, generator=g) ** 2  # per-world deviation scale in [0, 1)
     dev = lambda x, s: x + off.view(-1, *([1] * (x.dim() - 1))) * rnd(*x.shape, s=s)  # noqa: E731
-    robot = RobotState(joint_pos=dev(frames.joint_pos, 1.0), joint_vel=dev(frames.joint_vel, 3.0),
-                       body_pos_w=dev(frames.body_pos_w, 0.8), body_quat_w=unit(dev(frames.body_quat_w, 1.0)),
-                       body_lin_vel_w=dev(frames.body_lin_vel_w, 1.0), body_ang_vel_w=dev(frames.body_ang_vel_w, 2.0),
-                       root_ang_vel_b=rnd(n, 3), root_lin_vel_b=rnd(n, 3))
+    robot = RobotState(
+        joint_pos=dev(frames.joint_pos, 1.0),
+        joint_vel=dev(frames.joint_vel, 3.0),
+        body_pos_w=dev(frames.body_pos_w, 0.8),
+        body_quat_w=unit(dev(frames.body_quat_w, 1.0)),
+        body_lin_vel_w=dev(frames.body_lin_vel_w, 1.0),
+        body_ang_vel_w=dev(frames.body_ang_vel_w, 2.0),
+        root_ang_vel_b=rnd(n, 3),
+        root_lin_vel_b=rnd(n, 3),
+    )
     return robot, frames
 
 
-def compare_with_torch_terms(terms: "FusedTerms", cfg_rewards, cfg_terms, step_dt, robot, frames, action, last_action,
-                             contacts, encoder_bias) -> dict[str, float]:
+def compare_with_torch_terms(
+    terms: FusedTerms, cfg_rewards, cfg_terms, step_dt, robot, frames, action, last_action, contacts, encoder_bias
+) -> dict[str, float]:
     """Largest absolute difference per output between the fused kernel and the PyTorch terms
     (name -> max |fused - torch|; terminations: the number of differing flags)."""
     from robodreamer.envs.mdp import observations as obs_terms
@@ -233,8 +310,9 @@ def compare_with_torch_terms(terms: "FusedTerms", cfg_rewards, cfg_terms, step_d
     anchor_ori = obs_terms.motion_anchor_ori_b(robot, ref)
     t_pol = obs_terms.policy_observation(robot, ref, last_action, terms._q0, encoder_bias, anchor_ori)
     t_priv = obs_terms.privileged_observation(robot, ref, last_action, terms._q0, anchor_ori)
-    f_terms, f_reward, f_fails, f_metrics = terms.score(robot, frames, action, last_action, contacts, cfg_rewards,
-                                                        cfg_terms)
+    f_terms, f_reward, f_fails, f_metrics = terms.score(
+        robot, frames, action, last_action, contacts, cfg_rewards, cfg_terms
+    )
     f_pol, f_priv = terms.observe(robot, frames, last_action, encoder_bias)
     diff = lambda a, b: float((a - b).abs().max()) if a.numel() else 0.0  # noqa: E731
     out = {f"reward_term/{k}": diff(f_terms[:, i], t_terms[k]) for i, k in enumerate(terms.term_names)}
@@ -256,30 +334,55 @@ def _self_test() -> None:
     from robodreamer.envs.mdp.terminations import TerminationConfig
 
     model = load_g1_model(G1ModelConfig(visuals=False))
-    terms = FusedTerms(model, 0.02, np.array([0.04, -0.01, 0.2]), np.asarray(C.DEFAULT_JOINT_POS),
-                       soft_joint_limits(model))
+    terms = FusedTerms(
+        model, 0.02, np.array([0.04, -0.01, 0.2]), np.asarray(C.DEFAULT_JOINT_POS), soft_joint_limits(model)
+    )
     g = torch.Generator().manual_seed(0)
     n = 7
     robot, frames = _random_states(n, g)
     action, last_action = torch.randn(n, 29, generator=g), torch.randn(n, 29, generator=g)
     contacts = torch.randint(0, 4, (n,), generator=g)
     bias = torch.randn(n, 29, generator=g) * 0.01
-    worst = compare_with_torch_terms(terms, RewardConfig(), TerminationConfig(anchor_xy_threshold=0.5), 0.02, robot,
-                                     frames, action, last_action, contacts, bias)
+    worst = compare_with_torch_terms(
+        terms,
+        RewardConfig(),
+        TerminationConfig(anchor_xy_threshold=0.5),
+        0.02,
+        robot,
+        frames,
+        action,
+        last_action,
+        contacts,
+        bias,
+    )
     bad = {k: v for k, v in worst.items() if v > (0 if k == "fails" else 1e-4)}
     if bad:
         raise RuntimeError(f"fused env kernel failed its self-test: {bad}")
-    qpos = np.concatenate([np.random.default_rng(0).normal(size=(n, 3)), np.asarray(frames.body_quat_w[:, 0], float),
-                           np.random.default_rng(1).normal(size=(n, 29)) * 0.3], axis=1)
+    qpos = np.concatenate(
+        [
+            np.random.default_rng(0).normal(size=(n, 3)),
+            np.asarray(frames.body_quat_w[:, 0], float),
+            np.random.default_rng(1).normal(size=(n, 29)) * 0.3,
+        ],
+        axis=1,
+    )
     qvel = np.random.default_rng(2).normal(size=(n, 35))
     fused = terms.read_robot(qpos, qvel)
     xpos, xquat, lin, ang = BodyKinematics(model).forward(qpos, qvel)
-    for a, b in ((fused.body_pos_w, xpos), (fused.body_quat_w, xquat), (fused.body_lin_vel_w, lin),
-                 (fused.body_ang_vel_w, ang)):
+    for a, b in (
+        (fused.body_pos_w, xpos),
+        (fused.body_quat_w, xquat),
+        (fused.body_lin_vel_w, lin),
+        (fused.body_ang_vel_w, ang),
+    ):
         if not torch.allclose(a, b, atol=1e-5, rtol=1e-5):
             raise RuntimeError("fused env kernel failed its kinematics self-test")
 
 
 #: the kernel's op namespace once its terms passed :func:`_self_test` (``ROBODREAMER_FUSED_ENV=0``: never)
-_TERMS = LazyOps(require_env_ops, "ROBODREAMER_FUSED_ENV",
-                 "fused env kernel unavailable; the env uses the PyTorch terms (slower)", check=_self_test)
+_TERMS = LazyOps(
+    require_env_ops,
+    "ROBODREAMER_FUSED_ENV",
+    "fused env kernel unavailable; the env uses the PyTorch terms (slower)",
+    check=_self_test,
+)

@@ -39,6 +39,8 @@ from torchrl.envs import EnvBase
 from robodreamer import keys
 from robodreamer.assets import G1ModelConfig, load_g1_model, soft_joint_limits
 from robodreamer.assets import g1_constants as C
+from robodreamer.envs.fused import FusedTerms, ReferenceRows, fused_available
+from robodreamer.envs.kinematics import BodyKinematics
 from robodreamer.envs.mdp import events as ev
 from robodreamer.envs.mdp import observations as obs_terms
 from robodreamer.envs.mdp.metrics import METRIC_NAMES, tracking_metrics
@@ -46,12 +48,9 @@ from robodreamer.envs.mdp.rewards import REWARD_TERM_NAMES, RewardConfig, comput
 from robodreamer.envs.mdp.sampling import AdaptiveStartSampler, SamplingConfig
 from robodreamer.envs.mdp.state import RobotState, make_reference
 from robodreamer.envs.mdp.terminations import TERMINATION_TERMS, TerminationConfig, compute_terminations
-from robodreamer.envs.fused import FusedTerms, ReferenceRows, fused_available
-from robodreamer.envs.kinematics import BodyKinematics
 from robodreamer.envs.physics import MujocoBatch, WorldParams, restitution_to_dampratio
 from robodreamer.utils.quat import quat_apply_inverse, quat_mul
 from robodreamer.utils.threads import with_cfg_torch_threads
-
 
 #: The columns of the env's ``"metrics"`` output: the tracking metrics, ``diverged`` and, per
 #: failure term, ``fail_<term>`` (1 on the step where that term ended the episode).
@@ -73,10 +72,14 @@ def reward_term_columns(td: TensorDictBase) -> dict[str, torch.Tensor]:
 def _columns(td: TensorDictBase, key: str, names: tuple[str, ...]) -> dict[str, torch.Tensor]:
     table = td.get(key, None)
     if table is None:
-        raise KeyError(f"{key!r} is not in this TensorDict (keys: {sorted(td.keys())}); pass an env output such as batch['next']")
+        raise KeyError(
+            f"{key!r} is not in this TensorDict (keys: {sorted(td.keys())}); pass an env output such as batch['next']"
+        )
     if not isinstance(table, torch.Tensor) or table.shape[-1] != len(names):
-        raise ValueError(f"{key!r} must be a tensor with {len(names)} columns ({', '.join(names)}); got "
-                         f"{type(table).__name__} of shape {tuple(getattr(table, 'shape', ()))}")
+        raise ValueError(
+            f"{key!r} must be a tensor with {len(names)} columns ({', '.join(names)}); got "
+            f"{type(table).__name__} of shape {tuple(getattr(table, 'shape', ()))}"
+        )
     return dict(zip(names, table.split(1, dim=-1)))
 
 
@@ -84,7 +87,7 @@ def _columns(td: TensorDictBase, key: str, names: tuple[str, ...]) -> dict[str, 
 PHYSICS_BACKENDS = ("mujoco", "warp")
 
 
-def make_physics(cfg: "G1TrackingConfig", model):
+def make_physics(cfg: G1TrackingConfig, model):
     """The batched physics backend ``cfg.physics_backend`` selects, for ``cfg.num_envs`` worlds."""
     threshold = cfg.rewards.undesired_contact_threshold
     if cfg.physics_backend == "warp":
@@ -146,13 +149,17 @@ class G1TrackingConfig:
 
     def __post_init__(self) -> None:
         if self.physics_backend not in PHYSICS_BACKENDS:
-            raise ValueError(f"G1TrackingConfig.physics_backend must be one of {PHYSICS_BACKENDS}, got {self.physics_backend!r}")
+            raise ValueError(
+                f"G1TrackingConfig.physics_backend must be one of {PHYSICS_BACKENDS}, got {self.physics_backend!r}"
+            )
         if self.num_envs < 1:
             raise ValueError(f"G1TrackingConfig.num_envs must be >= 1, got {self.num_envs}")
         if self.decimation < 1:
             raise ValueError(f"G1TrackingConfig.decimation must be >= 1, got {self.decimation}")
         if self.torch_threads is not None and self.torch_threads < 1:
-            raise ValueError(f"G1TrackingConfig.torch_threads must be >= 1 (or None: the caller's count), got {self.torch_threads}")
+            raise ValueError(
+                f"G1TrackingConfig.torch_threads must be >= 1 (or None: the caller's count), got {self.torch_threads}"
+            )
         if self.terminations.episode_length_s <= 0:
             raise ValueError("G1TrackingConfig.terminations.episode_length_s must be > 0")
 
@@ -166,7 +173,7 @@ class G1TrackingConfig:
         return int(np.ceil(self.terminations.episode_length_s / self.step_dt - 1e-9))
 
     @classmethod
-    def evaluation(cls, **overrides) -> "G1TrackingConfig":
+    def evaluation(cls, **overrides) -> G1TrackingConfig:
         """Evaluation preset: start at frame 0, no pushes, no reset perturbation."""
         cfg = cls(**overrides)
         cfg.sampling = SamplingConfig(mode="start")
@@ -230,7 +237,9 @@ class G1TrackingEnv(EnvBase):
         #: the fused post-physics kernel, or None: the PyTorch terms (``cfg.fused_terms``)
         self.fused = None
         self._frame_tables = None  # the motion library's frames, which the fused kernel reads in place
-        on_cpu = torch.device(cfg.device).type == "cpu" and torch.device(getattr(self.motion, "device", "cpu")).type == "cpu"
+        on_cpu = (
+            torch.device(cfg.device).type == "cpu" and torch.device(getattr(self.motion, "device", "cpu")).type == "cpu"
+        )
         if cfg.fused_terms and on_cpu and fused_available():
             self.fused = FusedTerms(self.model, cfg.step_dt, self._imu_offset, self.default_joint_pos, self.soft_limits)
             # (_reference_rows; a library-like object without the tables hands the kernel gathered frames)
@@ -294,7 +303,11 @@ class G1TrackingEnv(EnvBase):
         friction = ev._uniform(dr.foot_friction, (N,), g)
         restitution = ev._uniform(dr.restitution, (N,), g)
         com = torch.stack(
-            (ev._uniform(dr.torso_com_x, (N,), g), ev._uniform(dr.torso_com_yz, (N,), g), ev._uniform(dr.torso_com_yz, (N,), g)),
+            (
+                ev._uniform(dr.torso_com_x, (N,), g),
+                ev._uniform(dr.torso_com_yz, (N,), g),
+                ev._uniform(dr.torso_com_yz, (N,), g),
+            ),
             dim=-1,
         )
         self.encoder_bias = ev._uniform(dr.encoder_bias, (N, C.NUM_JOINTS), g).float()
@@ -396,11 +409,23 @@ class G1TrackingEnv(EnvBase):
         copies)."""
         if self._frame_tables is None:
             fr = self.motion.get_frames(clips, starts)
-            return (fr.body_pos_w[:, 0].clone(), fr.body_quat_w[:, 0].clone(), fr.body_lin_vel_w[:, 0].clone(),
-                    fr.body_ang_vel_w[:, 0].clone(), fr.joint_pos.clone(), fr.joint_vel)
+            return (
+                fr.body_pos_w[:, 0].clone(),
+                fr.body_quat_w[:, 0].clone(),
+                fr.body_lin_vel_w[:, 0].clone(),
+                fr.body_ang_vel_w[:, 0].clone(),
+                fr.joint_pos.clone(),
+                fr.joint_vel,
+            )
         t, rows = self._frame_tables, self.motion.frame_rows(clips, starts)
-        return (t.body_pos_w[rows, 0], t.body_quat_w[rows, 0], t.body_lin_vel_w[rows, 0], t.body_ang_vel_w[rows, 0],
-                t.joint_pos[rows], t.joint_vel[rows])
+        return (
+            t.body_pos_w[rows, 0],
+            t.body_quat_w[rows, 0],
+            t.body_lin_vel_w[rows, 0],
+            t.body_ang_vel_w[rows, 0],
+            t.joint_pos[rows],
+            t.joint_vel[rows],
+        )
 
     # ------------------------------------------------------------------ TorchRL API
     @torch.no_grad()  # nothing here needs gradients; skipping autograd bookkeeping saves ~15 % of the non-physics time
@@ -522,7 +547,9 @@ class G1TrackingEnv(EnvBase):
         terminated = fails.any(-1) & ~diverged
         # ENV_METRICS order: the tracking metrics, diverged, then which failure term ended the
         # episode (several may fire at once)
-        metrics = np.concatenate((metrics.numpy(), diverged[:, None], fails & terminated[:, None]), axis=1, dtype=np.float32)
+        metrics = np.concatenate(
+            (metrics.numpy(), diverged[:, None], fails & terminated[:, None]), axis=1, dtype=np.float32
+        )
         reward = np.where(diverged, np.float32(0.0), reward.numpy())
 
         episode_steps = self.episode_steps.numpy()
@@ -564,10 +591,15 @@ class G1TrackingEnv(EnvBase):
             reward = total_reward(self.cfg.rewards, terms, self.cfg.step_dt)
             fails = torch.stack(list(compute_terminations(self.cfg.terminations, robot, ref).values()), -1)
             metrics = tracking_metrics(robot, ref)
-            return (torch.stack([terms[k] for k in self._term_names], 1), reward, fails,
-                    torch.stack([metrics[k] for k in METRIC_NAMES], 1))
-        return self.fused.score(robot, self._reference_rows(), action, self.last_action, contacts, self.cfg.rewards,
-                                self.cfg.terminations)
+            return (
+                torch.stack([terms[k] for k in self._term_names], 1),
+                reward,
+                fails,
+                torch.stack([metrics[k] for k in METRIC_NAMES], 1),
+            )
+        return self.fused.score(
+            robot, self._reference_rows(), action, self.last_action, contacts, self.cfg.rewards, self.cfg.terminations
+        )
 
     def _reference_rows(self, ids: torch.Tensor | None = None):
         """The current frames of envs ``ids`` (default all) for the fused kernel, which reads them
@@ -575,7 +607,9 @@ class G1TrackingEnv(EnvBase):
         sel = slice(None) if ids is None else ids
         if self._frame_tables is None:
             return self.motion.get_frames(self.clip_ids[sel], self.frames[sel])
-        return ReferenceRows(self._frame_tables, self.clip_ids[sel], self.frames[sel], self.motion.starts, self.motion.lengths)
+        return ReferenceRows(
+            self._frame_tables, self.clip_ids[sel], self.frames[sel], self.motion.starts, self.motion.lengths
+        )
 
     def _apply_pushes(self) -> None:
         p = self.cfg.events.push
@@ -603,7 +637,9 @@ class G1TrackingEnv(EnvBase):
         else:
             ref = self._reference(robot, ids)
             anchor_ori = obs_terms.motion_anchor_ori_b(robot, ref)  # in both groups: computed once
-            clean = obs_terms.policy_observation(robot, ref, last_action, self.default_joint_pos, self.encoder_bias[sel], anchor_ori)
+            clean = obs_terms.policy_observation(
+                robot, ref, last_action, self.default_joint_pos, self.encoder_bias[sel], anchor_ori
+            )
             priv = obs_terms.privileged_observation(robot, ref, last_action, self.default_joint_pos, anchor_ori)
         policy = clean
         if self.cfg.observation_noise:
@@ -632,7 +668,9 @@ class G1TrackingEnv(EnvBase):
         fr = self.motion.get_frames(self.clip_ids[ids], self.frames[ids])
         quat = fr.body_quat_w[:, 0]
         qpos = torch.cat((fr.body_pos_w[:, 0], quat, fr.joint_pos), dim=-1)
-        qvel = torch.cat((fr.body_lin_vel_w[:, 0], quat_apply_inverse(quat, fr.body_ang_vel_w[:, 0]), fr.joint_vel), dim=-1)
+        qvel = torch.cat(
+            (fr.body_lin_vel_w[:, 0], quat_apply_inverse(quat, fr.body_ang_vel_w[:, 0]), fr.joint_vel), dim=-1
+        )
         self.physics.set_state(ids.numpy(), qpos.double().numpy(), qvel.double().numpy())
         self._robot = self._read_robot()
 

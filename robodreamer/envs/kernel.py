@@ -65,14 +65,19 @@ def mujoco_function_addresses() -> dict[str, int]:
 
 
 def _build():
-    build_extension("robodreamer_env", _KERNEL_VERSION, _SOURCES, cflags=["-O3", "-fno-math-errno"],
-                    include_paths=[_CSRC], headers=_HEADERS)
+    build_extension(
+        "robodreamer_env",
+        _KERNEL_VERSION,
+        _SOURCES,
+        cflags=["-O3", "-fno-math-errno"],
+        include_paths=[_CSRC],
+        headers=_HEADERS,
+    )
     return torch.ops.robodreamer_env
 
 
 #: the op namespace, built on first use (``ROBODREAMER_FUSED_ENV=0``: never)
-_OPS = LazyOps(_build, "ROBODREAMER_FUSED_ENV",
-               "fused env kernel unavailable; the env uses the PyTorch terms (slower)")
+_OPS = LazyOps(_build, "ROBODREAMER_FUSED_ENV", "fused env kernel unavailable; the env uses the PyTorch terms (slower)")
 
 
 def env_ops():

@@ -4,7 +4,8 @@ The physics backend hands back only (qpos, qvel) per world; this module turns th
 the world poses and origin velocities of all 30 robot bodies. Per world it runs MuJoCo's
 own kinematics on one scratch ``MjData`` through the motion library's
 :func:`robodreamer.motion.kinematics.forward_kinematics` (``mj_kinematics``, ``mj_comPos``,
-``mj_comVel``, then the com-based velocities moved to the body origins in one numpy pass). Measured (``docs/env_design.md``, profile table): 1.7 ms for 64 worlds,
+``mj_comVel``, then the com-based velocities moved to the body origins in one numpy pass). Measured
+(``docs/env_design.md``, profile table): 1.7 ms for 64 worlds,
 against 10.3 ms for the batched torch tree pass it replaced, ~26 µs per world at any N.
 
 Conventions: qpos = [root pos (3), root quat wxyz (4), 29 hinge angles], qvel = [root

@@ -50,7 +50,12 @@ from robodreamer.envs.kernel import MUJOCO_FUNCTIONS, mujoco_function_addresses,
 from robodreamer.utils.native import LazyOps, OpsUnavailable
 
 #: Robot bodies whose contacts are allowed (end effectors): the undesired-contact term ignores them.
-ALLOWED_CONTACT_BODIES = ("left_ankle_roll_link", "right_ankle_roll_link", "left_wrist_yaw_link", "right_wrist_yaw_link")
+ALLOWED_CONTACT_BODIES = (
+    "left_ankle_roll_link",
+    "right_ankle_roll_link",
+    "left_wrist_yaw_link",
+    "right_wrist_yaw_link",
+)
 
 #: A world whose |qvel| exceeds this (rad/s or m/s) is declared diverged.
 DIVERGENCE_QVEL_LIMIT = 1.0e3
@@ -82,10 +87,16 @@ def init_model_lookups(batch, model: mujoco.MjModel, num_worlds: int) -> None:
     """The model indices both physics backends need (foot / robot geoms, torso body, the
     contact sensors of the undesired-contact bodies) and the per-world outputs."""
     batch._foot_geoms = np.array(
-        [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name in C.FOOT_BODY_NAMES and model.geom_contype[g]],
+        [
+            g
+            for g in range(model.ngeom)
+            if model.body(model.geom_bodyid[g]).name in C.FOOT_BODY_NAMES and model.geom_contype[g]
+        ],
         dtype=int,
     )
-    batch._robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] != 0 and model.geom_contype[g]], dtype=int)
+    batch._robot_geoms = np.array(
+        [g for g in range(model.ngeom) if model.geom_bodyid[g] != 0 and model.geom_contype[g]], dtype=int
+    )
     batch._torso_body = model.body(C.ANCHOR_BODY_NAME).id
     batch._base_ipos = model.body_ipos[batch._torso_body].copy()
     undesired = [n for n in C.BODY_NAMES if n not in ALLOWED_CONTACT_BODIES]
@@ -115,8 +126,14 @@ class MujocoBatch:
         native: True if :meth:`step` runs the C++ ``step_worlds`` op.
     """
 
-    def __init__(self, model: mujoco.MjModel, num_worlds: int, num_threads: int | None = None,
-                 contact_threshold: float = 1.0, native: bool | None = None):
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        num_worlds: int,
+        num_threads: int | None = None,
+        contact_threshold: float = 1.0,
+        native: bool | None = None,
+    ):
         if num_worlds < 1:
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
         if model.na or model.nmocap:
@@ -145,9 +162,22 @@ class MujocoBatch:
             self._fns = [fns[name] for name in MUJOCO_FUNCTIONS]  # step_worlds's order
             warning = self._datas[0].warning.number
             self._nwarning, self._warning_stride = warning.shape[0], warning.strides[0] // warning.itemsize
-            self._bufs = [a.ctypes.data for d in self._datas for a in (
-                d.qpos, d.qvel, d.ctrl, d.qacc_warmstart, d.sensordata, d.warning.number, d.xpos, d.xquat, d.cvel,
-                d.subtree_com)]
+            self._bufs = [
+                a.ctypes.data
+                for d in self._datas
+                for a in (
+                    d.qpos,
+                    d.qvel,
+                    d.ctrl,
+                    d.qacc_warmstart,
+                    d.sensordata,
+                    d.warning.number,
+                    d.xpos,
+                    d.xquat,
+                    d.cvel,
+                    d.subtree_com,
+                )
+            ]
             self._data_adr = [d._address for d in self._datas]
             self._contact_adr_t = torch.from_numpy(self._contact_adr.astype(np.int64))
         self.native = self._ops is not None
@@ -194,25 +224,40 @@ class MujocoBatch:
             targets = np.repeat(targets[:, None], nsub, axis=1)
         targets = np.ascontiguousarray(targets, dtype=np.float64)
         if targets.shape != (self.num_worlds, nsub, self.model.nu):
-            raise ValueError(f"targets must be ({self.num_worlds}, {nsub}, {self.model.nu}) or ({self.num_worlds}, "
-                             f"{self.model.nu}), got {given}")
+            raise ValueError(
+                f"targets must be ({self.num_worlds}, {nsub}, {self.model.nu}) or ({self.num_worlds}, "
+                f"{self.model.nu}), got {given}"
+            )
         t_expected = self.state[:, 0] + nsub * self.model.opt.timestep
         if self._ops is not None:
             # addresses read per call (~7 us at 64 worlds), so edits of _models take effect; the
             # op updates self.state in place (from_numpy shares its memory)
             models = [m._address for m in self._models]
-            res = self._ops.step_worlds(self._fns, models, self.model._address, self._data_adr, self._bufs,
-                                        torch.from_numpy(self.state), torch.from_numpy(targets), self._contact_adr_t,
-                                        float(self.contact_threshold), int(self._spec), self.model.nv, self._nwarning,
-                                        self._warning_stride, imu_offset)
+            res = self._ops.step_worlds(
+                self._fns,
+                models,
+                self.model._address,
+                self._data_adr,
+                self._bufs,
+                torch.from_numpy(self.state),
+                torch.from_numpy(targets),
+                self._contact_adr_t,
+                float(self.contact_threshold),
+                int(self._spec),
+                self.model.nv,
+                self._nwarning,
+                self._warning_stride,
+                imu_offset,
+            )
             self.contact_count = res[0].numpy()
             self.diverged = self._diverged(self.state, t_expected)
             return res[1:] if imu_offset is not None else None
         out, sens = self._outputs(nsub)
         # shapes and dtypes are checked above and the outputs preallocated, so the wrapper's own
         # checks are skipped: they cost ~10-15 % of the physics rate at 64 worlds (docs/env_design.md)
-        self._runner.rollout(self._models, self._datas, self.state, targets, nstep=nsub, skip_checks=True,
-                             state=out, sensordata=sens)
+        self._runner.rollout(
+            self._models, self._datas, self.state, targets, nstep=nsub, skip_checks=True, state=out, sensordata=sens
+        )
         new = out[:, -1]
         self.diverged = self._diverged(new, t_expected)
         self.state[:] = new
@@ -225,15 +270,19 @@ class MujocoBatch:
         """(N,) bool: MuJoCo resets a world whose accelerations blow up, or a warning stops it (its
         time is then off): divergence, together with non-finite states and exploding velocities."""
         with np.errstate(invalid="ignore"):
-            bad = ~np.isfinite(new).all(axis=1) | (np.abs(new[:, 1 + self.model.nq :]).max(axis=1) > DIVERGENCE_QVEL_LIMIT)
+            bad = ~np.isfinite(new).all(axis=1) | (
+                np.abs(new[:, 1 + self.model.nq :]).max(axis=1) > DIVERGENCE_QVEL_LIMIT
+            )
         bad |= np.abs(new[:, 0] - t_expected) > 0.5 * self.model.opt.timestep
         return bad
 
     def _outputs(self, nsub: int) -> tuple[np.ndarray, np.ndarray]:
         """Preallocated (N, nsub, nstate) state and (N, nsub, nsensordata) sensor records."""
         if self._out is None or self._out[0].shape[1] != nsub:
-            self._out = (np.empty((self.num_worlds, nsub, self.state.shape[1])),
-                         np.empty((self.num_worlds, nsub, self.model.nsensordata)))
+            self._out = (
+                np.empty((self.num_worlds, nsub, self.state.shape[1])),
+                np.empty((self.num_worlds, nsub, self.model.nsensordata)),
+            )
         return self._out
 
     def mjdata(self, i: int) -> mujoco.MjData:
@@ -272,8 +321,9 @@ def _self_test() -> None:
     if not fused.fused_available():
         raise OpsUnavailable(fused.fused_status())
     model = load_g1_model(G1ModelConfig(visuals=False))
-    terms = fused.FusedTerms(model, 0.02, np.array([0.04, -0.01, 0.2]), np.asarray(C.DEFAULT_JOINT_POS),
-                             soft_joint_limits(model))
+    terms = fused.FusedTerms(
+        model, 0.02, np.array([0.04, -0.01, 0.2]), np.asarray(C.DEFAULT_JOINT_POS), soft_joint_limits(model)
+    )
     rng = np.random.default_rng(3)
     n, nsub = 5, 4
     native = MujocoBatch(model, n, num_threads=2, native=True)
@@ -285,7 +335,9 @@ def _self_test() -> None:
         targets = rng.normal(size=(n, nsub, model.nu)) * 0.5
         robot = native.step(targets, nsub, imu_offset=terms.imu_offset)
         plain.step(targets, nsub)
-        if not (np.array_equal(native.state, plain.state) and np.array_equal(native.contact_count, plain.contact_count)):
+        if not (
+            np.array_equal(native.state, plain.state) and np.array_equal(native.contact_count, plain.contact_count)
+        ):
             raise RuntimeError("fused env kernel failed its physics self-test (states differ from mujoco.rollout)")
     want = terms.read_robot(native.qpos, native.qvel)
     for f, a in zip(fused.ROBOT_FIELDS, robot):
@@ -296,8 +348,12 @@ def _self_test() -> None:
 
 
 #: the kernel's op namespace once its step passed :func:`_self_test` (``ROBODREAMER_FUSED_ENV=0``: never)
-_NATIVE_STEP = LazyOps(require_env_ops, "ROBODREAMER_FUSED_ENV",
-                       "native physics step unavailable; MujocoBatch steps with mujoco.rollout", check=_self_test)
+_NATIVE_STEP = LazyOps(
+    require_env_ops,
+    "ROBODREAMER_FUSED_ENV",
+    "native physics step unavailable; MujocoBatch steps with mujoco.rollout",
+    check=_self_test,
+)
 
 
 def native_step_ops():

@@ -55,8 +55,8 @@ _INSTALL_HINT = "the 'warp' physics backend needs mujoco-warp and warp-lang: pip
 def import_warp():
     """``(warp, mujoco_warp)``, initialised quietly; ImportError with the install hint when missing."""
     try:
-        import warp as wp
         import mujoco_warp as mjw
+        import warp as wp
     except ImportError as exc:  # pragma: no cover - exercised only without the extra
         raise ImportError(f"{_INSTALL_HINT} ({exc})") from exc
     if "WARP_LOG_LEVEL" not in os.environ:
@@ -121,7 +121,11 @@ class WarpBatch:
         from mujoco_warp._src.types import OverflowType
 
         self._capacity_flags = int(
-            OverflowType.NEFC | OverflowType.NJMAX_NNZ | OverflowType.BROADPHASE | OverflowType.NARROWPHASE | OverflowType.CCD
+            OverflowType.NEFC
+            | OverflowType.NJMAX_NNZ
+            | OverflowType.BROADPHASE
+            | OverflowType.NARROWPHASE
+            | OverflowType.CCD
         )
         with wp.ScopedDevice(self.device):
             batched = {"geom_friction": num_worlds, "geom_solref": num_worlds, "body_ipos": num_worlds}

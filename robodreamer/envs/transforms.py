@@ -383,9 +383,7 @@ class ContinuousMasking(_Seeded, _StatefulTransform):
     def _window_len(self, td: TensorDictBase) -> int:
         win = td.get(self.window_key, None)
         if win is None:
-            raise KeyError(
-                f"{type(self).__name__}: '{self.window_key}' not found; put HistoryWindow before it."
-            )
+            raise KeyError(f"{type(self).__name__}: '{self.window_key}' not found; put HistoryWindow before it.")
         h = win.shape[td.batch_dims]
         if self.max_len > h:
             raise ValueError(f"max_len={self.max_len} exceeds the window length h={h}")
@@ -484,7 +482,9 @@ class ObservationNoise(_Seeded, Transform):
 
     _salt = 2
 
-    def __init__(self, in_key=keys.POLICY_OBS, ranges=None, out_key=None, enabled: bool = True, seed: int | None = None):
+    def __init__(
+        self, in_key=keys.POLICY_OBS, ranges=None, out_key=None, enabled: bool = True, seed: int | None = None
+    ):
         if ranges is None:
             raise ValueError("ranges is required (e.g. g1_policy_noise_ranges())")
         if out_key is None:

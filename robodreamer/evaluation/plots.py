@@ -22,9 +22,15 @@ def _plt():
     return plt
 
 
-METRIC_LABEL = {"mpkpe_mm": "E_mpkpe (mm)", "mpjpe": "E_mpjpe (rad×1000)", "vel": "E_vel (m/s)",
-                "yaw_vel": "E_yaw-vel (rad/s)", "episode_length": "episode length (steps)",
-                "success_rate": "success rate", "smoothness": "action smoothness"}
+METRIC_LABEL = {
+    "mpkpe_mm": "E_mpkpe (mm)",
+    "mpjpe": "E_mpjpe (rad×1000)",
+    "vel": "E_vel (m/s)",
+    "yaw_vel": "E_yaw-vel (rad/s)",
+    "episode_length": "episode length (steps)",
+    "success_rate": "success rate",
+    "smoothness": "action smoothness",
+}
 
 
 def plot_event(event: dict, path: str | Path, scale: float = 1000.0, unit: str = "mm") -> Path:
@@ -37,14 +43,25 @@ def plot_event(event: dict, path: str | Path, scale: float = 1000.0, unit: str =
         for label, style in (("clean", ":"), ("event", "-")):
             # drawn while at least half of the episodes are alive (later means are survivor-biased)
             half = 0.5 * event.get("num_episodes", 1)
-            v = [x if n >= half else float("nan") for x, n in zip(tr[label], tr.get(label + "_alive", [half] * len(tr[label])))]
-            ax.plot([t * dt for t in range(len(v))], [x * scale for x in v], style, color=color,
-                    label=f"{name} ({'blackout' if label == 'event' else 'clean'})")
+            v = [
+                x if n >= half else float("nan")
+                for x, n in zip(tr[label], tr.get(label + "_alive", [half] * len(tr[label])))
+            ]
+            ax.plot(
+                [t * dt for t in range(len(v))],
+                [x * scale for x in v],
+                style,
+                color=color,
+                label=f"{name} ({'blackout' if label == 'event' else 'clean'})",
+            )
     ax.axvspan(s * dt, (s + m) * dt, color="0.85", zorder=0, label=f"blackout ({m} steps)")
     ax.set_xlabel("time in episode (s)")
     ax.set_ylabel(f"{event['metric']} ({unit})")
-    ax.set_title(f"Tracking error around a {m * dt * 1000:.0f} ms observation blackout ({event['clip']})\n"
-                 "mean over the episodes alive, drawn while >= half of them are", fontsize=9)
+    ax.set_title(
+        f"Tracking error around a {m * dt * 1000:.0f} ms observation blackout ({event['clip']})\n"
+        "mean over the episodes alive, drawn while >= half of them are",
+        fontsize=9,
+    )
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -56,8 +73,11 @@ def chunk_series(results: dict, metric: str = "mpkpe_mm") -> dict[str, list[tupl
     """{policy: [(K, mean, ci), ...]} from a suite's results (protocols ``chunk:K``)."""
     out = {}
     for name, by_proto in results.items():
-        pts = sorted((int(p.split(":")[1]), r["overall"][metric], r["overall"].get(metric + "_ci", 0.0))
-                     for p, r in by_proto.items() if p.startswith("chunk:"))
+        pts = sorted(
+            (int(p.split(":")[1]), r["overall"][metric], r["overall"].get(metric + "_ci", 0.0))
+            for p, r in by_proto.items()
+            if p.startswith("chunk:")
+        )
         if pts:
             out[name] = pts
     return out
@@ -79,8 +99,13 @@ def plot_chunk_curve(results: dict, path: str | Path, metric: str = "mpkpe_mm") 
     return Path(path)
 
 
-def plot_protocol_bars(results: dict, path: str | Path, metric: str = "mpkpe_mm", protocols=None,
-                       title: str = "Tracking error per policy and protocol") -> Path:
+def plot_protocol_bars(
+    results: dict,
+    path: str | Path,
+    metric: str = "mpkpe_mm",
+    protocols=None,
+    title: str = "Tracking error per policy and protocol",
+) -> Path:
     """Grouped bars: x = policy (e.g. backbone), one bar per protocol, CI error bars."""
     plt = _plt()
     names = list(results)

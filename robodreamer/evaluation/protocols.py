@@ -145,8 +145,10 @@ def parse_protocol(spec: str | Protocol) -> Protocol:
         return spec
     name, _, arg = str(spec).strip().partition(":")
     if name not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {spec!r}; choose from clean, mask[:C[:M]], blackout[:M[@S,..]], "
-                         "chunk:K, refine, sim2sim, push")
+        raise ValueError(
+            f"unknown protocol {spec!r}; choose from clean, mask[:C[:M]], blackout[:M[@S,..]], "
+            "chunk:K, refine, sim2sim, push"
+        )
     try:
         if name == "chunk":
             if not arg:
@@ -207,14 +209,23 @@ def make_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history:
     m = cfg.mask_len if p.mask_len is None else p.mask_len
     transforms = [
         HistoryWindow(src, window, history),
-        ContinuousMasking(window, mask, max_prob=c, max_len=min(m, history), enabled=p.name == "mask",
-                          seed=cfg.seed, valid_key=valid),
+        ContinuousMasking(
+            window, mask, max_prob=c, max_len=min(m, history), enabled=p.name == "mask", seed=cfg.seed, valid_key=valid
+        ),
     ]
     if p.name == "blackout":
         length = cfg.blackout_len if p.blackout_len is None else p.blackout_len
         scripted = p.blackout_schedule is not None
-        transforms.append(SensorBlackout(window, mask, prob=0.0 if scripted else cfg.blackout_prob, length=length,
-                                         seed=cfg.seed, schedule=list(p.blackout_schedule or ())))
+        transforms.append(
+            SensorBlackout(
+                window,
+                mask,
+                prob=0.0 if scripted else cfg.blackout_prob,
+                length=length,
+                seed=cfg.seed,
+                schedule=list(p.blackout_schedule or ()),
+            )
+        )
     return TransformedEnv(base, Compose(*transforms)), (window, valid, mask)
 
 
@@ -232,7 +243,9 @@ def make_eval_policy(kind: str, policy, protocol: str | Protocol, in_keys):
     if kind == "windowed_pd_replay":
         policy = WindowedPDReplay()
     elif kind not in ("student", "teacher"):
-        raise ValueError(f"unknown policy kind {kind!r}; choose from student, teacher, pd_replay, zero, windowed_pd_replay")
+        raise ValueError(
+            f"unknown policy kind {kind!r}; choose from student, teacher, pd_replay, zero, windowed_pd_replay"
+        )
     window, valid, mask = in_keys
     if p.name == "chunk" or kind == "windowed_pd_replay" and p.name != "refine":  # chunk:1 = plain
         return ChunkedPolicy(policy, chunk_size=p.chunk, window_key=window, valid_key=valid, mask_key=mask)
@@ -242,8 +255,9 @@ def make_eval_policy(kind: str, policy, protocol: str | Protocol, in_keys):
 
 
 @torch.no_grad()
-def evaluate(kind: str, policy, protocol: str | Protocol, cfg: EvalConfig, history: int = 35,
-             record_trace: tuple[str, ...] = ()) -> EpisodeStats:
+def evaluate(
+    kind: str, policy, protocol: str | Protocol, cfg: EvalConfig, history: int = 35, record_trace: tuple[str, ...] = ()
+) -> EpisodeStats:
     """One episode per env of ``policy`` (a TemporalPolicy, or None for the baselines)."""
     if policy is not None:
         policy.eval()

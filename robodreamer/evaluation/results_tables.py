@@ -19,8 +19,17 @@ from pathlib import Path
 #: policy -> the label its rows carry, in table order
 POLICIES = {"teacher": "teacher", "student_masked": "masked student", "student_unmasked": "unmasked student"}
 #: the per-protocol figures a results file keeps
-FIGURES = ("num_episodes", "success_rate", "success_rate_ci", "episode_length", "mpkpe_mm", "mpkpe_mm_ci",
-           "r_mpkpe_mm", "end_xy_error_m", "end_xy_episodes")
+FIGURES = (
+    "num_episodes",
+    "success_rate",
+    "success_rate_ci",
+    "episode_length",
+    "mpkpe_mm",
+    "mpkpe_mm_ci",
+    "r_mpkpe_mm",
+    "end_xy_error_m",
+    "end_xy_episodes",
+)
 PROVENANCE = ("commit", "date", "machine", "command", "seed")
 BLOCK = re.compile(r"(<!-- results: (?P<name>[\w.-]+) -->\n)(?P<body>.*?)(<!-- /results -->)", re.DOTALL)
 
@@ -39,20 +48,37 @@ def results_from_summary(summary: dict, *, commit: str, date: str, machine: str,
     if missing:
         raise ValueError(f"summary has no results for {missing}: is it a main job's summary.json?")
     teacher_cfg = summary.get("config", {}).get("teacher", {})
-    results = {p: {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in summary["results"][p].items()}
-               for p in POLICIES}
-    per_clip = {clip: {p: {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in rows[p].items()}
-                       for p in POLICIES if p in rows}
-                for clip, rows in summary.get("per_clip", {}).items()}
+    results = {
+        p: {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in summary["results"][p].items()}
+        for p in POLICIES
+    }
+    per_clip = {
+        clip: {
+            p: {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in rows[p].items()}
+            for p in POLICIES
+            if p in rows
+        }
+        for clip, rows in summary.get("per_clip", {}).items()
+    }
     wall = summary.get("wall_clock_s", {})
     return {
-        "commit": commit, "date": date, "machine": machine, "command": command, "seed": teacher_cfg.get("seed"),
+        "commit": commit,
+        "date": date,
+        "machine": machine,
+        "command": command,
+        "seed": teacher_cfg.get("seed"),
         "clip": Path(str(teacher_cfg.get("clip", ""))).name,
         # the job's own wall clock (its students train side by side, so the stages' minutes overlap)
         "wall_clock_min": round(wall.get("total_this_call", sum(wall.values())) / 60.0, 1),
-        "stages": {k: {"iterations": summary[f"{k}_training"]["iterations"], "env_steps": summary[f"{k}_training"]["env_steps"],
-                       "minutes": round(wall.get(k, 0.0) / 60.0, 1)}
-                   for k in POLICIES if f"{k}_training" in summary},
+        "stages": {
+            k: {
+                "iterations": summary[f"{k}_training"]["iterations"],
+                "env_steps": summary[f"{k}_training"]["env_steps"],
+                "minutes": round(wall.get(k, 0.0) / 60.0, 1),
+            }
+            for k in POLICIES
+            if f"{k}_training" in summary
+        },
         "verdict": summary.get("verdict", {}).get("label"),
         "results": results,
         "per_clip": per_clip,
@@ -68,26 +94,41 @@ def render_table(res: dict) -> str:
     for key in PROVENANCE:
         if key not in res:
             raise ValueError(f"results file lacks {key!r}")
-    caption = (f"Commit `{res['commit']}`, {res['date']}, {res['machine']}, seed {res['seed']}, "
-               f"{res['wall_clock_min']} min: `{res['command']}`")
+    caption = (
+        f"Commit `{res['commit']}`, {res['date']}, {res['machine']}, seed {res['seed']}, "
+        f"{res['wall_clock_min']} min: `{res['command']}`"
+    )
     if res.get("verdict"):
         caption += f"; verdict: {res['verdict']}"
-    lines = [caption, "", "| policy | protocol | success | E_mpkpe (mm) | root-relative (mm) | end drift (m) | episodes |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        caption,
+        "",
+        "| policy | protocol | success | E_mpkpe (mm) | root-relative (mm) | end drift (m) | episodes |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for policy, label in POLICIES.items():
         for proto, row in res["results"][policy].items():
-            success = f"{row['success_rate']:.2f} ± {row['success_rate_ci']:.2f}" if row["success_rate_ci"] is not None \
+            success = (
+                f"{row['success_rate']:.2f} ± {row['success_rate_ci']:.2f}"
+                if row["success_rate_ci"] is not None
                 else _num(row["success_rate"], ".2f")
-            mpkpe = f"{row['mpkpe_mm']:.1f} ± {row['mpkpe_mm_ci']:.1f}" if row["mpkpe_mm_ci"] is not None \
+            )
+            mpkpe = (
+                f"{row['mpkpe_mm']:.1f} ± {row['mpkpe_mm_ci']:.1f}"
+                if row["mpkpe_mm_ci"] is not None
                 else _num(row["mpkpe_mm"], ".1f")
+            )
             drift = _num(row["end_xy_error_m"], ".2f") if row.get("end_xy_episodes") else "-"
-            lines.append(f"| {label} | {proto} | {success} | {mpkpe} | {_num(row['r_mpkpe_mm'], '.1f')} | {drift} | "
-                         f"{row['num_episodes']} |")
+            lines.append(
+                f"| {label} | {proto} | {success} | {mpkpe} | {_num(row['r_mpkpe_mm'], '.1f')} | {drift} | "
+                f"{row['num_episodes']} |"
+            )
     return "\n".join(lines) + "\n"
 
 
 def update_markdown(text: str, results_dir: Path) -> str:
     """``text`` with every results block re-rendered from ``results_dir / NAME.json``."""
+
     def fill(m: re.Match) -> str:
         path = Path(results_dir) / f"{m.group('name')}.json"
         if not path.is_file():

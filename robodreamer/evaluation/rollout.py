@@ -34,8 +34,26 @@ PAPER_UNITS = {
 
 def t_quantile_975(dof: int) -> float:
     """Two-sided 95 % Student-t quantile for ``dof`` degrees of freedom (table + normal tail)."""
-    table = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
-             10: 2.228, 12: 2.179, 15: 2.131, 20: 2.086, 25: 2.060, 30: 2.042, 40: 2.021, 60: 2.000, 120: 1.980}
+    table = {
+        1: 12.706,
+        2: 4.303,
+        3: 3.182,
+        4: 2.776,
+        5: 2.571,
+        6: 2.447,
+        7: 2.365,
+        8: 2.306,
+        9: 2.262,
+        10: 2.228,
+        12: 2.179,
+        15: 2.131,
+        20: 2.086,
+        25: 2.060,
+        30: 2.042,
+        40: 2.021,
+        60: 2.000,
+        120: 1.980,
+    }
     if dof < 1:
         return float("nan")
     best = max(k for k in table if k <= dof)
@@ -94,15 +112,21 @@ class EpisodeStats:
             out["smoothness"] = mean_ci(pe["smoothness"])[0]
             for name, (metric, factor) in PAPER_UNITS.items():
                 out[name + "_ci"] = factor * mean_ci(pe[metric])[1]
-            for name, src in (("success_rate", "success"), ("episode_length", "episode_length"),
-                              ("return", "return"), ("smoothness", "smoothness")):
+            for name, src in (
+                ("success_rate", "success"),
+                ("episode_length", "episode_length"),
+                ("return", "return"),
+                ("smoothness", "smoothness"),
+            ):
                 out[name + "_ci"] = mean_ci(pe[src])[1]
             for name in pe:
                 if name.startswith("ended_by_"):  # share of episodes that this failure term ended
                     out[name] = mean_ci(pe[name])[0]
             if "end_xy_error" in pe:  # over the episodes that got to the clip's end alive
                 reached = [v for v in pe["end_xy_error"] if math.isfinite(v)]
-                out["end_xy_error_m"], out["end_xy_error_m_ci"] = mean_ci(reached) if reached else (float("nan"), float("nan"))
+                out["end_xy_error_m"], out["end_xy_error_m_ci"] = (
+                    mean_ci(reached) if reached else (float("nan"), float("nan"))
+                )
                 out["end_xy_episodes"] = len(reached)
         return out
 
@@ -110,7 +134,7 @@ class EpisodeStats:
         return asdict(self)
 
     @staticmethod
-    def pool(stats: list["EpisodeStats"]) -> "EpisodeStats":
+    def pool(stats: list[EpisodeStats]) -> EpisodeStats:
         """One ``EpisodeStats`` over the episodes of several (e.g. one per clip)."""
         if not stats:
             raise ValueError("nothing to pool")
@@ -137,8 +161,9 @@ def stats_from_episodes(pe: dict[str, list[float]], trace=None) -> EpisodeStats:
 
 
 @torch.no_grad()
-def evaluate_policy(env, policy, max_steps: int | None = None, progress: bool = False,
-                    record_trace: tuple[str, ...] = ()) -> EpisodeStats:
+def evaluate_policy(
+    env, policy, max_steps: int | None = None, progress: bool = False, record_trace: tuple[str, ...] = ()
+) -> EpisodeStats:
     """Run ``policy`` on ``env`` (batch (N,)) until every env has finished one episode.
 
     Args:

@@ -27,8 +27,18 @@ import torch
 from robodreamer.evaluation.protocols import EvalConfig, evaluate, parse_protocol
 from robodreamer.evaluation.rollout import EpisodeStats
 
-DEFAULT_PROTOCOLS = ("clean", "mask", "blackout", "chunk:1", "chunk:2", "chunk:3", "chunk:4", "chunk:5", "refine",
-                     "sim2sim")
+DEFAULT_PROTOCOLS = (
+    "clean",
+    "mask",
+    "blackout",
+    "chunk:1",
+    "chunk:2",
+    "chunk:3",
+    "chunk:4",
+    "chunk:5",
+    "refine",
+    "sim2sim",
+)
 BASELINES = ("pd_replay", "zero", "windowed_pd_replay")
 
 
@@ -45,7 +55,9 @@ class PolicyEntry:
     clip: str | None = None  # the clip it was trained on
 
 
-def load_entries(checkpoints: list[str], names: list[str] | None = None, baselines: list[str] = ()) -> list[PolicyEntry]:
+def load_entries(
+    checkpoints: list[str], names: list[str] | None = None, baselines: list[str] = ()
+) -> list[PolicyEntry]:
     """PolicyEntries for checkpoint paths (names default to the run folder) and baselines."""
     from robodreamer.training.policies import load_policy
 
@@ -68,8 +80,13 @@ def load_entries(checkpoints: list[str], names: list[str] | None = None, baselin
     return entries
 
 
-def run_suite(entries: list[PolicyEntry], protocols=DEFAULT_PROTOCOLS, clips: list[str] | None = None,
-              cfg: EvalConfig | None = None, progress: bool = True) -> dict:
+def run_suite(
+    entries: list[PolicyEntry],
+    protocols=DEFAULT_PROTOCOLS,
+    clips: list[str] | None = None,
+    cfg: EvalConfig | None = None,
+    progress: bool = True,
+) -> dict:
     """Evaluate every entry under every protocol on every clip (see the module docstring).
 
     ``clips`` are clip specs (built-in names, files, folders, globs, index files, comma
@@ -102,9 +119,12 @@ def run_suite(entries: list[PolicyEntry], protocols=DEFAULT_PROTOCOLS, clips: li
                 done += 1
                 if progress:
                     r = per_clip[clip]
-                    print(f"[evaluate {done}/{total} {time.perf_counter() - t0:5.0f}s] {e.name:>18s} {p.label:>12s} "
-                          f"{clip:>14s}: E_mpkpe {r['mpkpe_mm']:6.1f} ± {r['mpkpe_mm_ci']:4.1f} mm  "
-                          f"length {r['episode_length']:5.1f}  success {r['success_rate']:.2f}", flush=True)
+                    print(
+                        f"[evaluate {done}/{total} {time.perf_counter() - t0:5.0f}s] {e.name:>18s} {p.label:>12s} "
+                        f"{clip:>14s}: E_mpkpe {r['mpkpe_mm']:6.1f} ± {r['mpkpe_mm_ci']:4.1f} mm  "
+                        f"length {r['episode_length']:5.1f}  success {r['success_rate']:.2f}",
+                        flush=True,
+                    )
             results[e.name][p.label] = {"overall": EpisodeStats.pool(stats).to_report(), "per_clip": per_clip}
     return {
         "config": dataclasses.asdict(cfg),
@@ -118,8 +138,9 @@ def run_suite(entries: list[PolicyEntry], protocols=DEFAULT_PROTOCOLS, clips: li
 
 
 @torch.no_grad()
-def masking_event_traces(entries: list[PolicyEntry], clip: str, cfg: EvalConfig, start: int = 50,
-                         length: int = 10, metric: str = "mpkpe") -> dict:
+def masking_event_traces(
+    entries: list[PolicyEntry], clip: str, cfg: EvalConfig, start: int = 50, length: int = 10, metric: str = "mpkpe"
+) -> dict:
     """Per-step tracking error around one abrupt blackout of ``length`` steps at step ``start``.
 
     Every policy runs twice from the same seeds: clean and with the scripted blackout
@@ -127,8 +148,15 @@ def masking_event_traces(entries: list[PolicyEntry], clip: str, cfg: EvalConfig,
     "traces": {name: {"clean": [T], "event": [T]}}}`` with the per-step mean over the
     episodes still alive (NaN once all ended), SI units.
     """
-    out = {"start": start, "length": length, "metric": metric, "clip": clip, "dt": 0.02, "num_episodes": cfg.num_envs,
-           "traces": {}}
+    out = {
+        "start": start,
+        "length": length,
+        "metric": metric,
+        "clip": clip,
+        "dt": 0.02,
+        "num_episodes": cfg.num_envs,
+        "traces": {},
+    }
     ecfg = dataclasses.replace(cfg, clip=clip)
     for e in entries:
         tr = {}
@@ -144,10 +172,15 @@ def masking_event_traces(entries: list[PolicyEntry], clip: str, cfg: EvalConfig,
     return out
 
 
-COLUMNS = (("success_rate", "success", "{:.2f}"), ("episode_length", "length (steps)", "{:.1f}"),
-           ("mpkpe_mm", "E_mpkpe (mm)", "{:.1f}"), ("mpjpe", "E_mpjpe (rad×1000)", "{:.1f}"),
-           ("vel", "E_vel (m/s)", "{:.3f}"), ("yaw_vel", "E_yaw-vel (rad/s)", "{:.3f}"),
-           ("smoothness", "smoothness", "{:.3f}"))
+COLUMNS = (
+    ("success_rate", "success", "{:.2f}"),
+    ("episode_length", "length (steps)", "{:.1f}"),
+    ("mpkpe_mm", "E_mpkpe (mm)", "{:.1f}"),
+    ("mpjpe", "E_mpjpe (rad×1000)", "{:.1f}"),
+    ("vel", "E_vel (m/s)", "{:.3f}"),
+    ("yaw_vel", "E_yaw-vel (rad/s)", "{:.3f}"),
+    ("smoothness", "smoothness", "{:.3f}"),
+)
 
 
 def _cell(rep: dict, key: str, fmt: str) -> str:
@@ -173,8 +206,11 @@ def markdown_table(results: dict, which: str = "overall", clip: str | None = Non
 
 #: above this many clips the report has one compact per-clip table instead of a section per clip
 MAX_CLIP_SECTIONS = 8
-PER_CLIP_COLUMNS = (("success_rate", "success", "{:.2f}"), ("episode_length", "length (steps)", "{:.1f}"),
-                    ("mpkpe_mm", "E_mpkpe (mm)", "{:.1f}"))
+PER_CLIP_COLUMNS = (
+    ("success_rate", "success", "{:.2f}"),
+    ("episode_length", "length (steps)", "{:.1f}"),
+    ("mpkpe_mm", "E_mpkpe (mm)", "{:.1f}"),
+)
 
 
 def per_clip_table(results: dict, clips: list[str]) -> str:
@@ -187,7 +223,11 @@ def per_clip_table(results: dict, clips: list[str]) -> str:
             for proto, rec in by_proto.items():
                 rep = rec["per_clip"].get(clip)
                 if rep is not None:
-                    lines.append(f"| {clip} | {name} | {proto} | " + " | ".join(_cell(rep, k, f) for k, _, f in PER_CLIP_COLUMNS) + " |")
+                    lines.append(
+                        f"| {clip} | {name} | {proto} | "
+                        + " | ".join(_cell(rep, k, f) for k, _, f in PER_CLIP_COLUMNS)
+                        + " |"
+                    )
     return "\n".join(lines)
 
 
@@ -199,16 +239,25 @@ def write_report(suite: dict, out_dir: str | Path, title: str = "RoboDreamer eva
     with open(paths["json"], "w") as f:
         json.dump(suite, f, indent=1)
     cfg = suite["config"]
-    md = [f"# {title}", "",
-          f"{cfg['num_envs']} episodes per policy, protocol and clip, each up to {cfg['episode_s']:g} s from frame 0 "
-          f"(evaluation preset: {_starts_text(cfg.get('starts', 'exact'))}, no pushes but in `push`, startup "
-          f"randomisation and actor noise on). "
-          f"Clips: {', '.join(suite['clips'])}. Mean ± half-width of the 95 % CI over episodes. "
-          f"E_mpkpe/E_mpjpe/E_vel/E_yaw-vel are averaged over each episode's alive steps; smoothness = mean "
-          f"‖a_t − a_(t−1)‖ (raw action units).", "",
-          "Protocols: " + ", ".join(suite["protocols"]) + f" (mask: c = {cfg['mask_prob']}, m <= {cfg['mask_len']}; "
-          f"blackout: {cfg['blackout_len']} steps, start probability {cfg['blackout_prob']} per step; sim2sim: "
-          f"{_sim2sim_text(cfg['sim2sim'])}).", "", "## All clips", "", markdown_table(suite["results"]), ""]
+    md = [
+        f"# {title}",
+        "",
+        f"{cfg['num_envs']} episodes per policy, protocol and clip, each up to {cfg['episode_s']:g} s from frame 0 "
+        f"(evaluation preset: {_starts_text(cfg.get('starts', 'exact'))}, no pushes but in `push`, startup "
+        f"randomisation and actor noise on). "
+        f"Clips: {', '.join(suite['clips'])}. Mean ± half-width of the 95 % CI over episodes. "
+        f"E_mpkpe/E_mpjpe/E_vel/E_yaw-vel are averaged over each episode's alive steps; smoothness = mean "
+        f"‖a_t − a_(t−1)‖ (raw action units).",
+        "",
+        "Protocols: " + ", ".join(suite["protocols"]) + f" (mask: c = {cfg['mask_prob']}, m <= {cfg['mask_len']}; "
+        f"blackout: {cfg['blackout_len']} steps, start probability {cfg['blackout_prob']} per step; sim2sim: "
+        f"{_sim2sim_text(cfg['sim2sim'])}).",
+        "",
+        "## All clips",
+        "",
+        markdown_table(suite["results"]),
+        "",
+    ]
     if 1 < len(suite["clips"]) <= MAX_CLIP_SECTIONS:
         for clip in suite["clips"]:
             md += [f"## Clip `{clip}`", "", markdown_table(suite["results"], "per_clip", clip), ""]
@@ -233,6 +282,8 @@ def _starts_text(starts: str) -> str:
 
 
 def _sim2sim_text(s: dict) -> str:
-    return (f"foot friction U{tuple(s['foot_friction'])}, {s['integrator']} integrator, {s['iterations']}/"
-            f"{s['ls_iterations']} solver iterations, kp x{s['kp_scale']}, kd x{s['kd_scale']}, link masses "
-            f"x{s['mass_scale']}, action delay {5 * s['delay_substeps'][0]}-{5 * s['delay_substeps'][1]} ms")
+    return (
+        f"foot friction U{tuple(s['foot_friction'])}, {s['integrator']} integrator, {s['iterations']}/"
+        f"{s['ls_iterations']} solver iterations, kp x{s['kp_scale']}, kd x{s['kd_scale']}, link masses "
+        f"x{s['mass_scale']}, action delay {5 * s['delay_substeps'][0]}-{5 * s['delay_substeps'][1]} ms"
+    )

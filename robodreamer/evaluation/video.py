@@ -63,8 +63,10 @@ class OffscreenRenderer:
             else:
                 self._renderer = mujoco.Renderer(model, self.h, self.w)
         except Exception as exc:  # no usable OpenGL backend
-            raise RuntimeError(f"offscreen rendering with MUJOCO_GL={backend!r} failed ({exc}); EGL (libEGL) works on "
-                               "this project's machines, OSMesa needs libosmesa6") from exc
+            raise RuntimeError(
+                f"offscreen rendering with MUJOCO_GL={backend!r} failed ({exc}); EGL (libEGL) works on "
+                "this project's machines, OSMesa needs libosmesa6"
+            ) from exc
         self.backend = backend
 
     def render(self, data, camera, ghost=None) -> np.ndarray:
@@ -108,8 +110,9 @@ class VideoRecorder:
     ``reference_ghost`` (and an env with a motion library) the reference pose of the frame the
     robot is tracking is drawn beside it as a translucent blue ghost."""
 
-    def __init__(self, env, path: str, fps: float, size: tuple[int, int], control_dt: float,
-                 reference_ghost: bool = True):
+    def __init__(
+        self, env, path: str, fps: float, size: tuple[int, int], control_dt: float, reference_ghost: bool = True
+    ):
         import mujoco
 
         suffix = os.path.splitext(path)[1].lower()
@@ -141,7 +144,9 @@ class VideoRecorder:
             env = self.env
             frame = (env.frames[:1] - 1).clamp_min(0)
             ref = env.motion.get_frames(env.clip_ids[:1], frame)
-            self.ghost.qpos[:] = torch.cat((ref.body_pos_w[0, 0], ref.body_quat_w[0, 0], ref.joint_pos[0])).double().numpy()
+            self.ghost.qpos[:] = (
+                torch.cat((ref.body_pos_w[0, 0], ref.body_quat_w[0, 0], ref.joint_pos[0])).double().numpy()
+            )
             mujoco.mj_forward(self.model, self.ghost)
         self.frames.append(self.renderer.render(self.data, self.camera, self.ghost))
 
@@ -158,14 +163,25 @@ class VideoRecorder:
             try:
                 import imageio.v2 as imageio
             except ImportError as exc:
-                raise RuntimeError("writing .mp4 needs imageio with ffmpeg (pip install imageio[ffmpeg]); "
-                                   "or use a .gif path") from exc
+                raise RuntimeError(
+                    "writing .mp4 needs imageio with ffmpeg (pip install imageio[ffmpeg]); or use a .gif path"
+                ) from exc
             imageio.mimwrite(self.path, self.frames, fps=self.fps)
 
 
 @torch.no_grad()
-def render_rollout(kind: str, policy, protocol: str, cfg, history: int, path: str | Path, seconds: float = 5.0,
-                   width: int = 320, height: int = 240, fps: int = 25) -> Path:
+def render_rollout(
+    kind: str,
+    policy,
+    protocol: str,
+    cfg,
+    history: int,
+    path: str | Path,
+    seconds: float = 5.0,
+    width: int = 320,
+    height: int = 240,
+    fps: int = 25,
+) -> Path:
     """Roll env 0 for up to ``seconds`` and write ``path`` (.gif; .mp4 needs imageio-ffmpeg)."""
     from robodreamer.evaluation.protocols import make_eval_env, make_eval_policy
 

@@ -23,7 +23,6 @@ softmax are not counted). FLOPs = 2 x MACs.
 
 from __future__ import annotations
 
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -85,8 +84,16 @@ class MambaBackbone(Backbone):
 
     name = "mamba"
 
-    def __init__(self, d_in: int, n_layers: int = 2, d_state: int = 16, d_conv: int = 4, expand: int = 1,
-                 scan: str = "fast", **mixer_kwargs):
+    def __init__(
+        self,
+        d_in: int,
+        n_layers: int = 2,
+        d_state: int = 16,
+        d_conv: int = 4,
+        expand: int = 1,
+        scan: str = "fast",
+        **mixer_kwargs,
+    ):
         super().__init__(d_in, d_in)
         self.mamba = Mamba(d_in, n_layers=n_layers, d_state=d_state, d_conv=d_conv, expand=expand, **mixer_kwargs)
         self.scan = scan
@@ -106,8 +113,7 @@ class MambaBackbone(Backbone):
         for layer in self.mamba.layers:
             m = layer.mixer
             di, N, R = m.d_inner, m.d_state, m.dt_rank
-            per_token += (m.d_model * 2 * di + di * m.d_conv + di * (R + 2 * N) + R * di + 3 * di * N
-                          + di * m.d_model)
+            per_token += m.d_model * 2 * di + di * m.d_conv + di * (R + 2 * N) + R * di + 3 * di * N + di * m.d_model
         return per_token * L
 
 
@@ -117,8 +123,7 @@ class MLPBackbone(Backbone):
     name = "mlp"
     causal = False
 
-    def __init__(self, d_in: int, window: int = 35, hidden: tuple[int, ...] = (512, 512, 512, 512),
-                 out_dim: int = 32):
+    def __init__(self, d_in: int, window: int = 35, hidden: tuple[int, ...] = (512, 512, 512, 512), out_dim: int = 32):
         super().__init__(d_in, out_dim)
         self.window = window
         dims = [window * d_in, *hidden]
@@ -170,8 +175,9 @@ class TransformerBackbone(Backbone):
 
     name = "transformer"
 
-    def __init__(self, d_in: int, d_model: int = 256, n_layers: int = 2, n_heads: int = 4, d_ff: int = 1024,
-                 max_len: int = 64):
+    def __init__(
+        self, d_in: int, d_model: int = 256, n_layers: int = 2, n_heads: int = 4, d_ff: int = 1024, max_len: int = 64
+    ):
         super().__init__(d_in, d_model)
         self.d_model, self.n_heads, self.d_ff, self.max_len = d_model, n_heads, d_ff, max_len
         self.in_proj = nn.Linear(d_in, d_model) if d_in != d_model else nn.Identity()
@@ -245,8 +251,13 @@ class LSTMBackbone(_RNNBackbone):
     gates = 4
 
 
-BACKBONES = {"mamba": MambaBackbone, "mlp": MLPBackbone, "transformer": TransformerBackbone,
-             "gru": GRUBackbone, "lstm": LSTMBackbone}
+BACKBONES = {
+    "mamba": MambaBackbone,
+    "mlp": MLPBackbone,
+    "transformer": TransformerBackbone,
+    "gru": GRUBackbone,
+    "lstm": LSTMBackbone,
+}
 
 
 def _mamba_params(d_in: int, **kw) -> int:
@@ -267,8 +278,7 @@ def _matched_hidden(cls, d_in: int, target: int, num_layers: int = 1) -> int:
         H += 1
 
 
-def make_backbone(name: str, role: str = "student", d_in: int | None = None, window: int = 35,
-                  **overrides) -> Backbone:
+def make_backbone(name: str, role: str = "student", d_in: int | None = None, window: int = 35, **overrides) -> Backbone:
     """Build backbone ``name`` for ``role`` ("student" | "teacher").
 
     ``d_in`` is the token width the policy feeds (default: 128 student / 256 teacher).

@@ -66,8 +66,9 @@ class WindowedPDReplay(torch.nn.Module):
         self.register_buffer("default", torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32))
         self.register_buffer("scale", torch.tensor(C.ACTION_SCALE, dtype=torch.float32))
 
-    def forward(self, window: torch.Tensor, valid: torch.Tensor | None = None,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, window: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         action = (window[..., : C.NUM_JOINTS] - self.default) / self.scale
         if mask is not None:
             action = action * (~mask.bool()).unsqueeze(-1).to(action.dtype)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -20,8 +20,13 @@ class Critic(nn.Module):
     Inputs are concatenated, normalised by the critic's own :class:`RunningNorm` and fed to
     the MLP; any leading dims work (Linear layers act on the last dim)."""
 
-    def __init__(self, privileged_dim: int = 286, policy_dim: int = 154, hidden: Sequence[int] = (512, 256, 128),
-                 norm_clip: float | None = None):
+    def __init__(
+        self,
+        privileged_dim: int = 286,
+        policy_dim: int = 154,
+        hidden: Sequence[int] = (512, 256, 128),
+        norm_clip: float | None = None,
+    ):
         super().__init__()
         self.privileged_dim, self.policy_dim = privileged_dim, policy_dim
         in_dim = privileged_dim + (policy_dim or 0)
@@ -44,9 +49,15 @@ class Critic(nn.Module):
         self.obs_norm.update(self._cat(privileged, policy_obs))
 
 
-def make_critic(privileged_dim: int = 286, policy_dim: int = 154, hidden: Sequence[int] = (512, 256, 128),
-                privileged_key=K.PRIVILEGED_OBS, policy_key=K.POLICY_OBS, out_key=K.STATE_VALUE,
-                norm_clip: float | None = None) -> TensorDictModule:
+def make_critic(
+    privileged_dim: int = 286,
+    policy_dim: int = 154,
+    hidden: Sequence[int] = (512, 256, 128),
+    privileged_key=K.PRIVILEGED_OBS,
+    policy_key=K.POLICY_OBS,
+    out_key=K.STATE_VALUE,
+    norm_clip: float | None = None,
+) -> TensorDictModule:
     """TensorDictModule reading PRIVILEGED_OBS (and POLICY_OBS unless policy_dim is 0/None),
     writing STATE_VALUE (..., 1). The network is ``module.module`` (a :class:`Critic`)."""
     critic = Critic(privileged_dim, policy_dim, hidden, norm_clip)

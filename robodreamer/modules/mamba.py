@@ -37,7 +37,8 @@ from __future__ import annotations
 
 import math
 import os
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -68,8 +69,13 @@ _NATIVE_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc"
 
 
 def _build_native():
-    build_extension("robodreamer_ssm", _NATIVE_VERSION, [_NATIVE_SOURCE],
-                    cflags=["-O3", "-fopenmp", "-fno-trapping-math", "-fno-math-errno"], ldflags=["-fopenmp"])
+    build_extension(
+        "robodreamer_ssm",
+        _NATIVE_VERSION,
+        [_NATIVE_SOURCE],
+        cflags=["-O3", "-fopenmp", "-fno-trapping-math", "-fno-math-errno"],
+        ldflags=["-fopenmp"],
+    )
     ops = torch.ops.robodreamer_ssm
     with torch.inference_mode(False), torch.enable_grad():
         _self_test(ops)
@@ -87,8 +93,9 @@ def _self_test(ops) -> None:
         u, low, z, Bm, Cm = r(Bs, L, D), r(Bs, L, R), r(Bs, L, D), r(Bs, L, N), r(Bs, L, N)
         A_log, Dv, bias, Wdt, h0 = r(D, N) * 0.3, r(D), r(D), r(D, R), r(Bs, D, N)
         out, hl = ops.scan_fwd(u, low, Wdt, bias, A_log, Bm, Cm, Dv, z, h0, True)
-        ref, hr = selective_scan_reference(u, low @ Wdt.t(), -torch.exp(A_log), Bm, Cm, Dv, z, bias, h0=h0,
-                                           return_last_state=True)
+        ref, hr = selective_scan_reference(
+            u, low @ Wdt.t(), -torch.exp(A_log), Bm, Cm, Dv, z, bias, h0=h0, return_last_state=True
+        )
         if not (torch.allclose(out, ref, atol=1e-10) and torch.allclose(hl, hr, atol=1e-10)):
             raise RuntimeError("native selective scan failed its self-test")
         leaves = [t.clone().requires_grad_(True) for t in (u, low, z, Bm, Cm, A_log, Dv, bias, Wdt)]
@@ -111,17 +118,39 @@ def _self_test(ops) -> None:
     if not torch.allclose(y, F.rms_norm(x, (D,), cb, 1e-5), atol=1e-10):
         raise RuntimeError("native RMSNorm failed its self-test")
     xf = r(1, 3, 16).float()
-    of, _ = ops.scan_fwd(xf, xf[..., :2], Wdt[:16, :2].float(), bias[:16].float(), A_log[:16].float(),
-                         Bm[:1, :3].float(), Cm[:1, :3].float(), Dv[:16].float(), xf, None, False)
-    rf = selective_scan_reference(xf.double(), xf.double()[..., :2] @ Wdt[:16, :2].t(), -torch.exp(A_log[:16]),
-                                  Bm[:1, :3], Cm[:1, :3], Dv[:16], xf.double(), bias[:16])
+    of, _ = ops.scan_fwd(
+        xf,
+        xf[..., :2],
+        Wdt[:16, :2].float(),
+        bias[:16].float(),
+        A_log[:16].float(),
+        Bm[:1, :3].float(),
+        Cm[:1, :3].float(),
+        Dv[:16].float(),
+        xf,
+        None,
+        False,
+    )
+    rf = selective_scan_reference(
+        xf.double(),
+        xf.double()[..., :2] @ Wdt[:16, :2].t(),
+        -torch.exp(A_log[:16]),
+        Bm[:1, :3],
+        Cm[:1, :3],
+        Dv[:16],
+        xf.double(),
+        bias[:16],
+    )
     if not torch.allclose(of.double(), rf, atol=1e-5, rtol=1e-5):
         raise RuntimeError("native selective scan (float32) failed its self-test")
 
 
 #: the native op namespace, built on first use (``ROBODREAMER_NATIVE_SSM=0``: never)
-_NATIVE = LazyOps(_build_native, "ROBODREAMER_NATIVE_SSM",
-                  "native selective-scan kernel unavailable; using the pure-PyTorch scan (slower)")
+_NATIVE = LazyOps(
+    _build_native,
+    "ROBODREAMER_NATIVE_SSM",
+    "native selective-scan kernel unavailable; using the pure-PyTorch scan (slower)",
+)
 
 
 def _get_native():
@@ -161,8 +190,9 @@ def _get_mamba_ssm_scan():
 # ----------------------------------------------------------------------------------------
 
 
-def selective_scan_reference(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=True,
-                             h0=None, return_last_state=False):
+def selective_scan_reference(
+    u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=True, h0=None, return_last_state=False
+):
     """Sequential selective scan, semantics of mamba_ssm's ``selective_scan_ref`` but in the
     (B, L, D) layout: u, delta, z (B, L, D); A (D, N); B, C (B, L, N); D, delta_bias (D,);
     h0 (B, D, N). Materialises exp(Δ·A) and Δ·B·u as (B, L, D, N)."""
@@ -212,7 +242,7 @@ def causal_conv1d_reference(x, weight, bias, state=None, return_state=False):
         xp = torch.cat([state.to(x.dtype), xt], dim=-1)
     out = F.silu(F.conv1d(xp, weight, bias, groups=D)).transpose(1, 2)
     if return_state:
-        return out, xp[..., xp.shape[-1] - (K - 1):].contiguous()
+        return out, xp[..., xp.shape[-1] - (K - 1) :].contiguous()
     return out
 
 
@@ -224,49 +254,118 @@ def causal_conv1d_reference(x, weight, bias, state=None, return_state=False):
 # ----------------------------------------------------------------------------------------
 
 
-def _inner_forward(ops, xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, dt_rank, d_state,
-                   mask=None, conv_state=None, ssm_state=None, return_state=False):
+def _inner_forward(
+    ops,
+    xz,
+    conv_w,
+    conv_b,
+    x_proj_w,
+    dt_proj_w,
+    dt_proj_b,
+    A_log,
+    Dv,
+    dt_rank,
+    d_state,
+    mask=None,
+    conv_state=None,
+    ssm_state=None,
+    return_state=False,
+):
     d_inner = xz.shape[-1] // 2
     K = conv_w.shape[-1]
     u, new_conv = ops.conv_fwd(xz[..., :d_inner], conv_w.view(d_inner, K), conv_b, mask, conv_state, return_state)
     x_dbl = torch.matmul(u, x_proj_w.t())  # (B, L, R + 2N): dt_low, B, C (dt_proj is fused in the scan)
-    y, hlast = ops.scan_fwd(u, x_dbl[..., :dt_rank], dt_proj_w, dt_proj_b, A_log, x_dbl[..., dt_rank:dt_rank + d_state],
-                            x_dbl[..., dt_rank + d_state:], Dv, xz[..., d_inner:], ssm_state, return_state)
+    y, hlast = ops.scan_fwd(
+        u,
+        x_dbl[..., :dt_rank],
+        dt_proj_w,
+        dt_proj_b,
+        A_log,
+        x_dbl[..., dt_rank : dt_rank + d_state],
+        x_dbl[..., dt_rank + d_state :],
+        Dv,
+        xz[..., d_inner:],
+        ssm_state,
+        return_state,
+    )
     return y, u, x_dbl, new_conv, hlast
 
 
 class _MambaInnerFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, mask, conv_state,
-                ssm_state, dt_rank, d_state):
-        y, u, x_dbl, _, _ = _inner_forward(_NATIVE.ops, xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b,
-                                           A_log, Dv, dt_rank, d_state, mask, conv_state, ssm_state)
-        ctx.save_for_backward(xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, mask, conv_state,
-                              ssm_state, u, x_dbl)
+    def forward(
+        ctx,
+        xz,
+        conv_w,
+        conv_b,
+        x_proj_w,
+        dt_proj_w,
+        dt_proj_b,
+        A_log,
+        Dv,
+        mask,
+        conv_state,
+        ssm_state,
+        dt_rank,
+        d_state,
+    ):
+        y, u, x_dbl, _, _ = _inner_forward(
+            _NATIVE.ops,
+            xz,
+            conv_w,
+            conv_b,
+            x_proj_w,
+            dt_proj_w,
+            dt_proj_b,
+            A_log,
+            Dv,
+            dt_rank,
+            d_state,
+            mask,
+            conv_state,
+            ssm_state,
+        )
+        ctx.save_for_backward(
+            xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, mask, conv_state, ssm_state, u, x_dbl
+        )
         ctx.dims = (dt_rank, d_state)
         return y
 
     @staticmethod
     def backward(ctx, gy):
         ops = _NATIVE.ops
-        (xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, mask, conv_state, ssm_state, u,
-         x_dbl) = ctx.saved_tensors
+        (xz, conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, A_log, Dv, mask, conv_state, ssm_state, u, x_dbl) = (
+            ctx.saved_tensors
+        )
         R, N = ctx.dims
         d_inner = xz.shape[-1] // 2
         K = conv_w.shape[-1]
         gxz = torch.empty_like(xz)
         gx_dbl = torch.empty_like(x_dbl)
         gu, gA_log, gdt_w, gdt_b, gD = ops.scan_bwd(
-            u, x_dbl[..., :R], dt_proj_w, dt_proj_b, A_log, x_dbl[..., R:R + N], x_dbl[..., R + N:], Dv,
-            xz[..., d_inner:], ssm_state, gy, gxz[..., d_inner:], gx_dbl[..., :R], gx_dbl[..., R:R + N],
-            gx_dbl[..., R + N:])
+            u,
+            x_dbl[..., :R],
+            dt_proj_w,
+            dt_proj_b,
+            A_log,
+            x_dbl[..., R : R + N],
+            x_dbl[..., R + N :],
+            Dv,
+            xz[..., d_inner:],
+            ssm_state,
+            gy,
+            gxz[..., d_inner:],
+            gx_dbl[..., :R],
+            gx_dbl[..., R : R + N],
+            gx_dbl[..., R + N :],
+        )
         gx_dbl2 = gx_dbl.view(-1, gx_dbl.shape[-1])
         gxp_w = gx_dbl2.t().mm(u.view(-1, d_inner))
         gu = torch.addmm(gu.view(-1, d_inner), gx_dbl2, x_proj_w).view_as(u)
-        gconv_w, gconv_b = ops.conv_bwd(xz[..., :d_inner], conv_w.view(d_inner, K), conv_b, mask, conv_state, gu,
-                                        gxz[..., :d_inner])
-        return (gxz, gconv_w.view_as(conv_w), gconv_b, gxp_w, gdt_w, gdt_b, gA_log, gD, None, None, None, None,
-                None)
+        gconv_w, gconv_b = ops.conv_bwd(
+            xz[..., :d_inner], conv_w.view(d_inner, K), conv_b, mask, conv_state, gu, gxz[..., :d_inner]
+        )
+        return (gxz, gconv_w.view_as(conv_w), gconv_b, gxp_w, gdt_w, gdt_b, gA_log, gD, None, None, None, None, None)
 
 
 class _RMSNormFn(torch.autograd.Function):
@@ -319,9 +418,18 @@ _SCANS = ("fast", "native", "torch", "reference")
 class MambaMixer(nn.Module):
     """Selective SSM mixer, parameter names and initialisation as ``mamba_ssm.Mamba``."""
 
-    def __init__(self, d_model: int, d_state: int = 16, d_conv: int = 4, expand: int = 1,
-                 dt_rank: int | str = "auto", dt_min: float = 1e-3, dt_max: float = 0.1,
-                 dt_init_floor: float = 1e-4, dt_scale: float = 1.0):
+    def __init__(
+        self,
+        d_model: int,
+        d_state: int = 16,
+        d_conv: int = 4,
+        expand: int = 1,
+        dt_rank: int | str = "auto",
+        dt_min: float = 1e-3,
+        dt_max: float = 0.1,
+        dt_init_floor: float = 1e-4,
+        dt_scale: float = 1.0,
+    ):
         super().__init__()
         self.d_model = d_model
         self.d_state = d_state
@@ -335,7 +443,7 @@ class MambaMixer(nn.Module):
         self.x_proj = nn.Linear(di, self.dt_rank + 2 * d_state, bias=False)
         self.dt_proj = nn.Linear(self.dt_rank, di, bias=True)
         # dt init (mamba_ssm "random"): weight U(+-dt_rank^-0.5 * dt_scale), bias = softplus^-1(dt)
-        std = self.dt_rank ** -0.5 * dt_scale
+        std = self.dt_rank**-0.5 * dt_scale
         nn.init.uniform_(self.dt_proj.weight, -std, std)
         dt = torch.exp(torch.rand(di) * (math.log(dt_max) - math.log(dt_min)) + math.log(dt_min))
         dt = dt.clamp(min=dt_init_floor)
@@ -363,8 +471,9 @@ class MambaMixer(nn.Module):
             raise RuntimeError(f"native scan unavailable: {native_status()}")
         return scan
 
-    def forward(self, hidden, scan: str = "fast", mask=None, state: MambaLayerState | None = None,
-                return_state: bool = False):
+    def forward(
+        self, hidden, scan: str = "fast", mask=None, state: MambaLayerState | None = None, return_state: bool = False
+    ):
         """hidden (B, L, d_model) -> (B, L, d_model) [, new MambaLayerState].
 
         mask: (B, L) float, 1 for valid slots (u is multiplied by it); state: start from this
@@ -377,18 +486,28 @@ class MambaMixer(nn.Module):
             ssm_state = state.ssm_state.to(xz.dtype)
         new_state = None
         if mode == "native":
-            args = (xz, self.conv1d.weight, self.conv1d.bias, self.x_proj.weight, self.dt_proj.weight,
-                    self.dt_proj.bias, self.A_log, self.D)
+            args = (
+                xz,
+                self.conv1d.weight,
+                self.conv1d.bias,
+                self.x_proj.weight,
+                self.dt_proj.weight,
+                self.dt_proj.bias,
+                self.A_log,
+                self.D,
+            )
             if torch.is_grad_enabled() and (xz.requires_grad or self.A_log.requires_grad):
                 if return_state:
                     with torch.no_grad():
-                        *_, nc, hl = _inner_forward(_NATIVE.ops, *args, self.dt_rank, self.d_state, mask, conv_state,
-                                                    ssm_state, True)
+                        *_, nc, hl = _inner_forward(
+                            _NATIVE.ops, *args, self.dt_rank, self.d_state, mask, conv_state, ssm_state, True
+                        )
                     new_state = MambaLayerState(nc, hl)
                 y = _MambaInnerFn.apply(*args, mask, conv_state, ssm_state, self.dt_rank, self.d_state)
             else:
-                y, _, _, nc, hl = _inner_forward(_NATIVE.ops, *args, self.dt_rank, self.d_state, mask,
-                                                 conv_state, ssm_state, return_state)
+                y, _, _, nc, hl = _inner_forward(
+                    _NATIVE.ops, *args, self.dt_rank, self.d_state, mask, conv_state, ssm_state, return_state
+                )
                 if return_state:
                     new_state = MambaLayerState(nc, hl)
         else:
@@ -407,8 +526,9 @@ class MambaMixer(nn.Module):
             else:
                 delta = F.linear(dt, self.dt_proj.weight)
                 fn = selective_scan_reference if mode == "reference" else _scan_torch
-                y, hl = fn(u, delta, A, Bm, Cm, self.D, z, delta_bias=self.dt_proj.bias, h0=ssm_state,
-                           return_last_state=True)
+                y, hl = fn(
+                    u, delta, A, Bm, Cm, self.D, z, delta_bias=self.dt_proj.bias, h0=ssm_state, return_last_state=True
+                )
             if return_state:
                 new_state = MambaLayerState(nc, hl)
         out = self.out_proj(y)
@@ -420,9 +540,18 @@ class MambaMixer(nn.Module):
             delta = F.linear(dt, self.dt_proj.weight)
             return _scan_torch(u, delta, A, Bm, Cm, self.D, z, self.dt_proj.bias, ssm_state, True)
         delta = F.linear(dt, self.dt_proj.weight)
-        y, hl = fn(u.transpose(1, 2), delta.transpose(1, 2), A.float(), Bm.transpose(1, 2), Cm.transpose(1, 2),
-                   self.D.float(), z.transpose(1, 2), self.dt_proj.bias.float(), delta_softplus=True,
-                   return_last_state=True)
+        y, hl = fn(
+            u.transpose(1, 2),
+            delta.transpose(1, 2),
+            A.float(),
+            Bm.transpose(1, 2),
+            Cm.transpose(1, 2),
+            self.D.float(),
+            z.transpose(1, 2),
+            self.dt_proj.bias.float(),
+            delta_softplus=True,
+            return_last_state=True,
+        )
         return y.transpose(1, 2), hl
 
     def init_state(self, batch_size: int, device=None, dtype=None) -> MambaLayerState:
@@ -443,8 +572,9 @@ class MambaBlock(nn.Module):
         self.mixer = MambaMixer(d_model, **mixer_kwargs)
 
     def forward(self, x, scan="fast", mask=None, state=None, return_state=False):
-        out = self.mixer(self.norm(x, fused=scan in ("fast", "native")), scan=scan, mask=mask, state=state,
-                         return_state=return_state)
+        out = self.mixer(
+            self.norm(x, fused=scan in ("fast", "native")), scan=scan, mask=mask, state=state, return_state=return_state
+        )
         if return_state:
             return x + out[0], out[1]
         return x + out
@@ -458,14 +588,17 @@ class Mamba(nn.Module):
     dt_proj,out_proj}.*``, ``layers.{i}.mixer.{A_log,D}``, ``norm_f.weight``.
     """
 
-    def __init__(self, d_model: int, n_layers: int = 2, d_state: int = 16, d_conv: int = 4, expand: int = 1,
-                 **mixer_kwargs):
+    def __init__(
+        self, d_model: int, n_layers: int = 2, d_state: int = 16, d_conv: int = 4, expand: int = 1, **mixer_kwargs
+    ):
         super().__init__()
         self.d_model = d_model
         self.n_layers = n_layers
         self.layers = nn.ModuleList(
-            [MambaBlock(d_model, d_state=d_state, d_conv=d_conv, expand=expand, **mixer_kwargs)
-             for _ in range(n_layers)]
+            [
+                MambaBlock(d_model, d_state=d_state, d_conv=d_conv, expand=expand, **mixer_kwargs)
+                for _ in range(n_layers)
+            ]
         )
         self.norm_f = RMSNorm(d_model)
         # mamba_ssm MixerModel init: out_proj rescaled by 1/sqrt(n_layers) (prenorm residual)
@@ -474,8 +607,14 @@ class Mamba(nn.Module):
                 nn.init.kaiming_uniform_(layer.mixer.out_proj.weight, a=math.sqrt(5))
                 layer.mixer.out_proj.weight /= math.sqrt(n_layers)
 
-    def forward(self, x, valid=None, scan: str = "fast", state: Sequence[MambaLayerState] | None = None,
-                return_state: bool = False):
+    def forward(
+        self,
+        x,
+        valid=None,
+        scan: str = "fast",
+        state: Sequence[MambaLayerState] | None = None,
+        return_state: bool = False,
+    ):
         """x (..., L, d_model); valid (..., L) bool or None; state: per-layer initial states
         (batch shaped like the leading dims) to continue from; return_state: also return the
         per-layer states after the last position (to warm-start :meth:`step`)."""
@@ -490,15 +629,23 @@ class Mamba(nn.Module):
             return self._forward_stack(h, mask, state, return_state, lead)
         flat_state = None
         if state is not None:
-            flat_state = [MambaLayerState(s.conv_state.reshape(-1, *s.conv_state.shape[-2:]),
-                                          s.ssm_state.reshape(-1, *s.ssm_state.shape[-2:])) for s in state]
+            flat_state = [
+                MambaLayerState(
+                    s.conv_state.reshape(-1, *s.conv_state.shape[-2:]), s.ssm_state.reshape(-1, *s.ssm_state.shape[-2:])
+                )
+                for s in state
+            ]
         new_states = []
         for i, layer in enumerate(self.layers):
             st = flat_state[i] if flat_state is not None else None
             if return_state:
                 h, ns = layer(h, scan=scan, mask=mask, state=st, return_state=True)
-                new_states.append(MambaLayerState(ns.conv_state.reshape(*lead, *ns.conv_state.shape[-2:]),
-                                                  ns.ssm_state.reshape(*lead, *ns.ssm_state.shape[-2:])))
+                new_states.append(
+                    MambaLayerState(
+                        ns.conv_state.reshape(*lead, *ns.conv_state.shape[-2:]),
+                        ns.ssm_state.reshape(*lead, *ns.ssm_state.shape[-2:]),
+                    )
+                )
             else:
                 h = layer(h, scan=scan, mask=mask, state=st)
         h = self.norm_f(h, fused=scan in ("fast", "native")).reshape(*lead, L, Dm)
@@ -522,9 +669,18 @@ class Mamba(nn.Module):
             mp = mods["mixer"]._parameters
             conv = mx["conv1d"]._parameters
             dtp = mx["dt_proj"]._parameters
-            out += [mods["norm"]._parameters["weight"], mx["in_proj"]._parameters["weight"], conv["weight"],
-                    conv["bias"], mx["x_proj"]._parameters["weight"], dtp["weight"], dtp["bias"], mp["A_log"],
-                    mp["D"], mx["out_proj"]._parameters["weight"]]
+            out += [
+                mods["norm"]._parameters["weight"],
+                mx["in_proj"]._parameters["weight"],
+                conv["weight"],
+                conv["bias"],
+                mx["x_proj"]._parameters["weight"],
+                dtp["weight"],
+                dtp["bias"],
+                mp["A_log"],
+                mp["D"],
+                mx["out_proj"]._parameters["weight"],
+            ]
         return out
 
     def _forward_stack(self, h, mask, state, return_state, lead):
@@ -536,13 +692,15 @@ class Mamba(nn.Module):
             for st in state:
                 cs.append(st.conv_state.reshape(-1, *st.conv_state.shape[-2:]).to(h.dtype))
                 ss.append(st.ssm_state.reshape(-1, *st.ssm_state.shape[-2:]).to(h.dtype))
-        out, ncs, nss = _NATIVE.ops.stack_fwd(h, params, self.norm_f.weight, self.norm_f.eps, mask, cs, ss,
-                                              return_state)
+        out, ncs, nss = _NATIVE.ops.stack_fwd(
+            h, params, self.norm_f.weight, self.norm_f.eps, mask, cs, ss, return_state
+        )
         out = out.view(*lead, *out.shape[-2:])
         if not return_state:
             return out
-        states = tuple(MambaLayerState(c.view(*lead, *c.shape[-2:]), s_.view(*lead, *s_.shape[-2:]))
-                       for c, s_ in zip(ncs, nss))
+        states = tuple(
+            MambaLayerState(c.view(*lead, *c.shape[-2:]), s_.view(*lead, *s_.shape[-2:])) for c, s_ in zip(ncs, nss)
+        )
         return out, states
 
     def init_state(self, batch_size, device=None, dtype=None) -> tuple[MambaLayerState, ...]:
@@ -552,8 +710,12 @@ class Mamba(nn.Module):
         out = []
         for layer in self.layers:
             s = layer.mixer.init_state(n, device, dtype)
-            out.append(MambaLayerState(s.conv_state.reshape(*lead, *s.conv_state.shape[-2:]),
-                                       s.ssm_state.reshape(*lead, *s.ssm_state.shape[-2:])))
+            out.append(
+                MambaLayerState(
+                    s.conv_state.reshape(*lead, *s.conv_state.shape[-2:]),
+                    s.ssm_state.reshape(*lead, *s.ssm_state.shape[-2:]),
+                )
+            )
         return tuple(out)
 
     def step(self, x_t, state, scan: str = "fast"):

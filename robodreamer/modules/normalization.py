@@ -12,7 +12,8 @@ class RunningNorm(nn.Module):
     """y = (x - mean) / sqrt(var + eps), optionally clipped to [-clip, clip].
 
     Buffers (all in the state dict): ``mean`` (dim,), ``var`` (dim,), ``count`` (scalar,
-    int64, so ``module.float()`` cannot truncate it) and ``frozen`` (bool). Statistics change only through :meth:`update`, which is a
+    int64, so ``module.float()`` cannot truncate it) and ``frozen`` (bool). Statistics change only through
+    :meth:`update`, which is a
     no-op in eval mode or once :meth:`freeze` was called; ``forward`` never updates them, so
     a batch normalised at collection time and again inside the loss gives the same values
     (PPO's recomputed log-probs match the stored ones). Accepts any leading dims.
@@ -53,11 +54,11 @@ class RunningNorm(nn.Module):
         self.var.copy_((m2 / tot).to(self.var.dtype))
         self.count.fill_(int(tot))
 
-    def freeze(self) -> "RunningNorm":
+    def freeze(self) -> RunningNorm:
         self.frozen.fill_(True)
         return self
 
-    def unfreeze(self) -> "RunningNorm":
+    def unfreeze(self) -> RunningNorm:
         self.frozen.fill_(False)
         return self
 

@@ -26,7 +26,7 @@ its token is proj(command part) + [M].
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -36,8 +36,14 @@ from robodreamer import keys as K
 from robodreamer.modules.backbones import ROLE_D_MODEL, make_backbone
 from robodreamer.modules.normalization import RunningNorm
 
-__all__ = ["TemporalPolicy", "make_policy_module", "make_acting_module", "make_ppo_actor", "make_ppo_collection_actor",
-           "DEFAULT_IN_KEYS"]
+__all__ = [
+    "TemporalPolicy",
+    "make_policy_module",
+    "make_acting_module",
+    "make_ppo_actor",
+    "make_ppo_collection_actor",
+    "DEFAULT_IN_KEYS",
+]
 
 DEFAULT_IN_KEYS = (K.POLICY_WINDOW, K.POLICY_WINDOW_VALID, K.POLICY_WINDOW_MASK)
 
@@ -48,11 +54,23 @@ def _visible(valid: torch.Tensor | None, mask: torch.Tensor | None) -> torch.Ten
 
 
 class TemporalPolicy(nn.Module):
-    def __init__(self, obs_dim: int, action_dim: int = 29, backbone: str = "mamba", role: str = "student",
-                 d_model: int | None = None, pred_obs_dim: int = 154, init_log_std: float = math.log(0.5),
-                 window: int = 35, mask_scope: str = "token", command_dims: int = 64,
-                 psi_hidden: Sequence[int] = (), norm_clip: float | None = None,
-                 backbone_kwargs: dict | None = None, reference_action: bool = False):
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int = 29,
+        backbone: str = "mamba",
+        role: str = "student",
+        d_model: int | None = None,
+        pred_obs_dim: int = 154,
+        init_log_std: float = math.log(0.5),
+        window: int = 35,
+        mask_scope: str = "token",
+        command_dims: int = 64,
+        psi_hidden: Sequence[int] = (),
+        norm_clip: float | None = None,
+        backbone_kwargs: dict | None = None,
+        reference_action: bool = False,
+    ):
         super().__init__()
         if mask_scope not in ("token", "proprio"):
             raise ValueError("mask_scope must be 'token' or 'proprio'")
@@ -63,8 +81,7 @@ class TemporalPolicy(nn.Module):
         self.obs_norm = RunningNorm(obs_dim, clip=norm_clip)
         self.token_proj = nn.Linear(obs_dim, self.d_model)
         self.mask_token = nn.Parameter(torch.randn(self.d_model) * 0.02)
-        self.backbone = make_backbone(backbone, role=role, d_in=self.d_model, window=window,
-                                      **(backbone_kwargs or {}))
+        self.backbone = make_backbone(backbone, role=role, d_in=self.d_model, window=window, **(backbone_kwargs or {}))
         F_ = self.backbone.out_dim
         self.action_head = nn.Linear(F_, action_dim)
         with torch.no_grad():  # small initial action means (PPO practice)
@@ -82,10 +99,16 @@ class TemporalPolicy(nn.Module):
             from robodreamer.assets import g1_constants as C
 
             if action_dim != C.NUM_JOINTS or obs_dim < C.NUM_JOINTS:
-                raise ValueError(f"reference_action needs action_dim = {C.NUM_JOINTS} and the command joint positions "
-                                 f"in the first {C.NUM_JOINTS} observation values, got action_dim={action_dim}, obs_dim={obs_dim}")
-            self.register_buffer("_ref_default", torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32), persistent=False)
-            self.register_buffer("_ref_inv_scale", 1.0 / torch.tensor(C.ACTION_SCALE, dtype=torch.float32), persistent=False)
+                raise ValueError(
+                    f"reference_action needs action_dim = {C.NUM_JOINTS} and the command joint positions "
+                    f"in the first {C.NUM_JOINTS} observation values, got action_dim={action_dim}, obs_dim={obs_dim}"
+                )
+            self.register_buffer(
+                "_ref_default", torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32), persistent=False
+            )
+            self.register_buffer(
+                "_ref_inv_scale", 1.0 / torch.tensor(C.ACTION_SCALE, dtype=torch.float32), persistent=False
+            )
         if mask_scope == "proprio":
             hide = torch.ones(obs_dim, dtype=torch.bool)
             hide[:command_dims] = False
@@ -96,8 +119,9 @@ class TemporalPolicy(nn.Module):
         reference action of ``reference_action`` (:meth:`reference_prior` adds it)."""
         return self.action_head(feats), self.obs_head(feats)
 
-    def reference_prior(self, obs: torch.Tensor, valid: torch.Tensor | None = None,
-                        mask: torch.Tensor | None = None) -> torch.Tensor | float:
+    def reference_prior(
+        self, obs: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor | float:
         """(..., action_dim) the reference's own action ``(q_ref - q_default) / action_scale`` of
         raw observations (..., obs_dim) (exact zeros on hidden slots), or 0.0 without
         ``reference_action``."""
@@ -110,8 +134,9 @@ class TemporalPolicy(nn.Module):
         return prior
 
     # ------------------------------------------------------------------ tokens
-    def tokens(self, window: torch.Tensor, valid: torch.Tensor | None = None,
-               mask: torch.Tensor | None = None) -> torch.Tensor:
+    def tokens(
+        self, window: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """(..., L, obs_dim) raw window -> (..., L, d_model) backbone input tokens."""
         zero = window.new_zeros(())
         if self.mask_scope == "token" and self.obs_norm.clip is None:
@@ -150,19 +175,20 @@ class TemporalPolicy(nn.Module):
         forward builds it ([M] where ``mask`` (...) is True); used by recurrent deployment."""
         return self.tokens(obs, None, mask)
 
-    def features(self, window: torch.Tensor, valid: torch.Tensor | None = None,
-                 mask: torch.Tensor | None = None) -> torch.Tensor:
+    def features(
+        self, window: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The backbone's output over the window: (..., L, obs_dim) -> (..., L, F)."""
         return self.backbone(self.tokens(window, valid, mask), valid)
 
-    def forward(self, window: torch.Tensor, valid: torch.Tensor | None = None,
-                mask: torch.Tensor | None = None):
+    def forward(self, window: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None):
         """-> (action_mean (..., L, action_dim), pred_next_obs (..., L, pred_obs_dim))."""
         action, pred = self.heads(self.features(window, valid, mask))
         return action + self.reference_prior(window, valid, mask), pred
 
-    def act(self, window: torch.Tensor, valid: torch.Tensor | None = None,
-            mask: torch.Tensor | None = None) -> torch.Tensor:
+    def act(
+        self, window: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The last slot's action mean only, (..., action_dim): the same value as
         ``forward(...)[0][..., -1, :]`` without the other slots' action head and the
         next-observation head (collection, where only the executed action is needed)."""
@@ -195,8 +221,9 @@ class TemporalPolicy(nn.Module):
         """Window forward that also returns the recurrent state after the last slot (Mamba):
         -> (action_mean, pred_next_obs, state); continue with :meth:`step`."""
         self._require_recurrent()
-        feats, state = self.backbone.mamba(self.tokens(window, valid, mask), valid=valid, scan=self.backbone.scan,
-                                           return_state=True)
+        feats, state = self.backbone.mamba(
+            self.tokens(window, valid, mask), valid=valid, scan=self.backbone.scan, return_state=True
+        )
         action, pred = self.heads(feats)
         return action + self.reference_prior(window, valid, mask), pred, state
 
@@ -259,16 +286,20 @@ class _LastSlotGaussian(nn.Module):
         return loc, self.policy.log_std.exp().expand_as(loc)
 
 
-def make_policy_module(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
-                       out_keys: Sequence = (K.ACTION, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS)) -> TensorDictModule:
+def make_policy_module(
+    policy: TemporalPolicy,
+    in_keys: Sequence = DEFAULT_IN_KEYS,
+    out_keys: Sequence = (K.ACTION, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS),
+) -> TensorDictModule:
     """Deterministic TensorDictModule: in_keys [window, valid(, mask)] -> [ACTION (last-slot
     mean), ACTION_SEQUENCE, PRED_NEXT_OBS]. Two in_keys (e.g. the teacher's
     [TEACHER_WINDOW, TEACHER_WINDOW_VALID]) mean no masking."""
     return TensorDictModule(_Deterministic(policy), in_keys=list(in_keys), out_keys=list(out_keys))
 
 
-def make_acting_module(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
-                       action_key=K.ACTION) -> TensorDictModule:
+def make_acting_module(
+    policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS, action_key=K.ACTION
+) -> TensorDictModule:
     """Deterministic TensorDictModule that writes only ``action_key`` (the last slot's action
     mean, as :func:`make_policy_module`'s ACTION) from in_keys [window, valid(, mask)].
 
@@ -279,18 +310,29 @@ def make_acting_module(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KE
     return TensorDictModule(_LastSlotAction(policy), in_keys=list(in_keys), out_keys=[action_key])
 
 
-def make_ppo_actor(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
-                   action_key=K.ACTION, log_prob_key=K.ACTION_LOG_PROB, spec=None):
+def make_ppo_actor(
+    policy: TemporalPolicy,
+    in_keys: Sequence = DEFAULT_IN_KEYS,
+    action_key=K.ACTION,
+    log_prob_key=K.ACTION_LOG_PROB,
+    spec=None,
+):
     """ProbabilisticActor with an IndependentNormal over the last slot's action: writes LOC,
     SCALE, ACTION_SEQUENCE, PRED_NEXT_OBS, ACTION and ACTION_LOG_PROB (summed over action
     dims: shape = batch shape)."""
-    module = TensorDictModule(_Gaussian(policy), in_keys=list(in_keys),
-                              out_keys=[K.LOC, K.SCALE, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS])
+    module = TensorDictModule(
+        _Gaussian(policy), in_keys=list(in_keys), out_keys=[K.LOC, K.SCALE, K.ACTION_SEQUENCE, K.PRED_NEXT_OBS]
+    )
     return _gaussian_actor(module, action_key, log_prob_key, spec)
 
 
-def make_ppo_collection_actor(policy: TemporalPolicy, in_keys: Sequence = DEFAULT_IN_KEYS,
-                              action_key=K.ACTION, log_prob_key=K.ACTION_LOG_PROB, spec=None):
+def make_ppo_collection_actor(
+    policy: TemporalPolicy,
+    in_keys: Sequence = DEFAULT_IN_KEYS,
+    action_key=K.ACTION,
+    log_prob_key=K.ACTION_LOG_PROB,
+    spec=None,
+):
     """The PPO actor for collection: :func:`make_ppo_actor`'s LOC, SCALE, ACTION and
     ACTION_LOG_PROB (the same distribution, the same draws from the same generator state),
     computed from the last slot only (:meth:`TemporalPolicy.act`), without ACTION_SEQUENCE and

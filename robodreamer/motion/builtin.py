@@ -41,8 +41,16 @@ from robodreamer.motion.convert import clip_from_qpos
 from robodreamer.motion.kinematics import foot_capsules, foot_points, forward_kinematics
 from robodreamer.motion.rotations import quat_from_yaw
 
-BUILTIN_CLIPS: tuple[str, ...] = ("stand", "squat", "arm_wave", "step_in_place", "walk", "crouch", "single_leg",
-                                   "turn_in_place")
+BUILTIN_CLIPS: tuple[str, ...] = (
+    "stand",
+    "squat",
+    "arm_wave",
+    "step_in_place",
+    "walk",
+    "crouch",
+    "single_leg",
+    "turn_in_place",
+)
 #: Clip used by the main training job: slow arm swinging on a still, two-footed stance.
 DEFAULT_CLIP = "arm_wave"
 
@@ -61,7 +69,7 @@ def builtin_clip(name: str) -> MotionClip:
     return _cached(name)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _cached(name: str) -> MotionClip:
     joints, stance, *yaw = _GENERATORS[name]()
     clip = clip_from_qpos(place_root(joints, stance, *yaw), CANONICAL_FPS, name, source=f"built-in '{name}'")

@@ -25,7 +25,7 @@ from robodreamer.motion.filter import motion_filter
 from robodreamer.motion.io import LAYOUTS, QUAT_ORDERS, load_motion, save_motion
 
 
-def add_commands(subparsers: "argparse._SubParsersAction") -> None:
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
     """Add ``convert-motion`` and ``inspect-motion`` to ``subparsers``."""
     conv = subparsers.add_parser(
         "convert-motion",
@@ -52,7 +52,9 @@ def add_commands(subparsers: "argparse._SubParsersAction") -> None:
         "or the index table of a dataset folder / motions.json",
     )
     insp.add_argument(
-        "motion", metavar="FILE_OR_BUILTIN_NAME", help=f"motion file, folder, index file, or one of {', '.join(BUILTIN_CLIPS)}"
+        "motion",
+        metavar="FILE_OR_BUILTIN_NAME",
+        help=f"motion file, folder, index file, or one of {', '.join(BUILTIN_CLIPS)}",
     )
     insp.add_argument("--input-fps", type=float, default=None, help="frame rate of the file (CSV default 30)")
     _add_format_options(insp)
@@ -60,23 +62,37 @@ def add_commands(subparsers: "argparse._SubParsersAction") -> None:
 
 
 def _add_format_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--layout", default="auto",
-                   help=f"npz layout: {', '.join(LAYOUTS)} or qpos:KEY (the (T, 36) array under KEY); default: detect")
-    p.add_argument("--quat-order", default="auto", choices=QUAT_ORDERS,
-                   help="root quaternion order in the file (default: the format's own; detected for full-qpos npz)")
+    p.add_argument(
+        "--layout",
+        default="auto",
+        help=f"npz layout: {', '.join(LAYOUTS)} or qpos:KEY (the (T, 36) array under KEY); default: detect",
+    )
+    p.add_argument(
+        "--quat-order",
+        default="auto",
+        choices=QUAT_ORDERS,
+        help="root quaternion order in the file (default: the format's own; detected for full-qpos npz)",
+    )
 
 
 def _format_kwargs(args: argparse.Namespace) -> dict:
-    return {"input_fps": getattr(args, "input_fps", None), "layout": getattr(args, "layout", "auto"),
-            "quat_order": getattr(args, "quat_order", "auto")}
+    return {
+        "input_fps": getattr(args, "input_fps", None),
+        "layout": getattr(args, "layout", "auto"),
+        "quat_order": getattr(args, "quat_order", "auto"),
+    }
 
 
 def convert_motion(args: argparse.Namespace) -> int:
     """Handler of ``convert-motion``."""
     from robodreamer.motion.dataset import is_glob
 
-    single = (Path(args.input).is_file() and "," not in args.input and not is_glob(args.input)
-              and Path(args.output).suffix.lower() == ".npz")
+    single = (
+        Path(args.input).is_file()
+        and "," not in args.input
+        and not is_glob(args.input)
+        and Path(args.output).suffix.lower() == ".npz"
+    )
     if not single:
         return _convert_dataset(args)
     try:
@@ -96,14 +112,25 @@ def _convert_dataset(args: argparse.Namespace) -> int:
     from robodreamer.motion.dataset import convert_dataset
 
     if Path(args.output).suffix.lower() == ".npz":
-        print(f"convert-motion: {args.input} names several files; OUT must be a folder, got {args.output}", file=sys.stderr)
+        print(
+            f"convert-motion: {args.input} names several files; OUT must be a folder, got {args.output}",
+            file=sys.stderr,
+        )
         return 2
     if args.name:
-        print("convert-motion: --name applies to one file only (dataset clips are named by their paths)", file=sys.stderr)
+        print(
+            "convert-motion: --name applies to one file only (dataset clips are named by their paths)", file=sys.stderr
+        )
         return 2
     try:
-        report = convert_dataset(args.input, args.output, workers=args.workers, force=args.force,
-                                 progress=not args.no_progress, **_format_kwargs(args))
+        report = convert_dataset(
+            args.input,
+            args.output,
+            workers=args.workers,
+            force=args.force,
+            progress=not args.no_progress,
+            **_format_kwargs(args),
+        )
     except MotionFormatError as exc:
         print(f"convert-motion: {exc}", file=sys.stderr)
         return 2

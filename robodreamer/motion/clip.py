@@ -90,15 +90,15 @@ class MotionClip:
 
     def qpos(self) -> np.ndarray:
         """(T, 36) MuJoCo qpos: root position, root quaternion wxyz, 29 joints (float64)."""
-        return np.concatenate(
-            (self.body_pos_w[:, 0], self.body_quat_w[:, 0], self.joint_pos), axis=1
-        ).astype(np.float64)
+        return np.concatenate((self.body_pos_w[:, 0], self.body_quat_w[:, 0], self.joint_pos), axis=1).astype(
+            np.float64
+        )
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The six per-frame arrays by field name (no copies)."""
         return {k: getattr(self, k) for k in CLIP_ARRAYS}
 
-    def validate(self, source: str | None = None) -> "MotionClip":
+    def validate(self, source: str | None = None) -> MotionClip:
         """Check shapes, dtypes, names, finiteness, unit quaternions, fps and length.
 
         Args:
@@ -131,9 +131,7 @@ class MotionClip:
             if num_frames is None:
                 num_frames = arr.shape[0]
             elif arr.shape[0] != num_frames:
-                raise MotionFormatError(
-                    f"{where}: {key} has {arr.shape[0]} frames but joint_pos has {num_frames}"
-                )
+                raise MotionFormatError(f"{where}: {key} has {arr.shape[0]} frames but joint_pos has {num_frames}")
             bad = ~np.isfinite(arr)
             if bad.any():
                 frame = int(np.argwhere(bad)[0][0])

@@ -35,12 +35,15 @@ class PenetrationReport:
 
     def summary(self, threshold: float = 0.005) -> str:
         """One line: the deepest self / floor penetration and the share of frames beyond ``threshold``."""
+
         def part(depth: np.ndarray) -> str:
             share = 100.0 * float(np.mean(depth > threshold))
             return f"up to {1000 * depth.max():.0f} mm ({share:.0f} % of frames > {1000 * threshold:.0f} mm)"
 
         pair = f", deepest {self.worst_pair}" if self.worst_pair else ""
-        return f"penetration on the G1 collision set: self {part(self.self_depth)}{pair}; floor {part(self.floor_depth)}"
+        return (
+            f"penetration on the G1 collision set: self {part(self.self_depth)}{pair}; floor {part(self.floor_depth)}"
+        )
 
 
 def reference_penetration(clip: MotionClip) -> PenetrationReport:

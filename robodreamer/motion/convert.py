@@ -147,9 +147,7 @@ def clip_from_qpos(qpos: np.ndarray, fps: float, name: str, source: str | None =
     root_lin_vel = finite_difference(qpos[:, 0:3], dt)
     root_ang_vel_w = quat_angular_velocity(qpos[:, 3:7], dt)
     joint_vel = finite_difference(qpos[:, 7:], dt)
-    qvel = np.concatenate(
-        (root_lin_vel, quat_rotate_inverse(qpos[:, 3:7], root_ang_vel_w), joint_vel), axis=1
-    )
+    qvel = np.concatenate((root_lin_vel, quat_rotate_inverse(qpos[:, 3:7], root_ang_vel_w), joint_vel), axis=1)
     kin = forward_kinematics(qpos, qvel)
     f32 = np.float32
     clip = MotionClip(

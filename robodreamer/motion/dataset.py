@@ -46,8 +46,11 @@ def motion_files(folder: str | Path) -> list[Path]:
     ``*.partial.npz`` files of an interrupted conversion are left out."""
     folder = Path(folder)
     return sorted(
-        (p for p in folder.rglob("*")
-         if p.is_file() and p.suffix.lower() in MOTION_FILE_EXTENSIONS and not p.name.endswith(".partial.npz")),
+        (
+            p
+            for p in folder.rglob("*")
+            if p.is_file() and p.suffix.lower() in MOTION_FILE_EXTENSIONS and not p.name.endswith(".partial.npz")
+        ),
         key=lambda p: p.relative_to(folder).as_posix(),
     )
 
@@ -118,9 +121,17 @@ class ConvertResult:
     seconds: float = 0.0
 
     def index_entry(self) -> dict:
-        return {"name": self.name, "file": self.file, "source": self.source, "frames": self.frames,
-                "duration_s": self.duration_s, "weight": 1.0, "filter": self.filter, "options": self.options,
-                "warnings": self.warnings}
+        return {
+            "name": self.name,
+            "file": self.file,
+            "source": self.source,
+            "frames": self.frames,
+            "duration_s": self.duration_s,
+            "weight": 1.0,
+            "filter": self.filter,
+            "options": self.options,
+            "warnings": self.warnings,
+        }
 
 
 @dataclass
@@ -144,14 +155,18 @@ class DatasetReport:
         n = len(self.results)
         converted = self.count("converted")
         rate = f" ({converted / self.wall_s:.2f} converted clips/s)" if converted and self.wall_s > 0 else ""
-        lines = [f"{n} motion files: {converted} converted, {self.count('skipped')} up to date, "
-                 f"{len(self.failed)} failed; {self.wall_s:.1f} s with {self.workers} "
-                 f"worker{'s' if self.workers > 1 else ''}{rate}; index: {self.index_path}"]
+        lines = [
+            f"{n} motion files: {converted} converted, {self.count('skipped')} up to date, "
+            f"{len(self.failed)} failed; {self.wall_s:.1f} s with {self.workers} "
+            f"worker{'s' if self.workers > 1 else ''}{rate}; index: {self.index_path}"
+        ]
         rejected = [r for r in self.results if r.status != "failed" and r.filter and not r.filter["keep"]]
         if rejected:
-            lines.append(f"{len(rejected)} converted clips are rejected by the motion filter: "
-                         + ", ".join(f"{r.name} ({r.filter['reason']})" for r in rejected[:10])
-                         + (" ..." if len(rejected) > 10 else ""))
+            lines.append(
+                f"{len(rejected)} converted clips are rejected by the motion filter: "
+                + ", ".join(f"{r.name} ({r.filter['reason']})" for r in rejected[:10])
+                + (" ..." if len(rejected) > 10 else "")
+            )
         if self.failed:
             lines += ["", "| failed file | error |", "|---|---|"]
             lines += [f"| {r.source} | {(r.error or '').replace('|', '/')} |" for r in self.failed]
@@ -162,8 +177,12 @@ def _filter_summary(clip) -> dict:
     from robodreamer.motion.filter import motion_filter
 
     rep = motion_filter(clip)
-    return {"keep": bool(rep.keep), "reason": rep.reason, "stable_fraction": round(float(rep.stable_fraction), 4),
-            "longest_unstable_run": int(rep.longest_unstable_run)}
+    return {
+        "keep": bool(rep.keep),
+        "reason": rep.reason,
+        "stable_fraction": round(float(rep.stable_fraction), 4),
+        "longest_unstable_run": int(rep.longest_unstable_run),
+    }
 
 
 def _convert_job(job: dict) -> ConvertResult:
@@ -171,7 +190,9 @@ def _convert_job(job: dict) -> ConvertResult:
     from robodreamer.motion.io import load_motion, save_motion
 
     t0 = time.perf_counter()
-    res = ConvertResult(source=job["source"], name=job["name"], status="failed", file=job["file"], options=job["options"])
+    res = ConvertResult(
+        source=job["source"], name=job["name"], status="failed", file=job["file"], options=job["options"]
+    )
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -200,8 +221,10 @@ def read_index(path: str | Path) -> dict:
     except (OSError, ValueError) as exc:
         raise MotionFormatError(f"{path}: not a readable motion index: {exc}") from None
     if not isinstance(data, dict) or data.get("format") != INDEX_FORMAT or not isinstance(data.get("clips"), list):
-        raise MotionFormatError(f"{path}: not a motion index (expected a JSON object with format '{INDEX_FORMAT}' "
-                                "and a 'clips' list, as convert-motion writes)")
+        raise MotionFormatError(
+            f"{path}: not a motion index (expected a JSON object with format '{INDEX_FORMAT}' "
+            "and a 'clips' list, as convert-motion writes)"
+        )
     for i, e in enumerate(data["clips"]):
         if not isinstance(e, dict) or not isinstance(e.get("name"), str) or not isinstance(e.get("file"), str):
             raise MotionFormatError(f"{path}: clip entry {i} needs a 'name' and a 'file' string, got {e!r}")
@@ -261,16 +284,33 @@ def convert_dataset(
         rel = name + ".npz"
         job = {"source": str(src), "name": name, "file": rel, "out_dir": str(out_dir), "options": options}
         if rel in seen:
-            results.append(ConvertResult(str(src), name, "failed", options=options,
-                                         error=f"{src}: output {rel} collides with that of {seen[rel]}; rename one"))
+            results.append(
+                ConvertResult(
+                    str(src),
+                    name,
+                    "failed",
+                    options=options,
+                    error=f"{src}: output {rel} collides with that of {seen[rel]}; rename one",
+                )
+            )
             continue
         seen[rel] = str(src)
         (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
         old = old_entries.get(str(src))
         if not force and _up_to_date(job, old, out_dir):
-            results.append(ConvertResult(str(src), name, "skipped", file=rel, frames=old.get("frames"),
-                                         duration_s=old.get("duration_s"), filter=old.get("filter"), options=options,
-                                         warnings=old.get("warnings", [])))
+            results.append(
+                ConvertResult(
+                    str(src),
+                    name,
+                    "skipped",
+                    file=rel,
+                    frames=old.get("frames"),
+                    duration_s=old.get("duration_s"),
+                    filter=old.get("filter"),
+                    options=options,
+                    warnings=old.get("warnings", []),
+                )
+            )
         else:
             jobs.append(job)
     workers = max(1, min(int(workers or os.cpu_count() or 1), max(1, len(jobs))))
@@ -302,8 +342,15 @@ def _run_jobs(jobs: list[dict], workers: int, progress: bool) -> list[ConvertRes
                 try:
                     out.append(fut.result())
                 except Exception as exc:  # the worker process itself died (e.g. out of memory)
-                    out.append(ConvertResult(job["source"], job["name"], "failed", options=job["options"],
-                                             error=f"{job['source']}: worker failed: {type(exc).__name__}: {exc}"))
+                    out.append(
+                        ConvertResult(
+                            job["source"],
+                            job["name"],
+                            "failed",
+                            options=job["options"],
+                            error=f"{job['source']}: worker failed: {type(exc).__name__}: {exc}",
+                        )
+                    )
                 bar.update(1)
         return out
     finally:
@@ -334,15 +381,24 @@ def index_entries_of_folder(folder: str | Path) -> list[dict]:
     folder = Path(folder)
     if (folder / INDEX_NAME).is_file():
         data = read_index(folder / INDEX_NAME)
-        return data["clips"] + [{"name": Path(f["source"]).stem, "source": f["source"], "error": f["error"]}
-                                for f in data.get("failed", [])]
+        return data["clips"] + [
+            {"name": Path(f["source"]).stem, "source": f["source"], "error": f["error"]} for f in data.get("failed", [])
+        ]
     entries = []
     for src, name in expand_inputs(folder):
         try:
             clip = load_motion(src, name=name)
-            entries.append({"name": name, "file": str(src.relative_to(folder)), "source": str(src),
-                            "frames": clip.num_frames, "duration_s": round(clip.duration, 4), "weight": 1.0,
-                            "filter": _filter_summary(clip)})
+            entries.append(
+                {
+                    "name": name,
+                    "file": str(src.relative_to(folder)),
+                    "source": str(src),
+                    "frames": clip.num_frames,
+                    "duration_s": round(clip.duration, 4),
+                    "weight": 1.0,
+                    "filter": _filter_summary(clip),
+                }
+            )
         except MotionFormatError as exc:
             entries.append({"name": name, "source": str(src), "error": str(exc)})
     return entries
@@ -350,8 +406,10 @@ def index_entries_of_folder(folder: str | Path) -> list[dict]:
 
 def index_table(entries: list[dict]) -> str:
     """Markdown table of index entries: name, frames, duration, filter verdict, weight, source."""
-    lines = ["| clip | frames | duration (s) | filter | reason | stable frames | weight | source |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| clip | frames | duration (s) | filter | reason | stable frames | weight | source |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     total = 0.0
     for e in entries:
         if e.get("error"):
@@ -361,16 +419,24 @@ def index_table(entries: list[dict]) -> str:
         verdict = "keep" if f.get("keep") else ("reject" if f else "–")
         stable = f"{100 * f['stable_fraction']:.1f} %" if "stable_fraction" in f else "–"
         total += e.get("duration_s") or 0.0
-        lines.append(f"| {e['name']} | {e.get('frames', '–')} | {e.get('duration_s', 0.0):.2f} | {verdict} | "
-                     f"{f.get('reason', '–')} | {stable} | {e.get('weight', 1.0):g} | {e.get('source', '')} |")
+        lines.append(
+            f"| {e['name']} | {e.get('frames', '–')} | {e.get('duration_s', 0.0):.2f} | {verdict} | "
+            f"{f.get('reason', '–')} | {stable} | {e.get('weight', 1.0):g} | {e.get('source', '')} |"
+        )
     kept = sum(1 for e in entries if (e.get("filter") or {}).get("keep"))
     failed = sum(1 for e in entries if e.get("error"))
-    lines.append(f"\n{len(entries) - failed} clips, {total / 60:.1f} min in all; the motion filter keeps {kept}"
-                 + (f"; {failed} file{'s' if failed > 1 else ''} failed to convert" if failed else ""))
+    lines.append(
+        f"\n{len(entries) - failed} clips, {total / 60:.1f} min in all; the motion filter keeps {kept}"
+        + (f"; {failed} file{'s' if failed > 1 else ''} failed to convert" if failed else "")
+    )
     return "\n".join(lines)
 
 
 def report_dict(report: DatasetReport) -> dict:
     """The report as plain data (for JSON)."""
-    return {"results": [asdict(r) for r in report.results], "index": str(report.index_path),
-            "wall_s": report.wall_s, "workers": report.workers}
+    return {
+        "results": [asdict(r) for r in report.results],
+        "index": str(report.index_path),
+        "wall_s": report.wall_s,
+        "workers": report.workers,
+    }

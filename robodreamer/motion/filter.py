@@ -206,7 +206,8 @@ def support_distances(p: np.ndarray, points: np.ndarray, valid: np.ndarray) -> n
 def filter_table(clips: list[MotionClip], eps_stab: float = 0.1) -> str:
     """Markdown table of :func:`motion_filter` results for the given clips."""
     lines = [
-        "| clip | frames | stable frames | longest unstable run | max ZMP offset (m) | max support distance (m) | keep | reason |",
+        "| clip | frames | stable frames | longest unstable run | max ZMP offset (m) | max support distance "
+        "(m) | keep | reason |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for clip in clips:

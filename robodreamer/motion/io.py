@@ -210,8 +210,9 @@ def _array(data: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:
     return arr
 
 
-def _load_npz(path: Path, name: str, input_fps: float | None, layout: str = "auto",
-              quat_order: str = "auto") -> MotionClip:
+def _load_npz(
+    path: Path, name: str, input_fps: float | None, layout: str = "auto", quat_order: str = "auto"
+) -> MotionClip:
     data = _read_npz(path)
     _check_joint_names(data, path)
     kind, key = _npz_layout(data, path, layout)
@@ -219,8 +220,9 @@ def _load_npz(path: Path, name: str, input_fps: float | None, layout: str = "aut
         qpos = _array(data, key, path)
         if qpos.ndim == 2 and qpos.shape[1] == NQ:
             qpos = qpos.astype(np.float64)
-            qpos[:, 3:7] = _root_quat_wxyz(qpos[:, 3:7], quat_order, path, f"'{key}' columns 3:7",
-                                           reference=_stored_pelvis_quat(data, len(qpos)))
+            qpos[:, 3:7] = _root_quat_wxyz(
+                qpos[:, 3:7], quat_order, path, f"'{key}' columns 3:7", reference=_stored_pelvis_quat(data, len(qpos))
+            )
         fps = _fps_of(data, path, input_fps, default=None)
         return clip_from_qpos(qpos, fps, name, source=str(path))
     if kind == "root+dof":
@@ -247,7 +249,10 @@ def _load_mjlab(data: dict[str, np.ndarray], path: Path, name: str, input_fps: f
     if jp.ndim != 2 or jp.shape[1] != C.NUM_JOINTS:
         hint = ""
         if jp.ndim == 2 and jp.shape[1] == NQ:
-            hint = f"; a (T, {NQ}) full qpos (root pos, root quat, joints) loads with layout='qpos:joint_pos' (CLI: --layout qpos:joint_pos)"
+            hint = (
+                f"; a (T, {NQ}) full qpos (root pos, root quat, joints) loads with layout='qpos:joint_pos' "
+                "(CLI: --layout qpos:joint_pos)"
+            )
         raise MotionFormatError(
             f"{path}: joint_pos has shape {tuple(jp.shape)}, expected (T, {C.NUM_JOINTS}) "
             f"({jp.shape[-1] if jp.ndim else 0} joints instead of {C.NUM_JOINTS}){hint}"
@@ -316,9 +321,9 @@ def _load_mjlab(data: dict[str, np.ndarray], path: Path, name: str, input_fps: f
             f"from joint_pos and the pose of body {root}",
             stacklevel=2,
         )
-    qpos = np.concatenate(
-        (arrays["body_pos_w"][:, root], arrays["body_quat_w"][:, root], jp), axis=1
-    ).astype(np.float64)
+    qpos = np.concatenate((arrays["body_pos_w"][:, root], arrays["body_quat_w"][:, root], jp), axis=1).astype(
+        np.float64
+    )
     return clip_from_qpos(qpos, fps, name, source=str(path))
 
 
@@ -385,7 +390,9 @@ def _npz_layout(data: dict[str, np.ndarray], path: Path, layout: str) -> tuple[s
         return "mjlab", None
     if kind == "qpos" and key:
         if key not in data:
-            raise MotionFormatError(f"{path}: layout names key '{key}', which is not in the file; found {_shapes(data)}")
+            raise MotionFormatError(
+                f"{path}: layout names key '{key}', which is not in the file; found {_shapes(data)}"
+            )
         return "qpos", key
     if kind == "root+dof":
         if _split_keys(data) is None:
@@ -409,8 +416,13 @@ def _npz_layout(data: dict[str, np.ndarray], path: Path, layout: str) -> tuple[s
     if cands and split is not None:
         q = np.asarray(data[cands[0]], dtype=np.float64)
         parts = [np.asarray(data[k]) for k in split]
-        same = (all(p.shape[0] == q.shape[0] for p in parts) and parts[0].shape[1:] == (3,) and parts[2].shape[1:] == (C.NUM_JOINTS,)
-                and np.allclose(q[:, :3], parts[0], atol=1e-6) and np.allclose(q[:, 7:], parts[2], atol=1e-6))
+        same = (
+            all(p.shape[0] == q.shape[0] for p in parts)
+            and parts[0].shape[1:] == (3,)
+            and parts[2].shape[1:] == (C.NUM_JOINTS,)
+            and np.allclose(q[:, :3], parts[0], atol=1e-6)
+            and np.allclose(q[:, 7:], parts[2], atol=1e-6)
+        )
         if not same:
             raise MotionFormatError(
                 f"{path}: ambiguous layout: a (T, {NQ}) qpos '{cands[0]}' and a split root + joints layout {list(split)} "
@@ -423,8 +435,9 @@ def _npz_layout(data: dict[str, np.ndarray], path: Path, layout: str) -> tuple[s
     if "qpos" in data:
         return "qpos", "qpos"  # wrong shape or content: check_qpos names the problem
     if kind == "qpos":
-        raise MotionFormatError(f"{path}: layout 'qpos' but no (T, {NQ}) array with unit quaternions in columns 3:7; "
-                                f"found {_shapes(data)}")
+        raise MotionFormatError(
+            f"{path}: layout 'qpos' but no (T, {NQ}) array with unit quaternions in columns 3:7; found {_shapes(data)}"
+        )
     missing = [k for k in _MJLAB_KEYS if k not in data]
     raise MotionFormatError(
         f"{path}: missing keys {missing} (an mjlab motion npz needs {list(_MJLAB_KEYS)} and 'fps'; alternatively a "
@@ -438,8 +451,9 @@ def _npz_layout(data: dict[str, np.ndarray], path: Path, layout: str) -> tuple[s
 QUAT_ORDER_TIE = 0.1
 
 
-def detect_quat_order(quat: np.ndarray, source: str, what: str = "root quaternion",
-                      reference: np.ndarray | None = None) -> str:
+def detect_quat_order(
+    quat: np.ndarray, source: str, what: str = "root quaternion", reference: np.ndarray | None = None
+) -> str:
     """``"wxyz"`` or ``"xyzw"``: the better of the two readings of a (T, 4) root trajectory.
 
     With ``reference`` (the file's own stored root / pelvis body quaternion, (T, 4) w, x, y, z)
@@ -486,8 +500,9 @@ def detect_quat_order(quat: np.ndarray, source: str, what: str = "root quaternio
     )
 
 
-def _root_quat_wxyz(quat: np.ndarray, order: str, path: Path, what: str, default: str | None = None,
-                    reference: np.ndarray | None = None) -> np.ndarray:
+def _root_quat_wxyz(
+    quat: np.ndarray, order: str, path: Path, what: str, default: str | None = None, reference: np.ndarray | None = None
+) -> np.ndarray:
     """A (T, 4) root quaternion array in wxyz: ``order``, else ``default``, else detected (with
     the file's stored pelvis quaternion ``reference`` where it has one)."""
     if order == "auto":
@@ -496,8 +511,9 @@ def _root_quat_wxyz(quat: np.ndarray, order: str, path: Path, what: str, default
     return xyzw_to_wxyz(quat) if order == "xyzw" else quat.copy()
 
 
-def _qpos_from_parts(data: dict, keys: tuple[str, str, str], path: Path, quat_order: str,
-                     default_order: str | None) -> np.ndarray:
+def _qpos_from_parts(
+    data: dict, keys: tuple[str, str, str], path: Path, quat_order: str, default_order: str | None
+) -> np.ndarray:
     """(T, 36) wxyz qpos from a root position (T, 3), a root quaternion (T, 4) and joints (T, 29)."""
     pos_key, rot_key, dof_key = keys
     arrs = {k: _array(data, k, path) for k in keys}

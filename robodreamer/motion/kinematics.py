@@ -61,8 +61,13 @@ class BodyKinematics:
     com_w: np.ndarray
 
 
-def forward_kinematics(qpos: np.ndarray, qvel: np.ndarray | None = None, *,
-                       model: mujoco.MjModel | None = None, data: mujoco.MjData | None = None) -> BodyKinematics:
+def forward_kinematics(
+    qpos: np.ndarray,
+    qvel: np.ndarray | None = None,
+    *,
+    model: mujoco.MjModel | None = None,
+    data: mujoco.MjData | None = None,
+) -> BodyKinematics:
     """Run MuJoCo FK frame by frame (also the env's per-step body kinematics,
     ``robodreamer.envs.kinematics``).
 

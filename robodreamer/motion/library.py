@@ -17,9 +17,10 @@ inside, recursively), a glob, an index file (``motions.json`` written by
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Iterable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -130,7 +131,10 @@ class MotionLibrary:
         self.starts = torch.as_tensor(starts, device=self.device)
         self.total_frames = int(lengths.sum())
         self.weights = _normalised_weights(weights, self.num_clips).to(self.device)
-        big = {key: torch.empty((self.total_frames, *trailing), dtype=torch.float32) for key, trailing in CLIP_ARRAYS.items()}
+        big = {
+            key: torch.empty((self.total_frames, *trailing), dtype=torch.float32)
+            for key, trailing in CLIP_ARRAYS.items()
+        }
         rows = {key: t.numpy() for key, t in big.items()}
         clips = []
         for e, s0, n in zip(entries, starts.tolist(), lengths.tolist()):
@@ -217,8 +221,9 @@ class MotionLibrary:
         Returns:
             :class:`MotionFrames` of (N, ...) float32 tensors on the library device.
         """
-        rows = self.frame_rows(torch.as_tensor(clip_ids, device=self.device).long(),
-                               torch.as_tensor(frame_ids, device=self.device).long())
+        rows = self.frame_rows(
+            torch.as_tensor(clip_ids, device=self.device).long(), torch.as_tensor(frame_ids, device=self.device).long()
+        )
         return MotionFrames(**{k: v.index_select(0, rows) for k, v in self._data.items()})
 
     def frame_rows(self, clip_ids: torch.Tensor, frame_ids: torch.Tensor) -> torch.Tensor:
@@ -236,7 +241,7 @@ class MotionLibrary:
         s, n = int(self.starts[clip_id]), int(self.lengths[clip_id])
         return MotionFrames(**{k: v[s : s + n] for k, v in self._data.items()})
 
-    def to(self, device: str | torch.device) -> "MotionLibrary":
+    def to(self, device: str | torch.device) -> MotionLibrary:
         """A copy of the library on another device (clips shared)."""
         lib = MotionLibrary(list(self.clips), self.weights.cpu(), device)
         lib.sources = self.sources
@@ -286,8 +291,15 @@ def resolve_motion_spec(spec: str | Path) -> list[MotionSource]:
         data = read_index(path)
         if not data["clips"]:
             raise MotionFormatError(f"{path}: the motion index lists no clips")
-        return [MotionSource(path.parent / e["file"], e["name"], float(e.get("weight", 1.0)),
-                             int(e["frames"]) if isinstance(e.get("frames"), int) else None) for e in data["clips"]]
+        return [
+            MotionSource(
+                path.parent / e["file"],
+                e["name"],
+                float(e.get("weight", 1.0)),
+                int(e["frames"]) if isinstance(e.get("frames"), int) else None,
+            )
+            for e in data["clips"]
+        ]
     if path.is_file():
         return [MotionSource(path, None, None)]
     if text in BUILTIN_CLIPS:

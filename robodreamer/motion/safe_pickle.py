@@ -84,6 +84,15 @@ def safe_load_pickle(path: str | Path):
             f"{path}: refused to load pickle global '{exc.name}' (only plain containers, numbers, strings and "
             "numpy arrays are allowed; nothing was executed)"
         ) from None
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError,
-            MemoryError, OSError) as exc:
+    except (
+        pickle.UnpicklingError,
+        EOFError,
+        ValueError,
+        TypeError,
+        AttributeError,
+        IndexError,
+        KeyError,
+        MemoryError,
+        OSError,
+    ) as exc:
         raise MotionFormatError(f"{path}: not a readable pickle: {type(exc).__name__}: {exc}") from None

@@ -29,8 +29,8 @@ predict normalised observations.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -90,7 +90,9 @@ def consistency_targets(
     win = target_window[..., lt - L :, :P]
     valid = target_valid[..., lt - L :].to(torch.bool)
     if valid.shape != win.shape[:-1]:
-        raise ValueError(f"validity mask {tuple(target_valid.shape)} does not match the window {tuple(target_window.shape)}")
+        raise ValueError(
+            f"validity mask {tuple(target_valid.shape)} does not match the window {tuple(target_window.shape)}"
+        )
     batch = win.shape[:-2]
     if next_obs is None:
         last = win.new_zeros((*batch, 1, P))
@@ -103,7 +105,9 @@ def consistency_targets(
         if not_done is not None:
             nd = not_done.to(torch.bool).reshape(*batch, -1)
             if nd.shape[-1] != 1:
-                raise ValueError(f"not_done must have shape {tuple(batch)} or {tuple(batch) + (1,)}, got {tuple(not_done.shape)}")
+                raise ValueError(
+                    f"not_done must have shape {tuple(batch)} or {tuple(batch) + (1,)}, got {tuple(not_done.shape)}"
+                )
             last_ok = last_ok & nd
     targets = torch.cat([win[..., 1:, :], last.expand(*batch, 1, P)], dim=-2)
     weight = torch.cat([valid[..., :-1] & valid[..., 1:], last_ok], dim=-1)
@@ -274,5 +278,6 @@ def _set_lambda_cons(loss, value: float) -> None:
 #: The ``lambda_cons`` attribute of the losses that own a ``consistency`` ConsistencyLoss
 #: (TeacherLoss, DistillationLoss): the weight is that module's ``coeff``, so setting it (e.g.
 #: from a schedule) changes the term that uses it, and there is one number to keep.
-lambda_cons_property = property(_get_lambda_cons, _set_lambda_cons,
-                                doc="Weight of the consistency term (the ``consistency`` module's ``coeff``).")
+lambda_cons_property = property(
+    _get_lambda_cons, _set_lambda_cons, doc="Weight of the consistency term (the ``consistency`` module's ``coeff``)."
+)

@@ -87,8 +87,10 @@ class DistillationLoss(LossModule):
         if consistency is None:
             consistency = ConsistencyLoss()
         if consistency.module is not None:
-            raise ValueError("DistillationLoss: the consistency prediction comes from student_network; "
-                             "pass a ConsistencyLoss without a module")
+            raise ValueError(
+                "DistillationLoss: the consistency prediction comes from student_network; "
+                "pass a ConsistencyLoss without a module"
+            )
         consistency.coeff = float(lambda_cons)
         self.consistency = consistency
 
@@ -100,7 +102,9 @@ class DistillationLoss(LossModule):
         ks = list(self.student_network.in_keys)
         ks += [k.label_window, k.label_valid] if self.positions == "all" else [k.label]
         if self.consistency.coeff != 0.0:
-            ks += [key for key in self.consistency.in_keys if key != self.consistency.tensor_keys.pred and key not in ks]
+            ks += [
+                key for key in self.consistency.in_keys if key != self.consistency.tensor_keys.pred and key not in ks
+            ]
         return ks
 
     @property

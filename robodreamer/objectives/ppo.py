@@ -313,8 +313,12 @@ def policy_kl(
         for start in range(0, n, chunk_size):
             sub = flat[start : start + chunk_size].exclude(loc_key, scale_key)
             actor.get_dist(sub)
-            kl = gaussian_kl(old_loc[start : start + chunk_size], old_scale[start : start + chunk_size],
-                             sub.get(loc_key), sub.get(scale_key))
+            kl = gaussian_kl(
+                old_loc[start : start + chunk_size],
+                old_scale[start : start + chunk_size],
+                sub.get(loc_key),
+                sub.get(scale_key),
+            )
             total += float(kl.sum())
     return total / n
 
@@ -356,7 +360,9 @@ def ppo_update(
     group = lr_schedule.groups[0] if lr_schedule is not None else 0
     lr_used = float(optimizer.param_groups[group]["lr"])
     per_minibatch = lr_schedule if kl_adapt == "minibatch" else None
-    stats = minibatch_update(loss_module, optimizer, batch, epochs, minibatches, max_grad_norm, generator, per_minibatch)
+    stats = minibatch_update(
+        loss_module, optimizer, batch, epochs, minibatches, max_grad_norm, generator, per_minibatch
+    )
     has_params = batch.get(loc_key, None) is not None and batch.get(scale_key, None) is not None
     if has_params:
         kl = policy_kl(loss_module, batch, loc_key, scale_key, chunk_size=math.ceil(batch.numel() / minibatches))

@@ -59,7 +59,8 @@ def safe_load(path: str | Path) -> object:
             what = "a construct that weights_only loading refuses"
         raise UnsafeCheckpointError(
             f"refused to load {path}: it needs {what}, which a RoboDreamer checkpoint never holds (loading it could run "
-            "code); if you trust its author, convert it once: robodreamer convert-checkpoint OLD NEW --trust") from None
+            "code); if you trust its author, convert it once: robodreamer convert-checkpoint OLD NEW --trust"
+        ) from None
     except (RuntimeError, EOFError, OSError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path} is not a readable checkpoint (truncated or not a torch file): {first}") from None
@@ -79,8 +80,13 @@ def rng_state() -> dict:
     version, words, gauss_next = random.getstate()
     return {
         "torch": torch.get_rng_state(),
-        "numpy": {"name": str(name), "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "numpy": {
+            "name": str(name),
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
         "python": {"version": int(version), "state": torch.tensor(words, dtype=torch.int64), "gauss_next": gauss_next},
     }
 
@@ -88,7 +94,9 @@ def rng_state() -> dict:
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     n = state["numpy"]
-    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    np.random.set_state(
+        (n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+    )
     p = state["python"]
     random.setstate((p["version"], tuple(int(w) for w in p["state"].tolist()), p["gauss_next"]))
 
@@ -106,8 +114,15 @@ def atomic_save(payload: dict, path: str | Path) -> Path:
     return path
 
 
-def save_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module], optimizer: torch.optim.Optimizer | None,
-                    config, step: int, extra: dict | None = None) -> Path:
+def save_checkpoint(
+    path: str | Path,
+    *,
+    modules: dict[str, torch.nn.Module],
+    optimizer: torch.optim.Optimizer | None,
+    config,
+    step: int,
+    extra: dict | None = None,
+) -> Path:
     """Write ``path`` atomically (and return it). ``config`` may be a dataclass or a dict."""
     payload = {
         "modules": {k: m.state_dict() for k, m in modules.items()},
@@ -128,8 +143,13 @@ def load_payload(path: str | Path) -> dict:
     return payload
 
 
-def load_checkpoint(path: str | Path, *, modules: dict[str, torch.nn.Module] | None = None,
-                    optimizer: torch.optim.Optimizer | None = None, restore_rng: bool = True) -> dict:
+def load_checkpoint(
+    path: str | Path,
+    *,
+    modules: dict[str, torch.nn.Module] | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    restore_rng: bool = True,
+) -> dict:
     """Load ``path`` into ``modules`` / ``optimizer`` (when given) and return the payload."""
     path = Path(path)
     payload = load_payload(path)
@@ -147,7 +167,9 @@ def load_module_state(module: torch.nn.Module, payload: dict, name: str, path: s
     one-line ValueError."""
     states = payload["modules"]
     if not isinstance(states, dict) or name not in states:
-        raise ValueError(f"checkpoint {path} has no module '{name}' (has {sorted(states) if isinstance(states, dict) else []})")
+        raise ValueError(
+            f"checkpoint {path} has no module '{name}' (has {sorted(states) if isinstance(states, dict) else []})"
+        )
     try:
         module.load_state_dict(states[name])
     except (RuntimeError, TypeError, AttributeError) as exc:
@@ -216,18 +238,30 @@ def convert_checkpoint(old: str | Path, new: str | Path) -> Path:
     if not isinstance(payload, dict) or "modules" not in payload or "config" not in payload:
         raise ValueError(f"{old} is not a RoboDreamer checkpoint (expected a dict with 'modules' and 'config')")
     out = {k: _plain(v, k) for k, v in payload.items() if k != "rng"}
-    out["config"] = dataclasses.asdict(payload["config"]) if dataclasses.is_dataclass(payload["config"]) else out["config"]
+    out["config"] = (
+        dataclasses.asdict(payload["config"]) if dataclasses.is_dataclass(payload["config"]) else out["config"]
+    )
     rng = payload.get("rng")
     if isinstance(rng, dict) and isinstance(rng.get("numpy"), dict):  # already the tensor form
         out["rng"] = _plain(rng, "rng")
     elif rng is not None:  # old format: numpy's state tuple with an ndarray, Python's as a tuple
         name, keys, pos, has_gauss, cached = rng["numpy"]
         version, words, gauss_next = rng["python"]
-        out["rng"] = {"torch": rng["torch"],
-                      "numpy": {"name": str(name), "keys": torch.from_numpy(np.asarray(keys).astype(np.int64)), "pos": int(pos),
-                                "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-                      "python": {"version": int(version), "state": torch.tensor(words, dtype=torch.int64),
-                                 "gauss_next": gauss_next}}
+        out["rng"] = {
+            "torch": rng["torch"],
+            "numpy": {
+                "name": str(name),
+                "keys": torch.from_numpy(np.asarray(keys).astype(np.int64)),
+                "pos": int(pos),
+                "has_gauss": int(has_gauss),
+                "cached_gaussian": float(cached),
+            },
+            "python": {
+                "version": int(version),
+                "state": torch.tensor(words, dtype=torch.int64),
+                "gauss_next": gauss_next,
+            },
+        }
     atomic_save(out, new)
     load_payload(new)  # the result must load safely
     return new

@@ -27,7 +27,8 @@ class PPOConfig:
     """The teacher's PPO + consistency update (``robodreamer.objectives.ppo``)."""
 
     epochs: int = 2
-    """passes over each iteration's batch (the paper: 5; 2 gave 27.5 against 38.1 mm for 3 at 650 iterations, at 0.72x the update time)"""
+    """passes over each iteration's batch (the paper: 5; 2 gave 27.5 against 38.1 mm for 3 at 650 iterations, at 0.72x
+    the update time)"""
     minibatches: int = 4
     """minibatches per epoch"""
     lr: float = 3e-4
@@ -49,9 +50,11 @@ class PPOConfig:
     lambda_cons: float = 1.0
     """weight of the next-observation consistency loss"""
     kl_adapt: str = "iteration"
-    """when the rate adapts: "iteration": once per iteration on the exact KL over the whole batch after the update; "minibatch": rsl_rl's rule, before every optimiser step on that minibatch's KL"""
+    """when the rate adapts: "iteration": once per iteration on the exact KL over the whole batch after the update;
+    "minibatch": rsl_rl's rule, before every optimiser step on that minibatch's KL"""
     critic_lr: float | None = 1e-3
-    """a fixed learning rate for the critic in its own Adam group (None: it shares the actor's adapted rate; the KL rule throttled the critic with the actor)"""
+    """a fixed learning rate for the critic in its own Adam group (None: it shares the actor's adapted rate; the KL rule
+    throttled the critic with the actor)"""
     normalizer_warmup: bool = True
     """the first batch only fills the observation normalisers (no update on raw inputs)"""
 
@@ -98,7 +101,8 @@ class StageConfig:
     end_effector_termination: bool = True
     """end an episode when a hand / foot height is off by > 0.25 m"""
     anchor_xy_termination: float | None = None
-    """m; training only: end an episode when the torso drifts this far from the clip horizontally (None: the task's height-only check)"""
+    """m; training only: end an episode when the torso drifts this far from the clip horizontally (None: the task's
+    height-only check)"""
     start_sampling: str = "adaptive"
     """reset phase: "adaptive" (failure-weighted bins) | "uniform" | "start" (frame 0)"""
     first_frame_prob: float = 0.0
@@ -110,21 +114,25 @@ class StageConfig:
     num_threads: int | None = None
     """physics threads of the env (None: all cores)"""
     collect_threads: int | None = 1
-    """torch intra-op threads while collecting (None: the process's count); 1 ran 1.10x / 0.95x as fast as 2 alone and 2.6-6.2x beside another process (docs/experiment_log.md, "2026-12-21, commit b857e99")"""
+    """torch intra-op threads while collecting (None: the process's count); 1 ran 1.10x / 0.95x as fast as 2 alone and
+    2.6-6.2x beside another process (docs/experiment_log.md, "2026-12-21, commit b857e99")"""
     physics_backend: str = "mujoco"
     """the physics: "mujoco" (C, CPU) | "warp" (MuJoCo Warp; docs/scale_out.md)"""
     warp_device: str = "cpu"
     """the Warp device of physics_backend="warp" ("cuda", "cuda:1", "cpu")"""
     collector: str = "single"
-    """collection: "single" (one process) | "multisync" / "multiasync" (TorchRL collectors, num_workers processes) | "ray" (docs/scale_out.md)"""
+    """collection: "single" (one process) | "multisync" / "multiasync" (TorchRL collectors, num_workers processes) |
+    "ray" (docs/scale_out.md)"""
     num_workers: int = 1
     """collector processes; num_envs is split evenly between them"""
     ray_address: str | None = None
     """the Ray cluster of collector="ray" (None: $RAY_ADDRESS, else a local one)"""
     max_env_steps: int | None = None
-    """env steps; the budget (None: iterations and max_minutes). When set, the curricula advance with env steps and max_minutes is only a guard"""
+    """env steps; the budget (None: iterations and max_minutes). When set, the curricula advance with env steps and
+    max_minutes is only a guard"""
     policy_average: float = 0.0
-    """the deployed policy: 0 the last iterate; d in (0, 1) an exponential moving average of the parameters (time constant 1 / (1 - d) iterations)"""
+    """the deployed policy: 0 the last iterate; d in (0, 1) an exponential moving average of the parameters (time
+    constant 1 / (1 - d) iterations)"""
 
 
 @dataclass
@@ -132,11 +140,13 @@ class TeacherConfig(StageConfig):
     """Stage I: the teacher sees clean policy + privileged tokens over ``history`` steps."""
 
     history: int = 4
-    """window length h, in 20-ms policy steps (the paper: 35; the update of a 35-token d256 window costs ~20x that of 4 tokens at d128 here)"""
+    """window length h, in 20-ms policy steps (the paper: 35; the update of a 35-token d256 window costs ~20x that of 4
+    tokens at d128 here)"""
     d_model: int | None = 128
     """token width of the backbone (the paper: 256)"""
     policy_average: float = 0.95
-    """the deployed teacher: an average of the last ~20 iterates (0.62 mean evaluation success against 0.53 for the last iterate; docs/experiment_log.md, "2026-12-15, commit 47655a3")"""
+    """the deployed teacher: an average of the last ~20 iterates (0.62 mean evaluation success against 0.53 for the last
+    iterate; docs/experiment_log.md, "2026-12-15, commit 47655a3")"""
     iterations: int = 1500
     """iteration cap"""
     max_minutes: float | None = 23.0
@@ -146,19 +156,24 @@ class TeacherConfig(StageConfig):
     init_action: str = "zero"
     """initial action mean: "zero" (PPO practice) or "gravity" (the static action that holds the default pose)"""
     reference_action: bool = False
-    """the action mean as a residual on the reference's own action (a zero head output replays the clip through the PD controllers)"""
+    """the action mean as a residual on the reference's own action (a zero head output replays the clip through the PD
+    controllers)"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """the PPO update (PPOConfig)"""
     easy_fraction: float = 0.75
     """curriculum: the first share of the budget trains with easy starts (no reset noise, no end-effector termination)"""
     dr_start: float = 0.7
-    """curriculum: the first share of the budget trains in the nominal model, the rest with start-up randomisation (a nominal teacher learns 2x faster per env step)"""
+    """curriculum: the first share of the budget trains in the nominal model, the rest with start-up randomisation (a
+    nominal teacher learns 2x faster per env step)"""
     final_std: float | None = 0.3
-    """curriculum: once final_std_start of the budget is spent the action std is set to this and learned on (None: the learned std throughout)"""
+    """curriculum: once final_std_start of the budget is spent the action std is set to this and learned on (None: the
+    learned std throughout)"""
     final_std_start: float = 0.85
-    """share of the budget at which final_std applies (std 0.3 read 0.94-1.00 success against 0.19-0.72 with the learned ~0.47)"""
+    """share of the budget at which final_std applies (std 0.3 read 0.94-1.00 success against 0.19-0.72 with the learned
+    ~0.47)"""
     final_anchor_xy_termination: float | None = None
-    """m; curriculum: once final_anchor_xy_start of the budget is spent the training drift termination tightens to this (None: anchor_xy_termination throughout)"""
+    """m; curriculum: once final_anchor_xy_start of the budget is spent the training drift termination tightens to this
+    (None: anchor_xy_termination throughout)"""
     final_anchor_xy_start: float = 0.85
     """share of the budget at which final_anchor_xy_termination applies"""
     eval_every: int = 100
@@ -172,23 +187,37 @@ class TeacherConfig(StageConfig):
         if self.init_action not in ("zero", "gravity"):
             raise ValueError(f"TeacherConfig.init_action must be 'zero' or 'gravity', got {self.init_action!r}")
         _check_switch_fraction(self, "easy_fraction", "the easy-start curriculum", "easy_fraction 0 or 1: no switch")
-        _check_switch_fraction(self, "dr_start", "the randomisation curriculum",
-                               "dr_start=0: randomised from the start, 1: the nominal model throughout")
+        _check_switch_fraction(
+            self,
+            "dr_start",
+            "the randomisation curriculum",
+            "dr_start=0: randomised from the start, 1: the nominal model throughout",
+        )
         _check_minibatches(self, self.ppo.minibatches, "ppo.minibatches")
         if self.final_std is not None and not 0.0 < self.final_std < 10.0:
-            raise ValueError(f"TeacherConfig.final_std must be in (0, 10) (or None: the learned std), got {self.final_std}")
+            raise ValueError(
+                f"TeacherConfig.final_std must be in (0, 10) (or None: the learned std), got {self.final_std}"
+            )
         if not 0.0 <= self.final_std_start <= 1.0:
             raise ValueError(f"TeacherConfig.final_std_start must be in [0, 1], got {self.final_std_start}")
         if self.final_anchor_xy_termination is not None:
             if not self.final_anchor_xy_termination > 0:
-                raise ValueError("TeacherConfig.final_anchor_xy_termination must be > 0 m (or None: off), "
-                                 f"got {self.final_anchor_xy_termination}")
-            _check_switch_fraction(self, "final_anchor_xy_start", "the drift-termination curriculum",
-                                   "final_anchor_xy_termination=None: anchor_xy_termination throughout")
+                raise ValueError(
+                    "TeacherConfig.final_anchor_xy_termination must be > 0 m (or None: off), "
+                    f"got {self.final_anchor_xy_termination}"
+                )
+            _check_switch_fraction(
+                self,
+                "final_anchor_xy_start",
+                "the drift-termination curriculum",
+                "final_anchor_xy_termination=None: anchor_xy_termination throughout",
+            )
         elif not 0.0 <= self.final_anchor_xy_start <= 1.0:
             raise ValueError(f"TeacherConfig.final_anchor_xy_start must be in [0, 1], got {self.final_anchor_xy_start}")
         if self.eval_every < 0 or self.eval_episodes < 1:
-            raise ValueError(f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}")
+            raise ValueError(
+                f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}"
+            )
 
 
 @dataclass
@@ -196,7 +225,8 @@ class StudentConfig(StageConfig):
     """Stage II: the student sees noisy, masked 154-d policy tokens; the frozen teacher labels."""
 
     history: int = 16
-    """window length h, in 20-ms policy steps (the paper: 35; at 44 DAgger iterations 16 tracked 136 against 210 mm, at 1.7x less update time)"""
+    """window length h, in 20-ms policy steps (the paper: 35; at 44 DAgger iterations 16 tracked 136 against 210 mm, at
+    1.7x less update time)"""
     end_effector_termination: bool = False
     """end an episode when a hand / foot height is off by > 0.25 m (off: the CPU teacher never met those ends)"""
     policy_average: float = 0.9
@@ -226,7 +256,8 @@ class StudentConfig(StageConfig):
     lr: float = 1e-3
     """initial learning rate"""
     lr_final: float | None = 1e-4
-    """the rate falls linearly from lr to this over the budget (None: lr throughout; at a constant rate the last iterate wanders)"""
+    """the rate falls linearly from lr to this over the budget (None: lr throughout; at a constant rate the last iterate
+    wanders)"""
     max_grad_norm: float = 1.0
     """gradient-norm clip"""
     lambda_cons: float = 1.0
@@ -237,11 +268,17 @@ class StudentConfig(StageConfig):
     def __post_init__(self) -> None:
         _check_common(self)
         if self.replay_batches < 1:
-            raise ValueError(f"StudentConfig.replay_batches must be >= 1 (1: the newest batch only), got {self.replay_batches}")
+            raise ValueError(
+                f"StudentConfig.replay_batches must be >= 1 (1: the newest batch only), got {self.replay_batches}"
+            )
         if not self.lr > 0 or (self.lr_final is not None and not 0 <= self.lr_final <= self.lr):
-            raise ValueError(f"StudentConfig needs lr > 0 and 0 <= lr_final <= lr (or lr_final None), got {self.lr}, {self.lr_final}")
+            raise ValueError(
+                f"StudentConfig needs lr > 0 and 0 <= lr_final <= lr (or lr_final None), got {self.lr}, {self.lr_final}"
+            )
         if self.epochs < 1 or self.minibatches < 1:
-            raise ValueError(f"StudentConfig.epochs and minibatches must be >= 1, got {self.epochs}, {self.minibatches}")
+            raise ValueError(
+                f"StudentConfig.epochs and minibatches must be >= 1, got {self.epochs}, {self.minibatches}"
+            )
         _check_minibatches(self, self.minibatches, "minibatches")
         if not 0.0 <= self.mask_prob <= 1.0:
             raise ValueError(f"mask_prob (c) must be in [0, 1], got {self.mask_prob}")
@@ -264,16 +301,20 @@ def _check_switch_fraction(cfg, name: str, what: str, static_hint: str) -> None:
     if not 0.0 <= value <= 1.0:
         raise ValueError(f"{type(cfg).__name__}.{name} must be in [0, 1], got {value}")
     if 0 < value < 1 and cfg.collector != "single":
-        raise ValueError(f"{type(cfg).__name__}.{name} ({what}) switches the env in this process; "
-                         f"it needs collector='single', got {cfg.collector!r} (or {static_hint})")
+        raise ValueError(
+            f"{type(cfg).__name__}.{name} ({what}) switches the env in this process; "
+            f"it needs collector='single', got {cfg.collector!r} (or {static_hint})"
+        )
 
 
 def _check_minibatches(cfg, minibatches: int, name: str) -> None:
     """Each iteration's batch (num_envs x steps_per_env samples) must split into ``minibatches``."""
     samples = cfg.num_envs * cfg.steps_per_env
     if minibatches > samples:
-        raise ValueError(f"{type(cfg).__name__}.{name}={minibatches} is more than the {samples} samples of an iteration "
-                         f"(num_envs={cfg.num_envs} x steps_per_env={cfg.steps_per_env})")
+        raise ValueError(
+            f"{type(cfg).__name__}.{name}={minibatches} is more than the {samples} samples of an iteration "
+            f"(num_envs={cfg.num_envs} x steps_per_env={cfg.steps_per_env})"
+        )
 
 
 def envs_per_worker(cfg) -> int:
@@ -284,12 +325,16 @@ def envs_per_worker(cfg) -> int:
         raise ValueError(f"{type(cfg).__name__}.num_workers must be >= 1, got {cfg.num_workers}")
     if cfg.collector == "single":
         if cfg.num_workers != 1:
-            raise ValueError(f"collector='single' runs one process; num_workers must be 1, got {cfg.num_workers} "
-                             "(use collector='multisync', 'multiasync' or 'ray')")
+            raise ValueError(
+                f"collector='single' runs one process; num_workers must be 1, got {cfg.num_workers} "
+                "(use collector='multisync', 'multiasync' or 'ray')"
+            )
         return cfg.num_envs
     if cfg.num_envs % cfg.num_workers:
-        raise ValueError(f"num_envs={cfg.num_envs} is not divisible by num_workers={cfg.num_workers}: "
-                         "every collector worker simulates num_envs / num_workers envs")
+        raise ValueError(
+            f"num_envs={cfg.num_envs} is not divisible by num_workers={cfg.num_workers}: "
+            "every collector worker simulates num_envs / num_workers envs"
+        )
     return cfg.num_envs // cfg.num_workers
 
 
@@ -299,26 +344,40 @@ def _check_common(cfg) -> None:
             raise ValueError(f"{type(cfg).__name__}.{name} must be >= 1, got {getattr(cfg, name)}")
     envs_per_worker(cfg)
     if cfg.max_env_steps is not None and cfg.max_env_steps < cfg.num_envs * cfg.steps_per_env:
-        raise ValueError(f"{type(cfg).__name__}.max_env_steps={cfg.max_env_steps} is less than one iteration's "
-                         f"{cfg.num_envs * cfg.steps_per_env} env steps (num_envs x steps_per_env), or None: no env-step budget")
+        raise ValueError(
+            f"{type(cfg).__name__}.max_env_steps={cfg.max_env_steps} is less than one iteration's "
+            f"{cfg.num_envs * cfg.steps_per_env} env steps (num_envs x steps_per_env), or None: no env-step budget"
+        )
     if not 0.0 <= cfg.policy_average < 1.0:
-        raise ValueError(f"{type(cfg).__name__}.policy_average must be in [0, 1) (0: the last iterate), got {cfg.policy_average}")
+        raise ValueError(
+            f"{type(cfg).__name__}.policy_average must be in [0, 1) (0: the last iterate), got {cfg.policy_average}"
+        )
     if not 0.0 <= cfg.first_frame_prob <= 1.0:
         raise ValueError(f"{type(cfg).__name__}.first_frame_prob must be in [0, 1], got {cfg.first_frame_prob}")
     if cfg.start_sampling not in ("adaptive", "uniform", "start"):
-        raise ValueError(f"{type(cfg).__name__}.start_sampling must be 'adaptive', 'uniform' or 'start', got {cfg.start_sampling!r}")
+        raise ValueError(
+            f"{type(cfg).__name__}.start_sampling must be 'adaptive', 'uniform' or 'start', got {cfg.start_sampling!r}"
+        )
     if cfg.anchor_xy_termination is not None and not cfg.anchor_xy_termination > 0:
-        raise ValueError(f"{type(cfg).__name__}.anchor_xy_termination must be > 0 m (or None: off), got {cfg.anchor_xy_termination}")
+        raise ValueError(
+            f"{type(cfg).__name__}.anchor_xy_termination must be > 0 m (or None: off), got {cfg.anchor_xy_termination}"
+        )
     if cfg.collect_threads is not None and cfg.collect_threads < 1:
-        raise ValueError(f"{type(cfg).__name__}.collect_threads must be >= 1 (or None: the process's count), got {cfg.collect_threads}")
+        raise ValueError(
+            f"{type(cfg).__name__}.collect_threads must be >= 1 (or None: the process's count), got {cfg.collect_threads}"
+        )
     if cfg.physics_backend not in ("mujoco", "warp"):
-        raise ValueError(f"{type(cfg).__name__}.physics_backend must be 'mujoco' or 'warp', got {cfg.physics_backend!r}")
+        raise ValueError(
+            f"{type(cfg).__name__}.physics_backend must be 'mujoco' or 'warp', got {cfg.physics_backend!r}"
+        )
     from robodreamer.modules.backbones import BACKBONES
 
     if cfg.backbone not in BACKBONES:
         raise ValueError(f"unknown backbone {cfg.backbone!r}; choose one of {sorted(BACKBONES)}")
     if cfg.d_model is not None and not 4 <= cfg.d_model <= 4096:
-        raise ValueError(f"{type(cfg).__name__}.d_model must be in [4, 4096] (or None for the default), got {cfg.d_model}")
+        raise ValueError(
+            f"{type(cfg).__name__}.d_model must be in [4, 4096] (or None for the default), got {cfg.d_model}"
+        )
     if cfg.layers is not None and not 1 <= cfg.layers <= 16:
         raise ValueError(f"{type(cfg).__name__}.layers must be in [1, 16] (or None for the default), got {cfg.layers}")
     if cfg.wandb not in ("auto", "disabled", "offline", "online"):
@@ -329,12 +388,36 @@ def _check_common(cfg) -> None:
 MULTI_CLIP_SPEC = "stand,squat,arm_wave,step_in_place,walk,crouch,single_leg,turn_in_place"
 
 #: the paper's hyper-parameters where the CPU defaults depart from them (``paper`` and ``smoke``)
-PAPER_TEACHER = {"history": 35, "d_model": None, "pushes": True, "reset_noise": True, "max_minutes": None,
-                 "easy_fraction": 0.0, "dr_start": 0.0, "eval_every": 0, "policy_average": 0.0, "final_std": None,
-                 "ppo": {"epochs": 5, "lr": 1e-3, "desired_kl": 0.01, "entropy_coeff": 0.01, "critic_lr": None,
-                         "normalizer_warmup": False}}
-PAPER_STUDENT = {"history": 35, "pushes": True, "reset_noise": True, "end_effector_termination": True, "max_minutes": None,
-                 "minibatches": 4, "lr_final": None, "policy_average": 0.0}
+PAPER_TEACHER = {
+    "history": 35,
+    "d_model": None,
+    "pushes": True,
+    "reset_noise": True,
+    "max_minutes": None,
+    "easy_fraction": 0.0,
+    "dr_start": 0.0,
+    "eval_every": 0,
+    "policy_average": 0.0,
+    "final_std": None,
+    "ppo": {
+        "epochs": 5,
+        "lr": 1e-3,
+        "desired_kl": 0.01,
+        "entropy_coeff": 0.01,
+        "critic_lr": None,
+        "normalizer_warmup": False,
+    },
+}
+PAPER_STUDENT = {
+    "history": 35,
+    "pushes": True,
+    "reset_noise": True,
+    "end_effector_termination": True,
+    "max_minutes": None,
+    "minibatches": 4,
+    "lr_final": None,
+    "policy_average": 0.0,
+}
 
 #: preset name -> the fields it changes from the class defaults (the ``cpu`` preset), per stage.
 #: Why each value: the field's documentation; the measurements: docs/training.md and docs/experiment_log.md.
@@ -345,24 +428,51 @@ PRESETS = {
         "smoke": {**PAPER_TEACHER, "num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 8},
         # one teacher for all eight built-in clips: 96 of the 2-hour main job's minutes, the wall clock alone
         # (1500 iterations would end it after ~25 min), the 0.5-m drift end (docs/motion.md, "One policy for many clips")
-        "cpu-multi": {"max_minutes": 96.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000,
-                      "eval_every": 300},
+        "cpu-multi": {
+            "max_minutes": 96.0,
+            "clip": MULTI_CLIP_SPEC,
+            "anchor_xy_termination": 0.5,
+            "iterations": 100_000,
+            "eval_every": 300,
+        },
         # real retargeted human motion (docs/training.md, "Real motion"): the residual action, the 0.5-m drift end,
         # a fifth of the starts on the first frame (real clips open with a gait initiation), an env-step budget
-        "cpu-real": {"reference_action": True, "anchor_xy_termination": 0.5, "first_frame_prob": 0.2,
-                     "max_env_steps": 6_500_000, "iterations": 100_000, "max_minutes": 70.0},
+        "cpu-real": {
+            "reference_action": True,
+            "anchor_xy_termination": 0.5,
+            "first_frame_prob": 0.2,
+            "max_env_steps": 6_500_000,
+            "iterations": 100_000,
+            "max_minutes": 70.0,
+        },
     },
     "student": {
         "cpu": {},
-        "paper": {**PAPER_STUDENT, "num_envs": 4096, "steps_per_env": 24, "iterations": 10000, "save_every": 500,
-                  "epochs": 5},
+        "paper": {
+            **PAPER_STUDENT,
+            "num_envs": 4096,
+            "steps_per_env": 24,
+            "iterations": 10000,
+            "save_every": 500,
+            "epochs": 5,
+        },
         "smoke": {**PAPER_STUDENT, "num_envs": 4, "steps_per_env": 8, "iterations": 2, "history": 10, "mask_len": 3},
         # the two students of the 2-hour main job, side by side: 16 min each
-        "cpu-multi": {"max_minutes": 16.0, "clip": MULTI_CLIP_SPEC, "anchor_xy_termination": 0.5, "iterations": 100_000},
+        "cpu-multi": {
+            "max_minutes": 16.0,
+            "clip": MULTI_CLIP_SPEC,
+            "anchor_xy_termination": 0.5,
+            "iterations": 100_000,
+        },
         # the students of a real-motion teacher, side by side: ~270 DAgger iterations each, the teacher's drift end
         # and first-frame starts
-        "cpu-real": {"anchor_xy_termination": 0.5, "first_frame_prob": 0.2, "max_env_steps": 410_000, "iterations": 100_000,
-                     "max_minutes": 15.0},
+        "cpu-real": {
+            "anchor_xy_termination": 0.5,
+            "first_frame_prob": 0.2,
+            "max_env_steps": 410_000,
+            "iterations": 100_000,
+            "max_minutes": 15.0,
+        },
     },
 }
 

@@ -26,7 +26,11 @@ def field_docs(cls) -> dict[str, str]:
     docs = {}
     for node, after in zip(body, body[1:] + [None]):
         if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
-            if isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
+            if (
+                isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
                 docs[node.target.id] = " ".join(after.value.value.split())
     return docs
 
@@ -72,8 +76,13 @@ def render() -> str:
         for f in fields:
             lines.append(f"| `{f.name}` | `{_cell(str(f.type))}` | `{_cell(_default(f))}` | {_cell(own[f.name])} |")
         lines.append("")
-    lines += ["## Presets", "", "What each preset changes from the class defaults (`preset(kind, name)`,",
-              "`--preset NAME`).", ""]
+    lines += [
+        "## Presets",
+        "",
+        "What each preset changes from the class defaults (`preset(kind, name)`,",
+        "`--preset NAME`).",
+        "",
+    ]
     for kind in config.PRESETS:
         lines += [f"### {kind}", "", "| preset | changes |", "|---|---|"]
         for name, values in config.PRESETS[kind].items():

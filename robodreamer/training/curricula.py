@@ -62,7 +62,9 @@ class EasyStartCurriculum:
             env_cfg.events.reset_noise.enabled = False if easy else self.cfg.reset_noise
             env_cfg.terminations.end_effector = False if easy else self.cfg.end_effector_termination
             if self.easy is not None:
-                print(f"[teacher] curriculum: easy starts end at iteration {it}; training on the configured task from now on")
+                print(
+                    f"[teacher] curriculum: easy starts end at iteration {it}; training on the configured task from now on"
+                )
             self.easy = easy
         return {"curriculum/easy": float(easy)}
 

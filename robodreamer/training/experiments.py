@@ -64,51 +64,95 @@ def _backbones() -> list[Variant]:
 
 EXPERIMENTS: dict[str, Experiment] = {
     "backbones": Experiment(
-        "backbones", "Tables 'MLP/Transformer/Mamba' and 'O(1) backbones' (GRU, LSTM); chunking on MLP/Transformer",
-        _backbones(), ("clean", "mask", "blackout", "chunk:2", "chunk:3"), teacher_per_variant=True,
+        "backbones",
+        "Tables 'MLP/Transformer/Mamba' and 'O(1) backbones' (GRU, LSTM); chunking on MLP/Transformer",
+        _backbones(),
+        ("clean", "mask", "blackout", "chunk:2", "chunk:3"),
+        teacher_per_variant=True,
         description="Identical two-stage training (masked DAgger + consistency) with each backbone at about equal "
-                    "parameter count; latency and FLOPs per forward."),
+        "parameter count; latency and FLOPs per forward.",
+    ),
     "masking": Experiment(
-        "masking", "Ablation 'masking / consistency' (masked predictive distillation drives the gain)",
-        [Variant("masked", {}), Variant("unmasked", {"masking": False}),
-         Variant("masked_no_consistency", {"lambda_cons": 0.0}),
-         Variant("masked_proprio_scope", {"mask_scope": "proprio"})],
+        "masking",
+        "Ablation 'masking / consistency' (masked predictive distillation drives the gain)",
+        [
+            Variant("masked", {}),
+            Variant("unmasked", {"masking": False}),
+            Variant("masked_no_consistency", {"lambda_cons": 0.0}),
+            Variant("masked_proprio_scope", {"mask_scope": "proprio"}),
+        ],
         ("clean", "mask", "blackout", "refine"),
         description="Student trained with / without masking, without the consistency loss, and hiding only the "
-                    "sensed terms (the reference command stays visible)."),
+        "sensed terms (the reference command stays visible).",
+    ),
     "chunking": Experiment(
-        "chunking", "Table 'chunk size' (K = 1..5, with/without consistency, k sampled in [1,3], [1,4], [1,5])",
+        "chunking",
+        "Table 'chunk size' (K = 1..5, with/without consistency, k sampled in [1,3], [1,4], [1,5])",
         [Variant(f"k1-{m}", {"mask_len": m}) for m in (3, 4, 5)]
         + [Variant(f"k1-{m}_no_consistency", {"mask_len": m, "lambda_cons": 0.0}) for m in (3, 5)],
         ("chunk:1", "chunk:2", "chunk:3", "chunk:4", "chunk:5"),
-        description="Explicit action chunking of students trained with trailing masks m ~ U{1..m_max}."),
+        description="Explicit action chunking of students trained with trailing masks m ~ U{1..m_max}.",
+    ),
     "history": Experiment(
-        "history", "Figure 'history length h'",
-        [Variant(f"h{h}", {"history": h}) for h in (20, 25, 30, 35, 40, 45)], ("clean", "mask"),
-        description="Student history length h (the teacher keeps its own)."),
+        "history",
+        "Figure 'history length h'",
+        [Variant(f"h{h}", {"history": h}) for h in (20, 25, 30, 35, 40, 45)],
+        ("clean", "mask"),
+        description="Student history length h (the teacher keeps its own).",
+    ),
     "mask_prob": Experiment(
-        "mask_prob", "Figure 'max mask probability c'",
-        [Variant(f"c{c}", {"mask_prob": c}) for c in (0.3, 0.4, 0.5, 0.6)], ("clean", "mask"),
-        description="Maximum per-batch masking probability c of the student's training."),
+        "mask_prob",
+        "Figure 'max mask probability c'",
+        [Variant(f"c{c}", {"mask_prob": c}) for c in (0.3, 0.4, 0.5, 0.6)],
+        ("clean", "mask"),
+        description="Maximum per-batch masking probability c of the student's training.",
+    ),
     "layers": Experiment(
-        "layers", "Figure 'Mamba layers'",
-        [Variant(f"layers{n}", {"layers": n}, {"layers": n}) for n in (1, 2, 3, 4)], ("clean", "mask"),
-        teacher_per_variant=True, description="Number of Mamba layers."),
+        "layers",
+        "Figure 'Mamba layers'",
+        [Variant(f"layers{n}", {"layers": n}, {"layers": n}) for n in (1, 2, 3, 4)],
+        ("clean", "mask"),
+        teacher_per_variant=True,
+        description="Number of Mamba layers.",
+    ),
     "chunking_baselines": Experiment(
-        "chunking_baselines", "Action chunking on the MLP and Transformer baselines",
+        "chunking_baselines",
+        "Action chunking on the MLP and Transformer baselines",
         [Variant(b, {"backbone": b, "mask_len": 3}, {"backbone": b}) for b in ("mlp", "transformer", "mamba")],
-        ("chunk:1", "chunk:2", "chunk:3"), teacher_per_variant=True,
-        description="Students trained with k in [1,3], evaluated with chunk sizes 1-3."),
+        ("chunk:1", "chunk:2", "chunk:3"),
+        teacher_per_variant=True,
+        description="Students trained with k in [1,3], evaluated with chunk sizes 1-3.",
+    ),
 }
 
 SCALES = {
-    "cpu": {"teacher_preset": "cpu", "student_preset": "cpu",
-            "student": {"iterations": 40, "max_minutes": None, "beta_iterations": 20, "save_every": 20},
-            "teacher": {}, "episodes": 24, "episode_s": 10.0, "teacher_per_variant": False},
-    "paper": {"teacher_preset": "paper", "student_preset": "paper", "student": {}, "teacher": {},
-              "episodes": 4096, "episode_s": 10.0, "teacher_per_variant": True},
-    "smoke": {"teacher_preset": "smoke", "student_preset": "smoke", "student": {"iterations": 1},
-              "teacher": {"iterations": 1}, "episodes": 2, "episode_s": 0.3, "teacher_per_variant": False},
+    "cpu": {
+        "teacher_preset": "cpu",
+        "student_preset": "cpu",
+        "student": {"iterations": 40, "max_minutes": None, "beta_iterations": 20, "save_every": 20},
+        "teacher": {},
+        "episodes": 24,
+        "episode_s": 10.0,
+        "teacher_per_variant": False,
+    },
+    "paper": {
+        "teacher_preset": "paper",
+        "student_preset": "paper",
+        "student": {},
+        "teacher": {},
+        "episodes": 4096,
+        "episode_s": 10.0,
+        "teacher_per_variant": True,
+    },
+    "smoke": {
+        "teacher_preset": "smoke",
+        "student_preset": "smoke",
+        "student": {"iterations": 1},
+        "teacher": {"iterations": 1},
+        "episodes": 2,
+        "episode_s": 0.3,
+        "teacher_per_variant": False,
+    },
 }
 
 
@@ -146,10 +190,18 @@ def latency_ms(policy: torch.nn.Module, obs_dim: int, window: int, repeats: int 
     return 1000.0 * sorted(times)[len(times) // 2]
 
 
-def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str = "cpu",
-                   teachers: dict[str, str] | None = None, variants: list[str] | None = None,
-                   set_student: list[str] = (), set_teacher: list[str] = (), episodes: int | None = None,
-                   train_only: bool = False) -> dict:
+def run_experiment(
+    name: str,
+    out_dir: str | Path,
+    clips: list[str],
+    scale: str = "cpu",
+    teachers: dict[str, str] | None = None,
+    variants: list[str] | None = None,
+    set_student: list[str] = (),
+    set_teacher: list[str] = (),
+    episodes: int | None = None,
+    train_only: bool = False,
+) -> dict:
     """Train and evaluate experiment ``name`` (see EXPERIMENTS) on ``clips``; write its table."""
     from robodreamer.benchmarks.policy_bench import policy_macs
     from robodreamer.training.policies import load_student, load_teacher
@@ -193,8 +245,11 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
             path = out / clip_spec_label(clip) / v.name / "student.pt"
             if not path.is_file():
                 scfg = student_config(v, scale, clip, set_student)
-                print(f"== [{name}] student '{v.name}' on '{clip}' ({scfg.backbone}, h={scfg.history}, "
-                      f"masking={scfg.masking}, m<={scfg.mask_len}, λ_cons={scfg.lambda_cons}) ==", flush=True)
+                print(
+                    f"== [{name}] student '{v.name}' on '{clip}' ({scfg.backbone}, h={scfg.history}, "
+                    f"masking={scfg.masking}, m<={scfg.mask_len}, λ_cons={scfg.lambda_cons}) ==",
+                    flush=True,
+                )
                 t0 = time.perf_counter()
                 distill_student(scfg, tpath, path.parent, resume=(path.parent / "latest.pt").is_file())
                 timing[f"{clip}/{v.name}"] = time.perf_counter() - t0
@@ -206,6 +261,7 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
     results: dict = {}
     info: dict = {}
     t_eval = time.perf_counter()
+
     def load(clip: str, v: Variant):
         if v.name == "teacher":
             return ("teacher", *load_teacher(teacher_for(clip, chosen[-1])))
@@ -214,10 +270,14 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
     for v in chosen + [Variant("teacher")]:
         loaded = {clip: load(clip, v) for clip in clips}  # (kind, policy, cfg), once per clip
         kind, pol, cfg = loaded[clips[0]]
-        info[v.name] = {"kind": kind, "backbone": cfg.backbone, "history": cfg.history,
-                        "params": sum(p.numel() for p in pol.parameters()),
-                        "mflops_per_forward": 2 * policy_macs(pol, cfg.history) / 1e6,
-                        "latency_ms_b1": latency_ms(pol, pol.obs_dim, cfg.history)}
+        info[v.name] = {
+            "kind": kind,
+            "backbone": cfg.backbone,
+            "history": cfg.history,
+            "params": sum(p.numel() for p in pol.parameters()),
+            "mflops_per_forward": 2 * policy_macs(pol, cfg.history) / 1e6,
+            "latency_ms_b1": latency_ms(pol, pol.obs_dim, cfg.history),
+        }
         results[v.name] = {}
         for proto in exp.protocols:
             label = parse_protocol(proto).label
@@ -231,17 +291,27 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
                 stats.append(s)
                 per_clip[clip] = s.to_report()
                 r = per_clip[clip]
-                print(f"[{name} eval {time.perf_counter() - t_eval:5.0f}s] {v.name:>24s} {label:>9s} {clip:>10s}: "
-                      f"E_mpkpe {r['mpkpe_mm']:6.1f} ± {r['mpkpe_mm_ci']:4.1f} mm  length {r['episode_length']:5.1f}",
-                      flush=True)
+                print(
+                    f"[{name} eval {time.perf_counter() - t_eval:5.0f}s] {v.name:>24s} {label:>9s} {clip:>10s}: "
+                    f"E_mpkpe {r['mpkpe_mm']:6.1f} ± {r['mpkpe_mm_ci']:4.1f} mm  length {r['episode_length']:5.1f}",
+                    flush=True,
+                )
             if stats:
                 results[v.name][label] = {"overall": EpisodeStats.pool(stats).to_report(), "per_clip": per_clip}
     summary = {
-        "experiment": name, "paper_ref": exp.paper_ref, "description": exp.description, "scale": scale,
-        "clips": clips, "protocols": [parse_protocol(p).label for p in exp.protocols],
-        "shared_teacher": not per_variant_teacher, "teachers": {c: str(teacher_for(c, chosen[-1])) for c in clips},
-        "eval": dataclasses.asdict(ecfg), "policies": info, "results": results,
-        "training_s": timing, "evaluation_s": time.perf_counter() - t_eval,
+        "experiment": name,
+        "paper_ref": exp.paper_ref,
+        "description": exp.description,
+        "scale": scale,
+        "clips": clips,
+        "protocols": [parse_protocol(p).label for p in exp.protocols],
+        "shared_teacher": not per_variant_teacher,
+        "teachers": {c: str(teacher_for(c, chosen[-1])) for c in clips},
+        "eval": dataclasses.asdict(ecfg),
+        "policies": info,
+        "results": results,
+        "training_s": timing,
+        "evaluation_s": time.perf_counter() - t_eval,
         "wall_clock_s": time.perf_counter() - t_start,
     }
     (out / "results.json").write_text(json.dumps(summary, indent=1))
@@ -254,15 +324,27 @@ def run_experiment(name: str, out_dir: str | Path, clips: list[str], scale: str 
 def experiment_table(summary: dict) -> str:
     """Markdown: one row per variant; E_mpkpe ± CI (mm) and episode length per protocol."""
     protos = summary["protocols"]
-    head = ["variant", "params", "latency b1 (ms)", "MFLOPs"] + [f"{p} E_mpkpe (mm)" for p in protos] + \
-           [f"{p} length" for p in protos]
-    lines = [f"### {summary['experiment']} ({summary['scale']} scale; clips {', '.join(summary['clips'])})", "",
-             summary["description"] + (" All variants share one teacher per clip." if summary["shared_teacher"] else ""),
-             "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = (
+        ["variant", "params", "latency b1 (ms)", "MFLOPs"]
+        + [f"{p} E_mpkpe (mm)" for p in protos]
+        + [f"{p} length" for p in protos]
+    )
+    lines = [
+        f"### {summary['experiment']} ({summary['scale']} scale; clips {', '.join(summary['clips'])})",
+        "",
+        summary["description"] + (" All variants share one teacher per clip." if summary["shared_teacher"] else ""),
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for name, by_proto in summary["results"].items():
         inf = summary["policies"].get(name, {})
-        row = [name, f"{inf.get('params', 0) / 1e6:.2f}M", f"{inf.get('latency_ms_b1', float('nan')):.2f}",
-               f"{inf.get('mflops_per_forward', float('nan')):.1f}"]
+        row = [
+            name,
+            f"{inf.get('params', 0) / 1e6:.2f}M",
+            f"{inf.get('latency_ms_b1', float('nan')):.2f}",
+            f"{inf.get('mflops_per_forward', float('nan')):.1f}",
+        ]
         for key in ("mpkpe_mm", "episode_length"):
             for p in protos:
                 r = by_proto.get(p, {}).get("overall")
@@ -280,7 +362,11 @@ def _plots(summary: dict, out: Path) -> None:
             P.plot_chunk_curve(res, out / "chunking_mpkpe.png")
         bars = [p for p in summary["protocols"] if not p.startswith("chunk:")]
         if bars:
-            P.plot_protocol_bars(res, out / "bars_mpkpe.png", protocols=bars,
-                                 title=f"{summary['experiment']}: E_mpkpe per variant and protocol")
+            P.plot_protocol_bars(
+                res,
+                out / "bars_mpkpe.png",
+                protocols=bars,
+                title=f"{summary['experiment']}: E_mpkpe per variant and protocol",
+            )
     except ImportError:
         pass

@@ -51,9 +51,17 @@ class RunLogger:
             is rewritten (atomically) without them, so every iteration is logged exactly once.
     """
 
-    def __init__(self, run_dir: str | Path, name: str, wandb_mode: str = "auto", config: dict | None = None,
-                 print_keys: tuple[str, ...] = (), total: int | None = None, start_step: int = 0,
-                 env_step_budget: int | None = None):
+    def __init__(
+        self,
+        run_dir: str | Path,
+        name: str,
+        wandb_mode: str = "auto",
+        config: dict | None = None,
+        print_keys: tuple[str, ...] = (),
+        total: int | None = None,
+        start_step: int = 0,
+        env_step_budget: int | None = None,
+    ):
         self.dir = Path(run_dir)
         self.env_step_budget = env_step_budget  # printed as "env steps 1.20M/3.50M" (then no iteration total)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -79,9 +87,17 @@ class RunLogger:
             try:
                 import wandb
             except ImportError as exc:  # pragma: no cover - depends on the extra
-                raise RuntimeError("wandb logging was requested but wandb is not installed: pip install 'robodreamer[wandb]'") from exc
-            self._wandb = wandb.init(project=os.environ.get("WANDB_PROJECT", "robodreamer"), name=name, mode=mode,
-                                     dir=str(self.dir), config=config or {}, resume="allow")
+                raise RuntimeError(
+                    "wandb logging was requested but wandb is not installed: pip install 'robodreamer[wandb]'"
+                ) from exc
+            self._wandb = wandb.init(
+                project=os.environ.get("WANDB_PROJECT", "robodreamer"),
+                name=name,
+                mode=mode,
+                dir=str(self.dir),
+                config=config or {},
+                resume="allow",
+            )
 
     def log(self, step: int, values: dict[str, float]) -> None:
         """Record one row (numbers only; non-finite values are kept as NaN)."""

@@ -27,12 +27,12 @@ from pathlib import Path
 import torch
 
 from robodreamer.evaluation.protocols import EvalConfig, evaluate
-
-MAIN_JOB_PROTOCOLS = ("clean", "mask")  # the full set: robodreamer evaluate (docs/evaluation.md)
 from robodreamer.training.config import StudentConfig, TeacherConfig, preset
 from robodreamer.training.policies import load_student, load_teacher, make_student_policy
 from robodreamer.training.student import distill_student
 from robodreamer.training.teacher import train_teacher
+
+MAIN_JOB_PROTOCOLS = ("clean", "mask")  # the full set: robodreamer evaluate (docs/evaluation.md)
 
 POLICIES = ("untrained", "pd_replay", "teacher", "student_masked", "student_unmasked")
 PHASES = ("teacher", "student_masked", "student_unmasked")
@@ -66,8 +66,9 @@ def threads_per_student(num_students: int) -> int:
     return max(1, (os.cpu_count() or 2) // num_students)
 
 
-def distill_in_parallel(students: dict, teacher_path: str | Path, run_dir: str | Path, resume: bool = False,
-                        threads: int | None = None) -> dict:
+def distill_in_parallel(
+    students: dict, teacher_path: str | Path, run_dir: str | Path, resume: bool = False, threads: int | None = None
+) -> dict:
     """Distil ``{name: StudentConfig}`` from ``teacher_path`` side by side, one process each
     (``robodreamer.training.student_worker``) with ``threads`` torch and physics threads
     (default: :func:`threads_per_student`), into ``run_dir/<name>``. On 2 cores two 1-thread
@@ -87,9 +88,22 @@ def distill_in_parallel(students: dict, teacher_path: str | Path, run_dir: str |
             out_dir.mkdir(parents=True, exist_ok=True)
             spec, outs[name] = out_dir / "worker_spec.json", out_dir / "worker_result.json"
             outs[name].unlink(missing_ok=True)
-            spec.write_text(json.dumps({"config": dataclasses.asdict(cfg), "teacher": str(teacher_path), "run_dir": str(out_dir),
-                                        "resume": resume, "name": name, "threads": threads}, indent=1))
-            procs[name] = subprocess.Popen([sys.executable, "-m", "robodreamer.training.student_worker", str(spec), str(outs[name])])
+            spec.write_text(
+                json.dumps(
+                    {
+                        "config": dataclasses.asdict(cfg),
+                        "teacher": str(teacher_path),
+                        "run_dir": str(out_dir),
+                        "resume": resume,
+                        "name": name,
+                        "threads": threads,
+                    },
+                    indent=1,
+                )
+            )
+            procs[name] = subprocess.Popen(
+                [sys.executable, "-m", "robodreamer.training.student_worker", str(spec), str(outs[name])]
+            )
         codes, walls = {}, {}
         while len(codes) < len(procs):  # each student's wall clock, start-up included
             for name, proc in procs.items():
@@ -104,8 +118,10 @@ def distill_in_parallel(students: dict, teacher_path: str | Path, run_dir: str |
         raise
     failed = [f"{name} (exit code {code})" for name, code in codes.items() if code != 0 or not outs[name].is_file()]
     if failed:
-        raise RuntimeError(f"student training failed in its worker process: {', '.join(failed)}; its traceback is printed "
-                           "above (resume continues a student from its latest.pt)")
+        raise RuntimeError(
+            f"student training failed in its worker process: {', '.join(failed)}; its traceback is printed "
+            "above (resume continues a student from its latest.pt)"
+        )
     results = {}
     for name, path in outs.items():
         results[name] = (json.loads(path.read_text())["summary"], walls[name])
@@ -114,8 +130,14 @@ def distill_in_parallel(students: dict, teacher_path: str | Path, run_dir: str |
     return results
 
 
-def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, student_cfg: StudentConfig | None = None,
-                 eval_cfg: EvalConfig | None = None, resume: bool = False, parallel_students: bool | None = None) -> dict:
+def run_main_job(
+    run_dir: str | Path,
+    teacher_cfg: TeacherConfig | None = None,
+    student_cfg: StudentConfig | None = None,
+    eval_cfg: EvalConfig | None = None,
+    resume: bool = False,
+    parallel_students: bool | None = None,
+) -> dict:
     """Teacher, then the masked and the unmasked student, then the evaluation (module docstring).
     ``parallel_students``: train the two students side by side in two processes (None: when
     the machine has >= 2 cores; each then gets half the cores for its ``max_minutes``)."""
@@ -127,7 +149,11 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if resume and summary_path.is_file() else {}
     summary.setdefault("wall_clock_s", {})
-    summary["config"] = {"teacher": dataclasses.asdict(tcfg), "student": dataclasses.asdict(scfg), "eval": dataclasses.asdict(ecfg)}
+    summary["config"] = {
+        "teacher": dataclasses.asdict(tcfg),
+        "student": dataclasses.asdict(scfg),
+        "eval": dataclasses.asdict(ecfg),
+    }
     t_job = time.time()
 
     def save():  # atomically: a run killed while writing keeps the previous summary
@@ -138,13 +164,20 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
     teacher_path = run_dir / "teacher" / "teacher.pt"
     if not (resume and teacher_path.is_file()):
         print(f"== phase 1/4: teacher ({tcfg.backbone}, history {tcfg.history}, {tcfg.num_envs} envs) ==")
-        summary["teacher_training"] = _phase(summary, "teacher", lambda: train_teacher(tcfg, run_dir / "teacher", resume=resume))
+        summary["teacher_training"] = _phase(
+            summary, "teacher", lambda: train_teacher(tcfg, run_dir / "teacher", resume=resume)
+        )
         save()
-    students = {name: dataclasses.replace(scfg, masking=masking) for name, masking in STUDENTS
-                if not (resume and (run_dir / name / "student.pt").is_file())}
+    students = {
+        name: dataclasses.replace(scfg, masking=masking)
+        for name, masking in STUDENTS
+        if not (resume and (run_dir / name / "student.pt").is_file())
+    }
     for name, cfg in students.items():
-        print(f"== phase {2 if cfg.masking else 3}/4: {name} ({cfg.backbone}, masking "
-              f"{'c=%.2f m<=%d' % (cfg.mask_prob, cfg.mask_len) if cfg.masking else 'off'}) ==")
+        print(
+            f"== phase {2 if cfg.masking else 3}/4: {name} ({cfg.backbone}, masking "
+            f"{f'c={cfg.mask_prob:.2f} m<={cfg.mask_len}' if cfg.masking else 'off'}) =="
+        )
     if parallel_students is None:
         parallel_students = (os.cpu_count() or 1) >= 2
     if parallel_students and len(students) > 1:  # a single student (one left after a resume) trains in this process
@@ -155,8 +188,11 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
         save()
     else:
         for name, cfg in students.items():
-            summary[f"{name}_training"] = _phase(summary, name, lambda cfg=cfg, name=name: distill_student(
-                cfg, teacher_path, run_dir / name, resume=resume, name=name))
+            summary[f"{name}_training"] = _phase(
+                summary,
+                name,
+                lambda cfg=cfg, name=name: distill_student(cfg, teacher_path, run_dir / name, resume=resume, name=name),
+            )
             save()
 
     print("== phase 4/4: evaluation ==")
@@ -193,7 +229,10 @@ def run_main_job(run_dir: str | Path, teacher_cfg: TeacherConfig | None = None, 
     rates, env, _ = measure_env(tcfg.num_envs, 100, tcfg.clip, 2)
     env.close()
     summary["env_benchmark_steps_per_s"] = float(sorted(rates)[len(rates) // 2])
-    summary["env_steps_per_s"] = {k: summary.get(f"{k}_training", {}).get("env_steps_per_s_collection") for k in ("teacher", "student_masked", "student_unmasked")}
+    summary["env_steps_per_s"] = {
+        k: summary.get(f"{k}_training", {}).get("env_steps_per_s_collection")
+        for k in ("teacher", "student_masked", "student_unmasked")
+    }
     summary["wall_clock_s"]["total_this_call"] = time.time() - t_job
     save()
     write_report(run_dir, summary)
@@ -211,8 +250,10 @@ def _evaluate_policies(policies: dict, ecfg: EvalConfig) -> dict:
         results[name] = {}
         for protocol in MAIN_JOB_PROTOCOLS:
             r = results[name][protocol] = evaluate(kind, pol, protocol, ecfg, history=hist).to_report()
-            print(f"  {name:17s} {protocol:5s} success {r['success_rate']:.2f}  length {r['episode_length']:6.1f}  "
-                  f"E_mpkpe {r['mpkpe_mm']:7.1f} mm  E_mpjpe {r['mpjpe']:6.1f}  E_vel {r['vel']:.3f}  E_yaw-vel {r['yaw_vel']:.3f}")
+            print(
+                f"  {name:17s} {protocol:5s} success {r['success_rate']:.2f}  length {r['episode_length']:6.1f}  "
+                f"E_mpkpe {r['mpkpe_mm']:7.1f} mm  E_mpjpe {r['mpjpe']:6.1f}  E_vel {r['vel']:.3f}  E_yaw-vel {r['yaw_vel']:.3f}"
+            )
     return results
 
 
@@ -225,9 +266,12 @@ def _full_episode_steps(summary: dict) -> int:
     return cfg.max_episode_steps
 
 
-def teacher_verdict(summary: dict, threshold: float = TEACHER_SUCCESS_THRESHOLD,
-                    mpkpe_threshold_mm: float = TEACHER_MPKPE_THRESHOLD_MM,
-                    drift_threshold_m: float = TEACHER_END_DRIFT_THRESHOLD_M) -> dict | None:
+def teacher_verdict(
+    summary: dict,
+    threshold: float = TEACHER_SUCCESS_THRESHOLD,
+    mpkpe_threshold_mm: float = TEACHER_MPKPE_THRESHOLD_MM,
+    drift_threshold_m: float = TEACHER_END_DRIFT_THRESHOLD_M,
+) -> dict | None:
     """``summary["verdict"]``: does the teacher track? Its ``label`` (one of ``VERDICTS``):
     "falls" below a clean success rate of ``threshold``; else "survives but drifts" when its
     clean E_mpkpe is above ``mpkpe_threshold_mm`` or its torso ends the clip more than
@@ -251,9 +295,16 @@ def teacher_verdict(summary: dict, threshold: float = TEACHER_SUCCESS_THRESHOLD,
         label = "survives but drifts"
     else:
         label = "tracks"
-    verdict = {"label": label, "teacher_tracks": label == "tracks", "teacher_clean_success": success,
-               "threshold": float(threshold), "teacher_clean_mpkpe_mm": mpkpe, "mpkpe_threshold_mm": float(mpkpe_threshold_mm),
-               "teacher_end_xy_error_m": drift, "drift_threshold_m": float(drift_threshold_m)}
+    verdict = {
+        "label": label,
+        "teacher_tracks": label == "tracks",
+        "teacher_clean_success": success,
+        "threshold": float(threshold),
+        "teacher_clean_mpkpe_mm": mpkpe,
+        "mpkpe_threshold_mm": float(mpkpe_threshold_mm),
+        "teacher_end_xy_error_m": drift,
+        "drift_threshold_m": float(drift_threshold_m),
+    }
     summary["verdict"] = verdict
     return verdict
 
@@ -270,15 +321,19 @@ def verdict_line(summary: dict) -> str:
     if verdict["label"] == "tracks":
         return f"The teacher tracks: clean success {clean['success_rate']:.2f}, E_mpkpe {clean['mpkpe_mm']:.1f} mm{at_end}."
     if verdict["label"] == "survives but drifts":
-        return (f"WARNING: the teacher survives but drifts: clean success rate {clean['success_rate']:.2f}, "
-                f"but E_mpkpe {clean['mpkpe_mm']:.1f} mm (threshold {verdict['mpkpe_threshold_mm']:.0f} mm){at_end} "
-                f"(threshold {verdict['drift_threshold_m']:.2f} m): it stays up while drifting from the reference (on "
-                "a locomotion clip, typically standing or stepping while the clip walks away). The student results "
-                "inherit a teacher that does not track and should not be read as the method's.")
-    return (f"WARNING: the teacher falls: clean success rate {clean['success_rate']:.2f} "
-            f"(threshold {verdict['threshold']:.2f}), clean episode length {clean['episode_length']:.1f} of "
-            f"{_full_episode_steps(summary)} steps. The student results inherit a falling teacher and should "
-            "not be read as the method's.")
+        return (
+            f"WARNING: the teacher survives but drifts: clean success rate {clean['success_rate']:.2f}, "
+            f"but E_mpkpe {clean['mpkpe_mm']:.1f} mm (threshold {verdict['mpkpe_threshold_mm']:.0f} mm){at_end} "
+            f"(threshold {verdict['drift_threshold_m']:.2f} m): it stays up while drifting from the reference (on "
+            "a locomotion clip, typically standing or stepping while the clip walks away). The student results "
+            "inherit a teacher that does not track and should not be read as the method's."
+        )
+    return (
+        f"WARNING: the teacher falls: clean success rate {clean['success_rate']:.2f} "
+        f"(threshold {verdict['threshold']:.2f}), clean episode length {clean['episode_length']:.1f} of "
+        f"{_full_episode_steps(summary)} steps. The student results inherit a falling teacher and should "
+        "not be read as the method's."
+    )
 
 
 def _with_ci(value: float, ci) -> str:
@@ -297,9 +352,11 @@ def masking_sentence(masked: dict, unmasked: dict) -> str:
         amount = f"{100 * abs(a - b) / b:.1f} % " if b > 0 else ""
         change = f"{amount}{direction} with masking training than without"
     note = " (± 95 % CI half-width over episodes)" if ci_a is not None or ci_b is not None else ""
-    return (f"Under test-time masking, E_mpkpe is {_with_ci(a, ci_a)} mm for the masked student and "
-            f"{_with_ci(b, ci_b)} mm for the unmasked student{note}: {change}. Success rate under mask: "
-            f"masked student {float(masked['success_rate']):.2f}, unmasked student {float(unmasked['success_rate']):.2f}.")
+    return (
+        f"Under test-time masking, E_mpkpe is {_with_ci(a, ci_a)} mm for the masked student and "
+        f"{_with_ci(b, ci_b)} mm for the unmasked student{note}: {change}. Success rate under mask: "
+        f"masked student {float(masked['success_rate']):.2f}, unmasked student {float(unmasked['success_rate']):.2f}."
+    )
 
 
 def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
@@ -309,27 +366,38 @@ def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
     lines = ["# RoboDreamer main job", "", f"Clip: `{summary['config']['teacher']['clip']}`.", ""]
     if teacher_verdict(summary) is not None:
         lines += [verdict_line(summary), ""]
-    lines += ["| policy | protocol | success | episode length | E_mpkpe (mm) | E_mpjpe (rad x 1000) | E_vel (m/s) | E_yaw-vel (rad/s) |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "| policy | protocol | success | episode length | E_mpkpe (mm) | E_mpjpe (rad x 1000) | E_vel (m/s) | "
+        "E_yaw-vel (rad/s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name in POLICIES:
         for protocol, r in summary["results"].get(name, {}).items():
-            lines.append(f"| {name} | {protocol} | {r['success_rate']:.2f} | {r['episode_length']:.1f} | {r['mpkpe_mm']:.1f} | "
-                         f"{r['mpjpe']:.1f} | {r['vel']:.3f} | {r['yaw_vel']:.3f} |")
+            lines.append(
+                f"| {name} | {protocol} | {r['success_rate']:.2f} | {r['episode_length']:.1f} | {r['mpkpe_mm']:.1f} | "
+                f"{r['mpjpe']:.1f} | {r['vel']:.3f} | {r['yaw_vel']:.3f} |"
+            )
     per_clip = summary.get("per_clip") or {}
     if per_clip:
-        lines += ["", "Per clip (teacher clean; masked student under masking; the torso's horizontal error at the "
-                  "clip's end over the episodes that got there alive):", "",
-                  "| clip | teacher success | teacher E_mpkpe (mm) | teacher root-relative (mm) | teacher end drift (m) | "
-                  "masked student success (mask) | masked student E_mpkpe (mm, mask) | unmasked student E_mpkpe (mm, mask) |",
-                  "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "Per clip (teacher clean; masked student under masking; the torso's horizontal error at the "
+            "clip's end over the episodes that got there alive):",
+            "",
+            "| clip | teacher success | teacher E_mpkpe (mm) | teacher root-relative (mm) | teacher end drift (m) | "
+            "masked student success (mask) | masked student E_mpkpe (mm, mask) | unmasked student E_mpkpe (mm, mask) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for label, rows in per_clip.items():
             t = rows.get("teacher", {}).get("clean", {})
             m = rows.get("student_masked", {}).get("mask", {})
             u = rows.get("student_unmasked", {}).get("mask", {})
             drift = t.get("end_xy_error_m", float("nan"))
-            lines.append(f"| {label} | {t.get('success_rate', float('nan')):.2f} | {t.get('mpkpe_mm', float('nan')):.1f} | "
-                         f"{t.get('r_mpkpe_mm', float('nan')):.1f} | {drift:.2f} | {m.get('success_rate', float('nan')):.2f} | "
-                         f"{m.get('mpkpe_mm', float('nan')):.1f} | {u.get('mpkpe_mm', float('nan')):.1f} |")
+            lines.append(
+                f"| {label} | {t.get('success_rate', float('nan')):.2f} | {t.get('mpkpe_mm', float('nan')):.1f} | "
+                f"{t.get('r_mpkpe_mm', float('nan')):.1f} | {drift:.2f} | {m.get('success_rate', float('nan')):.2f} | "
+                f"{m.get('mpkpe_mm', float('nan')):.1f} | {u.get('mpkpe_mm', float('nan')):.1f} |"
+            )
     res = summary["results"]
     masked, unmasked = res.get("student_masked", {}).get("mask"), res.get("student_unmasked", {}).get("mask")
     if masked is not None and unmasked is not None:
@@ -337,13 +405,18 @@ def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
     trained = [(k, summary[f"{k}_training"]) for k in PHASES if isinstance(summary.get(f"{k}_training"), dict)]
     if trained:
         lines += ["", "| stage | iterations | env steps | minutes |", "|---|---|---|---|"]
-        lines += [f"| {k} | {t.get('iterations', 0)} | {t.get('env_steps', 0)} | {t.get('wall_clock_s', 0.0) / 60:.1f} |"
-                  for k, t in trained]
+        lines += [
+            f"| {k} | {t.get('iterations', 0)} | {t.get('env_steps', 0)} | {t.get('wall_clock_s', 0.0) / 60:.1f} |"
+            for k, t in trained
+        ]
     lines += ["", "| phase | wall-clock (s) |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in summary["wall_clock_s"].items()]
     lines += ["", "| stage | env steps/s during collection |", "|---|---|"]
     lines += [f"| {k} | {v:.0f} |" for k, v in summary["env_steps_per_s"].items() if v]
-    lines += [f"| env benchmark (random actions, same machine, same job) | {summary['env_benchmark_steps_per_s']:.0f} |", ""]
+    lines += [
+        f"| env benchmark (random actions, same machine, same job) | {summary['env_benchmark_steps_per_s']:.0f} |",
+        "",
+    ]
     if plots:
         try:
             _plot_curves(run_dir)
@@ -395,7 +468,9 @@ def _plot_curves(run_dir: Path) -> dict[str, list[str]]:
     from matplotlib.ticker import FuncFormatter, MaxNLocator
 
     run_dir = Path(run_dir)
-    data = {p: _read_metrics(run_dir / p / "metrics.jsonl") for p in PHASES if (run_dir / p / "metrics.jsonl").is_file()}
+    data = {
+        p: _read_metrics(run_dir / p / "metrics.jsonl") for p in PHASES if (run_dir / p / "metrics.jsonl").is_file()
+    }
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
     plotted: dict[str, list[str]] = {}
     for ax, (title, key, factor, log) in zip(axes.flat, CURVE_PANELS):

@@ -26,16 +26,30 @@ TEACHER_OBS_DIM = 154 + 286
 def make_teacher_policy(cfg: TeacherConfig):
     from robodreamer.modules import TemporalPolicy
 
-    return TemporalPolicy(TEACHER_OBS_DIM, backbone=cfg.backbone, role="teacher", window=cfg.history,
-                          d_model=cfg.d_model, init_log_std=cfg.init_log_std,
-                          backbone_kwargs=backbone_kwargs(cfg), reference_action=cfg.reference_action)
+    return TemporalPolicy(
+        TEACHER_OBS_DIM,
+        backbone=cfg.backbone,
+        role="teacher",
+        window=cfg.history,
+        d_model=cfg.d_model,
+        init_log_std=cfg.init_log_std,
+        backbone_kwargs=backbone_kwargs(cfg),
+        reference_action=cfg.reference_action,
+    )
 
 
 def make_student_policy(cfg: StudentConfig):
     from robodreamer.modules import TemporalPolicy
 
-    return TemporalPolicy(154, backbone=cfg.backbone, role="student", window=cfg.history, mask_scope=cfg.mask_scope,
-                          d_model=cfg.d_model, backbone_kwargs=backbone_kwargs(cfg))
+    return TemporalPolicy(
+        154,
+        backbone=cfg.backbone,
+        role="student",
+        window=cfg.history,
+        mask_scope=cfg.mask_scope,
+        d_model=cfg.d_model,
+        backbone_kwargs=backbone_kwargs(cfg),
+    )
 
 
 def teacher_in_keys() -> list:

@@ -95,8 +95,9 @@ def stage_summary(rows: list[dict], iterations: int, env_steps: int, elapsed: fl
     }
 
 
-def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, start_it: int, env_steps: int,
-                   elapsed0: float) -> tuple[int, int, float]:
+def run_stage_loop(
+    cfg, name: str, collector, env, logger, update, save_latest, start_it: int, env_steps: int, elapsed0: float
+) -> tuple[int, int, float]:
     """The iteration loop both stages run, from ``start_it`` to ``cfg.iterations``.
 
     Each batch is collected with ``cfg.collect_threads`` torch intra-op threads. Per batch:
@@ -128,9 +129,15 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
             env_steps += frames
             row = batch_statistics(batch)
             row.update(stats)
-            row.update({"env_steps": env_steps, "collect_s": collect_s, "update_s": update_s,
-                        "steps_per_s": frames / max(collect_s + update_s, 1e-9),
-                        "collect_steps_per_s": frames / max(collect_s, 1e-9)})
+            row.update(
+                {
+                    "env_steps": env_steps,
+                    "collect_s": collect_s,
+                    "update_s": update_s,
+                    "steps_per_s": frames / max(collect_s + update_s, 1e-9),
+                    "collect_steps_per_s": frames / max(collect_s, 1e-9),
+                }
+            )
             logger.log(it, row)
             elapsed = elapsed0 + time.time() - t_start
             out_of_time = cfg.max_minutes is not None and elapsed > 60 * cfg.max_minutes
@@ -139,11 +146,17 @@ def run_stage_loop(cfg, name: str, collector, env, logger, update, save_latest, 
             steps_spent = cfg.max_env_steps is not None and env_steps >= cfg.max_env_steps
             if out_of_time:
                 what = "guard" if cfg.max_env_steps is not None else "budget"
-                print(f"[{name}] wall-clock {what} of {cfg.max_minutes} min reached at iteration {it} "
-                      f"({env_steps} env steps)", flush=True)
+                print(
+                    f"[{name}] wall-clock {what} of {cfg.max_minutes} min reached at iteration {it} "
+                    f"({env_steps} env steps)",
+                    flush=True,
+                )
             elif steps_spent:
-                print(f"[{name}] env-step budget of {cfg.max_env_steps} reached at iteration {it} "
-                      f"({elapsed / 60:.1f} min)", flush=True)
+                print(
+                    f"[{name}] env-step budget of {cfg.max_env_steps} reached at iteration {it} "
+                    f"({elapsed / 60:.1f} min)",
+                    flush=True,
+                )
             if out_of_time or steps_spent or it >= cfg.iterations:
                 break
             t_collect = time.time()

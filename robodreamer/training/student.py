@@ -26,8 +26,15 @@ from robodreamer.training.checkpoint import load_checkpoint, save_checkpoint
 from robodreamer.training.config import StudentConfig
 from robodreamer.training.logger import RunLogger
 from robodreamer.training.policies import load_teacher, make_student_policy, teacher_in_keys
-from robodreamer.training.stage import (PolicyAverage, budget_progress, env_statistics, make_adam, make_env_config,
-                                        run_stage_loop, stage_summary)
+from robodreamer.training.stage import (
+    PolicyAverage,
+    budget_progress,
+    env_statistics,
+    make_adam,
+    make_env_config,
+    run_stage_loop,
+    stage_summary,
+)
 
 
 def make_student_env(cfg: StudentConfig, teacher_history: int):
@@ -38,7 +45,9 @@ def make_student_env(cfg: StudentConfig, teacher_history: int):
     base = G1TrackingEnv(env_cfg, cfg.clip)
     from robodreamer.envs.transforms import HistoryWindow
 
-    t = make_dagger_transforms(cfg.history, teacher_history, cfg.mask_prob, cfg.mask_len, seed=cfg.seed, masking=cfg.masking)
+    t = make_dagger_transforms(
+        cfg.history, teacher_history, cfg.mask_prob, cfg.mask_len, seed=cfg.seed, masking=cfg.masking
+    )
     if teacher_history != cfg.history:
         # the consistency target needs the clean observations of the student's own window length
         t.append(HistoryWindow(keys.TEACHER_OBS, keys.CLEAN_WINDOW, cfg.history))
@@ -56,8 +65,9 @@ def make_dagger_collection_policy(student, teacher, beta: float):
     from robodreamer.collectors import make_dagger_policy
     from robodreamer.modules import make_acting_module
 
-    return make_dagger_policy(make_acting_module(student), make_acting_module(teacher, in_keys=teacher_in_keys()),
-                              beta=beta)
+    return make_dagger_policy(
+        make_acting_module(student), make_acting_module(teacher, in_keys=teacher_in_keys()), beta=beta
+    )
 
 
 class ReplayOfBatches:
@@ -88,9 +98,9 @@ class ReplayOfBatches:
         elif self.buffer.numel() != self.size * n:
             raise ValueError(f"ReplayOfBatches holds batches of {self.buffer.numel() // self.size} samples, got {n}")
         slot = self.added % self.size
-        self.buffer[slot * n:(slot + 1) * n] = flat
+        self.buffer[slot * n : (slot + 1) * n] = flat
         self.added += 1
-        return self.buffer[:min(self.added, self.size) * n]
+        return self.buffer[: min(self.added, self.size) * n]
 
 
 def student_lr(cfg: StudentConfig, it: int, elapsed_s: float) -> float:
@@ -103,8 +113,9 @@ def student_lr(cfg: StudentConfig, it: int, elapsed_s: float) -> float:
     return cfg.lr + (cfg.lr_final - cfg.lr) * frac
 
 
-def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str | Path, resume: bool = False,
-                    name: str = "student") -> dict:
+def distill_student(
+    cfg: StudentConfig, teacher_path: str | Path, run_dir: str | Path, resume: bool = False, name: str = "student"
+) -> dict:
     """Distil a student from ``teacher_path``; writes ``run_dir/{latest.pt, student.pt, metrics.*}``.
     ``name`` is the progress prefix and the wandb run name (the main job's two students run
     side by side as ``student_masked`` and ``student_unmasked``)."""
@@ -145,10 +156,16 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
     deployed = student if average is None else average.average  # what student.pt holds
     relabel.beta = beta.value(start_it)
     collector, env = make_collector(cfg, make_env, policy, env=env, collector_class=DaggerCollector)
-    logger = RunLogger(run_dir, name, cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
-                       env_step_budget=cfg.max_env_steps,
-                       print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"),
-                       start_step=start_it)
+    logger = RunLogger(
+        run_dir,
+        name,
+        cfg.wandb,
+        dataclasses.asdict(cfg),
+        total=cfg.iterations,
+        env_step_budget=cfg.max_env_steps,
+        print_keys=("reward", "episode_length", "metrics/mpkpe", "loss_distill", "beta", "steps_per_s"),
+        start_step=start_it,
+    )
 
     t_run = time.time()
     replay = ReplayOfBatches(loss.in_keys, cfg.replay_batches)
@@ -158,8 +175,9 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         for group in optim.param_groups:
             group["lr"] = lr
         data = replay.add(batch)
-        stats = minibatch_update(loss, optim, data, cfg.epochs, cfg.minibatches, cfg.max_grad_norm,
-                                 samples_per_epoch=batch.numel())  # one batch's worth, whatever the replay holds
+        stats = minibatch_update(
+            loss, optim, data, cfg.epochs, cfg.minibatches, cfg.max_grad_norm, samples_per_epoch=batch.numel()
+        )  # one batch's worth, whatever the replay holds
         stats["lr"] = lr
         stats["replay_samples"] = data.numel()
         student.update_normalizer(batch.get(keys.POLICY_OBS))
@@ -169,18 +187,37 @@ def distill_student(cfg: StudentConfig, teacher_path: str | Path, run_dir: str |
         if average is not None:
             average.update(student)
         mask = batch.get(keys.POLICY_WINDOW_MASK, None)
-        stats.update({"beta": b,
-                      "masked_fraction": float(mask.float().mean()) if mask is not None else 0.0,
-                      "beta_executed": float(batch.get(keys.BETA_MASK).float().mean()) if keys.BETA_MASK in batch.keys() else 0.0})
+        stats.update(
+            {
+                "beta": b,
+                "masked_fraction": float(mask.float().mean()) if mask is not None else 0.0,
+                "beta_executed": float(batch.get(keys.BETA_MASK).float().mean())
+                if keys.BETA_MASK in batch.keys()
+                else 0.0,
+            }
+        )
         stats.update(env_statistics(env))  # adaptive sampling, per-clip mass and failure rate with several clips
         return stats
 
     def save_latest(it, env_steps, elapsed):
-        save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
-                        extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)})
+        save_checkpoint(
+            latest,
+            modules=modules,
+            optimizer=optim,
+            config=cfg,
+            step=it,
+            extra={"env_steps": env_steps, "elapsed_s": elapsed, "teacher": str(teacher_path)},
+        )
 
-    it, env_steps, elapsed = run_stage_loop(cfg, name, collector, env, logger, update, save_latest,
-                                            start_it, env_steps, elapsed0)
-    save_checkpoint(run_dir / "student.pt", modules={"policy": deployed}, optimizer=None, config=cfg, step=it,
-                    extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)})
+    it, env_steps, elapsed = run_stage_loop(
+        cfg, name, collector, env, logger, update, save_latest, start_it, env_steps, elapsed0
+    )
+    save_checkpoint(
+        run_dir / "student.pt",
+        modules={"policy": deployed},
+        optimizer=None,
+        config=cfg,
+        step=it,
+        extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)},
+    )
     return stage_summary(logger.rows, it, env_steps, elapsed)

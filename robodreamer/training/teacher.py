@@ -26,13 +26,23 @@ from torchrl.envs import Compose, StepCounter, TransformedEnv
 from robodreamer import keys
 from robodreamer.training.checkpoint import load_checkpoint, save_checkpoint
 from robodreamer.training.config import TeacherConfig
-from robodreamer.training.curricula import (ActionStdCurriculum, DriftTerminationCurriculum, EasyStartCurriculum,
-                                            RandomizationCurriculum,
-                                            apply_static_curricula)
+from robodreamer.training.curricula import (
+    ActionStdCurriculum,
+    DriftTerminationCurriculum,
+    EasyStartCurriculum,
+    RandomizationCurriculum,
+    apply_static_curricula,
+)
 from robodreamer.training.logger import RunLogger
 from robodreamer.training.policies import make_teacher_policy, teacher_in_keys
-from robodreamer.training.stage import (PolicyAverage, env_statistics, make_adam, make_env_config, run_stage_loop,
-                                        stage_summary)
+from robodreamer.training.stage import (
+    PolicyAverage,
+    env_statistics,
+    make_adam,
+    make_env_config,
+    run_stage_loop,
+    stage_summary,
+)
 
 
 def make_teacher_env_config(cfg: TeacherConfig, num_envs: int, seed: int, evaluation: bool = False):
@@ -45,14 +55,19 @@ def make_teacher_env_config(cfg: TeacherConfig, num_envs: int, seed: int, evalua
     return env_cfg
 
 
-def make_teacher_env(cfg: TeacherConfig, num_envs: int | None = None, seed: int | None = None, evaluation: bool = False):
+def make_teacher_env(
+    cfg: TeacherConfig, num_envs: int | None = None, seed: int | None = None, evaluation: bool = False
+):
     from robodreamer.envs import G1TrackingEnv
     from robodreamer.envs.transforms import HistoryWindow
 
-    env_cfg = make_teacher_env_config(cfg, num_envs or cfg.num_envs, cfg.seed if seed is None else seed,
-                                      evaluation=evaluation)
+    env_cfg = make_teacher_env_config(
+        cfg, num_envs or cfg.num_envs, cfg.seed if seed is None else seed, evaluation=evaluation
+    )
     base = G1TrackingEnv(env_cfg, cfg.clip)
-    return TransformedEnv(base, Compose(HistoryWindow(keys.TEACHER_OBS, keys.TEACHER_WINDOW, cfg.history), StepCounter()))
+    return TransformedEnv(
+        base, Compose(HistoryWindow(keys.TEACHER_OBS, keys.TEACHER_WINDOW, cfg.history), StepCounter())
+    )
 
 
 def init_action_mean(policy, init_action: str) -> None:
@@ -66,7 +81,9 @@ def init_action_mean(policy, init_action: str) -> None:
     from robodreamer.assets.statics import gravity_compensation_action
 
     with torch.no_grad():
-        policy.action_head.bias.copy_(torch.as_tensor(gravity_compensation_action(), dtype=policy.action_head.bias.dtype))
+        policy.action_head.bias.copy_(
+            torch.as_tensor(gravity_compensation_action(), dtype=policy.action_head.bias.dtype)
+        )
 
 
 def periodic_evaluation(cfg: TeacherConfig, policy) -> dict[str, float]:
@@ -80,13 +97,19 @@ def periodic_evaluation(cfg: TeacherConfig, policy) -> dict[str, float]:
     was_training = policy.training
     try:
         with torch.no_grad():
-            stats = evaluate("teacher", policy, "clean", EvalConfig(clip=cfg.clip, num_envs=cfg.eval_episodes), history=cfg.history)
+            stats = evaluate(
+                "teacher", policy, "clean", EvalConfig(clip=cfg.clip, num_envs=cfg.eval_episodes), history=cfg.history
+            )
     finally:
         policy.train(was_training)
     r = stats.to_report()
-    return {"eval/success_rate": r["success_rate"], "eval/episode_length": r["episode_length"],
-            "eval/mpkpe_mm": r["mpkpe_mm"], "eval_s": time.time() - t0,
-            **{f"eval/{k}": v for k, v in r.items() if k.startswith("ended_by_")}}
+    return {
+        "eval/success_rate": r["success_rate"],
+        "eval/episode_length": r["episode_length"],
+        "eval/mpkpe_mm": r["mpkpe_mm"],
+        "eval_s": time.time() - t0,
+        **{f"eval/{k}": v for k, v in r.items() if k.startswith("ended_by_")},
+    }
 
 
 def make_teacher_optimizer(loss, critic, p):
@@ -125,8 +148,16 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     actor = make_ppo_actor(policy, in_keys=teacher_in_keys())
     critic = make_critic()
     p = cfg.ppo
-    loss = TeacherLoss(actor, critic, lambda_cons=p.lambda_cons, clip_epsilon=p.clip_epsilon, entropy_coeff=p.entropy_coeff,
-                       critic_coeff=p.critic_coeff, gamma=p.gamma, lmbda=p.lmbda)
+    loss = TeacherLoss(
+        actor,
+        critic,
+        lambda_cons=p.lambda_cons,
+        clip_epsilon=p.clip_epsilon,
+        entropy_coeff=p.entropy_coeff,
+        critic_coeff=p.critic_coeff,
+        gamma=p.gamma,
+        lmbda=p.lmbda,
+    )
     loss.consistency.target_transform = lambda x: policy.obs_norm(x)  # Psi predicts normalised observations
     optim, schedule = make_teacher_optimizer(loss, critic, p)
     start_it, env_steps, elapsed0 = 0, 0, 0.0
@@ -158,10 +189,25 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     # policy's last-slot actor, without the action sequence and the next-observation prediction
     collecting = make_ppo_collection_actor(policy, in_keys=teacher_in_keys())
     collector, env = make_collector(cfg, make_teacher_env, collecting, env=env)
-    logger = RunLogger(run_dir, "teacher", cfg.wandb, dataclasses.asdict(cfg), total=cfg.iterations,
-                       env_step_budget=cfg.max_env_steps,
-                       print_keys=("reward", "episode_length", "metrics/mpkpe", "loss", "kl", "lr", "steps_per_s",
-                               "eval/success_rate"), start_step=start_it)
+    logger = RunLogger(
+        run_dir,
+        "teacher",
+        cfg.wandb,
+        dataclasses.asdict(cfg),
+        total=cfg.iterations,
+        env_step_budget=cfg.max_env_steps,
+        print_keys=(
+            "reward",
+            "episode_length",
+            "metrics/mpkpe",
+            "loss",
+            "kl",
+            "lr",
+            "steps_per_s",
+            "eval/success_rate",
+        ),
+        start_step=start_it,
+    )
 
     t_run = time.time()
 
@@ -171,7 +217,9 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
             stats = {"normalizer_warmup": 1.0}
         else:
             compute_advantages(loss, batch)
-            stats = ppo_update(loss, optim, batch, p.epochs, p.minibatches, p.max_grad_norm, schedule, kl_adapt=p.kl_adapt)
+            stats = ppo_update(
+                loss, optim, batch, p.epochs, p.minibatches, p.max_grad_norm, schedule, kl_adapt=p.kl_adapt
+            )
         policy.update_normalizer(batch.get(keys.TEACHER_OBS))
         critic.module.update_normalizer(batch.get(keys.PRIVILEGED_OBS), batch.get(keys.POLICY_OBS))
         std_stats = std_curriculum.update(it, elapsed0 + time.time() - t_run)  # the std of the next batch
@@ -195,12 +243,29 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         return stats
 
     def save_latest(it, env_steps, elapsed):
-        save_checkpoint(latest, modules=modules, optimizer=optim, config=cfg, step=it,
-                        extra={"env_steps": env_steps, "lr_schedule": schedule.state_dict(), "elapsed_s": elapsed,
-                               "final_std_applied": std_curriculum.applied})
+        save_checkpoint(
+            latest,
+            modules=modules,
+            optimizer=optim,
+            config=cfg,
+            step=it,
+            extra={
+                "env_steps": env_steps,
+                "lr_schedule": schedule.state_dict(),
+                "elapsed_s": elapsed,
+                "final_std_applied": std_curriculum.applied,
+            },
+        )
 
-    it, env_steps, elapsed = run_stage_loop(cfg, "teacher", collector, env, logger, update, save_latest,
-                                            start_it, env_steps, elapsed0)
-    save_checkpoint(run_dir / "teacher.pt", modules={"policy": deployed}, optimizer=None, config=cfg, step=it,
-                    extra={"env_steps": env_steps, "kind": "teacher"})
+    it, env_steps, elapsed = run_stage_loop(
+        cfg, "teacher", collector, env, logger, update, save_latest, start_it, env_steps, elapsed0
+    )
+    save_checkpoint(
+        run_dir / "teacher.pt",
+        modules={"policy": deployed},
+        optimizer=None,
+        config=cfg,
+        step=it,
+        extra={"env_steps": env_steps, "kind": "teacher"},
+    )
     return stage_summary(logger.rows, it, env_steps, elapsed)

@@ -34,16 +34,30 @@ def cpu_isa_flags() -> tuple[str, list[str]]:
     except OSError:
         pass
     if {"avx512f", "avx512vl", "avx512bw", "avx512dq", "fma", "avx2"} <= flags:
-        return "avx512", ["-mavx512f", "-mavx512vl", "-mavx512bw", "-mavx512dq", "-mavx2", "-mfma",
-                          "-mprefer-vector-width=512"]
+        return "avx512", [
+            "-mavx512f",
+            "-mavx512vl",
+            "-mavx512bw",
+            "-mavx512dq",
+            "-mavx2",
+            "-mfma",
+            "-mprefer-vector-width=512",
+        ]
     if {"avx2", "fma"} <= flags:
         return "avx2", ["-mavx2", "-mfma"]
     return "base", []
 
 
-def build_extension(stem: str, version: int, sources: Sequence[str], *, cflags: Sequence[str],
-                    ldflags: Sequence[str] | None = None, include_paths: Sequence[str] | None = None,
-                    headers: Sequence[str] = ()) -> None:
+def build_extension(
+    stem: str,
+    version: int,
+    sources: Sequence[str],
+    *,
+    cflags: Sequence[str],
+    ldflags: Sequence[str] | None = None,
+    include_paths: Sequence[str] | None = None,
+    headers: Sequence[str] = (),
+) -> None:
     """Compile (once per source change; cached) and load the op library
     ``{stem}_v{version}_{isa}``, its ops registered under ``torch.ops``.
 
@@ -99,8 +113,9 @@ class LazyOps:
         error: why it is None (None before the first :meth:`get` and on success).
     """
 
-    def __init__(self, build: Callable[[], Any], switch: str, unavailable: str,
-                 check: Callable[[], None] | None = None):
+    def __init__(
+        self, build: Callable[[], Any], switch: str, unavailable: str, check: Callable[[], None] | None = None
+    ):
         self._build, self.switch, self.unavailable, self._check = build, switch, unavailable, check
         self._lock = threading.Lock()
         self._tried = False

@@ -79,7 +79,9 @@ class ActionDelayConfig:
 
     def __post_init__(self) -> None:
         if not 0 <= self.min_substeps <= self.max_substeps:
-            raise ValueError(f"ActionDelayConfig needs 0 <= min_substeps <= max_substeps, got {self.min_substeps}, {self.max_substeps}")
+            raise ValueError(
+                f"ActionDelayConfig needs 0 <= min_substeps <= max_substeps, got {self.min_substeps}, {self.max_substeps}"
+            )
 
 
 @dataclass
@@ -121,7 +123,9 @@ def sample_root_pose_noise(cfg: ResetNoiseConfig, n: int, g: torch.Generator) ->
     return u[:3].T, torch.from_numpy(quat_from_half_angle_trig(cr, sr, cp, sp, cy, sy, np.stack))
 
 
-def sample_root_velocity(lin_xy: float, lin_z: float, ang_xy: float, ang_z: float, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_root_velocity(
+    lin_xy: float, lin_z: float, ang_xy: float, ang_z: float, n: int, g: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """World-frame linear (n, 3) and angular (n, 3) velocity perturbations."""
     u = _symmetric_rows((lin_xy, lin_xy, lin_z, ang_xy, ang_xy, ang_z), n, g)
     return u[:3].T, u[3:].T

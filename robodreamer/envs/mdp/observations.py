@@ -59,7 +59,9 @@ def base_lin_vel(robot: RobotState) -> torch.Tensor:
     return robot.root_lin_vel_b
 
 
-def joint_pos_rel(robot: RobotState, default_joint_pos: torch.Tensor, encoder_bias: torch.Tensor | None = None) -> torch.Tensor:
+def joint_pos_rel(
+    robot: RobotState, default_joint_pos: torch.Tensor, encoder_bias: torch.Tensor | None = None
+) -> torch.Tensor:
     """(q + b) − q_default (N, 29) rad; b = encoder bias (actor only) or None (critic)."""
     q = robot.joint_pos if encoder_bias is None else robot.joint_pos + encoder_bias
     return q - default_joint_pos

@@ -64,8 +64,14 @@ class AdaptiveStartSampler:
         names: (C,) clip names for the per-clip metrics (None: ``clip0``, ``clip1``, ...).
     """
 
-    def __init__(self, cfg: SamplingConfig, lengths: torch.Tensor, fps: float = 50.0,
-                 clip_weights: torch.Tensor | None = None, names: tuple[str, ...] | None = None):
+    def __init__(
+        self,
+        cfg: SamplingConfig,
+        lengths: torch.Tensor,
+        fps: float = 50.0,
+        clip_weights: torch.Tensor | None = None,
+        names: tuple[str, ...] | None = None,
+    ):
         self.cfg = cfg
         self.lengths = lengths.long().cpu()
         num_clips = len(self.lengths)
@@ -113,10 +119,15 @@ class AdaptiveStartSampler:
         self._current.index_put_((clip_ids, bins), torch.ones(len(bins)), accumulate=True)
 
     @classmethod
-    def for_library(cls, cfg: SamplingConfig, motion, fps: float = 50.0) -> "AdaptiveStartSampler":
+    def for_library(cls, cfg: SamplingConfig, motion, fps: float = 50.0) -> AdaptiveStartSampler:
         """The sampler of a ``MotionLibrary`` (its lengths, weights and names)."""
-        return cls(cfg, motion.lengths, fps=fps, clip_weights=getattr(motion, "weights", None),
-                   names=getattr(motion, "names", None))
+        return cls(
+            cfg,
+            motion.lengths,
+            fps=fps,
+            clip_weights=getattr(motion, "weights", None),
+            names=getattr(motion, "names", None),
+        )
 
     def update(self) -> None:
         """Once per control step: F ← α·current + (1 − α)·F and S likewise; current ← 0."""

@@ -49,11 +49,11 @@ class RobotState(_BodyArrays):
     root_ang_vel_b: torch.Tensor  # (N, 3) pelvis-frame angular velocity (the pelvis gyro)
     root_lin_vel_b: torch.Tensor  # (N, 3) pelvis-IMU-site linear velocity in the pelvis frame
 
-    def rows(self, ids: torch.Tensor) -> "RobotState":
+    def rows(self, ids: torch.Tensor) -> RobotState:
         """The state of envs ``ids`` only."""
         return RobotState(**{f: getattr(self, f)[ids] for f in self.__dataclass_fields__})
 
-    def set_rows(self, ids: torch.Tensor, other: "RobotState") -> None:
+    def set_rows(self, ids: torch.Tensor, other: RobotState) -> None:
         """Overwrite the rows ``ids`` with ``other`` (which holds exactly those rows)."""
         for f in self.__dataclass_fields__:
             getattr(self, f)[ids] = getattr(other, f)

@@ -10,7 +10,6 @@ from robodreamer.assets import g1_constants as C
 from robodreamer.envs.mdp.state import ReferenceState, RobotState
 from robodreamer.utils.quat import projected_gravity
 
-
 #: The failure terms of :func:`compute_terminations`, in its order.
 TERMINATION_TERMS = ("anchor_pos", "anchor_ori", "ee_body_pos")
 
@@ -35,10 +34,14 @@ class TerminationConfig:
 
     def __post_init__(self):
         if self.anchor_xy_threshold is not None and not self.anchor_xy_threshold > 0:
-            raise ValueError(f"TerminationConfig.anchor_xy_threshold must be > 0 m (or None: off), got {self.anchor_xy_threshold}")
+            raise ValueError(
+                f"TerminationConfig.anchor_xy_threshold must be > 0 m (or None: off), got {self.anchor_xy_threshold}"
+            )
 
 
-def anchor_pos(robot: RobotState, ref: ReferenceState, threshold: float, xy_threshold: float | None = None) -> torch.Tensor:
+def anchor_pos(
+    robot: RobotState, ref: ReferenceState, threshold: float, xy_threshold: float | None = None
+) -> torch.Tensor:
     """|p̂_A,z − p_A,z| > threshold, or (when ``xy_threshold`` is set) ‖p̂_A,xy − p_A,xy‖ > xy_threshold."""
     gap = ref.anchor_pos_w - robot.anchor_pos_w
     failed = gap[:, 2].abs() > threshold
