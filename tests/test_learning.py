@@ -231,16 +231,6 @@ def train(
     return before, after, optimal_mean_reward(starts), zero, log
 
 
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
 # --------------------------------------------------------------------------------------
 # tests
 # --------------------------------------------------------------------------------------

@@ -40,7 +40,6 @@ import math
 import time
 
 import pytest
-import torch
 
 from robodreamer.training.config import preset
 
@@ -82,16 +81,6 @@ DISTILL_FACTOR = 3.0  # measured 5.2-6.0 (3 seeds), 0.88 without learning
 
 def _rows(run):
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-
-
-@pytest.fixture(scope="module")
-def one_thread_module():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -61,15 +61,8 @@ class FirstStepSnapshots:
         return self.snapshots.pop()
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on a shared 2-core machine a second OpenMP thread mostly spins."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
+#: one torch thread (tests/conftest.py): on a shared 2-core machine a second OpenMP thread mostly spins
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _rows(run):
