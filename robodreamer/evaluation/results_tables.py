@@ -38,6 +38,11 @@ def _finite(x):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
+def _figures(protocols: dict) -> dict:
+    """protocol -> the kept figures of one policy's rows (NaN -> None, so the file is valid JSON)."""
+    return {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in protocols.items()}
+
+
 def results_from_summary(summary: dict, *, commit: str, date: str, machine: str, command: str) -> dict:
     """The results file of one main job from its ``summary.json`` dict and its provenance."""
     if not re.fullmatch(r"[0-9a-f]{7,40}", commit):
@@ -48,16 +53,9 @@ def results_from_summary(summary: dict, *, commit: str, date: str, machine: str,
     if missing:
         raise ValueError(f"summary has no results for {missing}: is it a main job's summary.json?")
     teacher_cfg = summary.get("config", {}).get("teacher", {})
-    results = {
-        p: {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in summary["results"][p].items()}
-        for p in POLICIES
-    }
+    results = {p: _figures(summary["results"][p]) for p in POLICIES}
     per_clip = {
-        clip: {
-            p: {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in rows[p].items()}
-            for p in POLICIES
-            if p in rows
-        }
+        clip: {p: _figures(rows[p]) for p in POLICIES if p in rows}
         for clip, rows in summary.get("per_clip", {}).items()
     }
     wall = summary.get("wall_clock_s", {})
@@ -89,6 +87,11 @@ def _num(x, fmt: str) -> str:
     return "-" if x is None else format(x, fmt)
 
 
+def _with_ci(x, ci, fmt: str) -> str:
+    """``x ± ci`` in ``fmt``, or ``x`` alone without a CI."""
+    return _num(x, fmt) if ci is None else f"{x:{fmt}} ± {ci:{fmt}}"
+
+
 def render_table(res: dict) -> str:
     """The Markdown table (with its caption line) of one results file."""
     for key in PROVENANCE:
@@ -108,16 +111,8 @@ def render_table(res: dict) -> str:
     ]
     for policy, label in POLICIES.items():
         for proto, row in res["results"][policy].items():
-            success = (
-                f"{row['success_rate']:.2f} ± {row['success_rate_ci']:.2f}"
-                if row["success_rate_ci"] is not None
-                else _num(row["success_rate"], ".2f")
-            )
-            mpkpe = (
-                f"{row['mpkpe_mm']:.1f} ± {row['mpkpe_mm_ci']:.1f}"
-                if row["mpkpe_mm_ci"] is not None
-                else _num(row["mpkpe_mm"], ".1f")
-            )
+            success = _with_ci(row["success_rate"], row["success_rate_ci"], ".2f")
+            mpkpe = _with_ci(row["mpkpe_mm"], row["mpkpe_mm_ci"], ".1f")
             drift = _num(row["end_xy_error_m"], ".2f") if row.get("end_xy_episodes") else "-"
             lines.append(
                 f"| {label} | {proto} | {success} | {mpkpe} | {_num(row['r_mpkpe_mm'], '.1f')} | {drift} | "

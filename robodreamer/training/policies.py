@@ -56,22 +56,24 @@ def teacher_in_keys() -> list:
     return [keys.TEACHER_WINDOW, keys.TEACHER_WINDOW_VALID]
 
 
-def teacher_from_payload(payload: dict, path: str | Path):
-    """The frozen teacher TemporalPolicy and its config from a loaded checkpoint payload."""
-    cfg = config_from_dict(TeacherConfig, payload["config"], path)
-    policy = make_teacher_policy(cfg)
+def _frozen_policy_from_payload(config_cls, make_policy, payload: dict, path: str | Path):
+    """The policy ``make_policy`` builds from the payload's ``config_cls`` config, with the
+    payload's ``"policy"`` weights, in eval mode and frozen; and that config."""
+    cfg = config_from_dict(config_cls, payload["config"], path)
+    policy = make_policy(cfg)
     load_module_state(policy, payload, "policy", path)
     policy.eval().requires_grad_(False)
     return policy, cfg
+
+
+def teacher_from_payload(payload: dict, path: str | Path):
+    """The frozen teacher TemporalPolicy and its config from a loaded checkpoint payload."""
+    return _frozen_policy_from_payload(TeacherConfig, make_teacher_policy, payload, path)
 
 
 def student_from_payload(payload: dict, path: str | Path):
     """The student TemporalPolicy (eval mode) and its config from a loaded checkpoint payload."""
-    cfg = config_from_dict(StudentConfig, payload["config"], path)
-    policy = make_student_policy(cfg)
-    load_module_state(policy, payload, "policy", path)
-    policy.eval().requires_grad_(False)
-    return policy, cfg
+    return _frozen_policy_from_payload(StudentConfig, make_student_policy, payload, path)
 
 
 def load_teacher(path: str | Path):
