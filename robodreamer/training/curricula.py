@@ -123,6 +123,10 @@ class ActionStdCurriculum:
         return {"curriculum/final_std": float(self.applied)}
 
 
+#: a threshold not set yet (None is a threshold: no drift termination)
+_UNSET = object()
+
+
 class DriftTerminationCurriculum:
     """The training drift termination (the torso's horizontal distance from the clip's, m)
     tightened from ``cfg.anchor_xy_termination`` to ``cfg.final_anchor_xy_termination`` once
@@ -131,10 +135,11 @@ class DriftTerminationCurriculum:
     the gait; the tight one then ends the episodes that lag the clip's travel. Stateless: the
     threshold follows from the progress, so a resumed run sets the same one. ``env`` is the
     training env of this process (None with multi-process collectors: no curriculum).
+    ``stats``: what the last :meth:`update` returned (the threshold the coming batch runs with).
     """
 
     def __init__(self, cfg: TeacherConfig, env):
-        self.cfg, self.threshold = cfg, "unset"
+        self.cfg, self.threshold, self.stats = cfg, _UNSET, {}
         self.base = getattr(env, "base_env", env)
 
     def update(self, it: int, elapsed_s: float) -> dict[str, float]:
@@ -142,12 +147,13 @@ class DriftTerminationCurriculum:
         ``{"curriculum/drift_m": threshold}`` (0: no drift termination)."""
         cfg = self.cfg
         if self.base is None or cfg.final_anchor_xy_termination is None:
-            return {}
+            return self.stats
         final = budget_progress(cfg, it, elapsed_s) >= cfg.final_anchor_xy_start
         threshold = cfg.final_anchor_xy_termination if final else cfg.anchor_xy_termination
         if threshold != self.threshold:
             self.base.cfg.terminations.anchor_xy_threshold = threshold
-            if final and self.threshold != "unset":
+            if final and self.threshold is not _UNSET:
                 print(f"[teacher] curriculum: drift termination tightened to {threshold} m at iteration {it}")
             self.threshold = threshold
-        return {"curriculum/drift_m": float(threshold or 0.0)}
+        self.stats = {"curriculum/drift_m": float(threshold or 0.0)}
+        return self.stats

@@ -232,8 +232,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
             stats["curriculum/easy"] = float(curriculum.easy)  # the task this batch was collected on
         if dr_curriculum.randomized is not None:
             stats["curriculum/dr"] = float(dr_curriculum.randomized)  # the worlds this batch was collected in
-        if drift_curriculum.threshold != "unset":
-            stats["curriculum/drift_m"] = float(drift_curriculum.threshold or 0.0)  # this batch's drift end
+        stats.update(drift_curriculum.stats)  # the drift end this batch was collected with
         curriculum.update(it, elapsed0 + time.time() - t_run)  # the task of the next batch
         dr_curriculum.update(it, elapsed0 + time.time() - t_run)
         drift_curriculum.update(it, elapsed0 + time.time() - t_run)
