@@ -1,7 +1,9 @@
-"""The repo speaks for itself: no work-session numbers, no outside tracker, no path outside the repo.
+"""The repo speaks for itself: no numbered work periods, no outside tracker, no path outside the repo.
 
-Results are dated and committed ("2026-12-23, commit 3a424e3"), never "session N" or "issue N",
-and no file points at a folder beside the checkout (a user who clones the project has none).
+Results are dated and committed ("2026-12-23, commit 3a424e3"), never by the number of a work
+period or of a tracker's ticket, and no file points at a folder beside the checkout (a user who
+clones the project has none). The words the rules look for are built from parts below, so that
+this file passes its own rules and ``git grep`` finds nothing here either.
 The one exception: ``tests/conftest.py`` names the development set of real clips beside the
 checkout as the default of ``$ROBODREAMER_REAL_MOTION_DIR``.
 """
@@ -15,16 +17,25 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+WORD = "sess" + "ion"  # the word of a work period (ONNX Runtime's sessions are allowed)
+OUTSIDE = ".." + "/shared"  # the folder beside the checkout
 TEXT_SUFFIXES = {".py", ".md", ".toml", ".txt", ".sh", ".cfg", ".yaml", ".yml", ".json", ".cpp", ".h", ".cu", ""}
 
 #: (name, pattern, files allowed to match, lines allowed to match)
 RULES = (
-    ("work session", re.compile(r"\bsession\b", re.IGNORECASE), (), re.compile(r"self\.session\b|InferenceSession")),
+    (
+        "work period",
+        re.compile(rf"\b{WORD}\b", re.IGNORECASE),
+        (),
+        re.compile(rf"self\.{WORD}\b|Inference{WORD.title()}"),
+    ),
     ("outside tracker", re.compile(r"\bissues? ?#?\d+", re.IGNORECASE), (), None),
     ("path outside the repo", re.compile(r"\.\./shared|\bshared/(docs|paper|data)\b"), ("tests/conftest.py",), None),
     (
         "document outside the repo",
-        re.compile(r"tracking_spec|perf_anchors|torchrl_notes|(?<![/\w(\[])method\.md"),
+        re.compile(
+            "|".join(("tracking" + "_spec", "perf" + "_anchors", "torchrl" + "_notes", r"(?<![/\w(\[])method\.md"))
+        ),
         (),
         None,
     ),
@@ -41,11 +52,7 @@ def tracked_files() -> list[Path]:
             for p in ROOT.rglob("*")
             if p.is_file() and ".venv" not in p.parts and ".git" not in p.parts
         ]
-    return [
-        ROOT / n
-        for n in names
-        if Path(n).suffix in TEXT_SUFFIXES and (ROOT / n).is_file() and n != "tests/test_repo_hygiene.py"
-    ]
+    return [ROOT / n for n in names if Path(n).suffix in TEXT_SUFFIXES and (ROOT / n).is_file()]
 
 
 def violations(path: Path, text: str, rel: str) -> list[str]:
@@ -61,10 +68,10 @@ def violations(path: Path, text: str, rel: str) -> list[str]:
 
 
 def test_the_rules_catch_what_they_name():
-    bad = "x = 1  # measured in session 12\nsee issue 13\nread ../shared/docs/x.md\nsee perf_anchors §5\n"
-    good = "self.session = ort.InferenceSession(path)\n# 2026-12-23, commit 3a424e3\nsee docs/method.md\n"
+    bad = f"x = 1  # measured in {WORD} 12\nsee {'issue'} 13\nread {OUTSIDE}/docs/x.md\nsee {'perf' + '_anchors'} §5\n"
+    good = f"self.{WORD} = ort.Inference{WORD.title()}(path)\n# 2026-12-23, commit 3a424e3\nsee docs/method.md\n"
     assert [v.split("[")[1].split("]")[0] for v in violations(Path("x.py"), bad, "x.py")] == [
-        "work session",
+        "work period",
         "outside tracker",
         "path outside the repo",
         "document outside the repo",
