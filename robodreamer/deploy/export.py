@@ -10,7 +10,8 @@ Two modes:
 ``"windowed"`` (any backbone), inputs / outputs (``B`` is dynamic, ``h`` = ``history``):
 
 - ``window`` ``(B, h, D)`` float32: the last ``h`` raw observation tokens, oldest first
-  (``D`` = 154 for a student, 440 for a teacher: clean policy obs ++ privileged obs);
+  (``D`` = 154 for a student, 160 for one with the state estimate, 440 for a teacher: clean
+  policy obs ++ privileged obs);
 - ``valid`` ``(B, h)`` float32: 1.0 for real slots, 0.0 for slots before the episode
   start (those must be *leading*: after ``k`` steps exactly ``min(k + 1, h)`` trailing
   slots are valid);
@@ -59,7 +60,14 @@ import torch
 from torch import nn
 
 from robodreamer.assets import g1_constants as C
-from robodreamer.envs.mdp.observations import POLICY_OBS_DIM, POLICY_OBS_TERMS, PRIVILEGED_OBS_DIM
+from robodreamer.envs.mdp.observations import (
+    POLICY_OBS_DIM,
+    POLICY_OBS_TERMS,
+    PRIVILEGED_OBS_DIM,
+    PRIVILEGED_OBS_TERMS,
+    STATE_ESTIMATE_DIM,
+    STATE_ESTIMATE_TERMS,
+)
 
 __all__ = [
     "export_policy",
@@ -81,22 +89,6 @@ METADATA_VERSION = 1
 CONTROL_RATE_HZ = 50.0
 #: the scan used inside exported graphs (pure PyTorch)
 EXPORT_SCAN = "reference"
-
-#: (name, dim) of the 286-d privileged observation terms (envs/mdp/observations.py, privileged_observation)
-PRIVILEGED_OBS_TERMS: tuple[tuple[str, int], ...] = (
-    ("command_joint_pos", 29),
-    ("command_joint_vel", 29),
-    ("motion_anchor_pos_b", 3),
-    ("motion_anchor_ori_b", 6),
-    ("body_pos_b", 42),
-    ("body_ori_b", 84),
-    ("base_lin_vel", 3),
-    ("base_ang_vel", 3),
-    ("joint_pos_unbiased", 29),
-    ("joint_vel", 29),
-    ("actions", 29),
-)
-assert sum(d for _, d in PRIVILEGED_OBS_TERMS) == PRIVILEGED_OBS_DIM
 
 
 # ----------------------------------------------------------------------------------------
@@ -182,7 +174,12 @@ def policy_metadata(policy: nn.Module, cfg, kind: str, mode: str, fmt: str, chec
     """Everything the deploy side needs besides the weights (JSON-serialisable)."""
     h = int(cfg.history)
     D = int(policy.obs_dim)
-    terms = list(POLICY_OBS_TERMS) if kind == "student" else list(POLICY_OBS_TERMS) + list(PRIVILEGED_OBS_TERMS)
+    if kind == "student":
+        terms = list(POLICY_OBS_TERMS)
+        if D == POLICY_OBS_DIM + STATE_ESTIMATE_DIM:  # a student with the state estimate (StudentConfig.state_estimate)
+            terms += [(name, dim) for name, dim, _ in STATE_ESTIMATE_TERMS]
+    else:
+        terms = list(POLICY_OBS_TERMS) + list(PRIVILEGED_OBS_TERMS)
     meta = {
         "format_version": METADATA_VERSION,
         "format": fmt,
@@ -199,7 +196,7 @@ def policy_metadata(policy: nn.Module, cfg, kind: str, mode: str, fmt: str, chec
         "clip": getattr(cfg, "clip", None),
         "checkpoint": checkpoint,
         "observation": {
-            "token": "student: the 154-d policy observation (noisy on the robot, as in training)"
+            "token": f"student: the {D}-d policy observation (noisy on the robot, as in training)"
             if kind == "student"
             else "teacher: clean 154-d policy observation ++ 286-d privileged observation",
             "terms": [{"name": n, "dim": d} for n, d in terms],
@@ -351,9 +348,13 @@ def export_policy(
             f"recurrent export needs a Mamba backbone; {checkpoint} has backbone {policy.backbone_name!r} "
             "(export it with mode='windowed')"
         )
-    expected = POLICY_OBS_DIM if kind == "student" else POLICY_OBS_DIM + PRIVILEGED_OBS_DIM
-    if policy.obs_dim != expected:
-        raise ValueError(f"{kind} checkpoint with obs_dim {policy.obs_dim}, expected {expected}")
+    expected = (
+        (POLICY_OBS_DIM, POLICY_OBS_DIM + STATE_ESTIMATE_DIM)
+        if kind == "student"
+        else (POLICY_OBS_DIM + PRIVILEGED_OBS_DIM,)
+    )
+    if policy.obs_dim not in expected:
+        raise ValueError(f"{kind} checkpoint with obs_dim {policy.obs_dim}, expected one of {expected}")
     cls = WindowedExport if mode == "windowed" else RecurrentExport
     module = cls(policy, branch_free=format == "onnx")
     module.eval()

@@ -52,6 +52,9 @@ class RobotState:
         base_quat: ``(4,)`` pelvis orientation, w x y z (IMU).
         base_ang_vel: ``(3,)`` pelvis angular velocity in the pelvis frame (gyro), rad/s.
         policy_obs: ``(154,)`` student observation token (noisy when the interface adds noise).
+        state_estimate: ``(6,)`` the reference anchor position in the robot anchor frame (m) and the
+            pelvis linear velocity (m/s), as a state estimator gives them (noisy when the interface
+            adds noise); a student with ``StudentConfig.state_estimate`` reads ``policy_obs`` ++ it.
         teacher_obs: ``(440,)`` clean policy observation ++ privileged observation (simulation
             only; ``None`` on a real robot).
         metrics: tracking errors of the step that led here, SI units (simulation only):
@@ -69,6 +72,7 @@ class RobotState:
     base_quat: np.ndarray | None = None
     base_ang_vel: np.ndarray | None = None
     policy_obs: np.ndarray | None = None
+    state_estimate: np.ndarray | None = None
     teacher_obs: np.ndarray | None = None
     metrics: dict[str, float] = field(default_factory=dict)
     terminated: bool = False
@@ -78,13 +82,22 @@ class RobotState:
     def done(self) -> bool:
         return self.terminated or self.truncated
 
-    def token(self, kind: str) -> np.ndarray | None:
-        """The observation token a ``"student"`` or ``"teacher"`` policy reads (None if dropped)."""
+    def token(self, kind: str, obs_dim: int | None = None) -> np.ndarray | None:
+        """The observation token a ``"student"`` or ``"teacher"`` policy reads (None if dropped);
+        ``obs_dim`` 160 for a student: ``policy_obs`` ++ ``state_estimate``."""
         if not self.fresh:
             return None
         tok = self.policy_obs if kind == "student" else self.teacher_obs
         if tok is None:
             raise RuntimeError(f"this robot interface does not provide the {kind} observation token")
+        if kind == "student" and obs_dim is not None and obs_dim != len(tok):
+            if self.state_estimate is None or obs_dim != len(tok) + len(self.state_estimate):
+                raise RuntimeError(
+                    f"the student reads a {obs_dim}-d token; this robot interface gives the {len(tok)}-d policy "
+                    "observation"
+                    + ("" if self.state_estimate is None else f" and a {len(self.state_estimate)}-d state estimate")
+                )
+            tok = np.concatenate([tok, np.asarray(self.state_estimate, dtype=tok.dtype)])
         return tok
 
 
@@ -252,6 +265,9 @@ class MujocoRobot(RobotInterface):
         self.env = _make_delayed_env_class()(cfg, clip)
         self.control_dt = float(cfg.step_dt)
         self._rng = np.random.default_rng(self.seed)
+        self._estimate_rng = np.random.default_rng(
+            (self.seed, 5)
+        )  # its own stream: the others' draws stay as they were
         self.env.setup_latency(latency_ms / 1000.0, jitter_ms / 1000.0, self._rng)
         self._episode = 0
         self._step = 0
@@ -358,6 +374,7 @@ class MujocoRobot(RobotInterface):
             base_quat=robot.body_quat_w[0, 0].numpy().astype(np.float64),
             base_ang_vel=robot.root_ang_vel_b[0].numpy().astype(np.float64),
             policy_obs=td.get(keys.POLICY_OBS)[0].numpy().astype(np.float32),
+            state_estimate=self._state_estimate(td),
             teacher_obs=td.get(keys.TEACHER_OBS)[0].numpy().astype(np.float32)
             if keys.TEACHER_OBS in td.keys()
             else None,
@@ -365,6 +382,20 @@ class MujocoRobot(RobotInterface):
             terminated=terminated,
             truncated=truncated,
         )
+
+    def _state_estimate(self, td) -> np.ndarray | None:
+        """The (6,) state estimate of env 0 from its privileged observation, with the actor noise of
+        ``envs.mdp.observations.STATE_ESTIMATE_TERMS`` when the observation noise is on."""
+        from robodreamer import keys
+        from robodreamer.envs.mdp.observations import STATE_ESTIMATE_TERMS, state_estimate_of_privileged
+
+        if keys.PRIVILEGED_OBS not in td.keys():
+            return None
+        estimate = state_estimate_of_privileged(td.get(keys.PRIVILEGED_OBS)[0]).numpy().astype(np.float32)
+        if self.env.cfg.observation_noise:
+            hw = np.concatenate([np.full(dim, h) for _, dim, h in STATE_ESTIMATE_TERMS])
+            estimate = estimate + self._estimate_rng.uniform(-hw, hw).astype(np.float32)
+        return estimate
 
     def _render(self) -> None:
         if self._viewer is not None:

@@ -455,7 +455,7 @@ class Runner:
                     break
             t1 = perf()
             # --- the window: drop the oldest slot, append the current observation (or [M])
-            tok = state.token(kind)
+            tok = state.token(kind, D)
             window = torch.roll(window, -1, dims=1)
             valid = torch.roll(valid, -1, dims=1)
             mask = torch.roll(mask, -1, dims=1)

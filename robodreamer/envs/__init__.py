@@ -2,7 +2,7 @@
 
 - :class:`G1TrackingEnv` / :class:`G1TrackingConfig`: the batched G1 motion-tracking task.
 - ``robodreamer.envs.transforms``: history windows, continuous masking, observation noise,
-  sensor blackouts — usable on any TorchRL env with a vector observation.
+  sensor blackouts, the state estimate of a state-estimation student — usable on any TorchRL env with a vector observation.
 - ``robodreamer.envs.mdp``: the observation, reward, termination, metric and event terms.
 """
 

@@ -9,8 +9,10 @@ recompute log-probabilities from stored data).
 
 Transforms (usual order in a :class:`~torchrl.envs.Compose`)::
 
-    ObservationNoise -> HistoryWindow -> ContinuousMasking (training)
-                                      -> SensorBlackout    (evaluation)
+    [StateEstimate ->] ObservationNoise -> HistoryWindow -> ContinuousMasking (training)
+                                                         -> SensorBlackout    (evaluation)
+
+(``StateEstimate`` only for a student that reads the state estimate.)
 
 Reset semantics shared by all of them: the keys a transform reads back at the
 next step (windows, validity, masks, rho, blackout records) are declared in the
@@ -64,6 +66,7 @@ __all__ = [
     "ContinuousMasking",
     "ObservationNoise",
     "SensorBlackout",
+    "StateEstimate",
     "G1_POLICY_NOISE_TERMS",
     "g1_policy_noise_ranges",
 ]
@@ -568,6 +571,88 @@ class ObservationNoise(_Seeded, Transform):
         return (
             f"{type(self).__name__}(in_key={self.in_key!r}, out_key={self.out_key!r}, "
             f"enabled={self.enabled}, seed={self.seed})"
+        )
+
+
+# --------------------------------------------------------------------------------------
+# StateEstimate
+# --------------------------------------------------------------------------------------
+class StateEstimate(_Seeded, Transform):
+    """Append a state estimate to the actor observation: ``policy_key`` ``(*B, D)`` -> ``(*B, D + 6)``.
+
+    The six values are the two terms that mjlab's state-estimation actor reads and the
+    No-State-Estimation actor (the 154-d policy observation) goes without
+    (``envs.mdp.observations.STATE_ESTIMATE_TERMS``): the reference anchor position in the robot
+    anchor frame (3, m) and the pelvis linear velocity in the pelvis frame (3, m/s). They are read
+    from the clean privileged observation and get mjlab's uniform actor noise, U(+-0.25 m) and
+    U(+-0.5 m/s), when ``noise`` is on. Without them a policy cannot see where the reference's torso
+    is relative to its own, and can only dead-reckon a clip's travel.
+
+    Applied to the reset observation and to every step's; place it before the ``HistoryWindow`` of
+    ``policy_key``. The first ``D`` values are left as they are.
+
+    Args:
+        policy_key: the actor observation, extended in place.
+        privileged_key: the 286-d privileged observation it is read from (never changed).
+        noise: add the actor noise (the students train and are evaluated with it).
+        seed: see the module docstring.
+    """
+
+    _salt = 5
+
+    def __init__(
+        self,
+        policy_key=keys.POLICY_OBS,
+        privileged_key=keys.PRIVILEGED_OBS,
+        noise: bool = True,
+        seed: int | None = None,
+    ):
+        super().__init__(in_keys=[policy_key, privileged_key], out_keys=[policy_key])
+        from robodreamer.envs.mdp.observations import STATE_ESTIMATE_TERMS
+
+        self.noise = bool(noise)
+        self.register_buffer(
+            "half_widths",
+            torch.cat([torch.full((dim,), hw, dtype=torch.float32) for _, dim, hw in STATE_ESTIMATE_TERMS]),
+        )
+        self._init_seed(seed)
+
+    @property
+    def policy_key(self):
+        return self.out_keys[0]
+
+    @property
+    def privileged_key(self):
+        return self.in_keys[1]
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        from robodreamer.envs.mdp.observations import state_estimate_of_privileged
+
+        obs = next_tensordict.get(self.policy_key)
+        estimate = state_estimate_of_privileged(next_tensordict.get(self.privileged_key)).to(obs.dtype)
+        if self.noise:
+            u = self._rand(estimate.shape, estimate.device).to(obs.dtype)
+            estimate = estimate + (2.0 * u - 1.0) * self.half_widths.to(device=obs.device, dtype=obs.dtype)
+        next_tensordict.set(self.policy_key, torch.cat([obs, estimate], dim=-1))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    forward = _call
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        spec = observation_spec[self.policy_key]
+        extra = self.half_widths.numel()
+        observation_spec[self.policy_key] = Unbounded(
+            shape=(*spec.shape[:-1], spec.shape[-1] + extra), dtype=spec.dtype, device=spec.device
+        )
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(policy_key={self.policy_key!r}, privileged_key={self.privileged_key!r}, "
+            f"noise={self.noise}, seed={self.seed})"
         )
 
 

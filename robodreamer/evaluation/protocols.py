@@ -27,7 +27,8 @@ selects: ``"exact"`` (the clip's first frame as it is, no reset perturbation) or
 :class:`~robodreamer.envs.mdp.events.ResetNoiseConfig` on, as its evaluate script keeps them).
 
 Policy kinds:
-- ``"student"``: a 154-d TemporalPolicy on the (noisy) policy window;
+- ``"student"``: a 154-d TemporalPolicy on the (noisy) policy window (160-d with the state estimate,
+  which the env then appends: :func:`reads_state_estimate`);
 - ``"teacher"``: a 440-d TemporalPolicy on the clean teacher window (under ``mask`` /
   ``blackout`` the same hiding is applied to its window, fed as [M] tokens it never
   trained with);
@@ -187,13 +188,23 @@ def window_keys(kind: str):
     return keys.POLICY_OBS, keys.POLICY_WINDOW, keys.POLICY_WINDOW_VALID, keys.POLICY_WINDOW_MASK
 
 
-def make_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history: int):
-    """The transformed evaluation env for a policy ``kind`` under ``protocol``.
+def reads_state_estimate(kind: str, policy) -> bool:
+    """Whether ``policy`` is a student whose token holds the state estimate (160-d:
+    ``StudentConfig.state_estimate``)."""
+    from robodreamer.envs.mdp.observations import POLICY_OBS_DIM, STATE_ESTIMATE_DIM
+
+    return kind == "student" and getattr(policy, "obs_dim", None) == POLICY_OBS_DIM + STATE_ESTIMATE_DIM
+
+
+def make_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history: int, state_estimate: bool = False):
+    """The transformed evaluation env for a policy ``kind`` under ``protocol``; ``state_estimate``:
+    a student that reads the state estimate (:class:`~robodreamer.envs.transforms.StateEstimate`,
+    with the actor noise when ``cfg.observation_noise``).
 
     Returns ``(env, (window_key, valid_key, mask_key))``.
     """
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
-    from robodreamer.envs.transforms import ContinuousMasking, HistoryWindow, SensorBlackout
+    from robodreamer.envs.transforms import ContinuousMasking, HistoryWindow, SensorBlackout, StateEstimate
 
     p = parse_protocol(protocol)
     env_cfg = G1TrackingConfig.evaluation(num_envs=cfg.num_envs, seed=cfg.seed)
@@ -207,7 +218,10 @@ def make_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history:
     src, window, valid, mask = window_keys(kind)
     c = cfg.mask_prob if p.mask_prob is None else p.mask_prob
     m = cfg.mask_len if p.mask_len is None else p.mask_len
-    transforms = [
+    if state_estimate and kind != "student":
+        raise ValueError(f"only a student reads the state estimate, not a {kind!r} policy")
+    transforms = [StateEstimate(noise=cfg.observation_noise, seed=cfg.seed)] if state_estimate else []
+    transforms += [
         HistoryWindow(src, window, history),
         ContinuousMasking(
             window, mask, max_prob=c, max_len=min(m, history), enabled=p.name == "mask", seed=cfg.seed, valid_key=valid
@@ -262,7 +276,7 @@ def evaluate(
     if policy is not None:
         policy.eval()
         history = getattr(policy, "window", history) if kind in ("student", "teacher") else history
-    env, in_keys = make_eval_env(cfg, kind, protocol, history)
+    env, in_keys = make_eval_env(cfg, kind, protocol, history, state_estimate=reads_state_estimate(kind, policy))
     module = make_eval_policy(kind, policy, protocol, in_keys)
     try:
         with torch_threads(cfg.torch_threads):

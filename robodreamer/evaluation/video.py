@@ -183,9 +183,15 @@ def render_rollout(
     fps: int = 25,
 ) -> Path:
     """Roll env 0 for up to ``seconds`` and write ``path`` (.gif; .mp4 needs imageio-ffmpeg)."""
-    from robodreamer.evaluation.protocols import make_eval_env, make_eval_policy
+    from robodreamer.evaluation.protocols import make_eval_env, make_eval_policy, reads_state_estimate
 
-    env, in_keys = make_eval_env(replace(cfg, num_envs=1, episode_s=seconds), kind, protocol, history)
+    env, in_keys = make_eval_env(
+        replace(cfg, num_envs=1, episode_s=seconds),
+        kind,
+        protocol,
+        history,
+        state_estimate=reads_state_estimate(kind, policy),
+    )
     module = make_eval_policy(kind, policy, protocol, in_keys)
     base = env.base_env
     try:

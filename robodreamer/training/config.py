@@ -222,7 +222,8 @@ class TeacherConfig(StageConfig):
 
 @dataclass
 class StudentConfig(StageConfig):
-    """Stage II: the student sees noisy, masked 154-d policy tokens; the frozen teacher labels."""
+    """Stage II: the student sees noisy, masked 154-d policy tokens (160-d with ``state_estimate``); the frozen
+    teacher labels."""
 
     history: int = 16
     """window length h, in 20-ms policy steps (the paper: 35; at 44 DAgger iterations 16 tracked 136 against 210 mm, at
@@ -245,6 +246,10 @@ class StudentConfig(StageConfig):
     """what a mask hides: "token": a masked slot hides the whole token; "proprio": the command stays visible"""
     observation_noise: bool = True
     """the actor's uniform observation noise on the student's tokens"""
+    state_estimate: bool = False
+    """the student's token also holds a state estimate (160-d): the reference anchor position in the robot anchor frame
+    and the pelvis linear velocity, with mjlab's noise (its state-estimation actor); off: the 154-d No-State-Estimation
+    token, which cannot see the drift from a moving reference"""
     beta0: float = 1.0
     """DAgger: the probability of executing the teacher's action at the start (decays to 0)"""
     beta_iterations: int = 40
@@ -511,6 +516,23 @@ def _deep_merge(a: dict, b: dict) -> dict:
     return out
 
 
+_BOOL_WORDS = {"true": True, "yes": True, "on": True, "false": False, "no": False, "off": False}
+
+
+def _override_value(key: str, current, value):
+    """``value`` for the field ``key`` whose value is now ``current``: a bool field takes True / False
+    (or true / false, yes / no, on / off), a number field a number; a word where a number or a
+    switch belongs is a one-line ValueError instead of a string stored silently."""
+    if isinstance(current, bool):
+        if isinstance(value, str) and value.lower() in _BOOL_WORDS:
+            return _BOOL_WORDS[value.lower()]
+        if not isinstance(value, bool):
+            raise ValueError(f"{key} is a switch: give True or False, got {value!r}")
+    elif isinstance(current, (int, float)) and isinstance(value, str):
+        raise ValueError(f"{key} is a number, got {value!r}")
+    return value
+
+
 def apply_overrides(cfg, assignments: list[str]):
     """Apply ``key=value`` strings (``ppo.lr=3e-4`` for nested fields); values parsed as Python literals."""
     import ast
@@ -529,7 +551,7 @@ def apply_overrides(cfg, assignments: list[str]):
             target = getattr(target, p)
         if not hasattr(target, last):
             raise ValueError(f"unknown config field {key!r}; fields: {[f.name for f in dataclasses.fields(target)]}")
-        setattr(target, last, value)
+        setattr(target, last, _override_value(key, getattr(target, last), value))
     post_init = getattr(cfg, "__post_init__", None)  # the stage configs validate themselves
     if post_init is not None:
         post_init()

@@ -3,7 +3,7 @@ either is rebuilt from a checkpoint.
 
 - :func:`make_teacher_policy` / :func:`make_student_policy`: the TemporalPolicy of a
   ``TeacherConfig`` (440-d clean policy + privileged tokens) / ``StudentConfig`` (154-d policy
-  tokens); :func:`teacher_in_keys`: the window keys the teacher reads.
+  tokens, 160-d with the state estimate; :func:`student_obs_dim`); :func:`teacher_in_keys`: the window keys the teacher reads.
 - :func:`teacher_from_payload` / :func:`student_from_payload`: the frozen policy and its config
   from a loaded checkpoint payload; :func:`load_teacher` / :func:`load_student` from a file;
   :func:`load_policy`: either, by the checkpoint's kind.
@@ -38,11 +38,23 @@ def make_teacher_policy(cfg: TeacherConfig):
     )
 
 
+def student_obs_dim(cfg: StudentConfig) -> int:
+    """The student's token size: the 154-d policy observation, plus the 6-d state estimate
+    with ``cfg.state_estimate``."""
+    from robodreamer.envs.mdp.observations import POLICY_OBS_DIM, STATE_ESTIMATE_DIM
+
+    return POLICY_OBS_DIM + (STATE_ESTIMATE_DIM if cfg.state_estimate else 0)
+
+
 def make_student_policy(cfg: StudentConfig):
+    """The student TemporalPolicy of ``cfg``; its observation head predicts the next clean token
+    (state estimate included)."""
     from robodreamer.modules import TemporalPolicy
 
+    dim = student_obs_dim(cfg)
     return TemporalPolicy(
-        154,
+        dim,
+        pred_obs_dim=dim,
         backbone=cfg.backbone,
         role="student",
         window=cfg.history,

@@ -1,6 +1,7 @@
 """Stage II: distil a student from the frozen teacher with DAgger under masking (docs/method.md §4).
 
-The student (trained from scratch) acts on a window of noisy 154-d policy tokens whose
+The student (trained from scratch) acts on a window of noisy 154-d policy tokens (160-d with
+``StudentConfig.state_estimate``: :class:`~robodreamer.envs.transforms.StateEstimate`) whose
 trailing slots are masked at random (``ContinuousMasking``: per episode rho ~ U(0, c), each
 step an activated env masks its last m ~ U{1..m_max} slots). The frozen teacher labels every
 step from its clean privileged window (``TeacherRelabel``); with probability beta (decaying to
@@ -48,11 +49,27 @@ def make_student_env(cfg: StudentConfig, teacher_history: int):
     t = make_dagger_transforms(
         cfg.history, teacher_history, cfg.mask_prob, cfg.mask_len, seed=cfg.seed, masking=cfg.masking
     )
+    if cfg.state_estimate:  # before the policy window: the student's tokens get the 6-d state estimate
+        from robodreamer.envs.transforms import StateEstimate
+
+        t.insert(0, StateEstimate(noise=cfg.observation_noise, seed=cfg.seed))
     if teacher_history != cfg.history:
         # the consistency target needs the clean observations of the student's own window length
         t.append(HistoryWindow(keys.TEACHER_OBS, keys.CLEAN_WINDOW, cfg.history))
     t.append(StepCounter())
     return TransformedEnv(base, t)
+
+
+def student_token_of_teacher_token(teacher_token: torch.Tensor, state_estimate: bool) -> torch.Tensor:
+    """The clean student token (..., 154), or (..., 160) with ``state_estimate``, inside a clean
+    teacher token (..., 440) = policy observation ++ privileged observation: the consistency
+    target of a student."""
+    from robodreamer.envs.mdp.observations import POLICY_OBS_DIM, state_estimate_of_privileged
+
+    clean = teacher_token[..., :POLICY_OBS_DIM]
+    if not state_estimate:
+        return clean
+    return torch.cat([clean, state_estimate_of_privileged(teacher_token[..., POLICY_OBS_DIM:])], dim=-1)
 
 
 def make_dagger_collection_policy(student, teacher, beta: float):
@@ -137,7 +154,9 @@ def distill_student(
     loss = DistillationLoss(student_module, lambda_cons=cfg.lambda_cons)
     if tcfg.history != cfg.history:
         loss.consistency.set_keys(target_window=keys.CLEAN_WINDOW, target_valid=keys.CLEAN_WINDOW_VALID)
-    loss.consistency.target_transform = lambda x: student.obs_norm(x[..., :154])
+    loss.consistency.target_transform = lambda x: student.obs_norm(
+        student_token_of_teacher_token(x, cfg.state_estimate)
+    )
     optim = make_adam(student.parameters(), lr=cfg.lr)
     beta = BetaSchedule(cfg.beta0, cfg.beta_iterations, kind="linear")
     start_it, env_steps, elapsed0 = 0, 0, 0.0

@@ -31,6 +31,52 @@ POLICY_OBS_TERMS: tuple[tuple[str, int], ...] = (
     ("actions", 29),
 )
 
+#: (name, dim) of the privileged observation terms in order (:func:`privileged_observation`).
+PRIVILEGED_OBS_TERMS: tuple[tuple[str, int], ...] = (
+    ("command_joint_pos", 29),
+    ("command_joint_vel", 29),
+    ("motion_anchor_pos_b", 3),
+    ("motion_anchor_ori_b", 6),
+    ("body_pos_b", 42),
+    ("body_ori_b", 84),
+    ("base_lin_vel", 3),
+    ("base_ang_vel", 3),
+    ("joint_pos_unbiased", 29),
+    ("joint_vel", 29),
+    ("actions", 29),
+)
+
+#: (name, dim, actor noise half-width) of the state estimate that mjlab's state-estimation actor
+#: (``Mjlab-Tracking-Flat-Unitree-G1``) reads on top of the 154-d policy observation: the reference
+#: anchor position in the robot anchor frame (m) and the pelvis linear velocity (m/s). A robot gets
+#: them from a state estimator (odometry, motion capture); the students read them only with
+#: ``StudentConfig.state_estimate`` (:class:`robodreamer.envs.transforms.StateEstimate`).
+STATE_ESTIMATE_TERMS: tuple[tuple[str, int, float], ...] = (
+    ("motion_anchor_pos_b", 3, 0.25),
+    ("base_lin_vel", 3, 0.5),
+)
+STATE_ESTIMATE_DIM = 6
+
+
+def privileged_columns(name: str) -> slice:
+    """The columns of the privileged term ``name`` in the 286-d privileged observation."""
+    start = 0
+    for term, dim in PRIVILEGED_OBS_TERMS:
+        if term == name:
+            return slice(start, start + dim)
+        start += dim
+    raise KeyError(f"no privileged observation term {name!r}; the terms: {[t for t, _ in PRIVILEGED_OBS_TERMS]}")
+
+
+def state_estimate_of_privileged(privileged: torch.Tensor) -> torch.Tensor:
+    """The clean state estimate (..., 6) (``STATE_ESTIMATE_TERMS`` in order) read from a privileged
+    observation (..., 286)."""
+    if privileged.shape[-1] != PRIVILEGED_OBS_DIM:
+        raise ValueError(
+            f"expected a privileged observation of {PRIVILEGED_OBS_DIM} values, got {privileged.shape[-1]}"
+        )
+    return torch.cat([privileged[..., privileged_columns(name)] for name, _, _ in STATE_ESTIMATE_TERMS], dim=-1)
+
 
 def command(ref: ReferenceState) -> torch.Tensor:
     """Reference joint positions (absolute, rad) then velocities (rad/s): (N, 58)."""
