@@ -7,9 +7,8 @@ Equivalent to ``robodreamer main``; the run folder holds summary.json and report
 
 import argparse
 
-from robodreamer.evaluation.protocols import EvalConfig
 from robodreamer.training.config import preset
-from robodreamer.training.pipeline import run_main_job
+from robodreamer.training.pipeline import main_job_eval_config, run_main_job
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -19,4 +18,4 @@ if __name__ == "__main__":
     args = ap.parse_args()
     teacher = preset("teacher", args.preset)
     student = preset("student", args.preset, clip=teacher.clip)
-    run_main_job(args.run_dir, teacher, student, EvalConfig(clip=teacher.clip), resume=args.resume)
+    run_main_job(args.run_dir, teacher, student, main_job_eval_config(teacher, student), resume=args.resume)

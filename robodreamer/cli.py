@@ -211,9 +211,8 @@ def _cmd_distill(args: argparse.Namespace) -> int:
 
 
 def _cmd_main(args: argparse.Namespace) -> int:
-    from robodreamer.evaluation.protocols import EvalConfig
     from robodreamer.training.config import apply_overrides, preset
-    from robodreamer.training.pipeline import run_main_job
+    from robodreamer.training.pipeline import main_job_eval_config, run_main_job
 
     _check_clip_spec(args.clip)
     extra = {"clip": args.clip} if args.clip else {}
@@ -221,9 +220,9 @@ def _cmd_main(args: argparse.Namespace) -> int:
     name = _picked_preset(args)
     tcfg = apply_overrides(preset("teacher", name, **extra, **seed), args.set_teacher or [])
     scfg = apply_overrides(preset("student", name, clip=tcfg.clip, **seed), args.set_student or [])
-    ecfg = EvalConfig(clip=tcfg.clip, mask_prob=scfg.mask_prob, mask_len=scfg.mask_len)
+    ecfg = main_job_eval_config(tcfg, scfg, episodes=args.episodes)
     if name == "smoke":
-        ecfg.num_envs, ecfg.episode_s = 4, 1.0
+        ecfg.num_envs, ecfg.episode_s = min(args.episodes, 4), 1.0
     t0 = time.time()
     run_main_job(args.run_dir, tcfg, scfg, ecfg, resume=args.resume)
     print(f"main job finished in {time.time() - t0:.0f} s: {args.run_dir}/summary.json, {args.run_dir}/report.md")
@@ -305,6 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--set-teacher", nargs="*", metavar="KEY=VALUE", help="teacher config overrides, e.g. ppo.lr=3e-4")
     p.add_argument("--set-student", nargs="*", metavar="KEY=VALUE", help="student config overrides, e.g. mask_prob=0.3")
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=256,
+        help="evaluation episodes per policy and row (default 256; the smoke preset: at most 4)",
+    )
     p.set_defaults(func=_cmd_main)
 
     for name, kind, fn in (("train-teacher", "teacher", _cmd_train_teacher), ("distill", "student", _cmd_distill)):

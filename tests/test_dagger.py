@@ -419,3 +419,31 @@ def test_replay_of_batches_keeps_the_last_batches_and_what_the_loss_reads():
         ReplayOfBatches(loss.in_keys, 0)
     with pytest.raises(ValueError, match="holds batches of 20 samples, got 10"):
         replay.add(batches[0][:, :5])
+
+
+def test_the_dagger_env_applies_the_delay_it_draws(one_thread):
+    """``action_delay_substeps`` in a student config reaches its DAgger env: each env draws a
+    delay in the range, and its executed PD targets lag the commanded ones by exactly that many
+    5-ms substeps."""
+    from robodreamer.assets import g1_constants as C
+    from robodreamer.training.config import preset
+    from robodreamer.training.student import make_student_env
+
+    cfg = preset("student", "smoke", clip="stand", num_envs=32, action_delay_substeps=(1, 3))
+    env = make_student_env(cfg, teacher_history=cfg.history)
+    env.reset()
+    base = env.base_env
+    delay = base.delay.clone()
+    assert set(delay.tolist()) == {1, 2, 3}  # 32 draws cover the range, and nothing outside it
+    prev = base.prev_target.clone()
+    targets = torch.from_numpy(base._pd_targets(torch.ones(32, 29))).float()  # (N, decimation 4, 29)
+    commanded = (
+        torch.tensor(C.DEFAULT_JOINT_POS, dtype=torch.float32)
+        + torch.tensor(C.ACTION_SCALE, dtype=torch.float32)
+        - base.encoder_bias
+    )
+    for i in range(32):
+        d = int(delay[i])
+        torch.testing.assert_close(targets[i, :d], prev[i].expand(d, 29))
+        torch.testing.assert_close(targets[i, d:], commanded[i].expand(4 - d, 29))
+    env.close()

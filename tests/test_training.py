@@ -125,12 +125,17 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeyp
     assert (main / "teacher" / "metrics.jsonl").read_text() == teacher_log
     assert summary["teacher_training"]["iterations"] == 2 and summary["student_masked_training"]["iterations"] == 2
     for name in ("untrained", "pd_replay", "teacher", "student_masked", "student_unmasked"):
-        for protocol in ("clean", "mask"):
+        assert set(summary[name]) == {"clean", "mask", "field", "field+mask"}
+        for protocol in summary[name]:
             r = summary[name][protocol]
             assert set(r) >= {"success_rate", "episode_length", "mpkpe_mm", "mpjpe", "vel", "yaw_vel"}
             assert 0 < r["episode_length"] <= 20
     assert set(summary["wall_clock_s"]) >= {"teacher", "student_masked", "student_unmasked", "evaluation"}
     assert (main / "report.md").is_file() and (main / "summary.json").is_file()
+    assert (
+        "Episodes per row: 2. Rows: `clean` and `mask` start on the clip's first frame"
+        in (main / "report.md").read_text()
+    )
     saved = json.loads((main / "summary.json").read_text())
     assert saved["teacher"]["clean"]["mpkpe_mm"] == summary["teacher"]["clean"]["mpkpe_mm"]
 
@@ -864,3 +869,32 @@ def test_env_step_budget_drives_the_curricula_and_stops_the_stage(tmp_path):
         resume=True,
     )
     assert (out["iterations"], out["env_steps"]) == (3, 96)
+
+
+def test_main_job_rows_run_each_protocol_from_its_starts(monkeypatch):
+    """``clean`` / ``mask`` from the clip's exact first frame, ``field`` / ``field+mask`` from
+    mjlab's evaluation starts, every row with the job's episodes; the report says so."""
+    import robodreamer.training.pipeline as pipeline
+    from robodreamer.evaluation.rollout import stats_from_episodes
+
+    calls = []
+
+    def fake_evaluate(kind, policy, protocol, cfg, history=35):
+        calls.append((kind, protocol, cfg.starts, cfg.num_envs))
+        from robodreamer.envs.mdp.metrics import METRIC_NAMES
+
+        per_episode = {k: [0.0] for k in (*METRIC_NAMES, "return", "smoothness", "episode_length", "success")}
+        return stats_from_episodes(per_episode)
+
+    monkeypatch.setattr(pipeline, "evaluate", fake_evaluate)
+    ecfg = pipeline.main_job_eval_config(preset("teacher", "cpu"), preset("student", "cpu"))
+    assert ecfg.num_envs == pipeline.MAIN_JOB_EPISODES == 256 and ecfg.starts == "exact"
+    results = pipeline._evaluate_policies({"teacher": ("teacher", None, 4)}, ecfg)
+    assert calls == [
+        ("teacher", "clean", "exact", 256),
+        ("teacher", "mask", "exact", 256),
+        ("teacher", "clean", "field", 256),
+        ("teacher", "mask", "field", 256),
+    ]
+    assert list(results["teacher"]) == ["clean", "mask", "field", "field+mask"]
+    assert ecfg.starts == "exact"  # each row ran on a copy

@@ -5,7 +5,7 @@
     run_dir/teacher/            latest.pt, teacher.pt, metrics.{jsonl,csv}
     run_dir/student_masked/     latest.pt, student.pt, metrics.*     (c = 0.5, m <= 5)
     run_dir/student_unmasked/   the same student size, distilled without masking
-    run_dir/summary.json        per policy and protocol: success_rate, episode_length,
+    run_dir/summary.json        per policy and row (MAIN_JOB_ROWS): success_rate, episode_length,
                                 mpkpe_mm, mpjpe, vel, yaw_vel; wall_clock_s per phase;
                                 env_steps_per_s (collection) and the same-run env benchmark
     run_dir/report.md           a verdict (did the teacher learn to track?), the tables,
@@ -32,7 +32,20 @@ from robodreamer.training.policies import load_student, load_teacher, make_stude
 from robodreamer.training.student import distill_student
 from robodreamer.training.teacher import train_teacher
 
-MAIN_JOB_PROTOCOLS = ("clean", "mask")  # the full set: robodreamer evaluate (docs/evaluation.md)
+#: the main job's evaluation rows, label -> (episode starts, protocol) (the full set of protocols:
+#: robodreamer evaluate, docs/evaluation.md). "clean" and "mask" start on the clip's first frame as it
+#: is ("exact" starts); "field" and "field+mask" start as mjlab's evaluation does (the reset pose,
+#: velocity and +-0.1 rad joint perturbation on: ``EvalConfig.starts``), where a robot really starts
+MAIN_JOB_ROWS = {
+    "clean": ("exact", "clean"),
+    "mask": ("exact", "mask"),
+    "field": ("field", "clean"),
+    "field+mask": ("field", "mask"),
+}
+MAIN_JOB_PROTOCOLS = tuple(MAIN_JOB_ROWS)
+#: episodes per evaluation row of the main job: at 256 a success rate of 1.00 has a 95 % CI lower
+#: bound of ~0.99, at 32 of ~0.89 (mjlab's evaluation runs 1024)
+MAIN_JOB_EPISODES = 256
 
 POLICIES = ("untrained", "pd_replay", "teacher", "student_masked", "student_unmasked")
 PHASES = ("teacher", "student_masked", "student_unmasked")
@@ -145,7 +158,7 @@ def run_main_job(
     run_dir.mkdir(parents=True, exist_ok=True)
     tcfg = teacher_cfg or preset("teacher", "cpu")
     scfg = student_cfg or preset("student", "cpu", clip=tcfg.clip)
-    ecfg = eval_cfg or EvalConfig(clip=tcfg.clip, mask_prob=scfg.mask_prob, mask_len=scfg.mask_len)
+    ecfg = eval_cfg or main_job_eval_config(tcfg, scfg)
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if resume and summary_path.is_file() else {}
     summary.setdefault("wall_clock_s", {})
@@ -242,16 +255,26 @@ def run_main_job(
     return summary
 
 
+def main_job_eval_config(teacher_cfg: TeacherConfig, student_cfg: StudentConfig, episodes: int = MAIN_JOB_EPISODES):
+    """The main job's evaluation: the teacher's clips, the students' mask parameters, ``episodes``
+    per row (``MAIN_JOB_ROWS`` sets the starts of each row)."""
+    return EvalConfig(
+        clip=teacher_cfg.clip, mask_prob=student_cfg.mask_prob, mask_len=student_cfg.mask_len, num_envs=episodes
+    )
+
+
 def _evaluate_policies(policies: dict, ecfg: EvalConfig) -> dict:
-    """``{policy: {protocol: report}}`` of every ``(kind, policy, history)`` of ``policies`` under
-    ``MAIN_JOB_PROTOCOLS`` on ``ecfg``'s clips, one line printed per row."""
+    """``{policy: {row: report}}`` of every ``(kind, policy, history)`` of ``policies`` in each
+    row of ``MAIN_JOB_ROWS`` (``ecfg`` with that row's starts) on ``ecfg``'s clips, one line
+    printed per row."""
     results = {}
     for name, (kind, pol, hist) in policies.items():
         results[name] = {}
-        for protocol in MAIN_JOB_PROTOCOLS:
-            r = results[name][protocol] = evaluate(kind, pol, protocol, ecfg, history=hist).to_report()
+        for label, (starts, protocol) in MAIN_JOB_ROWS.items():
+            row_cfg = dataclasses.replace(ecfg, starts=starts)
+            r = results[name][label] = evaluate(kind, pol, protocol, row_cfg, history=hist).to_report()
             print(
-                f"  {name:17s} {protocol:5s} success {r['success_rate']:.2f}  length {r['episode_length']:6.1f}  "
+                f"  {name:17s} {label:10s} success {r['success_rate']:.2f}  length {r['episode_length']:6.1f}  "
                 f"E_mpkpe {r['mpkpe_mm']:7.1f} mm  E_mpjpe {r['mpjpe']:6.1f}  E_vel {r['vel']:.3f}  E_yaw-vel {r['yaw_vel']:.3f}"
             )
     return results
@@ -366,16 +389,24 @@ def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
     lines = ["# RoboDreamer main job", "", f"Clip: `{summary['config']['teacher']['clip']}`.", ""]
     if teacher_verdict(summary) is not None:
         lines += [verdict_line(summary), ""]
+    episodes = summary.get("config", {}).get("eval", {}).get("num_envs")
     lines += [
-        "| policy | protocol | success | episode length | E_mpkpe (mm) | E_mpjpe (rad x 1000) | E_vel (m/s) | "
+        f"Episodes per row: {episodes}. Rows: `clean` and `mask` start on the clip's first frame as it is; `field` "
+        "and `field+mask` start as mjlab's evaluation does (the reset pose, velocity and joint perturbation on); "
+        "`mask` hides trailing observations at random. E_mpkpe ± its 95 % CI half-width over episodes.",
+        "",
+        "| policy | row | success | episode length | E_mpkpe (mm) | E_mpjpe (rad x 1000) | E_vel (m/s) | "
         "E_yaw-vel (rad/s) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name in POLICIES:
         for protocol, r in summary["results"].get(name, {}).items():
+            ci = r.get("success_rate_ci")
+            success = f"{r['success_rate']:.2f}" + ("" if ci is None else f" ± {ci:.2f}")
             lines.append(
-                f"| {name} | {protocol} | {r['success_rate']:.2f} | {r['episode_length']:.1f} | {r['mpkpe_mm']:.1f} | "
-                f"{r['mpjpe']:.1f} | {r['vel']:.3f} | {r['yaw_vel']:.3f} |"
+                f"| {name} | {protocol} | {success} | {r['episode_length']:.1f} | "
+                f"{_with_ci(r['mpkpe_mm'], r.get('mpkpe_mm_ci'))} | {r['mpjpe']:.1f} | {r['vel']:.3f} | "
+                f"{r['yaw_vel']:.3f} |"
             )
     per_clip = summary.get("per_clip") or {}
     if per_clip:
