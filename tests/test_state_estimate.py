@@ -131,3 +131,26 @@ def test_a_switch_set_from_the_command_line_is_a_bool():
         apply_overrides(preset("student", "cpu"), ["state_estimate=maybe"])
     with pytest.raises(ValueError, match="lr is a number, got 'fast'"):
         apply_overrides(preset("student", "cpu"), ["lr=fast"])
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_the_simulated_robot_reads_the_state_estimate_from_its_privileged_observation(noise, one_thread):
+    from robodreamer.deploy.interfaces import MujocoRobot
+
+    robot = MujocoRobot(clip="walk", seed=3, observation_noise=noise)
+    try:
+        from robodreamer.assets import g1_constants as C
+
+        states = [robot.reset()]
+        robot.write_targets(np.asarray(C.DEFAULT_JOINT_POS))
+        states.append(robot.read_state())
+        for state in states:
+            clean = obs_terms.state_estimate_of_privileged(torch.from_numpy(state.teacher_obs[154:]))
+            err = torch.from_numpy(state.state_estimate) - clean
+            assert state.state_estimate.shape == (6,) and state.token("student", 160).shape == (160,)
+            if noise:
+                assert (err.abs() <= HALF_WIDTHS + 1e-5).all() and err.abs().max() > 0
+            else:
+                torch.testing.assert_close(err, torch.zeros(6))
+    finally:
+        robot.close()
