@@ -8,10 +8,11 @@ lists their reasons (``-rs``).
 
 from __future__ import annotations
 
-import contextlib
 import os
 
 import pytest
+
+from robodreamer.utils.threads import torch_threads
 
 REQUIRE_ALL_ENV = "ROBODREAMER_REQUIRE_ALL_TESTS"
 
@@ -57,27 +58,15 @@ def real_motion_dir():
     return path
 
 
-@contextlib.contextmanager
-def _torch_threads(n: int):
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 @pytest.fixture
 def one_thread():
     """One torch intra-op thread for the test (on a shared 2-core machine a second one mostly spins)."""
-    with _torch_threads(1):
+    with torch_threads(1):
         yield
 
 
 @pytest.fixture(scope="module")
 def one_thread_module():
     """:func:`one_thread` for a module-scoped fixture."""
-    with _torch_threads(1):
+    with torch_threads(1):
         yield

@@ -40,7 +40,6 @@ import os
 import platform
 import statistics
 import time
-from contextlib import contextmanager
 
 import torch
 
@@ -48,6 +47,7 @@ from robodreamer.benchmarks import loadavg
 from robodreamer.modules.backbones import param_count
 from robodreamer.modules.mamba import native_status
 from robodreamer.modules.policy import TemporalPolicy
+from robodreamer.utils.threads import torch_threads
 
 __all__ = ["run", "ROLES", "BACKBONE_NAMES"]
 
@@ -56,16 +56,6 @@ BACKBONE_NAMES = ("mamba", "mlp", "transformer", "gru", "lstm")
 WINDOW = 35
 ACTION_DIM = 29
 PRED_DIM = 154
-
-
-@contextmanager
-def _threads(n: int):
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def _time(fn, min_time: float, repeats: int, warmup: int = 2) -> tuple[float, float]:
@@ -143,11 +133,11 @@ def _measure_model(name, policy, role, obs_dim, cfg, gen, fwd_bwd=True, fwd_bwd_
     policy.eval()
     w1, v1, m1 = _inputs(1, obs_dim, role == "student", gen)
     v1[:] = True
-    with torch.inference_mode(), _threads(1):
+    with torch.inference_mode(), torch_threads(1):
         med, mn = _time(lambda: policy(w1, v1, m1), cfg["min_time"], cfg["repeats"])
     rec["latency_b1_ms"], rec["latency_b1_min_ms"] = med * 1e3, mn * 1e3
     wb, vb, mb = _inputs(256, obs_dim, role == "student", gen)
-    with torch.inference_mode(), _threads(cfg["threads"]):
+    with torch.inference_mode(), torch_threads(cfg["threads"]):
         med, mn = _time(lambda: policy(wb, vb, mb), cfg["min_time"], cfg["repeats"], warmup=1)
     rec["throughput_b256"], rec["throughput_b256_max"] = 256 / med, 256 / mn
     rec["fwd_bwd_s"] = rec["fwd_bwd_min_s"] = None
@@ -156,7 +146,7 @@ def _measure_model(name, policy, role, obs_dim, cfg, gen, fwd_bwd=True, fwd_bwd_
         B = fwd_bwd_batch or cfg["fwd_bwd_batch"]
         policy.train()
         fn = _fwd_bwd(policy, B, min(cfg["micro_batch"], B), obs_dim, gen)
-        with _threads(cfg["threads"]):
+        with torch_threads(cfg["threads"]):
             med, mn = _time(fn, 0.0, cfg["fwd_bwd_repeats"], warmup=1)
         rec["fwd_bwd_s"], rec["fwd_bwd_min_s"], rec["fwd_bwd_batch"] = med, mn, B
         policy.eval()
@@ -182,7 +172,7 @@ def _measure_update(name, policy, window: int, batch: int, updates: int, cfg, ge
         loss.backward()
         opt.step()
 
-    with _threads(cfg["threads"]):
+    with torch_threads(cfg["threads"]):
         med, mn = _time(fn, cfg["min_time"], cfg["repeats"], warmup=2)
     policy.eval()
     return {
@@ -261,7 +251,7 @@ def _measure_step(name, policy, role, obs_dim, cfg, gen):
         for B, threads in ((1, 1), (256, cfg["threads"])):
             obs = torch.randn(B, obs_dim, generator=gen)
             state = policy.init_state(B)
-            with _threads(threads):
+            with torch_threads(threads):
                 med, mn = _time(lambda obs=obs, state=state: policy.step(obs, state), cfg["min_time"], cfg["repeats"])
             if B == 1:
                 rec["latency_b1_ms"], rec["latency_b1_min_ms"] = med * 1e3, mn * 1e3
@@ -398,7 +388,7 @@ def run(
 ) -> list[dict]:
     """Run the benchmark; print the table and the target checks; optionally write JSON."""
     cfg = {
-        "threads": torch.get_num_threads(),
+        "threads": torch.get_numtorch_threads(),
         "min_time": 0.05 if quick else 0.25,
         "repeats": 3 if quick else 5,
         "fwd_bwd_batch": 64 if quick else fwd_bwd_batch,
@@ -476,7 +466,7 @@ def run(
     if paired_rounds and "mamba_student" in keep and "gru256_ref" in keep:
         wb, vb, mb = _inputs(256, ROLES["student"]["obs_dim"], True, gen)
         a, b = keep["mamba_student"].eval(), keep["gru256_ref"].eval()
-        with torch.inference_mode(), _threads(cfg["threads"]):
+        with torch.inference_mode(), torch_threads(cfg["threads"]):
             paired["b256"] = _paired(
                 lambda: a(wb, vb, mb), lambda: b(wb, vb, mb), 2 * paired_rounds + 1, cfg["min_time"]
             )
@@ -484,7 +474,7 @@ def run(
         od = ROLES["teacher"]["obs_dim"]
         fa = _fwd_bwd(keep["mamba_teacher"].train(), cfg["fwd_bwd_batch"], cfg["micro_batch"], od, gen)
         fb = _fwd_bwd(keep["gru_teacher"].train(), cfg["fwd_bwd_batch"], cfg["micro_batch"], od, gen)
-        with _threads(cfg["threads"]):
+        with torch_threads(cfg["threads"]):
             paired["fwd_bwd"] = _paired(fa, fb, paired_rounds)
     by_name = {r["name"]: r for r in records}
     targets = _targets(by_name, paired)

@@ -387,13 +387,13 @@ class MujocoRobot(RobotInterface):
         """The (6,) state estimate of env 0 from its privileged observation, with the actor noise of
         ``envs.mdp.observations.STATE_ESTIMATE_TERMS`` when the observation noise is on."""
         from robodreamer import keys
-        from robodreamer.envs.mdp.observations import STATE_ESTIMATE_TERMS, state_estimate_of_privileged
+        from robodreamer.envs.mdp.observations import state_estimate_half_widths, state_estimate_of_privileged
 
         if keys.PRIVILEGED_OBS not in td.keys():
             return None
         estimate = state_estimate_of_privileged(td.get(keys.PRIVILEGED_OBS)[0]).numpy().astype(np.float32)
         if self.env.cfg.observation_noise:
-            hw = np.concatenate([np.full(dim, h) for _, dim, h in STATE_ESTIMATE_TERMS])
+            hw = state_estimate_half_widths().numpy().astype(np.float64)
             estimate = estimate + self._estimate_rng.uniform(-hw, hw).astype(np.float32)
         return estimate
 

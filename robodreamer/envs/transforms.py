@@ -60,6 +60,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
 from robodreamer import keys
+from robodreamer.envs.mdp.observations import state_estimate_half_widths, state_estimate_of_privileged
 
 __all__ = [
     "HistoryWindow",
@@ -608,13 +609,8 @@ class StateEstimate(_Seeded, Transform):
         seed: int | None = None,
     ):
         super().__init__(in_keys=[policy_key, privileged_key], out_keys=[policy_key])
-        from robodreamer.envs.mdp.observations import STATE_ESTIMATE_TERMS
-
         self.noise = bool(noise)
-        self.register_buffer(
-            "half_widths",
-            torch.cat([torch.full((dim,), hw, dtype=torch.float32) for _, dim, hw in STATE_ESTIMATE_TERMS]),
-        )
+        self.register_buffer("half_widths", state_estimate_half_widths())
         self._init_seed(seed)
 
     @property
@@ -626,8 +622,6 @@ class StateEstimate(_Seeded, Transform):
         return self.in_keys[1]
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        from robodreamer.envs.mdp.observations import state_estimate_of_privileged
-
         obs = next_tensordict.get(self.policy_key)
         estimate = state_estimate_of_privileged(next_tensordict.get(self.privileged_key)).to(obs.dtype)
         if self.noise:

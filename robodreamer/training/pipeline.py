@@ -42,7 +42,6 @@ MAIN_JOB_ROWS = {
     "field": ("field", "clean"),
     "field+mask": ("field", "mask"),
 }
-MAIN_JOB_PROTOCOLS = tuple(MAIN_JOB_ROWS)
 #: episodes per evaluation row of the main job: at 256 a success rate of 1.00 has a 95 % CI lower
 #: bound of ~0.99, at 32 of ~0.89 (mjlab's evaluation runs 1024)
 MAIN_JOB_EPISODES = 256

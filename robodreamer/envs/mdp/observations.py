@@ -68,6 +68,11 @@ def privileged_columns(name: str) -> slice:
     raise KeyError(f"no privileged observation term {name!r}; the terms: {[t for t, _ in PRIVILEGED_OBS_TERMS]}")
 
 
+def state_estimate_half_widths() -> torch.Tensor:
+    """(6,) the actor noise half-width of each state-estimate value (``STATE_ESTIMATE_TERMS`` in order)."""
+    return torch.cat([torch.full((dim,), hw, dtype=torch.float32) for _, dim, hw in STATE_ESTIMATE_TERMS])
+
+
 def state_estimate_of_privileged(privileged: torch.Tensor) -> torch.Tensor:
     """The clean state estimate (..., 6) (``STATE_ESTIMATE_TERMS`` in order) read from a privileged
     observation (..., 286)."""
