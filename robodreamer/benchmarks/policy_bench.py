@@ -388,7 +388,7 @@ def run(
 ) -> list[dict]:
     """Run the benchmark; print the table and the target checks; optionally write JSON."""
     cfg = {
-        "threads": torch.get_numtorch_threads(),
+        "threads": torch.get_num_threads(),
         "min_time": 0.05 if quick else 0.25,
         "repeats": 3 if quick else 5,
         "fwd_bwd_batch": 64 if quick else fwd_bwd_batch,
