@@ -133,6 +133,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         set_teacher=args.set_teacher or [],
         episodes=args.episodes,
         train_only=args.train_only,
+        seeds=args.seeds,
     )
     return 0
 
@@ -396,7 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--scale",
         default="cpu",
         choices=["cpu", "paper", "smoke"],
-        help="cpu: shared teacher per clip, 40-iteration students; paper: the paper's budgets",
+        help="cpu: shared teacher per clip, students at the main job's budget, 2 seeds, 64 episodes; "
+        "paper: the paper's budgets",
     )
     p.add_argument(
         "--clips",
@@ -410,6 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=None, help="evaluation episodes per variant, protocol and clip")
     p.add_argument("--set-student", nargs="*", metavar="KEY=VALUE")
     p.add_argument("--set-teacher", nargs="*", metavar="KEY=VALUE")
+    p.add_argument("--seeds", nargs="*", type=int, default=None, help="student seeds (default: the scale's)")
     p.add_argument("--train-only", action="store_true", help="train the missing checkpoints, skip evaluation")
     p.add_argument("--out", default=None, help="default: runs/experiments/NAME")
     p.set_defaults(func=_cmd_experiment)

@@ -43,12 +43,19 @@ def _figures(protocols: dict) -> dict:
     return {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in protocols.items()}
 
 
-def results_from_summary(summary: dict, *, commit: str, date: str, machine: str, command: str) -> dict:
-    """The results file of one main job from its ``summary.json`` dict and its provenance."""
+def _check_provenance(commit: str, date: str) -> None:
     if not re.fullmatch(r"[0-9a-f]{7,40}", commit):
         raise ValueError(f"commit must be a git hash (7-40 hex digits), got {commit!r}")
     if not re.fullmatch(r"\d{4}-\d{2}-\d{2}", date):
         raise ValueError(f"date must be YYYY-MM-DD, got {date!r}")
+
+
+def results_from_summary(summary: dict, *, commit: str, date: str, machine: str, command: str) -> dict:
+    """The results file of one main job (or of one experiment, whose ``results.json`` has an
+    ``experiment`` key) from its summary dict and its provenance."""
+    _check_provenance(commit, date)
+    if "experiment" in summary:
+        return results_from_experiment(summary, commit=commit, date=date, machine=machine, command=command)
     missing = [p for p in POLICIES if p not in summary.get("results", {})]
     if missing:
         raise ValueError(f"summary has no results for {missing}: is it a main job's summary.json?")
@@ -92,11 +99,105 @@ def _with_ci(x, ci, fmt: str) -> str:
     return _num(x, fmt) if ci is None else f"{x:{fmt}} ± {ci:{fmt}}"
 
 
+def results_from_experiment(summary: dict, *, commit: str, date: str, machine: str, command: str) -> dict:
+    """The results file of one experiment (``robodreamer experiment``'s ``results.json``): its rows'
+    figures per seed and pooled, its claims' verdicts, and its provenance."""
+    _check_provenance(commit, date)
+    keep = ("experiment", "paper_ref", "description", "scale", "clips", "seeds", "protocols", "shared_teacher")
+    results = {
+        row: {
+            proto: {
+                "overall": _figures({"x": cell["overall"]})["x"],
+                "seeds": {k: _figures({"x": r})["x"] for k, r in cell["seeds"].items()},
+            }
+            for proto, cell in by_proto.items()
+        }
+        for row, by_proto in summary["results"].items()
+    }
+    return {
+        "kind": "experiment",
+        "commit": commit,
+        "date": date,
+        "machine": machine,
+        "command": command,
+        "seed": summary.get("seeds"),
+        **{k: summary.get(k) for k in keep},
+        "episodes": summary.get("eval", {}).get("num_envs"),
+        "student_budget": summary.get("student_budget"),
+        "wall_clock_min": round(summary.get("wall_clock_s", 0.0) / 60.0, 1),
+        "training_min": round(sum(summary.get("training_s", {}).values()) / 60.0, 1),
+        "evaluation_min": round(summary.get("evaluation_s", 0.0) / 60.0, 1),
+        "policies": summary.get("policies", {}),
+        "results": results,
+        "claims": summary.get("claims", []),
+    }
+
+
+def _success_error(r: dict | None) -> str:
+    """``success / E_mpkpe ± CI`` of one cell, or a dash."""
+    if r is None:
+        return "–"
+    return f"{_num(r.get('success_rate'), '.2f')} / {_with_ci(r.get('mpkpe_mm'), r.get('mpkpe_mm_ci'), '.1f')}"
+
+
+def experiment_table(summary: dict) -> str:
+    """Markdown of one experiment (its ``results.json`` or results file): a row per variant and
+    seed with success / E_mpkpe (mm) ± 95 % CI per protocol, then the claims with their verdicts."""
+    protos = summary["protocols"]
+    seeds = summary.get("seeds") or []
+    episodes = summary.get("episodes") or summary.get("eval", {}).get("num_envs")
+    head = ["variant", "seed", "params", "latency b1 (ms)", "MFLOPs", *protos]
+    lines = [
+        f"### {summary['experiment']} ({summary['scale']} scale; clips {', '.join(summary['clips'])}; "
+        f"student seeds {', '.join(map(str, seeds))}; {episodes} episodes per cell)",
+        "",
+        summary["description"] + (" All variants share one teacher per clip." if summary["shared_teacher"] else ""),
+        "Cells: success rate / E_mpkpe (mm) ± 95 % CI over episodes.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+    for name, by_proto in summary["results"].items():
+        inf = summary["policies"].get(name, {})
+        row_seeds = sorted({k for cell in by_proto.values() for k in cell.get("seeds", {})}) or ["-"]
+        for k in row_seeds:
+            row = [
+                name,
+                k,
+                f"{inf.get('params', 0) / 1e6:.2f}M",
+                f"{inf.get('latency_ms_b1', float('nan')):.2f}",
+                f"{inf.get('mflops_per_forward', float('nan')):.1f}",
+            ]
+            row += [_success_error(by_proto.get(p, {}).get("seeds", {}).get(k)) for p in protos]
+            lines.append("| " + " | ".join(row) + " |")
+    claims = summary.get("claims") or []
+    if claims:
+        lines += [
+            "",
+            "| claim | paper | Δ E_mpkpe (mm) per seed, ± 95 % CI | verdict |",
+            "|---|---|---|---|",
+        ]
+        for c in claims:
+            parts = []
+            for pair in c["pairs"]:
+                diffs = ", ".join(f"{v['diff_mm']:+.1f} ± {v['ci_mm']:.1f}" for v in pair["per_seed"].values())
+                parts.append(f"{pair['a']} − {pair['b']}: {diffs}")
+            claim = c["claim"] + (f" (margin {c['margin_mm']:g} mm)" if c.get("margin_mm") else "")
+            lines.append(f"| {claim} | {c['paper']} | {'; '.join(parts)} | **{c['verdict']}** |")
+    return "\n".join(lines) + "\n"
+
+
 def render_table(res: dict) -> str:
     """The Markdown table (with its caption line) of one results file."""
     for key in PROVENANCE:
         if key not in res:
             raise ValueError(f"results file lacks {key!r}")
+    if res.get("kind") == "experiment":
+        caption = (
+            f"Commit `{res['commit']}`, {res['date']}, {res['machine']}, {res['wall_clock_min']} min "
+            f"(training {res['training_min']}, evaluation {res['evaluation_min']}): `{res['command']}`"
+        )
+        return caption + "\n\n" + experiment_table(res)
     caption = (
         f"Commit `{res['commit']}`, {res['date']}, {res['machine']}, seed {res['seed']}, "
         f"{res['wall_clock_min']} min: `{res['command']}`"

@@ -234,7 +234,10 @@ class StudentConfig(StageConfig):
     """the deployed student: an average of the last ~10 iterates"""
     iterations: int = 400
     """iteration cap"""
-    max_minutes: float | None = 7.0
+    max_env_steps: int | None = 230_400
+    """env steps; the budget: 150 DAgger iterations of 64 x 24 (what the main job's two students, side by side on one
+    core each, made in 7 wall-clock minutes on a 2-core CPU at commit 019c5ee); None: iterations and max_minutes"""
+    max_minutes: float | None = 12.0
     """min; wall-clock budget (None: run all iterations); with max_env_steps only a guard"""
     masking: bool = True
     """random trailing masks on the student's window in training"""
@@ -419,6 +422,7 @@ PAPER_STUDENT = {
     "reset_noise": True,
     "end_effector_termination": True,
     "max_minutes": None,
+    "max_env_steps": None,
     "minibatches": 4,
     "lr_final": None,
     "policy_average": 0.0,
@@ -468,6 +472,7 @@ PRESETS = {
         # the two students of the 2-hour main job, side by side: 16 min each
         "cpu-multi": {
             "max_minutes": 16.0,
+            "max_env_steps": None,
             "clip": MULTI_CLIP_SPEC,
             "anchor_xy_termination": 0.5,
             "iterations": 100_000,

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,7 @@ from pathlib import Path
 import torch
 
 from robodreamer.evaluation.protocols import EvalConfig, evaluate, parse_protocol
+from robodreamer.evaluation.results_tables import experiment_table
 from robodreamer.evaluation.rollout import EpisodeStats
 from robodreamer.motion.library import clip_spec_label
 from robodreamer.training.config import apply_overrides, preset
@@ -48,6 +50,19 @@ class Variant:
     note: str = ""
 
 
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's claims as comparisons of E_mpkpe: in every pair ``(a, b)`` the first
+    operand should track better than the second by more than ``-margin_mm`` mm (``margin_mm`` > 0:
+    "a costs at most margin_mm over b"). An operand is ``"variant@protocol"``. :func:`claim_verdicts`
+    judges it over the student seeds."""
+
+    name: str
+    paper: str  # the paper's direction, in a few words
+    pairs: tuple[tuple[str, str], ...]
+    margin_mm: float = 0.0
+
+
 @dataclass
 class Experiment:
     name: str
@@ -56,6 +71,26 @@ class Experiment:
     protocols: tuple[str, ...]
     teacher_per_variant: bool = False  # at paper scale each variant trains its own teacher
     description: str = ""
+    claims: tuple[Claim, ...] = ()
+
+
+def _backbone_claims() -> tuple[Claim, ...]:
+    return tuple(
+        Claim(
+            f"Mamba tracks better than {b} under masking, blackouts and chunking",
+            "Mamba has the lowest error of the backbones",
+            tuple((f"mamba@{p}", f"{b}@{p}") for p in ("mask", "blackout", "chunk:3")),
+        )
+        for b in ("mlp", "transformer", "gru", "lstm")
+    )
+
+
+def _consistency_claim(m: int) -> Claim:
+    return Claim(
+        f"the consistency loss lowers the chunked error (trained with k in [1,{m}])",
+        "with the loss the error is lower, more so as K grows",
+        tuple((f"k1-{m}@chunk:{k}", f"k1-{m}_no_consistency@chunk:{k}") for k in range(2, m + 1)),
+    )
 
 
 def _backbones() -> list[Variant]:
@@ -71,6 +106,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         teacher_per_variant=True,
         description="Identical two-stage training (masked DAgger + consistency) with each backbone at about equal "
         "parameter count; latency and FLOPs per forward.",
+        claims=_backbone_claims(),
     ),
     "masking": Experiment(
         "masking",
@@ -84,14 +120,47 @@ EXPERIMENTS: dict[str, Experiment] = {
         ("clean", "mask", "blackout", "refine"),
         description="Student trained with / without masking, without the consistency loss, and hiding only the "
         "sensed terms (the reference command stays visible).",
+        claims=(
+            Claim(
+                "masked training lowers the error under masking and blackouts",
+                "masking drives a substantial part of the robustness gain",
+                (("masked@mask", "unmasked@mask"), ("masked@blackout", "unmasked@blackout")),
+            ),
+            Claim(
+                "masked training costs at most 5 mm on clean sensing",
+                "masking costs little clean",
+                (("masked@clean", "unmasked@clean"),),
+                margin_mm=5.0,
+            ),
+            Claim(
+                "the consistency loss lowers the error under masking and blackouts",
+                "consistency complements masking",
+                (("masked@mask", "masked_no_consistency@mask"), ("masked@blackout", "masked_no_consistency@blackout")),
+            ),
+            Claim(
+                "refinement tracks at least as well as plain inference under masking training",
+                "refinement is smoother and more stable",
+                (("masked@refine", "masked@clean"),),
+                margin_mm=2.0,
+            ),
+        ),
     ),
     "chunking": Experiment(
         "chunking",
         "Table 'chunk size' (K = 1..5, with/without consistency, k sampled in [1,3], [1,4], [1,5])",
         [Variant(f"k1-{m}", {"mask_len": m}) for m in (3, 4, 5)]
         + [Variant(f"k1-{m}_no_consistency", {"mask_len": m, "lambda_cons": 0.0}) for m in (3, 5)],
-        ("chunk:1", "chunk:2", "chunk:3", "chunk:4", "chunk:5"),
+        ("chunk:1", "chunk:2", "chunk:3", "chunk:4", "chunk:5", "refine"),
         description="Explicit action chunking of students trained with trailing masks m ~ U{1..m_max}.",
+        claims=(
+            _consistency_claim(5),
+            _consistency_claim(3),
+            Claim(
+                "refinement tracks better than a 3-step open-loop chunk",
+                "refinement is smoother and more stable than a longer open-loop chunk",
+                (("k1-5@refine", "k1-5@chunk:3"),),
+            ),
+        ),
     ),
     "history": Experiment(
         "history",
@@ -125,15 +194,18 @@ EXPERIMENTS: dict[str, Experiment] = {
     ),
 }
 
+#: budgets per scale; ``seeds``: the student seeds (each distils its own student from the same teacher)
 SCALES = {
     "cpu": {
         "teacher_preset": "cpu",
         "student_preset": "cpu",
-        "student": {"iterations": 40, "max_minutes": None, "beta_iterations": 20, "save_every": 20},
+        # the main job's student budget (the student preset's env steps); only the checkpoint interval differs
+        "student": {"save_every": 50},
         "teacher": {},
-        "episodes": 24,
+        "episodes": 64,
         "episode_s": 10.0,
         "teacher_per_variant": False,
+        "seeds": (0, 1),
     },
     "paper": {
         "teacher_preset": "paper",
@@ -143,6 +215,7 @@ SCALES = {
         "episodes": 4096,
         "episode_s": 10.0,
         "teacher_per_variant": True,
+        "seeds": (0, 1),
     },
     "smoke": {
         "teacher_preset": "smoke",
@@ -152,6 +225,7 @@ SCALES = {
         "episodes": 2,
         "episode_s": 0.3,
         "teacher_per_variant": False,
+        "seeds": (0,),
     },
 }
 
@@ -190,6 +264,33 @@ def latency_ms(policy: torch.nn.Module, obs_dim: int, window: int, repeats: int 
     return 1000.0 * sorted(times)[len(times) // 2]
 
 
+#: the file beside each experiment student that says what it was trained from (its config and teacher)
+STUDENT_IDENTITY = "variant.json"
+
+
+def _student_identity(cfg, teacher_path: Path) -> dict:
+    """What makes two experiment students the same: the whole student config and the teacher file."""
+    return {
+        "student": json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
+        "teacher": str(teacher_path.resolve()),
+    }
+
+
+def _finished_student_like(root: Path, identity: dict) -> Path | None:
+    """A finished ``student.pt`` under ``root/*/*/*/seed*/`` whose identity file equals ``identity``."""
+    if not root.is_dir():
+        return None
+    for marker in sorted(root.glob(f"*/*/*/seed*/{STUDENT_IDENTITY}")):
+        student = marker.parent / "student.pt"
+        if student.is_file():
+            try:
+                if json.loads(marker.read_text()) == identity:
+                    return student
+            except (OSError, ValueError):
+                continue
+    return None
+
+
 def run_experiment(
     name: str,
     out_dir: str | Path,
@@ -201,8 +302,14 @@ def run_experiment(
     set_teacher: list[str] = (),
     episodes: int | None = None,
     train_only: bool = False,
+    seeds: list[int] | None = None,
 ) -> dict:
-    """Train and evaluate experiment ``name`` (see EXPERIMENTS) on ``clips``; write its table."""
+    """Train and evaluate experiment ``name`` (see EXPERIMENTS) on ``clips``; write its table.
+
+    Every variant is distilled once per student seed (``seeds``, default the scale's) from the
+    same teacher. A finished student with the same config and teacher elsewhere under
+    ``out_dir``'s parent folder (another experiment's, e.g. backbones' ``mamba`` and masking's
+    ``masked``) is reused instead of trained again."""
     from robodreamer.benchmarks.policy_bench import policy_macs
     from robodreamer.training.policies import load_student, load_teacher
     from robodreamer.training.student import distill_student
@@ -238,47 +345,61 @@ def run_experiment(
             timing[f"{clip}/{key}"] = time.perf_counter() - t0
         return path
 
-    students: dict[tuple[str, str], Path] = {}
+    seeds = tuple(SCALES[scale]["seeds"] if seeds is None else seeds)
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct and at least one, got {list(seeds)}")
+    students: dict[tuple[str, str, int], Path] = {}
     for clip in clips:
         for v in chosen:
             tpath = teacher_for(clip, v)
-            path = out / clip_spec_label(clip) / v.name / "student.pt"
-            if not path.is_file():
-                scfg = student_config(v, scale, clip, set_student)
-                print(
-                    f"== [{name}] student '{v.name}' on '{clip}' ({scfg.backbone}, h={scfg.history}, "
-                    f"masking={scfg.masking}, m<={scfg.mask_len}, λ_cons={scfg.lambda_cons}) ==",
-                    flush=True,
-                )
-                t0 = time.perf_counter()
-                distill_student(scfg, tpath, path.parent, resume=(path.parent / "latest.pt").is_file())
-                timing[f"{clip}/{v.name}"] = time.perf_counter() - t0
-            students[(clip, v.name)] = path
+            for seed in seeds:
+                scfg = student_config(v, scale, clip, [*set_student, f"seed={seed}"])
+                path = out / clip_spec_label(clip) / v.name / f"seed{seed}" / "student.pt"
+                identity = _student_identity(scfg, tpath)
+                same = None if path.is_file() else _finished_student_like(out.parent, identity)
+                if same is not None:
+                    print(f"== [{name}] student '{v.name}' seed {seed} on '{clip}': reusing {same} (same config)")
+                    path = same
+                elif not path.is_file():
+                    print(
+                        f"== [{name}] student '{v.name}' seed {seed} on '{clip}' ({scfg.backbone}, h={scfg.history}, "
+                        f"masking={scfg.masking}, m<={scfg.mask_len}, λ_cons={scfg.lambda_cons}) ==",
+                        flush=True,
+                    )
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    (path.parent / STUDENT_IDENTITY).write_text(json.dumps(identity, indent=1))
+                    t0 = time.perf_counter()
+                    distill_student(scfg, tpath, path.parent, resume=(path.parent / "latest.pt").is_file())
+                    timing[f"{clip}/{v.name}/seed{seed}"] = time.perf_counter() - t0
+                students[(clip, v.name, seed)] = path
     if train_only:
-        return {"trained": {f"{c}/{n}": str(p) for (c, n), p in students.items()}}
+        return {"trained": {f"{c}/{n}/seed{k}": str(p) for (c, n, k), p in students.items()}}
 
     ecfg = EvalConfig(num_envs=episodes or SCALES[scale]["episodes"], episode_s=SCALES[scale]["episode_s"])
     results: dict = {}
     info: dict = {}
     t_eval = time.perf_counter()
+    teacher_path = {clip: teacher_for(clip, chosen[-1]) for clip in clips}
 
-    def load(clip: str, v: Variant):
-        if v.name == "teacher":
-            return ("teacher", *load_teacher(teacher_for(clip, chosen[-1])))
-        return ("student", *load_student(students[(clip, v.name)]))
+    def rows():  # (row name, seed label, clip -> loaded (kind, policy, cfg))
+        for v in chosen:
+            for seed in seeds:
+                yield v.name, str(seed), {c: ("student", *load_student(students[(c, v.name, seed)])) for c in clips}
+        loaded = {c: ("teacher", *load_teacher(teacher_path[c])) for c in clips}
+        yield "teacher", str(loaded[clips[0]][2].seed), loaded
 
-    for v in chosen + [Variant("teacher")]:
-        loaded = {clip: load(clip, v) for clip in clips}  # (kind, policy, cfg), once per clip
+    for row, seed, loaded in rows():
         kind, pol, cfg = loaded[clips[0]]
-        info[v.name] = {
-            "kind": kind,
-            "backbone": cfg.backbone,
-            "history": cfg.history,
-            "params": sum(p.numel() for p in pol.parameters()),
-            "mflops_per_forward": 2 * policy_macs(pol, cfg.history) / 1e6,
-            "latency_ms_b1": latency_ms(pol, pol.obs_dim, cfg.history),
-        }
-        results[v.name] = {}
+        if row not in info:
+            info[row] = {
+                "kind": kind,
+                "backbone": cfg.backbone,
+                "history": cfg.history,
+                "params": sum(p.numel() for p in pol.parameters()),
+                "mflops_per_forward": 2 * policy_macs(pol, cfg.history) / 1e6,
+                "latency_ms_b1": latency_ms(pol, pol.obs_dim, cfg.history),
+            }
+        by_proto = results.setdefault(row, {})
         for proto in exp.protocols:
             label = parse_protocol(proto).label
             stats, per_clip = [], {}
@@ -287,29 +408,37 @@ def run_experiment(
                 if label.startswith("chunk:") and parse_protocol(label).chunk > cfg.history:
                     continue
                 c = dataclasses.replace(ecfg, clip=clip, mask_len=min(ecfg.mask_len, cfg.history))
-                s = evaluate(kind, pol, label, c, history=cfg.history)
-                stats.append(s)
-                per_clip[clip] = s.to_report()
-                r = per_clip[clip]
+                st = evaluate(kind, pol, label, c, history=cfg.history)
+                stats.append(st)
+                per_clip[clip] = r = st.to_report()
                 print(
-                    f"[{name} eval {time.perf_counter() - t_eval:5.0f}s] {v.name:>24s} {label:>9s} {clip:>10s}: "
-                    f"E_mpkpe {r['mpkpe_mm']:6.1f} ± {r['mpkpe_mm_ci']:4.1f} mm  length {r['episode_length']:5.1f}",
+                    f"[{name} eval {time.perf_counter() - t_eval:5.0f}s] {row:>22s} s{seed} {label:>9s} {clip:>10s}: "
+                    f"success {r['success_rate']:.2f}  E_mpkpe {r['mpkpe_mm']:6.1f} ± {r['mpkpe_mm_ci']:4.1f} mm",
                     flush=True,
                 )
             if stats:
-                results[v.name][label] = {"overall": EpisodeStats.pool(stats).to_report(), "per_clip": per_clip}
+                cell = by_proto.setdefault(label, {"overall": None, "seeds": {}, "per_clip": {}, "_stats": []})
+                cell["seeds"][seed] = EpisodeStats.pool(stats).to_report()
+                cell["per_clip"][seed] = per_clip
+                cell["_stats"] += stats
+    for by_proto in results.values():
+        for cell in by_proto.values():
+            cell["overall"] = EpisodeStats.pool(cell.pop("_stats")).to_report()
     summary = {
         "experiment": name,
         "paper_ref": exp.paper_ref,
         "description": exp.description,
         "scale": scale,
         "clips": clips,
+        "seeds": list(seeds),
         "protocols": [parse_protocol(p).label for p in exp.protocols],
         "shared_teacher": not per_variant_teacher,
-        "teachers": {c: str(teacher_for(c, chosen[-1])) for c in clips},
+        "teachers": {c: str(p) for c, p in teacher_path.items()},
+        "student_budget": _student_budget(student_config(chosen[0], scale, clips[0], set_student)),
         "eval": dataclasses.asdict(ecfg),
         "policies": info,
         "results": results,
+        "claims": claim_verdicts(exp.claims, results),
         "training_s": timing,
         "evaluation_s": time.perf_counter() - t_eval,
         "wall_clock_s": time.perf_counter() - t_start,
@@ -321,36 +450,73 @@ def run_experiment(
     return summary
 
 
-def experiment_table(summary: dict) -> str:
-    """Markdown: one row per variant; E_mpkpe ± CI (mm) and episode length per protocol."""
-    protos = summary["protocols"]
-    head = (
-        ["variant", "params", "latency b1 (ms)", "MFLOPs"]
-        + [f"{p} E_mpkpe (mm)" for p in protos]
-        + [f"{p} length" for p in protos]
-    )
-    lines = [
-        f"### {summary['experiment']} ({summary['scale']} scale; clips {', '.join(summary['clips'])})",
-        "",
-        summary["description"] + (" All variants share one teacher per clip." if summary["shared_teacher"] else ""),
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "---|" * len(head),
-    ]
-    for name, by_proto in summary["results"].items():
-        inf = summary["policies"].get(name, {})
-        row = [
-            name,
-            f"{inf.get('params', 0) / 1e6:.2f}M",
-            f"{inf.get('latency_ms_b1', float('nan')):.2f}",
-            f"{inf.get('mflops_per_forward', float('nan')):.1f}",
-        ]
-        for key in ("mpkpe_mm", "episode_length"):
-            for p in protos:
-                r = by_proto.get(p, {}).get("overall")
-                row.append("–" if r is None else f"{r[key]:.1f} ± {r[key + '_ci']:.1f}")
-        lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines) + "\n"
+def _student_budget(cfg) -> dict:
+    """The student budget an experiment's rows share (env steps, iteration cap, wall-clock guard)."""
+    return {
+        "max_env_steps": cfg.max_env_steps,
+        "iterations": cfg.iterations,
+        "max_minutes": cfg.max_minutes,
+        "num_envs": cfg.num_envs,
+        "steps_per_env": cfg.steps_per_env,
+    }
+
+
+def _cell(results: dict, operand: str) -> dict | None:
+    """``results[variant][protocol]`` of a ``"variant@protocol"`` operand (None: not measured)."""
+    variant, _, proto = operand.partition("@")
+    return results.get(variant, {}).get(proto)
+
+
+def claim_verdicts(claims: tuple[Claim, ...], results: dict) -> list[dict]:
+    """The verdict of each claim whose operands were all measured.
+
+    Per pair ``(a, b)`` and seed: ``d = E_mpkpe(a) - E_mpkpe(b) - margin_mm`` with the
+    half-width ``w = sqrt(ci_a^2 + ci_b^2)`` of its 95 % interval. The pair "holds" when
+    ``d + w < 0`` for every seed, "does not hold" when ``d - w > 0`` for every seed, and is
+    "not resolved" otherwise (a seed's interval covers 0, or the seeds disagree). The claim
+    "holds" when every pair holds, "does not hold" when none holds and one does not, is
+    "partly" (k of n pairs hold) when some hold, and "not resolved" otherwise."""
+    out = []
+    for claim in claims:
+        cells = [(_cell(results, a), _cell(results, b)) for a, b in claim.pairs]
+        if any(ca is None or cb is None for ca, cb in cells):
+            continue
+        pairs = []
+        for (a, b), (ca, cb) in zip(claim.pairs, cells):
+            seeds = [k for k in ca["seeds"] if k in cb["seeds"]] or ["pooled"]
+            per_seed = {}
+            for k in seeds:
+                ra, rb = (ca["overall"], cb["overall"]) if k == "pooled" else (ca["seeds"][k], cb["seeds"][k])
+                d = ra["mpkpe_mm"] - rb["mpkpe_mm"]
+                w = math.hypot(ra.get("mpkpe_mm_ci", 0.0), rb.get("mpkpe_mm_ci", 0.0))
+                per_seed[k] = {"diff_mm": d, "ci_mm": w}
+            tests = [(v["diff_mm"] - claim.margin_mm, v["ci_mm"]) for v in per_seed.values()]
+            if all(d + w < 0 for d, w in tests):
+                verdict = "holds"
+            elif all(d - w > 0 for d, w in tests):
+                verdict = "does not hold"
+            else:
+                verdict = "not resolved"
+            pairs.append({"a": a, "b": b, "per_seed": per_seed, "verdict": verdict})
+        held = sum(p["verdict"] == "holds" for p in pairs)
+        if held == len(pairs):
+            verdict = "holds"
+        elif held:
+            verdict = f"partly ({held} of {len(pairs)} comparisons hold)"
+        elif any(p["verdict"] == "does not hold" for p in pairs):
+            verdict = "does not hold"
+        else:
+            verdict = "not resolved"
+        out.append(
+            {
+                "claim": claim.name,
+                "paper": claim.paper,
+                "margin_mm": claim.margin_mm,
+                "pairs": pairs,
+                "verdict": verdict,
+            }
+        )
+    return out
 
 
 def _plots(summary: dict, out: Path) -> None:
