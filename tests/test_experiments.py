@@ -210,3 +210,27 @@ def test_experiment_bad_input(tmp_path):
         run_experiment("chunking", tmp_path, ["stand"], scale="huge")
     with pytest.raises(ValueError, match="seeds must be distinct"):
         run_experiment("chunking", tmp_path, ["stand"], scale="smoke", seeds=[1, 1])
+
+
+def test_consistency_experiment_trains_a_teacher_without_the_loss_at_every_scale(tmp_path):
+    out = tmp_path / "consistency"
+    summary = run_experiment("consistency", out, ["stand"], scale="smoke")
+    own = torch.load(out / "stand" / "teacher_no_consistency" / "teacher.pt", weights_only=True)["config"]
+    shared = torch.load(out / "stand" / "teacher" / "teacher.pt", weights_only=True)["config"]
+    assert own["ppo"]["lambda_cons"] == 0.0 and shared["ppo"]["lambda_cons"] == 1.0
+    assert (own["iterations"], own["num_envs"]) == (shared["iterations"], shared["num_envs"])  # the same budget
+    student = torch.load(out / "stand" / "no_consistency" / "seed0" / "student.pt", weights_only=True)
+    assert student["config"]["lambda_cons"] == 0.0
+    identity = json.loads((out / "stand" / "no_consistency" / "seed0" / "variant.json").read_text())
+    assert identity["teacher"].endswith("teacher_no_consistency/teacher.pt")  # distilled from its own teacher
+    assert set(summary["results"]) == {"consistency", "no_consistency", "teacher", "teacher_no_consistency"}
+    assert set(summary["teachers"]) == {"teacher", "teacher_no_consistency"}
+
+
+def test_every_experiment_has_its_recipe_file():
+    from pathlib import Path
+
+    recipes = Path(__file__).resolve().parents[1] / "recipes"
+    for name in EXPERIMENTS:
+        text = (recipes / f"{name}.py").read_text()
+        assert f'run("{name}")' in text, name

@@ -7,19 +7,23 @@ evaluates every variant on every clip, and writes ``results.json``, ``table.md``
 into the experiment's folder::
 
     OUT/<clip label>/teacher[_<variant>]/teacher.pt   (clip label: clip_spec_label of the clip spec)
-    OUT/<clip label>/<variant>/student.pt
+    OUT/<clip label>/<variant>/seed<k>/{student.pt, variant.json}
     OUT/results.json, OUT/table.md, OUT/*.png
 
 Scales (``preset``):
 
 - ``cpu``: one teacher per clip (the CPU teacher preset, or an existing checkpoint given
-  with ``teachers={clip: path}``) shared by all variants; each student 40 DAgger
-  iterations (64 envs x 24 steps, about 2 min on a quiet 2-core CPU); 24 evaluation
-  episodes per variant, protocol and clip. Experiments that vary the teacher (backbones
-  with ``teacher_per_variant``) share the Mamba teacher at this scale and say so.
+  with ``teachers={clip: path}``) shared by all variants; each student at the main job's
+  student budget (the ``cpu`` student preset: 230,400 env steps, 150 DAgger iterations),
+  once per student seed (0 and 1); 64 evaluation episodes per variant, seed, protocol and
+  clip. Experiments that vary the teacher (backbones with ``teacher_per_variant``) share the
+  Mamba teacher at this scale and say so.
 - ``paper``: the paper's budgets (4096 envs; teacher and student presets "paper"), one
   teacher per variant where the variant changes the teacher, 4096 evaluation episodes.
 - ``smoke``: seconds, for tests.
+
+Each experiment's claims (:class:`Claim`: the paper's, as comparisons of E_mpkpe between two
+cells) are judged per seed by :func:`claim_verdicts` and written into ``results.json``.
 """
 
 from __future__ import annotations
@@ -72,6 +76,8 @@ class Experiment:
     teacher_per_variant: bool = False  # at paper scale each variant trains its own teacher
     description: str = ""
     claims: tuple[Claim, ...] = ()
+    #: a variant with teacher overrides trains its own teacher at every scale, cpu included
+    own_teacher_at_every_scale: bool = False
 
 
 def _backbone_claims() -> tuple[Claim, ...]:
@@ -162,6 +168,30 @@ EXPERIMENTS: dict[str, Experiment] = {
             ),
         ),
     ),
+    "consistency": Experiment(
+        "consistency",
+        "Table 'chunk size' (w/ and w/o consistency loss), with the loss off in both stages",
+        [
+            Variant("consistency", {}),
+            Variant("no_consistency", {"lambda_cons": 0.0}, {"ppo.lambda_cons": 0.0}),
+        ],
+        ("clean", "mask", "chunk:2", "chunk:3", "chunk:4", "chunk:5"),
+        own_teacher_at_every_scale=True,
+        description="The next-observation consistency loss on or off in the teacher's PPO update and in the "
+        "student's distillation; no_consistency trains its own teacher at the same budget.",
+        claims=(
+            Claim(
+                "the consistency loss (both stages) lowers the chunked error",
+                "with the loss the error is lower, more so as K grows",
+                tuple((f"consistency@chunk:{k}", f"no_consistency@chunk:{k}") for k in range(2, 6)),
+            ),
+            Claim(
+                "the consistency loss (both stages) lowers the error under masking",
+                "consistency complements masking",
+                (("consistency@mask", "no_consistency@mask"),),
+            ),
+        ),
+    ),
     "history": Experiment(
         "history",
         "Figure 'history length h'",
@@ -244,8 +274,7 @@ def student_config(variant: Variant, scale: str, clip: str, extra: list[str] = (
 def teacher_config(variant: Variant | None, scale: str, clip: str, extra: list[str] = ()):
     s = SCALES[scale]
     cfg = preset("teacher", s["teacher_preset"], clip=clip, **s["teacher"])
-    for k, v in (variant.teacher if variant else {}).items():
-        setattr(cfg, k, v)
+    apply_overrides(cfg, [f"{k}={v!r}" for k, v in (variant.teacher if variant else {}).items()])
     cfg.wandb = "disabled" if scale == "smoke" else cfg.wandb
     return apply_overrides(cfg, list(extra))
 
@@ -327,13 +356,18 @@ def run_experiment(
         parse_protocol(p)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    per_variant_teacher = exp.teacher_per_variant and SCALES[scale]["teacher_per_variant"]
+    per_variant_teacher = exp.own_teacher_at_every_scale or (
+        exp.teacher_per_variant and SCALES[scale]["teacher_per_variant"]
+    )
     teachers = dict(teachers or {})
     t_start = time.perf_counter()
     timing: dict[str, float] = {}
 
+    def teacher_key(variant: Variant) -> str:
+        return f"teacher_{variant.name}" if per_variant_teacher and variant.teacher else "teacher"
+
     def teacher_for(clip: str, variant: Variant) -> Path:
-        key = f"teacher_{variant.name}" if per_variant_teacher and variant.teacher else "teacher"
+        key = teacher_key(variant)
         if key == "teacher" and clip in teachers:
             return Path(teachers[clip])
         path = out / clip_spec_label(clip) / key / "teacher.pt"
@@ -379,14 +413,17 @@ def run_experiment(
     results: dict = {}
     info: dict = {}
     t_eval = time.perf_counter()
-    teacher_path = {clip: teacher_for(clip, chosen[-1]) for clip in clips}
+    # every distinct teacher is a row: "teacher" (shared) and "teacher_<variant>" (a variant's own)
+    teacher_rows = {teacher_key(v): v for v in reversed(chosen)}
+    teacher_path = {key: {clip: teacher_for(clip, v) for clip in clips} for key, v in teacher_rows.items()}
 
     def rows():  # (row name, seed label, clip -> loaded (kind, policy, cfg))
         for v in chosen:
             for seed in seeds:
                 yield v.name, str(seed), {c: ("student", *load_student(students[(c, v.name, seed)])) for c in clips}
-        loaded = {c: ("teacher", *load_teacher(teacher_path[c])) for c in clips}
-        yield "teacher", str(loaded[clips[0]][2].seed), loaded
+        for key in sorted(teacher_path):
+            loaded = {c: ("teacher", *load_teacher(teacher_path[key][c])) for c in clips}
+            yield key, str(loaded[clips[0]][2].seed), loaded
 
     for row, seed, loaded in rows():
         kind, pol, cfg = loaded[clips[0]]
@@ -433,7 +470,7 @@ def run_experiment(
         "seeds": list(seeds),
         "protocols": [parse_protocol(p).label for p in exp.protocols],
         "shared_teacher": not per_variant_teacher,
-        "teachers": {c: str(p) for c, p in teacher_path.items()},
+        "teachers": {key: {c: str(p) for c, p in paths.items()} for key, paths in teacher_path.items()},
         "student_budget": _student_budget(student_config(chosen[0], scale, clips[0], set_student)),
         "eval": dataclasses.asdict(ecfg),
         "policies": info,
