@@ -82,8 +82,10 @@ def test_smoke_experiment_trains_evaluates_and_writes_its_table(tmp_path):
     assert [c["claim"] for c in data["claims"]] == [EXPERIMENTS["chunking"].claims[1].name]  # the k1-3 pair only
     assert set(data["claims"][0]["pairs"][0]["per_seed"]) == {"0", "1"}
     assert data["student_budget"]["iterations"] == 1
+    assert data["trained"]["stand/k1-3/seed1"] == {"iterations": 1, "env_steps": 32}  # 4 envs x 8 steps
+    assert data["training_s"]["stand/k1-3/seed1"] > 0  # read back from the student's variant.json
     table = (out / "table.md").read_text()
-    assert "| k1-3_no_consistency | 1 |" in table and "| chunk:5 | refine |" in table
+    assert "| k1-3_no_consistency | 1 | 1 |" in table and "| chunk:5 | refine |" in table
     assert "k1-3@chunk:3 − k1-3_no_consistency@chunk:3" in table
     assert (out / "chunking_mpkpe.png").read_bytes()[:4] == b"\x89PNG"
     # resumable: a second call trains nothing and reuses the checkpoints
@@ -109,6 +111,7 @@ def test_a_student_with_the_same_config_and_teacher_is_reused_across_experiments
         train_only=True,
     )
     assert got["trained"]["stand/masked/seed0"] == str(first)
+    assert json.loads((first.parent / "variant.json").read_text())["training_s"] > 0
     assert not (tmp_path / "masking" / "stand" / "masked" / "seed0" / "student.pt").exists()
     assert got["trained"]["stand/unmasked/seed0"] != str(first)  # a different config trains its own
     # another teacher: no reuse
@@ -187,6 +190,7 @@ def test_experiment_results_file_renders_into_markdown(tmp_path):
             }
         },
         "claims": [],
+        "trained": {"arm_wave/masked/seed1": {"iterations": 150, "env_steps": 230400}},
         "training_s": {"a": 60.0},
         "evaluation_s": 30.0,
         "wall_clock_s": 90.0,
@@ -196,8 +200,8 @@ def test_experiment_results_file_renders_into_markdown(tmp_path):
     (tmp_path / "exp_masking.json").write_text(json.dumps(res))
     text = update_markdown("x\n<!-- results: exp_masking -->\nold\n<!-- /results -->\n", tmp_path)
     assert "Commit `abc1234`, 2026-12-24, 2-core CPU, 1.5 min (training 1.0, evaluation 0.5): `cmd`" in text
-    assert "| masked | 0 | 0.20M | 1.50 | 3.0 | 1.00 / 19.0 ± 1.2 |" in text
-    assert "| masked | 1 | 0.20M | 1.50 | 3.0 | 0.80 / 21.0 ± 1.4 |" in text
+    assert "| masked | 0 | - | 0.20M | 1.50 | 3.0 | 1.00 / 19.0 ± 1.2 |" in text
+    assert "| masked | 1 | 150 | 0.20M | 1.50 | 3.0 | 0.80 / 21.0 ± 1.4 |" in text
     assert "old" not in text
 
 

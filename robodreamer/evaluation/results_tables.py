@@ -128,6 +128,7 @@ def results_from_experiment(summary: dict, *, commit: str, date: str, machine: s
         "training_min": round(sum(summary.get("training_s", {}).values()) / 60.0, 1),
         "evaluation_min": round(summary.get("evaluation_s", 0.0) / 60.0, 1),
         "policies": summary.get("policies", {}),
+        "trained": summary.get("trained", {}),
         "results": results,
         "claims": summary.get("claims", []),
     }
@@ -146,7 +147,8 @@ def experiment_table(summary: dict) -> str:
     protos = summary["protocols"]
     seeds = summary.get("seeds") or []
     episodes = summary.get("episodes") or summary.get("eval", {}).get("num_envs")
-    head = ["variant", "seed", "params", "latency b1 (ms)", "MFLOPs", *protos]
+    head = ["variant", "seed", "DAgger iterations", "params", "latency b1 (ms)", "MFLOPs", *protos]
+    trained = summary.get("trained") or {}
     lines = [
         f"### {summary['experiment']} ({summary['scale']} scale; clips {', '.join(summary['clips'])}; "
         f"student seeds {', '.join(map(str, seeds))}; {episodes} episodes per cell)",
@@ -161,9 +163,15 @@ def experiment_table(summary: dict) -> str:
         inf = summary["policies"].get(name, {})
         row_seeds = sorted({k for cell in by_proto.values() for k in cell.get("seeds", {})}) or ["-"]
         for k in row_seeds:
+            its = [
+                str(trained[f"{c}/{name}/seed{k}"]["iterations"])
+                for c in summary["clips"]
+                if f"{c}/{name}/seed{k}" in trained
+            ]
             row = [
                 name,
                 k,
+                " / ".join(its) or "-",
                 f"{inf.get('params', 0) / 1e6:.2f}M",
                 f"{inf.get('latency_ms_b1', float('nan')):.2f}",
                 f"{inf.get('mflops_per_forward', float('nan')):.1f}",

@@ -279,16 +279,18 @@ def teacher_config(variant: Variant | None, scale: str, clip: str, extra: list[s
     return apply_overrides(cfg, list(extra))
 
 
-def latency_ms(policy: torch.nn.Module, obs_dim: int, window: int, repeats: int = 50) -> float:
-    """Median batch-1 forward time (ms) of a windowed policy, in this process."""
+def latency_ms(policy: torch.nn.Module, obs_dim: int, window: int, repeats: int = 200, warmup: int = 50) -> float:
+    """Median batch-1 forward time (ms) of a windowed policy, in this process (after ``warmup``
+    untimed calls: with 5, the first policy timed in a process read up to 2x the same
+    architecture timed later)."""
     x, v = torch.randn(1, window, obs_dim), torch.ones(1, window, dtype=torch.bool)
     m = torch.zeros(1, window, dtype=torch.bool)
     times = []
     with torch.no_grad():
-        for i in range(repeats + 5):
+        for i in range(repeats + warmup):
             t0 = time.perf_counter()
             policy(x, v, m)
-            if i >= 5:
+            if i >= warmup:
                 times.append(time.perf_counter() - t0)
     return 1000.0 * sorted(times)[len(times) // 2]
 
@@ -313,7 +315,8 @@ def _finished_student_like(root: Path, identity: dict) -> Path | None:
         student = marker.parent / "student.pt"
         if student.is_file():
             try:
-                if json.loads(marker.read_text()) == identity:
+                known = json.loads(marker.read_text())
+                if {k: known.get(k) for k in identity} == identity:
                     return student
             except (OSError, ValueError):
                 continue
@@ -340,6 +343,7 @@ def run_experiment(
     ``out_dir``'s parent folder (another experiment's, e.g. backbones' ``mamba`` and masking's
     ``masked``) is reused instead of trained again."""
     from robodreamer.benchmarks.policy_bench import policy_macs
+    from robodreamer.training.checkpoint import load_payload
     from robodreamer.training.policies import load_student, load_teacher
     from robodreamer.training.student import distill_student
     from robodreamer.training.teacher import train_teacher
@@ -383,6 +387,7 @@ def run_experiment(
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct and at least one, got {list(seeds)}")
     students: dict[tuple[str, str, int], Path] = {}
+    budget_spent: dict[str, dict] = {}  # clip/variant/seed -> the iterations and env steps it trained
     for clip in clips:
         for v in chosen:
             tpath = teacher_for(clip, v)
@@ -401,11 +406,22 @@ def run_experiment(
                         flush=True,
                     )
                     path.parent.mkdir(parents=True, exist_ok=True)
-                    (path.parent / STUDENT_IDENTITY).write_text(json.dumps(identity, indent=1))
+                    marker = path.parent / STUDENT_IDENTITY
+                    marker.write_text(json.dumps(identity, indent=1))
                     t0 = time.perf_counter()
                     distill_student(scfg, tpath, path.parent, resume=(path.parent / "latest.pt").is_file())
-                    timing[f"{clip}/{v.name}/seed{seed}"] = time.perf_counter() - t0
+                    marker.write_text(json.dumps({**identity, "training_s": time.perf_counter() - t0}, indent=1))
                 students[(clip, v.name, seed)] = path
+                payload = load_payload(path)
+                budget_spent[f"{clip}/{v.name}/seed{seed}"] = {
+                    "iterations": int(payload["step"]),
+                    "env_steps": payload.get("extra", {}).get("env_steps"),
+                }
+                # this student's training wall clock, whenever (and by whichever experiment) it was trained
+                marker = path.parent / STUDENT_IDENTITY
+                done = json.loads(marker.read_text()).get("training_s") if marker.is_file() else None
+                if done is not None:
+                    timing[f"{clip}/{v.name}/seed{seed}"] = done
     if train_only:
         return {"trained": {f"{c}/{n}/seed{k}": str(p) for (c, n, k), p in students.items()}}
 
@@ -477,6 +493,7 @@ def run_experiment(
         "results": results,
         "claims": claim_verdicts(exp.claims, results),
         "training_s": timing,
+        "trained": budget_spent,
         "evaluation_s": time.perf_counter() - t_eval,
         "wall_clock_s": time.perf_counter() - t_start,
     }
