@@ -201,9 +201,10 @@ def render_table(res: dict) -> str:
         if key not in res:
             raise ValueError(f"results file lacks {key!r}")
     if res.get("kind") == "experiment":
+        parts = f"training {res['training_min']}, " if res.get("training_min") else "checkpoints trained earlier, "
         caption = (
             f"Commit `{res['commit']}`, {res['date']}, {res['machine']}, {res['wall_clock_min']} min "
-            f"(training {res['training_min']}, evaluation {res['evaluation_min']}): `{res['command']}`"
+            f"({parts}evaluation {res['evaluation_min']}): `{res['command']}`"
         )
         return caption + "\n\n" + experiment_table(res)
     caption = (

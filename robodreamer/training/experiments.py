@@ -110,8 +110,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         _backbones(),
         ("clean", "mask", "blackout", "chunk:2", "chunk:3"),
         teacher_per_variant=True,
-        description="Identical two-stage training (masked DAgger + consistency) with each backbone at about equal "
-        "parameter count; latency and FLOPs per forward.",
+        description="Identical two-stage training (masked DAgger + consistency); GRU and LSTM sized to the Mamba's "
+        "parameters (±1 %), MLP and Transformer at the paper's fixed sizes (see params); latency and FLOPs per forward.",
         claims=_backbone_claims(),
     ),
     "masking": Experiment(
