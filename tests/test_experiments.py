@@ -199,7 +199,7 @@ def test_experiment_results_file_renders_into_markdown(tmp_path):
     assert res["kind"] == "experiment" and res["episodes"] == 64 and res["wall_clock_min"] == 1.5
     (tmp_path / "exp_masking.json").write_text(json.dumps(res))
     text = update_markdown("x\n<!-- results: exp_masking -->\nold\n<!-- /results -->\n", tmp_path)
-    assert "Commit `abc1234`, 2026-12-24, 2-core CPU, 1.5 min (training 1.0, evaluation 0.5): `cmd`" in text
+    assert "Commit `abc1234`, 2026-12-24, 2-core CPU; training 1.0 min, evaluation 0.5 min: `cmd`" in text
     assert "| masked | 0 | - | 0.20M | 1.50 | 3.0 | 1.00 / 19.0 ± 1.2 |" in text
     assert "| masked | 1 | 150 | 0.20M | 1.50 | 3.0 | 0.80 / 21.0 ± 1.4 |" in text
     assert "old" not in text

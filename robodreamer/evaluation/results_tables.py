@@ -201,10 +201,11 @@ def render_table(res: dict) -> str:
         if key not in res:
             raise ValueError(f"results file lacks {key!r}")
     if res.get("kind") == "experiment":
-        parts = f"training {res['training_min']}, " if res.get("training_min") else "checkpoints trained earlier, "
+        # training: every row's recorded training wall clock, by whichever call trained it
+        trained = f"training {res['training_min']} min" if res.get("training_min") else "checkpoints trained earlier"
         caption = (
-            f"Commit `{res['commit']}`, {res['date']}, {res['machine']}, {res['wall_clock_min']} min "
-            f"({parts}evaluation {res['evaluation_min']}): `{res['command']}`"
+            f"Commit `{res['commit']}`, {res['date']}, {res['machine']}; {trained}, evaluation "
+            f"{res['evaluation_min']} min: `{res['command']}`"
         )
         return caption + "\n\n" + experiment_table(res)
     caption = (
