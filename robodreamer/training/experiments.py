@@ -280,9 +280,9 @@ def teacher_config(variant: Variant | None, scale: str, clip: str, extra: list[s
 
 
 def latency_ms(policy: torch.nn.Module, obs_dim: int, window: int, repeats: int = 200, warmup: int = 50) -> float:
-    """Median batch-1 forward time (ms) of a windowed policy, in this process (after ``warmup``
-    untimed calls: with 5, the first policy timed in a process read up to 2x the same
-    architecture timed later)."""
+    """Median batch-1 forward time (ms) of a windowed policy, in this process, after ``warmup``
+    untimed calls. A rough figure: rows of one architecture in one experiment read 0.22-0.51 ms
+    (2026-12-24); ``robodreamer benchmark policy`` is the paired measurement."""
     x, v = torch.randn(1, window, obs_dim), torch.ones(1, window, dtype=torch.bool)
     m = torch.zeros(1, window, dtype=torch.bool)
     times = []
