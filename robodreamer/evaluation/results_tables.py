@@ -38,9 +38,14 @@ def _finite(x):
     return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
+def _row_figures(row: dict) -> dict:
+    """The kept figures of one report row (NaN -> None, so the file is valid JSON)."""
+    return {k: _finite(row.get(k)) for k in FIGURES}
+
+
 def _figures(protocols: dict) -> dict:
-    """protocol -> the kept figures of one policy's rows (NaN -> None, so the file is valid JSON)."""
-    return {proto: {k: _finite(row.get(k)) for k in FIGURES} for proto, row in protocols.items()}
+    """protocol -> the kept figures of one policy's rows."""
+    return {proto: _row_figures(row) for proto, row in protocols.items()}
 
 
 def _check_provenance(commit: str, date: str) -> None:
@@ -107,8 +112,8 @@ def results_from_experiment(summary: dict, *, commit: str, date: str, machine: s
     results = {
         row: {
             proto: {
-                "overall": _figures({"x": cell["overall"]})["x"],
-                "seeds": {k: _figures({"x": r})["x"] for k, r in cell["seeds"].items()},
+                "overall": _row_figures(cell["overall"]),
+                "seeds": {k: _row_figures(r) for k, r in cell["seeds"].items()},
             }
             for proto, cell in by_proto.items()
         }

@@ -91,11 +91,12 @@ def _backbone_claims() -> tuple[Claim, ...]:
     )
 
 
-def _consistency_claim(m: int) -> Claim:
+def _consistency_claim(name: str, with_loss: str, without: str, k_max: int) -> Claim:
+    """The consistency loss lowers the error of chunks K = 2..k_max (``with_loss`` against ``without``)."""
     return Claim(
-        f"the consistency loss lowers the chunked error (trained with k in [1,{m}])",
+        name,
         "with the loss the error is lower, more so as K grows",
-        tuple((f"k1-{m}@chunk:{k}", f"k1-{m}_no_consistency@chunk:{k}") for k in range(2, m + 1)),
+        tuple((f"{with_loss}@chunk:{k}", f"{without}@chunk:{k}") for k in range(2, k_max + 1)),
     )
 
 
@@ -159,8 +160,15 @@ EXPERIMENTS: dict[str, Experiment] = {
         ("chunk:1", "chunk:2", "chunk:3", "chunk:4", "chunk:5", "refine"),
         description="Explicit action chunking of students trained with trailing masks m ~ U{1..m_max}.",
         claims=(
-            _consistency_claim(5),
-            _consistency_claim(3),
+            *(
+                _consistency_claim(
+                    f"the consistency loss lowers the chunked error (trained with k in [1,{m}])",
+                    f"k1-{m}",
+                    f"k1-{m}_no_consistency",
+                    m,
+                )
+                for m in (5, 3)
+            ),
             Claim(
                 "refinement tracks better than a 3-step open-loop chunk",
                 "refinement is smoother and more stable than a longer open-loop chunk",
@@ -180,10 +188,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         description="The next-observation consistency loss on or off in the teacher's PPO update and in the "
         "student's distillation; no_consistency trains its own teacher at the same budget.",
         claims=(
-            Claim(
-                "the consistency loss (both stages) lowers the chunked error",
-                "with the loss the error is lower, more so as K grows",
-                tuple((f"consistency@chunk:{k}", f"no_consistency@chunk:{k}") for k in range(2, 6)),
+            _consistency_claim(
+                "the consistency loss (both stages) lowers the chunked error", "consistency", "no_consistency", 5
             ),
             Claim(
                 "the consistency loss (both stages) lowers the error under masking",
@@ -344,7 +350,7 @@ def run_experiment(
     ``masked``) is reused instead of trained again."""
     from robodreamer.benchmarks.policy_bench import policy_macs
     from robodreamer.training.checkpoint import load_payload
-    from robodreamer.training.policies import load_student, load_teacher
+    from robodreamer.training.policies import load_teacher, student_from_payload
     from robodreamer.training.student import distill_student
     from robodreamer.training.teacher import train_teacher
 
@@ -387,7 +393,6 @@ def run_experiment(
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct and at least one, got {list(seeds)}")
     students: dict[tuple[str, str, int], Path] = {}
-    budget_spent: dict[str, dict] = {}  # clip/variant/seed -> the iterations and env steps it trained
     for clip in clips:
         for v in chosen:
             tpath = teacher_for(clip, v)
@@ -412,11 +417,6 @@ def run_experiment(
                     distill_student(scfg, tpath, path.parent, resume=(path.parent / "latest.pt").is_file())
                     marker.write_text(json.dumps({**identity, "training_s": time.perf_counter() - t0}, indent=1))
                 students[(clip, v.name, seed)] = path
-                payload = load_payload(path)
-                budget_spent[f"{clip}/{v.name}/seed{seed}"] = {
-                    "iterations": int(payload["step"]),
-                    "env_steps": payload.get("extra", {}).get("env_steps"),
-                }
                 # this student's training wall clock, whenever (and by whichever experiment) it was trained
                 marker = path.parent / STUDENT_IDENTITY
                 done = json.loads(marker.read_text()).get("training_s") if marker.is_file() else None
@@ -433,10 +433,22 @@ def run_experiment(
     teacher_rows = {teacher_key(v): v for v in reversed(chosen)}
     teacher_path = {key: {clip: teacher_for(clip, v) for clip in clips} for key, v in teacher_rows.items()}
 
+    budget_spent: dict[str, dict] = {}  # clip/variant/seed -> the iterations and env steps it trained
+
+    def load_student_row(clip: str, v: Variant, seed: int):
+        """("student", policy, cfg) of one checkpoint, read once; notes the budget it trained."""
+        path = students[(clip, v.name, seed)]
+        payload = load_payload(path)
+        budget_spent[f"{clip}/{v.name}/seed{seed}"] = {
+            "iterations": int(payload["step"]),
+            "env_steps": payload.get("extra", {}).get("env_steps"),
+        }
+        return ("student", *student_from_payload(payload, path))
+
     def rows():  # (row name, seed label, clip -> loaded (kind, policy, cfg))
         for v in chosen:
             for seed in seeds:
-                yield v.name, str(seed), {c: ("student", *load_student(students[(c, v.name, seed)])) for c in clips}
+                yield v.name, str(seed), {c: load_student_row(c, v, seed) for c in clips}
         for key in sorted(teacher_path):
             loaded = {c: ("teacher", *load_teacher(teacher_path[key][c])) for c in clips}
             yield key, str(loaded[clips[0]][2].seed), loaded
