@@ -445,15 +445,13 @@ PRESETS = {
             "eval_every": 300,
         },
         # real retargeted human motion (docs/training.md, "Real motion"): the residual action, the 0.5-m drift end
-        # tightened to 0.25 m with the final std for the last quarter of the budget (a walk teacher continued 1M env
-        # steps at 0.25 m: 112 against 173 mm; 1M more after the main job's 15 %: 85 against 116 mm), a fifth of the
-        # starts on the first frame (real clips open with a gait initiation), an env-step budget
+        # tightened to 0.25 m for the last 15 % of the budget (a 7.5M-step walk teacher continued 1M env steps at
+        # 0.25 m: 112 against 173 mm, 0.14 against 0.22 m end drift), a fifth of the starts on the first frame (real
+        # clips open with a gait initiation), an env-step budget
         "cpu-real": {
             "reference_action": True,
             "anchor_xy_termination": 0.5,
             "final_anchor_xy_termination": 0.25,
-            "final_anchor_xy_start": 0.75,
-            "final_std_start": 0.75,
             "first_frame_prob": 0.2,
             "max_env_steps": 6_500_000,
             "iterations": 100_000,
