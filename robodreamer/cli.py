@@ -16,6 +16,7 @@ robodreamer benchmark env [--json PATH]                             # env vs phy
 robodreamer benchmark policy [--json PATH] [--quick]                # backbone latency table
 robodreamer benchmark collector [--workers 2] [--num-envs 64]      # single vs MultiSync / MultiAsync
 robodreamer benchmark warp [--device cuda] [--widths 1024 4096]     # MuJoCo Warp vs C MuJoCo steps/s
+robodreamer benchmark update [--preset cpu-real]                     # the training update, fp32 vs bf16
 """
 
 from __future__ import annotations
@@ -276,6 +277,10 @@ def _cmd_benchmark(args: argparse.Namespace) -> int:
             cpu_widths=tuple(args.cpu_widths),
             json_path=args.json,
         )
+    elif args.what == "update":
+        from robodreamer.benchmarks.update_bench import run
+
+        run(preset_name=args.preset, rounds=args.rounds, json_path=args.json)
     else:
         from robodreamer.benchmarks.policy_bench import run
 
@@ -466,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=_cmd_results_render)
 
     p = sub.add_parser("benchmark", help="speed benchmarks (print numbers and ratios against a same-run baseline)")
-    p.add_argument("what", choices=["env", "policy", "collector", "warp"])
+    p.add_argument("what", choices=["env", "policy", "collector", "warp", "update"])
     p.add_argument("--json", default=None, help="write the records here")
     p.add_argument("--num-envs", type=int, default=64, help="env: number of worlds")
     p.add_argument("--steps", type=int, default=200, help="env: control steps per repeat")
@@ -488,6 +493,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--collection-batches", type=int, default=8, help="env: timed batches of each training collection (0: skip)"
     )
     p.add_argument("--quick", action="store_true", help="policy: small batches (smoke test)")
+    p.add_argument("--preset", default="cpu-real", choices=list(PRESET_NAMES), help="update: the training preset timed")
+    p.add_argument("--rounds", type=int, default=8, help="update: interleaved fp32 / bf16 rounds")
     p.add_argument("--workers", type=int, default=2, help="collector: worker processes (num-envs in all)")
     p.add_argument(
         "--batch-steps", type=int, default=24, help="collector: steps per env per batch; warp: control steps timed"

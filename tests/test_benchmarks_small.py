@@ -207,3 +207,25 @@ def test_collector_bench_run_records_rates_and_ratios(tmp_path, capsys, one_thre
     assert [float(c[2]) for c in cells] == pytest.approx([r["ratio_vs_single"] for r in records], abs=0.006)
     assert [float(c[1]) for c in cells] == pytest.approx([r["env_steps_per_s"] for r in records], abs=0.51)
     assert "single baseline = mean of the first and last single runs; drift between them" in out
+
+
+# --------------------------------------------------------------------------------------
+# update_bench
+# --------------------------------------------------------------------------------------
+def test_update_bench_times_both_precisions_of_both_updates(tmp_path, capsys, one_thread):
+    from robodreamer.benchmarks.update_bench import run
+
+    rec = run(preset_name="smoke", rounds=2, json_path=str(tmp_path / "update.json"))
+    assert json.loads((tmp_path / "update.json").read_text()) == json.loads(json.dumps(rec))
+    assert rec["preset"] == "smoke" and isinstance(rec["native_bf16"], bool)
+    assert [r["name"] for r in rec["records"]] == ["teacher", "student"]
+    for r in rec["records"]:
+        assert len(r["float32_all"]) == len(r["bfloat16_all"]) == r["rounds"] == 2
+        assert all(positive(x) for x in r["float32_all"] + r["bfloat16_all"])
+        assert r["float32_s"] == pytest.approx(statistics.median(r["float32_all"]), rel=1e-12)
+        ratios = [b / a for a, b in zip(r["float32_all"], r["bfloat16_all"])]
+        assert r["ratio"] == pytest.approx(statistics.median(ratios), rel=1e-12)
+        assert r["ratio_min"] <= r["ratio"] <= r["ratio_max"]
+        assert r["samples"] == 4 * 8 and r["steps"] >= 1
+    out = capsys.readouterr().out
+    assert "teacher: 32 samples" in out and "student: 32 samples" in out and "bf16 / fp32" in out

@@ -51,7 +51,9 @@ def test_main_job_smoke_on_a_real_clip_writes_per_clip_rows(tmp_path, real_motio
     assert clean["num_episodes"] == 4 and "end_xy_error_m" in clean and "end_xy_episodes" in clean
     assert summary["verdict"]["label"] in VERDICTS
     assert summary["teacher_training"]["env_steps"] == 64 and summary["teacher_training"]["iterations"] == 2
+    assert summary["teacher_training"]["update_precision"] == "float32"  # the smoke preset's
     report = (tmp_path / "report.md").read_text()
     assert "| clip | teacher success |" in report and f"| {label} |" in report
-    assert "| stage | iterations | env steps | minutes |" in report and "| teacher | 2 | 64 |" in report
+    assert "| stage | iterations | env steps | minutes | update precision |" in report
+    assert "| teacher | 2 | 64 |" in report and " | float32 |" in report
     assert math.isfinite(clean["mpkpe_mm"])

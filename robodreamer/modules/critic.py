@@ -10,6 +10,7 @@ from torch import nn
 
 from robodreamer import keys as K
 from robodreamer.modules.normalization import RunningNorm
+from robodreamer.modules.precision import full_precision_head
 
 __all__ = ["Critic", "make_critic"]
 
@@ -42,7 +43,13 @@ class Critic(nn.Module):
         return privileged if policy_obs is None else torch.cat([privileged, policy_obs], dim=-1)
 
     def forward(self, privileged: torch.Tensor, policy_obs: torch.Tensor | None = None) -> torch.Tensor:
-        return self.net(self.obs_norm(self._cat(privileged, policy_obs)))
+        """-> value (..., 1); under a bf16 autocast the hidden layers compute in bf16 and the
+        output layer in full precision."""
+        *hidden, out = self.net
+        h = self.obs_norm(self._cat(privileged, policy_obs))
+        for layer in hidden:
+            h = layer(h)
+        return full_precision_head(out, h)
 
     @torch.no_grad()
     def update_normalizer(self, privileged: torch.Tensor, policy_obs: torch.Tensor | None = None) -> None:

@@ -480,36 +480,18 @@ class MambaMixer(nn.Module):
         recurrent state instead of zeros (no gradient flows into it)."""
         mode = self._resolve(scan, hidden)
         xz = self.in_proj(hidden)
+        if mode == "native":
+            # under a bf16 autocast (robodreamer.modules.precision) in_proj computed in bf16; the
+            # kernel and its x_proj matmul run in the parameters' dtype with autocast off
+            xz = xz.to(self.A_log.dtype)
         conv_state = ssm_state = None
         if state is not None:
             conv_state = state.conv_state.to(xz.dtype)
             ssm_state = state.ssm_state.to(xz.dtype)
         new_state = None
         if mode == "native":
-            args = (
-                xz,
-                self.conv1d.weight,
-                self.conv1d.bias,
-                self.x_proj.weight,
-                self.dt_proj.weight,
-                self.dt_proj.bias,
-                self.A_log,
-                self.D,
-            )
-            if torch.is_grad_enabled() and (xz.requires_grad or self.A_log.requires_grad):
-                if return_state:
-                    with torch.no_grad():
-                        *_, nc, hl = _inner_forward(
-                            _NATIVE.ops, *args, self.dt_rank, self.d_state, mask, conv_state, ssm_state, True
-                        )
-                    new_state = MambaLayerState(nc, hl)
-                y = _MambaInnerFn.apply(*args, mask, conv_state, ssm_state, self.dt_rank, self.d_state)
-            else:
-                y, _, _, nc, hl = _inner_forward(
-                    _NATIVE.ops, *args, self.dt_rank, self.d_state, mask, conv_state, ssm_state, return_state
-                )
-                if return_state:
-                    new_state = MambaLayerState(nc, hl)
+            with torch.autocast(xz.device.type, enabled=False):
+                y, new_state = self._native(xz, mask, conv_state, ssm_state, return_state)
         else:
             x, z = xz.chunk(2, dim=-1)
             if return_state:
@@ -533,6 +515,35 @@ class MambaMixer(nn.Module):
                 new_state = MambaLayerState(nc, hl)
         out = self.out_proj(y)
         return (out, new_state) if return_state else out
+
+    def _native(self, xz, mask, conv_state, ssm_state, return_state):
+        """The fused kernel path: xz (B, L, 2 d_inner) -> (y (B, L, d_inner), new state or None)."""
+        new_state = None
+        args = (
+            xz,
+            self.conv1d.weight,
+            self.conv1d.bias,
+            self.x_proj.weight,
+            self.dt_proj.weight,
+            self.dt_proj.bias,
+            self.A_log,
+            self.D,
+        )
+        if torch.is_grad_enabled() and (xz.requires_grad or self.A_log.requires_grad):
+            if return_state:
+                with torch.no_grad():
+                    *_, nc, hl = _inner_forward(
+                        _NATIVE.ops, *args, self.dt_rank, self.d_state, mask, conv_state, ssm_state, True
+                    )
+                new_state = MambaLayerState(nc, hl)
+            y = _MambaInnerFn.apply(*args, mask, conv_state, ssm_state, self.dt_rank, self.d_state)
+        else:
+            y, _, _, nc, hl = _inner_forward(
+                _NATIVE.ops, *args, self.dt_rank, self.d_state, mask, conv_state, ssm_state, return_state
+            )
+            if return_state:
+                new_state = MambaLayerState(nc, hl)
+        return y, new_state
 
     def _cuda_scan(self, u, dt, A, Bm, Cm, z, ssm_state):  # pragma: no cover - needs a GPU + mamba_ssm
         fn = _get_mamba_ssm_scan()

@@ -35,6 +35,7 @@ from torch import nn
 from robodreamer import keys as K
 from robodreamer.modules.backbones import ROLE_D_MODEL, make_backbone
 from robodreamer.modules.normalization import RunningNorm
+from robodreamer.modules.precision import full_precision_head
 
 __all__ = [
     "TemporalPolicy",
@@ -116,8 +117,9 @@ class TemporalPolicy(nn.Module):
 
     def heads(self, feats: torch.Tensor):
         """Per-position heads: feats (..., F) -> (action_mean, pred_next_obs), without the
-        reference action of ``reference_action`` (:meth:`reference_prior` adds it)."""
-        return self.action_head(feats), self.obs_head(feats)
+        reference action of ``reference_action`` (:meth:`reference_prior` adds it). Under a
+        bf16 autocast (``robodreamer.modules.precision``) both heads run in full precision."""
+        return full_precision_head(self.action_head, feats), full_precision_head(self.obs_head, feats)
 
     def reference_prior(
         self, obs: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None
@@ -148,7 +150,8 @@ class TemporalPolicy(nn.Module):
             keep = _visible(valid, mask)
             x = window if keep is None else torch.where(keep.unsqueeze(-1), window, zero)
             n, lin = self.obs_norm, self.token_proj
-            if x.numel() > lin.weight.numel():  # big batch: scale the weight, not the data
+            # (not under a bf16 autocast: the folded bias cancels the raw mean, which bf16 cannot resolve)
+            if x.numel() > lin.weight.numel() and not torch.is_autocast_enabled(x.device.type):
                 w = lin.weight * torch.rsqrt(n.var + n.eps).to(lin.weight.dtype)
                 tok = torch.nn.functional.linear(x, w, lin.bias - w @ n.mean.to(w.dtype))
             else:
@@ -178,8 +181,13 @@ class TemporalPolicy(nn.Module):
     def features(
         self, window: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """The backbone's output over the window: (..., L, obs_dim) -> (..., L, F)."""
-        return self.backbone(self.tokens(window, valid, mask), valid)
+        """The backbone's output over the window: (..., L, obs_dim) -> (..., L, F).
+
+        The tokens enter the backbone in the parameters' dtype (under a bf16 autocast the
+        projection computes in bf16, the backbone's residual stream stays full precision)."""
+        tok = self.tokens(window, valid, mask)
+        dtype = self.token_proj.weight.dtype
+        return self.backbone(tok if tok.dtype == dtype else tok.to(dtype), valid)
 
     def forward(self, window: torch.Tensor, valid: torch.Tensor | None = None, mask: torch.Tensor | None = None):
         """-> (action_mean (..., L, action_dim), pred_next_obs (..., L, pred_obs_dim))."""
@@ -192,7 +200,7 @@ class TemporalPolicy(nn.Module):
         """The last slot's action mean only, (..., action_dim): the same value as
         ``forward(...)[0][..., -1, :]`` without the other slots' action head and the
         next-observation head (collection, where only the executed action is needed)."""
-        action = self.action_head(self.features(window, valid, mask)[..., -1, :])
+        action = full_precision_head(self.action_head, self.features(window, valid, mask)[..., -1, :])
         if not self.reference_action:
             return action
         last = lambda x: None if x is None else x[..., -1]  # noqa: E731

@@ -28,6 +28,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from robodreamer import keys
+from robodreamer.modules.precision import UPDATE_PRECISIONS, update_autocast
 from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property, masked_mean, zero_consistency
 
 __all__ = ["DistillationLoss", "TEACHER_ACTION_WINDOW", "TEACHER_ACTION_WINDOW_VALID"]
@@ -55,6 +56,10 @@ class DistillationLoss(LossModule):
             ``teacher_window[..., :154]`` (trailing ``L`` slots), next =
             ``("next", "teacher_obs")``.
 
+        update_precision: ``"float32"`` or ``"bfloat16"`` (the forward under a bf16 autocast:
+            bf16 matmuls in the student's body, its heads and the losses in fp32;
+            ``robodreamer.modules.precision``).
+
     Keys (``set_keys``): ``action_sequence``, ``label_window``, ``label_valid``, ``label``
     (``teacher_action``, for ``positions="last"``).
 
@@ -78,8 +83,12 @@ class DistillationLoss(LossModule):
         lambda_cons: float = 1.0,
         positions: str = "all",
         consistency: ConsistencyLoss | None = None,
+        update_precision: str = "float32",
     ):
         super().__init__()
+        if update_precision not in UPDATE_PRECISIONS:
+            raise ValueError(f"update_precision must be one of {UPDATE_PRECISIONS}, got {update_precision!r}")
+        self.update_precision = update_precision
         if positions not in _POSITIONS:
             raise ValueError(f"positions must be one of {_POSITIONS}, got {positions!r}")
         self.student_network = student_network
@@ -129,6 +138,11 @@ class DistillationLoss(LossModule):
         return win[..., -L:, :], valid[..., -L:].to(torch.bool)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        device_type = tensordict.device.type if tensordict.device is not None else "cpu"
+        with update_autocast(self.update_precision, device_type):
+            return self._forward(tensordict)
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
         pred_key = self.consistency.tensor_keys.pred
         out = self.student_network(tensordict.exclude(k.action_sequence, pred_key))

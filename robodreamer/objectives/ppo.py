@@ -26,6 +26,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.utils import ValueEstimators
 
 from robodreamer import keys
+from robodreamer.modules.precision import UPDATE_PRECISIONS, update_autocast
 from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property, zero_consistency
 from robodreamer.objectives.lr_schedule import KLAdaptiveLR, gaussian_kl
 
@@ -65,6 +66,9 @@ class TeacherLoss(ClipPPOLoss):
             ``clip_epsilon``, or a float).
         loss_critic_type: ``"l2"`` (rsl_rl's plain squared error), ``"smooth_l1"``, ``"l1"``.
         gamma, lmbda: GAE parameters of the value estimator built here (0.99, 0.95).
+        update_precision: ``"float32"`` or ``"bfloat16"``: the forward runs under a bf16
+            autocast (``robodreamer.modules.precision``: bf16 matmuls in the token projection,
+            backbone and critic body; heads, log-probabilities, values and losses in fp32).
         advantage_normalization: ``"batch"`` (in :func:`compute_advantages`, over the whole
             batch, rsl_rl), ``"minibatch"`` (TorchRL's per-minibatch normalisation) or
             ``"none"``.
@@ -88,8 +92,11 @@ class TeacherLoss(ClipPPOLoss):
         gamma: float = 0.99,
         lmbda: float = 0.95,
         advantage_normalization: str = "batch",
+        update_precision: str = "float32",
         **kwargs,
     ):
+        if update_precision not in UPDATE_PRECISIONS:
+            raise ValueError(f"update_precision must be one of {UPDATE_PRECISIONS}, got {update_precision!r}")
         if advantage_normalization not in _ADV_NORMS:
             raise ValueError(f"advantage_normalization must be one of {_ADV_NORMS}, got {advantage_normalization!r}")
         super().__init__(
@@ -113,6 +120,7 @@ class TeacherLoss(ClipPPOLoss):
         self._in_keys = None  # recomputed with the consistency keys
         self.share_actor_forward = bool(share_actor_forward)
         self.advantage_normalization = advantage_normalization
+        self.update_precision = update_precision
         self.gae_gamma, self.gae_lmbda = float(gamma), float(lmbda)
         self.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=lmbda)
         self.__dict__["_actor_outputs"] = None
@@ -143,6 +151,11 @@ class TeacherLoss(ClipPPOLoss):
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        device_type = tensordict.device.type if tensordict.device is not None else "cpu"
+        with update_autocast(self.update_precision, device_type):
+            return self._forward(tensordict)
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         pred_key = self.consistency.tensor_keys.pred
         # drop the prediction stored at collection time, so that whatever is found after
         # the actor pass was computed by it (with gradients)

@@ -57,14 +57,24 @@ class PPOConfig:
     throttled the critic with the actor)"""
     normalizer_warmup: bool = True
     """the first batch only fills the observation normalisers (no update on raw inputs)"""
+    update_precision: str = "float32"
+    """the update's matmuls: "float32" | "bfloat16" (bf16 autocast in the token projection, backbone and critic body;
+    heads, log-probabilities and losses in fp32; robodreamer.modules.precision) | "auto" (bf16 where the CPU has
+    native bf16 matmuls, AVX512-BF16 or AMX; else fp32)"""
 
     def __post_init__(self) -> None:
+        _check_update_precision(self.update_precision, "ppo.update_precision")
         if self.kl_adapt not in ("iteration", "minibatch"):
             raise ValueError(f"ppo.kl_adapt must be 'iteration' or 'minibatch', got {self.kl_adapt!r}")
         if self.epochs < 1 or self.minibatches < 1:
             raise ValueError(f"ppo.epochs and ppo.minibatches must be >= 1, got {self.epochs}, {self.minibatches}")
         if self.lr <= 0 or (self.critic_lr is not None and self.critic_lr <= 0):
             raise ValueError(f"ppo.lr and ppo.critic_lr must be > 0, got {self.lr}, {self.critic_lr}")
+
+
+def _check_update_precision(value: str, name: str) -> None:
+    if value not in ("float32", "bfloat16", "auto"):
+        raise ValueError(f"{name} must be 'float32', 'bfloat16' or 'auto', got {value!r}")
 
 
 @dataclass
@@ -272,9 +282,12 @@ class StudentConfig(StageConfig):
     """weight of the next-observation consistency loss"""
     replay_batches: int = 1
     """DAgger aggregation: the update draws from the last this many batches (1: the newest only)"""
+    update_precision: str = "float32"
+    """the update's matmuls: "float32" | "bfloat16" | "auto" (as ppo.update_precision)"""
 
     def __post_init__(self) -> None:
         _check_common(self)
+        _check_update_precision(self.update_precision, "StudentConfig.update_precision")
         if self.replay_batches < 1:
             raise ValueError(
                 f"StudentConfig.replay_batches must be >= 1 (1: the newest batch only), got {self.replay_batches}"
@@ -447,8 +460,10 @@ PRESETS = {
         # real retargeted human motion (docs/training.md, "Real motion"): the residual action, the 0.5-m drift end
         # tightened to 0.25 m for the last 15 % of the budget (a 7.5M-step walk teacher continued 1M env steps at
         # 0.25 m: 112 against 173 mm, 0.14 against 0.22 m end drift), a fifth of the starts on the first frame (real
-        # clips open with a gait initiation), an env-step budget
+        # clips open with a gait initiation), an env-step budget, bf16 matmuls in the update where the CPU has them
+        # (0.82x the update time, the same curve at equal env steps; docs/training.md, "The update in bf16")
         "cpu-real": {
+            "ppo": {"update_precision": "auto"},
             "reference_action": True,
             "anchor_xy_termination": 0.5,
             "final_anchor_xy_termination": 0.25,

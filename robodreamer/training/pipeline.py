@@ -434,9 +434,10 @@ def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
         lines += ["", masking_sentence(masked, unmasked)]
     trained = [(k, summary[f"{k}_training"]) for k in PHASES if isinstance(summary.get(f"{k}_training"), dict)]
     if trained:
-        lines += ["", "| stage | iterations | env steps | minutes |", "|---|---|---|---|"]
+        lines += ["", "| stage | iterations | env steps | minutes | update precision |", "|---|---|---|---|---|"]
         lines += [
-            f"| {k} | {t.get('iterations', 0)} | {t.get('env_steps', 0)} | {t.get('wall_clock_s', 0.0) / 60:.1f} |"
+            f"| {k} | {t.get('iterations', 0)} | {t.get('env_steps', 0)} | {t.get('wall_clock_s', 0.0) / 60:.1f} | "
+            f"{t.get('update_precision', 'float32')} |"
             for k, t in trained
         ]
     lines += ["", "| phase | wall-clock (s) |", "|---|---|"]

@@ -140,6 +140,7 @@ def distill_student(
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.collectors.storage import DaggerCollector
     from robodreamer.modules import make_policy_module
+    from robodreamer.modules.precision import resolve_update_precision
     from robodreamer.objectives import DistillationLoss, minibatch_update
 
     run_dir = Path(run_dir)
@@ -151,7 +152,11 @@ def distill_student(
     student_module = make_policy_module(student)  # the loss's: every slot's action and next-observation prediction
     policy = make_dagger_collection_policy(student, teacher, beta=cfg.beta0)
     relabel = policy[-1]
-    loss = DistillationLoss(student_module, lambda_cons=cfg.lambda_cons)
+    loss = DistillationLoss(
+        student_module, lambda_cons=cfg.lambda_cons, update_precision=resolve_update_precision(cfg.update_precision)
+    )
+    if cfg.update_precision != "float32":
+        print(f"[{name}] update precision: {loss.update_precision} (update_precision={cfg.update_precision!r})")
     if tcfg.history != cfg.history:
         loss.consistency.set_keys(target_window=keys.CLEAN_WINDOW, target_valid=keys.CLEAN_WINDOW_VALID)
     loss.consistency.target_transform = lambda x: student.obs_norm(
@@ -239,4 +244,4 @@ def distill_student(
         step=it,
         extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)},
     )
-    return stage_summary(logger.rows, it, env_steps, elapsed)
+    return {**stage_summary(logger.rows, it, env_steps, elapsed), "update_precision": loss.update_precision}

@@ -138,6 +138,7 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     """
     from robodreamer.collectors.distributed import make_collector
     from robodreamer.modules import make_critic, make_ppo_actor, make_ppo_collection_actor
+    from robodreamer.modules.precision import resolve_update_precision
     from robodreamer.objectives import TeacherLoss, compute_advantages, ppo_update
 
     run_dir = Path(run_dir)
@@ -157,7 +158,9 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         critic_coeff=p.critic_coeff,
         gamma=p.gamma,
         lmbda=p.lmbda,
+        update_precision=resolve_update_precision(p.update_precision),
     )
+    print(f"[teacher] update precision: {loss.update_precision} (ppo.update_precision={p.update_precision!r})")
     loss.consistency.target_transform = lambda x: policy.obs_norm(x)  # Psi predicts normalised observations
     optim, schedule = make_teacher_optimizer(loss, critic, p)
     start_it, env_steps, elapsed0 = 0, 0, 0.0
@@ -267,4 +270,4 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         step=it,
         extra={"env_steps": env_steps, "kind": "teacher"},
     )
-    return stage_summary(logger.rows, it, env_steps, elapsed)
+    return {**stage_summary(logger.rows, it, env_steps, elapsed), "update_precision": loss.update_precision}
