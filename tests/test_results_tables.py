@@ -32,7 +32,8 @@ def _summary():
     return {
         "results": {p: rows for p in ("teacher", "student_masked", "student_unmasked", "pd_replay")},
         "config": {"teacher": {"seed": 1, "clip": "/somewhere/walk.npz"}},
-        "teacher_training": {"iterations": 10, "env_steps": 15360},
+        "teacher_training": {"iterations": 10, "env_steps": 15360, "update_precision": "bfloat16"},
+        "student_masked_training": {"iterations": 5, "env_steps": 640},
         "wall_clock_s": {"teacher": 60.0, "student_masked": 30.0, "student_unmasked": 30.0, "total_this_call": 93.0},
         "verdict": {"label": "tracks"},
     }
@@ -43,7 +44,13 @@ def test_results_file_keeps_the_figures_and_provenance():
         _summary(), commit="abc1234", date="2026-12-24", machine="2-core CPU", command="robodreamer main"
     )
     assert (res["seed"], res["clip"], res["wall_clock_min"], res["verdict"]) == (1, "walk.npz", 1.6, "tracks")
-    assert res["stages"]["teacher"] == {"iterations": 10, "env_steps": 15360, "minutes": 1.0}
+    assert res["stages"]["teacher"] == {
+        "iterations": 10,
+        "env_steps": 15360,
+        "minutes": 1.0,
+        "update_precision": "bfloat16",
+    }
+    assert res["stages"]["student_masked"]["update_precision"] == "float32"  # a summary without it: fp32
     assert set(res["results"]) == {"teacher", "student_masked", "student_unmasked"}  # no baselines
     assert res["results"]["teacher"]["mask"]["end_xy_error_m"] is None  # NaN -> null: the file stays valid JSON
     json.dumps(res, allow_nan=False)

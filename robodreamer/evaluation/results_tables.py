@@ -85,6 +85,8 @@ def results_from_summary(summary: dict, *, commit: str, date: str, machine: str,
                 "iterations": summary[f"{k}_training"]["iterations"],
                 "env_steps": summary[f"{k}_training"]["env_steps"],
                 "minutes": round(wall.get(k, 0.0) / 60.0, 1),
+                # summaries before 2026-12-25 have no precision: their updates were fp32
+                "update_precision": summary[f"{k}_training"].get("update_precision", "float32"),
             }
             for k in POLICIES
             if f"{k}_training" in summary
