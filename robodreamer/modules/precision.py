@@ -28,6 +28,8 @@ __all__ = [
     "UPDATE_PRECISIONS",
     "PRECISION_CHOICES",
     "update_autocast",
+    "check_update_precision",
+    "loss_autocast",
     "full_precision_head",
     "native_bf16_supported",
     "resolve_update_precision",
@@ -67,6 +69,18 @@ def update_autocast(precision: str, device_type: str = "cpu"):
     if precision == "bfloat16":
         return torch.autocast(device_type, dtype=torch.bfloat16)
     raise ValueError(f"update precision must be one of {UPDATE_PRECISIONS}, got {precision!r}")
+
+
+def check_update_precision(precision: str) -> str:
+    """``precision`` if a loss can run in it (one of :data:`UPDATE_PRECISIONS`), else a ValueError."""
+    if precision not in UPDATE_PRECISIONS:
+        raise ValueError(f"update_precision must be one of {UPDATE_PRECISIONS}, got {precision!r}")
+    return precision
+
+
+def loss_autocast(precision: str, tensordict):
+    """:func:`update_autocast` on the device of a loss's input ``tensordict`` (CPU when it has none)."""
+    return update_autocast(precision, tensordict.device.type if tensordict.device is not None else "cpu")
 
 
 def full_precision_head(head: nn.Module, x: torch.Tensor) -> torch.Tensor:

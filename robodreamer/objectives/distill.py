@@ -28,7 +28,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from robodreamer import keys
-from robodreamer.modules.precision import UPDATE_PRECISIONS, update_autocast
+from robodreamer.modules.precision import check_update_precision, loss_autocast
 from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property, masked_mean, zero_consistency
 
 __all__ = ["DistillationLoss", "TEACHER_ACTION_WINDOW", "TEACHER_ACTION_WINDOW_VALID"]
@@ -86,9 +86,7 @@ class DistillationLoss(LossModule):
         update_precision: str = "float32",
     ):
         super().__init__()
-        if update_precision not in UPDATE_PRECISIONS:
-            raise ValueError(f"update_precision must be one of {UPDATE_PRECISIONS}, got {update_precision!r}")
-        self.update_precision = update_precision
+        self.update_precision = check_update_precision(update_precision)
         if positions not in _POSITIONS:
             raise ValueError(f"positions must be one of {_POSITIONS}, got {positions!r}")
         self.student_network = student_network
@@ -138,8 +136,7 @@ class DistillationLoss(LossModule):
         return win[..., -L:, :], valid[..., -L:].to(torch.bool)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        device_type = tensordict.device.type if tensordict.device is not None else "cpu"
-        with update_autocast(self.update_precision, device_type):
+        with loss_autocast(self.update_precision, tensordict):
             return self._forward(tensordict)
 
     def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:

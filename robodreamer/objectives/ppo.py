@@ -26,7 +26,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.utils import ValueEstimators
 
 from robodreamer import keys
-from robodreamer.modules.precision import UPDATE_PRECISIONS, update_autocast
+from robodreamer.modules.precision import check_update_precision, loss_autocast
 from robodreamer.objectives.consistency import ConsistencyLoss, lambda_cons_property, zero_consistency
 from robodreamer.objectives.lr_schedule import KLAdaptiveLR, gaussian_kl
 
@@ -95,8 +95,7 @@ class TeacherLoss(ClipPPOLoss):
         update_precision: str = "float32",
         **kwargs,
     ):
-        if update_precision not in UPDATE_PRECISIONS:
-            raise ValueError(f"update_precision must be one of {UPDATE_PRECISIONS}, got {update_precision!r}")
+        check_update_precision(update_precision)
         if advantage_normalization not in _ADV_NORMS:
             raise ValueError(f"advantage_normalization must be one of {_ADV_NORMS}, got {advantage_normalization!r}")
         super().__init__(
@@ -151,8 +150,7 @@ class TeacherLoss(ClipPPOLoss):
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        device_type = tensordict.device.type if tensordict.device is not None else "cpu"
-        with update_autocast(self.update_precision, device_type):
+        with loss_autocast(self.update_precision, tensordict):
             return self._forward(tensordict)
 
     def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -82,8 +82,11 @@ def batch_statistics(batch) -> dict[str, float]:
     return out
 
 
-def stage_summary(rows: list[dict], iterations: int, env_steps: int, elapsed: float) -> dict:
-    """Iterations, env steps, wall-clock and the collection / update split of a training stage."""
+def stage_summary(
+    rows: list[dict], iterations: int, env_steps: int, elapsed: float, update_precision: str = "float32"
+) -> dict:
+    """Iterations, env steps, wall-clock, the collection / update split of a training stage and
+    the precision its update ran in."""
     collect = sum(r.get("collect_s", 0.0) for r in rows)
     return {
         "iterations": iterations,
@@ -92,6 +95,7 @@ def stage_summary(rows: list[dict], iterations: int, env_steps: int, elapsed: fl
         "collect_s": collect,
         "update_s": sum(r.get("update_s", 0.0) for r in rows),
         "env_steps_per_s_collection": env_steps / max(collect, 1e-9),
+        "update_precision": update_precision,
     }
 
 

@@ -244,4 +244,4 @@ def distill_student(
         step=it,
         extra={"env_steps": env_steps, "kind": "student", "teacher": str(teacher_path)},
     )
-    return {**stage_summary(logger.rows, it, env_steps, elapsed), "update_precision": loss.update_precision}
+    return stage_summary(logger.rows, it, env_steps, elapsed, loss.update_precision)

@@ -270,4 +270,4 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         step=it,
         extra={"env_steps": env_steps, "kind": "teacher"},
     )
-    return {**stage_summary(logger.rows, it, env_steps, elapsed), "update_precision": loss.update_precision}
+    return stage_summary(logger.rows, it, env_steps, elapsed, loss.update_precision)
