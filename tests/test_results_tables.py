@@ -67,6 +67,28 @@ def test_table_rows_hold_the_values():
     assert len(table) == 4 + 6
 
 
+def test_a_multi_clip_run_gets_a_row_per_clip_and_the_pooled_row():
+    summary = _summary()
+    summary["per_clip"] = {
+        "walk": {p: {"clean": _row(0.75, 230.04), "mask": _row(0.25, 486.3)} for p in ("teacher", "student_masked")},
+        "stand": {p: {"clean": _row(1.0, 22.2), "mask": _row(1.0, 22.4)} for p in ("teacher", "student_masked")},
+    }
+    res = results_from_summary(summary, commit="abc1234", date="2026-12-24", machine="2-core CPU", command="c")
+    table = render_table({**res, "note": "per-clip rows by robodreamer evaluate"}).splitlines()
+    assert table[0].endswith("verdict: tracks (per-clip rows by robodreamer evaluate)")
+    # the teacher clean, both students under masking; a policy a clip lacks is a dash; the pooled row last
+    assert table[2] == "| clip | teacher, clean | masked student, mask | unmasked student, mask |"
+    assert table[4:] == [
+        "| `walk` | 0.75 / 230.0 ± 2.2 | 0.25 / 486.3 ± 2.2 | – |",
+        "| `stand` | 1.00 / 22.2 ± 2.2 | 1.00 / 22.4 ± 2.2 | – |",
+        "| all clips | 1.00 / 19.2 ± 2.2 | 0.50 / 40.0 ± 2.2 | 0.50 / 40.0 ± 2.2 |",
+    ]
+    # a single-clip run has the policy-by-protocol table instead
+    summary["per_clip"] = {"walk": summary["per_clip"]["walk"]}
+    single = render_table(results_from_summary(summary, commit="abc1234", date="2026-12-24", machine="m", command="c"))
+    assert "| clip |" not in single and "| teacher | clean | 1.00 ± 0.05 | 19.2 ± 2.2 |" in single
+
+
 @pytest.mark.parametrize("commit,date", [("main", "2026-12-24"), ("abc1234", "24.12.2026")])
 def test_provenance_is_checked(commit, date):
     with pytest.raises(ValueError, match="commit|date"):
