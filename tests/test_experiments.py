@@ -39,6 +39,20 @@ def test_every_experiment_has_valid_variants_and_protocols():
     assert [v.student["mask_prob"] for v in EXPERIMENTS["mask_prob"].variants] == [0.3, 0.4, 0.5, 0.6]
 
 
+@pytest.mark.parametrize(
+    "student,match",
+    [({"mask_probability": 0.3}, "unknown config field 'mask_probability'"), ({"mask_prob": 1.5}, r"\[0, 1\]")],
+)
+def test_a_variant_with_a_bad_student_field_names_itself(student, match):
+    """A variant's student fields go through the --set checks: an unknown name and an impossible value
+    are one-line errors that name the variant, not a config stored silently."""
+    from robodreamer.training.experiments import Variant
+
+    with pytest.raises(ValueError, match=match) as err:
+        student_config(Variant("bad", student=student), "cpu", "stand")
+    assert str(err.value).startswith("variant 'bad': ")
+
+
 def test_layers_field_changes_the_backbone_depth():
     from robodreamer.training.policies import make_student_policy
 

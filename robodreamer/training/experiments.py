@@ -269,10 +269,10 @@ SCALES = {
 def student_config(variant: Variant, scale: str, clip: str, extra: list[str] = ()):
     s = SCALES[scale]
     cfg = preset("student", s["student_preset"], clip=clip, **s["student"])
-    for k, v in variant.student.items():
-        if not hasattr(cfg, k):
-            raise ValueError(f"variant {variant.name!r}: unknown student field {k!r}")
-        setattr(cfg, k, v)
+    try:  # the variant's fields are checked and validated as --set assignments are (teacher_config too)
+        apply_overrides(cfg, [f"{k}={v!r}" for k, v in variant.student.items()])
+    except ValueError as e:
+        raise ValueError(f"variant {variant.name!r}: {e}") from None
     cfg.wandb = "disabled" if scale == "smoke" else cfg.wandb
     return apply_overrides(cfg, list(extra))
 
