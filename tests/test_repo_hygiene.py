@@ -91,3 +91,19 @@ def test_no_file_names_work_sessions_an_outside_tracker_or_a_path_outside_the_re
         found += violations(path, text, str(path.relative_to(ROOT)))
     if found:
         pytest.fail(f"{len(found)} line(s) break the repo's hygiene rules:\n" + "\n".join(found[:60]))
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading: lowercase, punctuation dropped, spaces to hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_the_experiment_logs_decision_table_has_one_working_row_per_entry():
+    """Every dated entry of docs/experiment_log.md has exactly one row in "Decisions at a glance",
+    newest first, whose link lands on that entry's heading and whose label is its date and commit."""
+    text = (ROOT / "docs" / "experiment_log.md").read_text()
+    headings = re.findall(r"^## (\d{4}-\d{2}-\d{2}, commit ([0-9a-f]{7,40}):.*)$", text, re.MULTILINE)
+    rows = re.findall(r"^\| \[(\d{4}-\d{2}-\d{2}), ([0-9a-f]{7,40})\]\(#([^)]+)\) \|", text, re.MULTILINE)
+    assert headings and len(rows) == len(headings), "one row per entry in the decision table"
+    assert [anchor for *_, anchor in rows] == [_anchor(h) for h, _ in reversed(headings)], "newest first, links land"
+    assert [f"{d}, commit {c}" for d, c, _ in rows] == [h.split(":")[0] for h, _ in reversed(headings)]
