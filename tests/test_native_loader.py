@@ -4,13 +4,14 @@ check, the reason it is unavailable."""
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 import time
 import warnings
 
 import pytest
 
-from robodreamer.utils.native import LazyOps
+from robodreamer.utils.native import LazyOps, build_directory, build_extension, cpu_isa_flags
 
 
 def _build_from_threads(lazy: LazyOps, n: int = 8) -> None:
@@ -138,3 +139,72 @@ def test_an_unavailable_prerequisite_is_recorded_without_a_second_warning():
         warnings.simplefilter("error")
         assert lazy.get() is None
     assert lazy.status() == "disabled by ROBODREAMER_BASE_KERNEL"
+
+
+class _FakeLoad:
+    """torch.utils.cpp_extension.load as far as the build lock goes: it records its build folder and
+    fails where torch would wait forever (its own lock file is there)."""
+
+    def __init__(self):
+        self.dirs = []
+
+    def __call__(self, name, *, build_directory, **kwargs):
+        if os.path.exists(os.path.join(build_directory, "lock")):
+            raise AssertionError("torch would wait forever for this lock file")
+        self.dirs.append(build_directory)
+
+
+@pytest.fixture
+def fake_build(tmp_path, monkeypatch):
+    import torch.utils.cpp_extension as cpp
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "ext"))
+    fake = _FakeLoad()
+    monkeypatch.setattr(cpp, "load", fake)
+    src = tmp_path / "a" / "op.cpp"
+    src.parent.mkdir()
+    src.write_text("// op\n")
+    return fake, src
+
+
+def test_a_build_killed_half_way_does_not_block_the_next_one(fake_build):
+    """torch's lock file left by a killed build is removed (with a warning), not waited for."""
+    fake, src = fake_build
+    folder = build_directory(f"robodreamer_test_v1_{cpu_isa_flags()[0]}", [str(src)])
+    open(os.path.join(folder, "lock"), "w").close()  # what a SIGKILL during the compile leaves
+    with pytest.warns(RuntimeWarning, match="removed a stale build lock left by a killed build"):
+        build_extension("robodreamer_test", 1, [str(src)], cflags=[])
+    assert fake.dirs == [folder] and not os.path.exists(os.path.join(folder, "lock"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing stale the second time: no warning
+        build_extension("robodreamer_test", 1, [str(src)], cflags=[])
+
+
+def test_two_checkouts_build_in_their_own_folders(fake_build, tmp_path):
+    fake, src = fake_build
+    other = tmp_path / "b" / "op.cpp"
+    other.parent.mkdir()
+    other.write_text("// op\n")
+    build_extension("robodreamer_test", 1, [str(src)], cflags=[])
+    build_extension("robodreamer_test", 1, [str(other)], cflags=[])
+    build_extension("robodreamer_test", 1, [str(src)], cflags=[])
+    assert fake.dirs[0] == fake.dirs[2] != fake.dirs[1]
+    assert all(d.startswith(str(tmp_path / "ext")) for d in fake.dirs)
+
+
+def test_a_build_waits_for_a_live_one(fake_build):
+    """While another build holds the folder's OS lock (a live process), a second one does not start,
+    and does not take the live build's files for stale."""
+    import fcntl
+
+    fake, src = fake_build
+    folder = build_directory(f"robodreamer_test_v1_{cpu_isa_flags()[0]}", [str(src)])
+    with open(os.path.join(folder, ".robodreamer_build.flock"), "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # the live build
+        t = threading.Thread(target=build_extension, args=("robodreamer_test", 1, [str(src)]), kwargs={"cflags": []})
+        t.start()
+        time.sleep(0.3)
+        assert fake.dirs == [] and t.is_alive()  # still waiting for the live build
+        fcntl.flock(held, fcntl.LOCK_UN)
+    t.join(timeout=30)
+    assert fake.dirs == [folder]

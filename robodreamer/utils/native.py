@@ -3,8 +3,11 @@
 env's fused terms and its native physics step use).
 
 :func:`build_extension` compiles and loads one op library with ``torch.utils.cpp_extension.load``
-(cached in ``TORCH_EXTENSIONS_DIR``), with the vector ISA flags of this CPU
-(:func:`cpu_isa_flags`) in its flags and its name. :class:`LazyOps` builds a namespace on first
+(cached in ``TORCH_EXTENSIONS_DIR``, one folder per library and source folder, so two checkouts on
+one machine never rebuild each other's library), with the vector ISA flags of this CPU
+(:func:`cpu_isa_flags`) in its flags and its name. A build holds an OS file lock, which dies with
+its process: a build killed half-way (Ctrl-C, a time-out) leaves torch's own lock file behind, and
+the next build removes it instead of waiting for it forever. :class:`LazyOps` builds a namespace on first
 use and checks it by a self-test; if the build or the test fails, or its switch variable is set
 to 0 / false / off / no, the loader holds None and the reason, warns once (not for the switch),
 and the caller uses its pure-PyTorch path.
@@ -12,6 +15,8 @@ and the caller uses its pure-PyTorch path.
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import os
 import threading
 import warnings
@@ -78,17 +83,60 @@ def build_extension(
         if not os.path.isfile(path):
             raise FileNotFoundError(f"kernel source {path} is missing (package data not installed?)")
     isa, isa_flags = cpu_isa_flags()
-    with warnings.catch_warnings():
+    name = f"{stem}_v{version}_{isa}"
+    build_dir = build_directory(name, sources)
+    with _exclusive_build(build_dir), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         load(
-            f"{stem}_v{version}_{isa}",
+            name,
             sources=list(sources),
             extra_cflags=[*cflags, *isa_flags],
             extra_ldflags=None if ldflags is None else list(ldflags),
             extra_include_paths=None if include_paths is None else list(include_paths),
+            build_directory=build_dir,
             is_python_module=False,
             verbose=False,
         )
+
+
+def build_directory(name: str, sources: Sequence[str]) -> str:
+    """The build folder of library ``name`` from ``sources``: torch's folder for the name, then one
+    per source folder (the build files name the sources by path, so two checkouts sharing one
+    folder would rebuild the library in turn, under each other's loaded copy)."""
+    from torch.utils.cpp_extension import _get_build_directory
+
+    source_dir = os.path.dirname(os.path.realpath(sources[0]))
+    tag = hashlib.sha1(source_dir.encode()).hexdigest()[:10]
+    path = os.path.join(_get_build_directory(name, False), tag)
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+class _exclusive_build:
+    """Hold an OS lock on ``build_dir`` (``flock``: released when the process dies, however it
+    dies) and, once held, remove torch's lock file (``lock``): no other build can be running, so
+    one that is there was left by a build that was killed, and torch would wait for it forever."""
+
+    def __init__(self, build_dir: str):
+        self.build_dir = build_dir
+
+    def __enter__(self):
+        self._fh = open(os.path.join(self.build_dir, ".robodreamer_build.flock"), "w")
+        fcntl.flock(self._fh, fcntl.LOCK_EX)
+        baton = os.path.join(self.build_dir, "lock")
+        if os.path.exists(baton):
+            warnings.warn(
+                f"robodreamer: removed a stale build lock left by a killed build ({baton})",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            os.remove(baton)
+        return self
+
+    def __exit__(self, *exc):
+        fcntl.flock(self._fh, fcntl.LOCK_UN)
+        self._fh.close()
+        return False
 
 
 class OpsUnavailable(RuntimeError):
