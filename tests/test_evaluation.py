@@ -340,6 +340,54 @@ def test_end_xy_error_is_the_torso_offset_at_the_clips_last_frame(clip_frames):
     assert report["end_xy_error_m"] == pytest.approx((err[0] + err[1]) / 2)
 
 
+def test_lag_and_lateral_are_the_torso_errors_along_and_across_the_references_travel():
+    """``lag`` / ``lateral``: before every step env 0 is put on the reference and env 1 on it moved
+    0.05 m back along the reference torso's direction of travel and 0.03 m to its side; env 2 falls
+    at step 3. Env 1's lag exceeds env 0's by 0.05 m and its lateral error is 0.03 m, within 4 mm
+    (one 20-ms physics step after the placement); on a clip that stays in place there is none."""
+    from robodreamer import keys
+    from robodreamer.assets import g1_constants as C
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.envs.mdp.terminations import TerminationConfig
+    from robodreamer.evaluation.rollout import evaluate_policy
+    from robodreamer.motion import builtin_clip, clip_from_qpos
+
+    def run(clip_name):
+        cfg = G1TrackingConfig.evaluation(num_envs=3, terminations=TerminationConfig(episode_length_s=0.4))
+        # the built-in walk from frame 200, where its torso moves at ~0.4 m/s
+        clip = builtin_clip(clip_name)
+        env = G1TrackingEnv(cfg, clip_from_qpos(clip.qpos()[200:260], 50.0, f"{clip_name}_200"))
+        calls = []
+
+        def policy(td):
+            calls.append(1)
+            if len(calls) == 4:
+                env.physics.qpos[2, 2] = 0.15  # env 2 falls
+                env.mark_state_edited()
+            env.set_robot_to_reference(torch.tensor([0, 1]))
+            v = env.motion.get_frames(env.clip_ids[1:2], env.frames[1:2]).body_lin_vel_w[0, C.ANCHOR_BODY_ID, :2]
+            h = v / v.norm().clamp_min(1e-9)
+            env.physics.qpos[1, 0] += float(-0.05 * h[0] - 0.03 * h[1])  # back along, then to the left of
+            env.physics.qpos[1, 1] += float(-0.05 * h[1] + 0.03 * h[0])
+            env.mark_state_edited()
+            return td.set(keys.ACTION, torch.zeros(3, 29))
+
+        try:
+            return evaluate_policy(env, policy)
+        finally:
+            env.close()
+
+    walk = run("walk")
+    lag, lateral = walk.per_episode["lag"], walk.per_episode["lateral"]
+    assert abs(lag[1] - lag[0] - 0.05) < 0.004, lag
+    assert abs(lateral[1] - 0.03) < 0.004 and lateral[0] < 0.004, lateral
+    report = walk.to_report()
+    assert report["lag_m"] == pytest.approx(sum(lag) / 3) and report["lateral_m"] == pytest.approx(sum(lateral) / 3)
+    stand = run("stand")
+    assert all(math.isnan(v) for v in stand.per_episode["lag"] + stand.per_episode["lateral"])  # it never moves
+    assert "lag_m" not in stand.to_report() and "lateral_m" not in stand.to_report()
+
+
 def test_field_starts_perturb_the_reset_within_the_configured_range():
     """``starts="field"``: the joints start off the clip's first frame by up to the configured
     0.1 rad and not beyond, the root within its pose ranges; two seeds start differently; exact

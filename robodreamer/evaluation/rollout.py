@@ -22,6 +22,9 @@ from robodreamer.envs.g1_tracking import metric_columns
 from robodreamer.envs.mdp.metrics import METRIC_NAMES
 from robodreamer.envs.mdp.terminations import TERMINATION_TERMS
 
+#: the reference torso's horizontal speed (m/s) above which a step counts towards ``lag`` / ``lateral``
+LAG_MIN_SPEED = 0.15
+
 #: Report fields in the paper's units, from the SI per-episode values (name -> (metric, factor)).
 PAPER_UNITS = {
     "mpkpe_mm": ("mpkpe", 1000.0),  # mm
@@ -82,7 +85,11 @@ class EpisodeStats:
     distance of the robot's torso (the anchor) from the reference's when the reference reaches
     its clip's last frame, or at the time-out when the clip is longer than the episode (NaN for
     an episode that fell before either; the robot's last state before the clip ends, against
-    the reference frame it was scored against). ``trace`` (when recorded) is ``{metric: (T, N) per-step values}`` with NaN
+    the reference frame it was scored against). ``lag`` and ``lateral`` (m): the mean horizontal
+    error of the torso along the reference torso's direction of travel (> 0: behind it) and the
+    mean absolute error across it, over the alive steps where the reference torso moves faster
+    than ``LAG_MIN_SPEED`` (NaN for an episode without such a step: a clip that stays in place; the report then has none).
+    ``trace`` (when recorded) is ``{metric: (T, N) per-step values}`` with NaN
     after an episode ended.
     """
 
@@ -128,6 +135,9 @@ class EpisodeStats:
                     mean_ci(reached) if reached else (float("nan"), float("nan"))
                 )
                 out["end_xy_episodes"] = len(reached)
+            if any(math.isfinite(v) for v in pe.get("lag", ())):  # over the episodes whose reference moved
+                for name in ("lag", "lateral"):
+                    out[f"{name}_m"], out[f"{name}_m_ci"] = mean_ci([v for v in pe[name] if math.isfinite(v)])
         return out
 
     def as_dict(self) -> dict:
@@ -193,9 +203,15 @@ def evaluate_policy(
     # the torso's horizontal error at the clip's last frame (or at the time-out), G1TrackingEnv only
     end_xy = torch.full((n,), float("nan"))
     tracks_clip_end = hasattr(base, "reference_state") and hasattr(base, "frames") and hasattr(base, "motion")
+    lag_sum, lateral_sum, moving_steps = torch.zeros(n), torch.zeros(n), torch.zeros(n)
     for t in range(max_steps):
         if tracks_clip_end:
             _record_end_xy_error(base, alive & end_xy.isnan(), t == max_steps - 1, end_xy)
+            lag, lateral, moving = _along_and_across_travel(base)
+            counted = (alive & moving).float()
+            lag_sum += counted * lag
+            lateral_sum += counted * lateral
+            moving_steps += counted
         td = policy(td)
         action = td.get(keys.ACTION).reshape(n, -1).clone()
         if prev_action is not None:
@@ -235,7 +251,28 @@ def evaluate_policy(
         pe[f"ended_by_{k}"] = ended_by[k].float().tolist()
     if tracks_clip_end:
         pe["end_xy_error"] = end_xy.tolist()
+        moved = moving_steps > 0
+        pe["lag"] = torch.where(moved, lag_sum / moving_steps.clamp_min(1), float("nan")).tolist()
+        pe["lateral"] = torch.where(moved, lateral_sum / moving_steps.clamp_min(1), float("nan")).tolist()
     return stats_from_episodes(pe, trace=trace or None)
+
+
+def _along_and_across_travel(base) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per env (N,): the robot torso's horizontal error along the reference torso's direction of
+    travel (m, > 0: behind), its absolute error across it (m), and whether the reference torso moves
+    faster than ``LAG_MIN_SPEED``; against the reference frame the current state was scored
+    against (as :func:`_record_end_xy_error`)."""
+    from robodreamer.assets import g1_constants as C
+
+    scored = base.motion.get_frames(base.clip_ids, (base.frames - 1).clamp_min(0))
+    ref_xy = scored.body_pos_w[:, C.ANCHOR_BODY_ID, :2].to(torch.float32)
+    vel_xy = scored.body_lin_vel_w[:, C.ANCHOR_BODY_ID, :2].to(torch.float32)
+    speed = vel_xy.norm(dim=-1)
+    heading = vel_xy / speed.clamp_min(1e-6).unsqueeze(-1)
+    err = base.robot_state().anchor_pos_w[:, :2].to(torch.float32) - ref_xy
+    lag = -(err * heading).sum(-1)
+    lateral = (heading[:, 0] * err[:, 1] - heading[:, 1] * err[:, 0]).abs()
+    return lag, lateral, speed > LAG_MIN_SPEED
 
 
 def _record_end_xy_error(base, pending: torch.Tensor, last_step: bool, out: torch.Tensor) -> None:

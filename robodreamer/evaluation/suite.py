@@ -180,6 +180,8 @@ COLUMNS = (
     ("vel", "E_vel (m/s)", "{:.3f}"),
     ("yaw_vel", "E_yaw-vel (rad/s)", "{:.3f}"),
     ("smoothness", "smoothness", "{:.3f}"),
+    ("end_xy_error_m", "end drift (m)", "{:.2f}"),
+    ("lag_m", "lag (m)", "{:.3f}"),
 )
 
 

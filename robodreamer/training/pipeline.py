@@ -411,12 +411,14 @@ def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
     if per_clip:
         lines += [
             "",
-            "Per clip (teacher clean; masked student under masking; the torso's horizontal error at the "
-            "clip's end over the episodes that got there alive):",
+            "Per clip (teacher clean; masked student under masking; end drift: the torso's horizontal error at "
+            "the clip's end over the episodes that got there alive; lag / lateral: the torso's mean error along "
+            "the reference's travel, > 0 behind, and across it, while the reference moves):",
             "",
             "| clip | teacher success | teacher E_mpkpe (mm) | teacher root-relative (mm) | teacher end drift (m) | "
-            "masked student success (mask) | masked student E_mpkpe (mm, mask) | unmasked student E_mpkpe (mm, mask) |",
-            "|---|---|---|---|---|---|---|---|",
+            "teacher lag / lateral (m) | masked student success (mask) | masked student E_mpkpe (mm, mask) | "
+            "unmasked student E_mpkpe (mm, mask) |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for label, rows in per_clip.items():
             t = rows.get("teacher", {}).get("clean", {})
@@ -425,7 +427,9 @@ def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
             drift = t.get("end_xy_error_m", float("nan"))
             lines.append(
                 f"| {label} | {t.get('success_rate', float('nan')):.2f} | {t.get('mpkpe_mm', float('nan')):.1f} | "
-                f"{t.get('r_mpkpe_mm', float('nan')):.1f} | {drift:.2f} | {m.get('success_rate', float('nan')):.2f} | "
+                f"{t.get('r_mpkpe_mm', float('nan')):.1f} | {drift:.2f} | "
+                f"{t.get('lag_m', float('nan')):.2f} / {t.get('lateral_m', float('nan')):.2f} | "
+                f"{m.get('success_rate', float('nan')):.2f} | "
                 f"{m.get('mpkpe_mm', float('nan')):.1f} | {u.get('mpkpe_mm', float('nan')):.1f} |"
             )
     res = summary["results"]
