@@ -462,6 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--date", required=True, help="the run's date, YYYY-MM-DD")
     q.add_argument("--machine", default="2-core CPU", help="the machine, in words")
     q.add_argument("--command", dest="run_command", required=True, help="the command that made the run")
+    q.add_argument("--note", default=None, help="how the run departs from the command's usual conditions (caption)")
     q.add_argument("--results-dir", default="docs/results")
     q.set_defaults(func=_cmd_results_add)
     q = rsub.add_parser("render", help="re-render the results blocks of Markdown files from the results files")
@@ -515,6 +516,8 @@ def _cmd_results_add(args: argparse.Namespace) -> int:
     res = results_from_summary(
         summary, commit=args.commit, date=args.date, machine=args.machine, command=args.run_command
     )
+    if args.note:
+        res["note"] = args.note
     out = Path(args.results_dir) / f"{args.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")

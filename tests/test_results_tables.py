@@ -118,3 +118,16 @@ def test_the_repos_results_blocks_are_current():
         assert update_markdown(text, ROOT / "docs" / "results") == text, (
             f"{path.name} is out of date: robodreamer results render {path.relative_to(ROOT)}"
         )
+
+
+def test_results_add_writes_the_file_with_its_note(tmp_path, capsys):
+    from robodreamer.cli import main
+
+    (tmp_path / "summary.json").write_text(json.dumps(_summary()))
+    argv = ["results", "add", str(tmp_path / "summary.json"), "--name", "run", "--commit", "abc1234"]
+    argv += ["--date", "2026-12-25", "--command", "robodreamer main", "--results-dir", str(tmp_path)]
+    assert main([*argv, "--note", "two jobs side by side"]) == 0
+    res = json.loads((tmp_path / "run.json").read_text())
+    assert res["note"] == "two jobs side by side" and res["commit"] == "abc1234"
+    assert render_table(res).splitlines()[0].endswith("verdict: tracks (two jobs side by side)")
+    assert main(argv) == 0 and "note" not in json.loads((tmp_path / "run.json").read_text())
