@@ -294,21 +294,15 @@ def test_cli_evaluate_set_changes_the_perturbed_simulator(tmp_path, capsys):
     assert "unknown config field 'sim2sim.kp'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("clip_frames", [10, None])
-def test_end_xy_error_is_the_torso_offset_at_the_clips_last_frame(clip_frames):
-    """``end_xy_error``: before the k-th step envs 0 and 1 are put on the reference, env 1 then
-    (0.006 k, 0.008 k) m off it (0.01 k m horizontally), and env 2 falls at step 3. With a
-    10-frame clip the error is read at its last frame (k = the clip's length); with a clip
-    longer than the 20-step episode, at the time-out (k = 20). Read one 20-ms physics step
-    after the placement: within 2 mm."""
+def _placed_rollout(clip, offset):
+    """One 20-step episode per env of 3 on ``clip``: before every step envs 0 and 1 are put on the
+    reference, env 1 then moved by ``offset(env, k)`` = (dx, dy) m at the k-th step; env 2 falls at
+    step 3. Returns (the env, its EpisodeStats)."""
     from robodreamer import keys
     from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
     from robodreamer.envs.mdp.terminations import TerminationConfig
     from robodreamer.evaluation.rollout import evaluate_policy
-    from robodreamer.motion import builtin_clip, clip_from_qpos
 
-    stand = builtin_clip("stand")
-    clip = stand if clip_frames is None else clip_from_qpos(stand.qpos()[:clip_frames], 50.0, "short_stand")
     cfg = G1TrackingConfig.evaluation(num_envs=3, terminations=TerminationConfig(episode_length_s=0.4))
     env = G1TrackingEnv(cfg, clip)
     calls = []
@@ -319,15 +313,30 @@ def test_end_xy_error_is_the_torso_offset_at_the_clips_last_frame(clip_frames):
             env.physics.qpos[2, 2] = 0.15  # env 2 falls
             env.mark_state_edited()
         env.set_robot_to_reference(torch.tensor([0, 1]))
-        env.physics.qpos[1, 0] += 0.006 * len(calls)
-        env.physics.qpos[1, 1] += 0.008 * len(calls)
+        dx, dy = offset(env, len(calls))
+        env.physics.qpos[1, 0] += dx
+        env.physics.qpos[1, 1] += dy
         env.mark_state_edited()
         return td.set(keys.ACTION, torch.zeros(3, 29))
 
     try:
-        stats = evaluate_policy(env, policy)
+        return env, evaluate_policy(env, policy)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("clip_frames", [10, None])
+def test_end_xy_error_is_the_torso_offset_at_the_clips_last_frame(clip_frames):
+    """``end_xy_error``: before the k-th step envs 0 and 1 are put on the reference, env 1 then
+    (0.006 k, 0.008 k) m off it (0.01 k m horizontally), and env 2 falls at step 3. With a
+    10-frame clip the error is read at its last frame (k = the clip's length); with a clip
+    longer than the 20-step episode, at the time-out (k = 20). Read one 20-ms physics step
+    after the placement: within 2 mm."""
+    from robodreamer.motion import builtin_clip, clip_from_qpos
+
+    stand = builtin_clip("stand")
+    clip = stand if clip_frames is None else clip_from_qpos(stand.qpos()[:clip_frames], 50.0, "short_stand")
+    env, stats = _placed_rollout(clip, lambda env, k: (0.006 * k, 0.008 * k))
     err = stats.per_episode["end_xy_error"]
     assert stats.per_episode["episode_length"][2] < 20 and math.isnan(err[2])  # fell first: no value
     # read before the call that tracks the last frame (the env's first observation already looks
@@ -345,37 +354,17 @@ def test_lag_and_lateral_are_the_torso_errors_along_and_across_the_references_tr
     0.05 m back along the reference torso's direction of travel and 0.03 m to its side; env 2 falls
     at step 3. Env 1's lag exceeds env 0's by 0.05 m and its lateral error is 0.03 m, within 4 mm
     (one 20-ms physics step after the placement); on a clip that stays in place there is none."""
-    from robodreamer import keys
     from robodreamer.assets import g1_constants as C
-    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
-    from robodreamer.envs.mdp.terminations import TerminationConfig
-    from robodreamer.evaluation.rollout import evaluate_policy
     from robodreamer.motion import builtin_clip, clip_from_qpos
 
-    def run(clip_name):
-        cfg = G1TrackingConfig.evaluation(num_envs=3, terminations=TerminationConfig(episode_length_s=0.4))
-        # the built-in walk from frame 200, where its torso moves at ~0.4 m/s
+    def back_and_left(env, k):  # 0.05 m back along the reference torso's travel, 0.03 m to its left
+        v = env.motion.get_frames(env.clip_ids[1:2], env.frames[1:2]).body_lin_vel_w[0, C.ANCHOR_BODY_ID, :2]
+        h = v / v.norm().clamp_min(1e-9)
+        return float(-0.05 * h[0] - 0.03 * h[1]), float(-0.05 * h[1] + 0.03 * h[0])
+
+    def run(clip_name):  # the clip from frame 200: the built-in walk's torso moves at ~0.4 m/s there
         clip = builtin_clip(clip_name)
-        env = G1TrackingEnv(cfg, clip_from_qpos(clip.qpos()[200:260], 50.0, f"{clip_name}_200"))
-        calls = []
-
-        def policy(td):
-            calls.append(1)
-            if len(calls) == 4:
-                env.physics.qpos[2, 2] = 0.15  # env 2 falls
-                env.mark_state_edited()
-            env.set_robot_to_reference(torch.tensor([0, 1]))
-            v = env.motion.get_frames(env.clip_ids[1:2], env.frames[1:2]).body_lin_vel_w[0, C.ANCHOR_BODY_ID, :2]
-            h = v / v.norm().clamp_min(1e-9)
-            env.physics.qpos[1, 0] += float(-0.05 * h[0] - 0.03 * h[1])  # back along, then to the left of
-            env.physics.qpos[1, 1] += float(-0.05 * h[1] + 0.03 * h[0])
-            env.mark_state_edited()
-            return td.set(keys.ACTION, torch.zeros(3, 29))
-
-        try:
-            return evaluate_policy(env, policy)
-        finally:
-            env.close()
+        return _placed_rollout(clip_from_qpos(clip.qpos()[200:260], 50.0, f"{clip_name}_200"), back_and_left)[1]
 
     walk = run("walk")
     lag, lateral = walk.per_episode["lag"], walk.per_episode["lateral"]
