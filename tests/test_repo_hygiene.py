@@ -42,7 +42,9 @@ RULES = (
 )
 
 
-def tracked_files() -> list[Path]:
+def tracked_files(suffixes: set[str] | None = TEXT_SUFFIXES) -> list[Path]:
+    """The repo's tracked files (every file of the tree outside a git checkout) with one of
+    ``suffixes`` (None: every file)."""
     try:
         out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
         names = out.split()
@@ -52,7 +54,7 @@ def tracked_files() -> list[Path]:
             for p in ROOT.rglob("*")
             if p.is_file() and ".venv" not in p.parts and ".git" not in p.parts
         ]
-    return [ROOT / n for n in names if Path(n).suffix in TEXT_SUFFIXES and (ROOT / n).is_file()]
+    return [ROOT / n for n in names if (suffixes is None or Path(n).suffix in suffixes) and (ROOT / n).is_file()]
 
 
 def violations(path: Path, text: str, rel: str) -> list[str]:
@@ -91,6 +93,21 @@ def test_no_file_names_work_sessions_an_outside_tracker_or_a_path_outside_the_re
         found += violations(path, text, str(path.relative_to(ROOT)))
     if found:
         pytest.fail(f"{len(found)} line(s) break the repo's hygiene rules:\n" + "\n".join(found[:60]))
+
+
+#: the largest file the repo may track (bytes): data comes from PyPI, is generated, or is read from outside
+MAX_TRACKED_BYTES = 512 * 1024
+
+
+def test_no_tracked_file_is_a_large_binary():
+    """No checkpoint, wheel, video or dataset is committed: every tracked file stays under 512 KiB
+    (the largest today, docs/experiment_log.md, is ~260 KiB)."""
+    large = [
+        f"{p.relative_to(ROOT)} ({p.stat().st_size / 1024:.0f} KiB)"
+        for p in tracked_files(suffixes=None)
+        if p.stat().st_size > MAX_TRACKED_BYTES
+    ]
+    assert not large, f"tracked files over {MAX_TRACKED_BYTES // 1024} KiB: {large}"
 
 
 def _anchor(heading: str) -> str:
