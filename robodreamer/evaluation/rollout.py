@@ -206,8 +206,9 @@ def evaluate_policy(
     lag_sum, lateral_sum, moving_steps = torch.zeros(n), torch.zeros(n), torch.zeros(n)
     for t in range(max_steps):
         if tracks_clip_end:
-            _record_end_xy_error(base, alive & end_xy.isnan(), t == max_steps - 1, end_xy)
-            lag, lateral, moving = _along_and_across_travel(base)
+            torso_err, ref_vel = _scored_torso_error(base)
+            _record_end_xy_error(base, torso_err, alive & end_xy.isnan(), t == max_steps - 1, end_xy)
+            lag, lateral, moving = _along_and_across_travel(torso_err, ref_vel)
             counted = (alive & moving).float()
             lag_sum += counted * lag
             lateral_sum += counted * lateral
@@ -257,36 +258,38 @@ def evaluate_policy(
     return stats_from_episodes(pe, trace=trace or None)
 
 
-def _along_and_across_travel(base) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per env (N,): the robot torso's horizontal error along the reference torso's direction of
-    travel (m, > 0: behind), its absolute error across it (m), and whether the reference torso moves
-    faster than ``LAG_MIN_SPEED``; against the reference frame the current state was scored
-    against (as :func:`_record_end_xy_error`)."""
+def _scored_torso_error(base) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per env (N, 2), float32: the robot torso's horizontal position minus the reference torso's (m),
+    and the reference torso's horizontal velocity (m/s), in the frame the current state was scored
+    against (the previous one; the env's observation looks one frame ahead). Two columns read in
+    place from the library's frames, not a gather of every field."""
     from robodreamer.assets import g1_constants as C
 
-    scored = base.motion.get_frames(base.clip_ids, (base.frames - 1).clamp_min(0))
-    ref_xy = scored.body_pos_w[:, C.ANCHOR_BODY_ID, :2].to(torch.float32)
-    vel_xy = scored.body_lin_vel_w[:, C.ANCHOR_BODY_ID, :2].to(torch.float32)
-    speed = vel_xy.norm(dim=-1)
-    heading = vel_xy / speed.clamp_min(1e-6).unsqueeze(-1)
-    err = base.robot_state().anchor_pos_w[:, :2].to(torch.float32) - ref_xy
+    rows = base.motion.frame_rows(base.clip_ids.long(), (base.frames.long() - 1).clamp_min(0))
+    frames = base.motion.all_frames()
+    ref_xy = frames.body_pos_w[rows, C.ANCHOR_BODY_ID, :2].to(torch.float32)
+    ref_vel = frames.body_lin_vel_w[rows, C.ANCHOR_BODY_ID, :2].to(torch.float32)
+    return base.robot_state().anchor_pos_w[:, :2].to(torch.float32) - ref_xy, ref_vel
+
+
+def _along_and_across_travel(
+    err: torch.Tensor, ref_vel: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per env (N,), from :func:`_scored_torso_error`'s ``err`` and ``ref_vel`` (N, 2): the torso's
+    error along the reference torso's direction of travel (m, > 0: behind), its absolute error
+    across it (m), and whether the reference torso moves faster than ``LAG_MIN_SPEED``."""
+    speed = ref_vel.norm(dim=-1)
+    heading = ref_vel / speed.clamp_min(1e-6).unsqueeze(-1)
     lag = -(err * heading).sum(-1)
     lateral = (heading[:, 0] * err[:, 1] - heading[:, 1] * err[:, 0]).abs()
     return lag, lateral, speed > LAG_MIN_SPEED
 
 
-def _record_end_xy_error(base, pending: torch.Tensor, last_step: bool, out: torch.Tensor) -> None:
-    """Write into ``out`` the horizontal torso error (m) of the ``pending`` envs whose clip ends
-    with the coming step (its reference is at the last frame; every pending env on the
-    ``last_step``): the robot's torso against the reference torso of the frame its current
-    state was scored against (the previous one; the env's observation looks one frame ahead)."""
-    from robodreamer.assets import g1_constants as C
-
+def _record_end_xy_error(
+    base, torso_err: torch.Tensor, pending: torch.Tensor, last_step: bool, out: torch.Tensor
+) -> None:
+    """Write into ``out`` the horizontal torso error (m; the norm of :func:`_scored_torso_error`'s
+    ``torso_err``) of the ``pending`` envs whose clip ends with the coming step (its reference is at
+    the last frame; every pending env on the ``last_step``)."""
     at_end = pending.clone() if last_step else pending & (base.frames == base.motion.lengths[base.clip_ids] - 1)
-    if not at_end.any():
-        return
-    ids = at_end.nonzero().squeeze(-1)
-    scored = base.motion.get_frames(base.clip_ids[ids], (base.frames[ids] - 1).clamp_min(0))
-    ref_xy = scored.body_pos_w[:, C.ANCHOR_BODY_ID, :2].to(torch.float32)
-    robot_xy = base.robot_state().anchor_pos_w[ids, :2].to(torch.float32)
-    out[ids] = (robot_xy - ref_xy).norm(dim=-1)
+    out[at_end] = torso_err[at_end].norm(dim=-1)
