@@ -224,7 +224,7 @@ def render_table(res: dict) -> str:
     if res.get("note"):
         caption += f" ({res['note']})"
     if len(res.get("per_clip") or {}) > 1:  # one policy for many clips: a row per clip, the pooled row last
-        return caption + "\n\n" + per_clip_table(res) + "\n"
+        return caption + "\n\n" + clip_table(res) + "\n"
     lines = [
         caption,
         "",
@@ -244,17 +244,17 @@ def render_table(res: dict) -> str:
 
 
 #: the per-clip table's columns: (policy, protocol) pairs, the main job's targets
-PER_CLIP_COLUMNS = (("teacher", "clean"), ("student_masked", "mask"), ("student_unmasked", "mask"))
+CLIP_TABLE_COLUMNS = (("teacher", "clean"), ("student_masked", "mask"), ("student_unmasked", "mask"))
 
 
-def per_clip_table(res: dict) -> str:
+def clip_table(res: dict) -> str:
     """A row per clip of a multi-clip run: success / E_mpkpe (mm) ± 95 % CI of the teacher clean and
     of both students under masking; the last row pools the clips (the run's overall results)."""
-    head = ["clip"] + [f"{POLICIES[p]}, {proto}" for p, proto in PER_CLIP_COLUMNS]
+    head = ["clip"] + [f"{POLICIES[p]}, {proto}" for p, proto in CLIP_TABLE_COLUMNS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     rows = [*((f"`{clip}`", by_policy) for clip, by_policy in res["per_clip"].items()), ("all clips", res["results"])]
     for label, by_policy in rows:
-        cells = [_success_error(by_policy.get(p, {}).get(proto)) for p, proto in PER_CLIP_COLUMNS]
+        cells = [_success_error(by_policy.get(p, {}).get(proto)) for p, proto in CLIP_TABLE_COLUMNS]
         lines.append("| " + " | ".join([label, *cells]) + " |")
     return "\n".join(lines)
 

@@ -15,6 +15,7 @@ and the caller uses its pure-PyTorch path.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import hashlib
 import os
@@ -112,31 +113,22 @@ def build_directory(name: str, sources: Sequence[str]) -> str:
     return path
 
 
-class _exclusive_build:
+@contextlib.contextmanager
+def _exclusive_build(build_dir: str):
     """Hold an OS lock on ``build_dir`` (``flock``: released when the process dies, however it
     dies) and, once held, remove torch's lock file (``lock``): no other build can be running, so
     one that is there was left by a build that was killed, and torch would wait for it forever."""
-
-    def __init__(self, build_dir: str):
-        self.build_dir = build_dir
-
-    def __enter__(self):
-        self._fh = open(os.path.join(self.build_dir, ".robodreamer_build.flock"), "w")
-        fcntl.flock(self._fh, fcntl.LOCK_EX)
-        baton = os.path.join(self.build_dir, "lock")
+    with open(os.path.join(build_dir, ".robodreamer_build.flock"), "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)  # closing the file releases it
+        baton = os.path.join(build_dir, "lock")
         if os.path.exists(baton):
             warnings.warn(
                 f"robodreamer: removed a stale build lock left by a killed build ({baton})",
                 RuntimeWarning,
-                stacklevel=3,
+                stacklevel=4,
             )
             os.remove(baton)
-        return self
-
-    def __exit__(self, *exc):
-        fcntl.flock(self._fh, fcntl.LOCK_UN)
-        self._fh.close()
-        return False
+        yield
 
 
 class OpsUnavailable(RuntimeError):
