@@ -898,3 +898,22 @@ def test_main_job_rows_run_each_protocol_from_its_starts(monkeypatch):
     ]
     assert list(results["teacher"]) == ["clean", "mask", "field", "field+mask"]
     assert ecfg.starts == "exact"  # each row ran on a copy
+
+
+def test_teacher_reward_overrides_reach_its_envs_and_bad_ones_are_refused():
+    from robodreamer.envs.mdp.rewards import RewardConfig
+    from robodreamer.training.teacher import make_teacher_env_config
+
+    cfg = apply_overrides(preset("teacher", "cpu"), ["rewards={'anchor_pos_sigma': 0.15, 'body_lin_vel_weight': 2}"])
+    task = RewardConfig()
+    for evaluation in (False, True):
+        rewards = make_teacher_env_config(cfg, 2, 0, evaluation=evaluation).rewards
+        assert rewards.anchor_pos_sigma == 0.15 and rewards.body_lin_vel_weight == 2.0
+        assert rewards.body_pos_sigma == task.body_pos_sigma and rewards.anchor_pos_weight == task.anchor_pos_weight
+    assert make_teacher_env_config(preset("teacher", "cpu"), 2, 0).rewards == task
+    with pytest.raises(ValueError, match="unknown reward field 'anchor_sigma'"):
+        preset("teacher", "cpu", rewards={"anchor_sigma": 0.1})
+    with pytest.raises(ValueError, match="kernel width and must be > 0"):
+        preset("teacher", "cpu", rewards={"anchor_pos_sigma": 0.0})
+    with pytest.raises(ValueError, match="finite number"):
+        preset("teacher", "cpu", rewards={"anchor_pos_weight": float("nan")})

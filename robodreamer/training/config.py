@@ -72,6 +72,21 @@ class PPOConfig:
             raise ValueError(f"ppo.lr and ppo.critic_lr must be > 0, got {self.lr}, {self.critic_lr}")
 
 
+def _check_reward_overrides(rewards: dict) -> None:
+    from robodreamer.envs.mdp.rewards import RewardConfig
+
+    if not isinstance(rewards, dict):
+        raise ValueError(f"TeacherConfig.rewards must be a dict of RewardConfig field -> number, got {rewards!r}")
+    names = [f.name for f in dataclasses.fields(RewardConfig) if f.name != "scale_by_dt"]
+    for name, value in rewards.items():
+        if name not in names:
+            raise ValueError(f"TeacherConfig.rewards: unknown reward field {name!r}; the fields: {names}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"TeacherConfig.rewards[{name!r}] must be a finite number, got {value!r}")
+        if name.endswith("_sigma") and not value > 0:
+            raise ValueError(f"TeacherConfig.rewards[{name!r}] is a kernel width and must be > 0, got {value}")
+
+
 def _check_update_precision(value: str, name: str) -> None:
     if value not in ("float32", "bfloat16", "auto"):
         raise ValueError(f"{name} must be 'float32', 'bfloat16' or 'auto', got {value!r}")
@@ -190,10 +205,14 @@ class TeacherConfig(StageConfig):
     """iterations between cheap clean evaluations (frame-0 starts, every termination), logged as eval/* (0: off)"""
     eval_episodes: int = 16
     """episodes of each periodic evaluation"""
+    rewards: dict[str, float] = field(default_factory=dict)
+    """the training reward's weights and kernel widths that differ from the task's: RewardConfig field -> value
+    ({"anchor_pos_sigma": 0.15}; robodreamer/envs/mdp/rewards.py; empty: the task's reward)"""
 
     def __post_init__(self) -> None:
         _check_common(self)
         self.ppo.__post_init__()
+        _check_reward_overrides(self.rewards)
         if self.init_action not in ("zero", "gravity"):
             raise ValueError(f"TeacherConfig.init_action must be 'zero' or 'gravity', got {self.init_action!r}")
         _check_switch_fraction(self, "easy_fraction", "the easy-start curriculum", "easy_fraction 0 or 1: no switch")
