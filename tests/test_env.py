@@ -577,3 +577,36 @@ def test_random_first_time_out_spreads_the_first_episode_and_keeps_the_rest():
     assert all(1 <= f <= 10 for f in firsts) and len(set(firsts)) > 1
     for ends in spread:  # after the first, every episode is the full 10 steps
         assert all(b - a == 10 for a, b in zip(ends, ends[1:])) and len(ends) >= 2
+
+
+def test_reference_preview_is_the_future_reference_torso_in_the_robot_torso_frame():
+    from robodreamer.utils.quat import quat_apply_inverse
+
+    plain, preview = make_env(2, clip="walk"), make_env(2, clip="walk", reference_preview=(1, 5))
+    try:
+        assert preview.cfg.teacher_obs_dim == 446 and preview.observation_spec[keys.TEACHER_OBS].shape == (2, 446)
+        td_plain, td = plain.reset(), preview.reset()
+        # the preview is appended: the task's 440 values are unchanged
+        assert torch.equal(td[keys.TEACHER_OBS][:, :440], td_plain[keys.TEACHER_OBS])
+        last = int(preview.motion.lengths[0]) - 1
+        preview.frames[:] = torch.tensor([300, last - 2])  # env 1 steps to last - 1: offset 5 is past the clip's end
+        preview.set_robot_to_reference()
+        td = preview.step(td.set(keys.ACTION, torch.zeros(2, C.NUM_JOINTS)))["next"]
+        robot, frames = preview.robot_state(), preview.frames.clone()
+        assert frames.tolist() == [301, last - 1]
+        expected = []
+        for k in (1, 5):
+            ref = preview.motion.get_frames(preview.clip_ids, torch.clamp(frames + k, max=last))
+            expected.append(
+                quat_apply_inverse(robot.anchor_quat_w, ref.body_pos_w[:, C.ANCHOR_BODY_ID] - robot.anchor_pos_w)
+            )
+        torch.testing.assert_close(td[keys.TEACHER_OBS][:, 440:], torch.cat(expected, -1), atol=1e-5, rtol=0)
+        # env 1: both offsets read the clip's last frame
+        torch.testing.assert_close(td[keys.TEACHER_OBS][1, 440:443], td[keys.TEACHER_OBS][1, 443:446])
+        assert not torch.allclose(td[keys.TEACHER_OBS][0, 440:443], td[keys.TEACHER_OBS][0, 443:446], atol=1e-3)
+    finally:
+        plain.close()
+        preview.close()
+    for bad, match in (((0,), "in \\[1, 250\\]"), ((3, 3), "repeated"), ((1.5,), "in \\[1, 250\\]"), (5, "tuple")):
+        with pytest.raises(ValueError, match=match):
+            G1TrackingConfig(reference_preview=bad)

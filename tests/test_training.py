@@ -917,3 +917,28 @@ def test_teacher_reward_overrides_reach_its_envs_and_bad_ones_are_refused():
         preset("teacher", "cpu", rewards={"anchor_pos_sigma": 0.0})
     with pytest.raises(ValueError, match="finite number"):
         preset("teacher", "cpu", rewards={"anchor_pos_weight": float("nan")})
+
+
+def test_a_teacher_with_a_reference_preview_trains_labels_its_students_and_is_evaluated(tmp_path):
+    from robodreamer.deploy.export import export_policy
+    from robodreamer.evaluation.protocols import EvalConfig
+    from robodreamer.training.pipeline import run_main_job
+    from robodreamer.training.policies import load_teacher
+
+    teacher_cfg = preset("teacher", "smoke", reference_preview=(2, 5))
+    summary = run_main_job(
+        tmp_path,
+        teacher_cfg,
+        preset("student", "smoke"),
+        EvalConfig(num_envs=2, episode_s=0.4, mask_len=3),
+        parallel_students=False,
+    )
+    teacher, cfg = load_teacher(tmp_path / "teacher" / "teacher.pt")
+    assert cfg.reference_preview == (2, 5) and teacher.reference_preview == (2, 5) and teacher.obs_dim == 446
+    assert summary["student_masked_training"]["iterations"] == 2
+    for name in ("teacher", "student_masked"):
+        assert 0 < summary[name]["clean"]["episode_length"] <= 20
+    with pytest.raises(ValueError, match="previews the reference"):
+        export_policy(tmp_path / "teacher" / "teacher.pt", tmp_path / "t.pt")
+    with pytest.raises(ValueError, match="must be an int in"):
+        preset("teacher", "smoke", reference_preview=(0,))

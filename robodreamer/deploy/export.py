@@ -348,6 +348,11 @@ def export_policy(
             f"recurrent export needs a Mamba backbone; {checkpoint} has backbone {policy.backbone_name!r} "
             "(export it with mode='windowed')"
         )
+    if kind == "teacher" and getattr(cfg, "reference_preview", ()):
+        raise ValueError(
+            f"{checkpoint} is a teacher whose token previews the reference {cfg.reference_preview} policy steps ahead "
+            "(TeacherConfig.reference_preview); the deployment interface has no such input: export a student instead"
+        )
     expected = (
         (POLICY_OBS_DIM, POLICY_OBS_DIM + STATE_ESTIMATE_DIM)
         if kind == "student"

@@ -112,7 +112,13 @@ class G1TrackingConfig:
             cores the physics threads need (docs/experiment_log.md, "2026-12-21, commit b857e99").
         observation_noise: add the actor's uniform noise (docs/task_spec.md §3) to ``"policy"``;
             ``"teacher_obs"`` and ``"privileged"`` stay clean.
-        emit_teacher_obs: also output ``"teacher_obs"`` = clean policy obs ++ privileged obs.
+        emit_teacher_obs: also output ``"teacher_obs"`` = clean policy obs ++ privileged obs
+            (++ the reference preview with ``reference_preview``).
+        reference_preview: policy-step offsets k >= 1 of the reference frames the teacher token
+            previews: for each k, the reference torso position of frame t + k (the clip's last
+            frame at most) in the robot torso's frame, R_Aᵀ(p̂_A(t+k) − p_A), 3 values in m
+            (:func:`robodreamer.envs.mdp.observations.motion_anchor_pos_preview_b`), appended to
+            ``"teacher_obs"``. Empty (the default): the task's 440-d teacher token.
         physics_backend: ``"mujoco"`` (C MuJoCo on CPU threads, the default; see ``native_physics``) or
             ``"warp"`` (MuJoCo Warp, ``robodreamer.envs.physics_warp``; ``pip install
             'robodreamer[warp]'``). Observations, rewards and terminations are the same code.
@@ -146,8 +152,12 @@ class G1TrackingConfig:
     warp_device: str = "cpu"
     fused_terms: bool = True
     native_physics: bool = True
+    reference_preview: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        self.reference_preview = obs_terms.check_reference_preview(
+            self.reference_preview, "G1TrackingConfig.reference_preview"
+        )
         if self.physics_backend not in PHYSICS_BACKENDS:
             raise ValueError(
                 f"G1TrackingConfig.physics_backend must be one of {PHYSICS_BACKENDS}, got {self.physics_backend!r}"
@@ -162,6 +172,11 @@ class G1TrackingConfig:
             )
         if self.terminations.episode_length_s <= 0:
             raise ValueError("G1TrackingConfig.terminations.episode_length_s must be > 0")
+
+    @property
+    def teacher_obs_dim(self) -> int:
+        """Size of the ``"teacher_obs"`` token: 440, plus 3 per reference preview offset."""
+        return obs_terms.teacher_obs_dim(self.reference_preview)
 
     @property
     def step_dt(self) -> float:
@@ -278,9 +293,7 @@ class G1TrackingEnv(EnvBase):
             keys.REWARD_TERMS: Unbounded(shape=(N, len(REWARD_TERM_NAMES)), dtype=torch.float32),
         }
         if self.cfg.emit_teacher_obs:
-            obs[keys.TEACHER_OBS] = Unbounded(
-                shape=(N, obs_terms.POLICY_OBS_DIM + obs_terms.PRIVILEGED_OBS_DIM), dtype=torch.float32
-            )
+            obs[keys.TEACHER_OBS] = Unbounded(shape=(N, self.cfg.teacher_obs_dim), dtype=torch.float32)
         self.observation_spec = Composite(obs, shape=B)
         # raw actions are not clipped (clip_actions = None in mjlab)
         self.action_spec = Unbounded(shape=(N, C.NUM_JOINTS), dtype=torch.float32)
@@ -647,8 +660,22 @@ class G1TrackingEnv(EnvBase):
             policy = clean + u * self.noise_scale
         out = TensorDict({keys.POLICY_OBS: policy, keys.PRIVILEGED_OBS: priv}, batch_size=[N])
         if self.cfg.emit_teacher_obs:
-            out.set(keys.TEACHER_OBS, torch.cat((clean, priv), dim=-1))
+            parts = (clean, priv)
+            if self.cfg.reference_preview:
+                parts += (self._reference_preview(robot, sel),)
+            out.set(keys.TEACHER_OBS, torch.cat(parts, dim=-1))
         return out
+
+    def _reference_preview(self, robot: RobotState, sel) -> torch.Tensor:
+        """The teacher token's preview of envs ``sel`` (``robot`` holds exactly those rows): the reference
+        torso of frames t + k (``cfg.reference_preview``; the clip's last frame at most) in the robot
+        torso's frame, (n, 3K) m. Read in place from the library's frames (one column, no gather of
+        every field)."""
+        offsets = torch.as_tensor(self.cfg.reference_preview, dtype=torch.long)
+        clips = self.clip_ids[sel].long()[:, None].expand(-1, offsets.numel())
+        rows = self.motion.frame_rows(clips, self.frames[sel].long()[:, None] + offsets)
+        future = self.motion.all_frames().body_pos_w[rows, C.ANCHOR_BODY_ID].to(torch.float32)  # (n, K, 3)
+        return obs_terms.motion_anchor_pos_preview_b(robot, future)
 
     # ------------------------------------------------------------------ helpers for tests / tools
     def robot_state(self) -> RobotState:

@@ -196,10 +196,24 @@ def reads_state_estimate(kind: str, policy) -> bool:
     return kind == "student" and getattr(policy, "obs_dim", None) == POLICY_OBS_DIM + STATE_ESTIMATE_DIM
 
 
-def make_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history: int, state_estimate: bool = False):
+def reference_preview_of(kind: str, policy) -> tuple[int, ...]:
+    """The reference preview offsets a teacher's token holds (``TeacherConfig.reference_preview``;
+    empty for every other policy)."""
+    return tuple(getattr(policy, "reference_preview", ())) if kind == "teacher" else ()
+
+
+def make_eval_env(
+    cfg: EvalConfig,
+    kind: str,
+    protocol: str | Protocol,
+    history: int,
+    state_estimate: bool = False,
+    reference_preview: tuple[int, ...] = (),
+):
     """The transformed evaluation env for a policy ``kind`` under ``protocol``; ``state_estimate``:
     a student that reads the state estimate (:class:`~robodreamer.envs.transforms.StateEstimate`,
-    with the actor noise when ``cfg.observation_noise``).
+    with the actor noise when ``cfg.observation_noise``); ``reference_preview``: the preview offsets
+    of a teacher's token (:func:`reference_preview_of`).
 
     Returns ``(env, (window_key, valid_key, mask_key))``.
     """
@@ -212,6 +226,9 @@ def make_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history:
     env_cfg.terminations.episode_length_s = cfg.episode_s
     env_cfg.events.reset_noise.enabled = cfg.starts == "field"
     env_cfg.events.push.enabled = p.name == "push"
+    if reference_preview and kind != "teacher":
+        raise ValueError(f"only a teacher's token holds the reference preview, not a {kind!r} policy's")
+    env_cfg.reference_preview = tuple(reference_preview)
     if p.name == "sim2sim":
         cfg.sim2sim.apply(env_cfg)
     base = G1TrackingEnv(env_cfg, cfg.clip)
@@ -276,7 +293,14 @@ def evaluate(
     if policy is not None:
         policy.eval()
         history = getattr(policy, "window", history) if kind in ("student", "teacher") else history
-    env, in_keys = make_eval_env(cfg, kind, protocol, history, state_estimate=reads_state_estimate(kind, policy))
+    env, in_keys = make_eval_env(
+        cfg,
+        kind,
+        protocol,
+        history,
+        state_estimate=reads_state_estimate(kind, policy),
+        reference_preview=reference_preview_of(kind, policy),
+    )
     module = make_eval_policy(kind, policy, protocol, in_keys)
     try:
         with torch_threads(cfg.torch_threads):

@@ -208,11 +208,18 @@ class TeacherConfig(StageConfig):
     rewards: dict[str, float] = field(default_factory=dict)
     """the training reward's weights and kernel widths that differ from the task's: RewardConfig field -> value
     ({"anchor_pos_sigma": 0.15}; robodreamer/envs/mdp/rewards.py; empty: the task's reward)"""
+    reference_preview: tuple[int, ...] = ()
+    """policy steps k: the teacher's token also holds the reference torso position of frame t + k in the robot torso's
+    frame (3 values per k; G1TrackingConfig.reference_preview); its students' envs emit it for the teacher's labels
+    (empty: the task's 440-d token)"""
 
     def __post_init__(self) -> None:
         _check_common(self)
         self.ppo.__post_init__()
         _check_reward_overrides(self.rewards)
+        from robodreamer.envs.mdp.observations import check_reference_preview
+
+        self.reference_preview = check_reference_preview(self.reference_preview, "TeacherConfig.reference_preview")
         if self.init_action not in ("zero", "gravity"):
             raise ValueError(f"TeacherConfig.init_action must be 'zero' or 'gravity', got {self.init_action!r}")
         _check_switch_fraction(self, "easy_fraction", "the easy-start curriculum", "easy_fraction 0 or 1: no switch")

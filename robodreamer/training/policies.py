@@ -19,15 +19,19 @@ from robodreamer import keys
 from robodreamer.training.checkpoint import checkpoint_kind, config_from_dict, load_module_state, load_payload
 from robodreamer.training.config import StudentConfig, TeacherConfig, backbone_kwargs
 
-#: the teacher's token: the 154-d policy observation and the 286-d privileged observation
+#: the teacher's token: the 154-d policy observation and the 286-d privileged observation (without a
+#: reference preview: ``TeacherConfig.reference_preview`` adds 3 values per offset)
 TEACHER_OBS_DIM = 154 + 286
 
 
 def make_teacher_policy(cfg: TeacherConfig):
+    """The teacher TemporalPolicy of ``cfg``; its ``reference_preview`` attribute names the preview
+    offsets its token holds (the envs that feed it must emit them)."""
+    from robodreamer.envs.mdp.observations import teacher_obs_dim
     from robodreamer.modules import TemporalPolicy
 
-    return TemporalPolicy(
-        TEACHER_OBS_DIM,
+    policy = TemporalPolicy(
+        teacher_obs_dim(cfg.reference_preview),
         backbone=cfg.backbone,
         role="teacher",
         window=cfg.history,
@@ -36,6 +40,8 @@ def make_teacher_policy(cfg: TeacherConfig):
         backbone_kwargs=backbone_kwargs(cfg),
         reference_action=cfg.reference_action,
     )
+    policy.reference_preview = tuple(cfg.reference_preview)
+    return policy
 
 
 def student_obs_dim(cfg: StudentConfig) -> int:

@@ -38,11 +38,14 @@ from robodreamer.training.stage import (
 )
 
 
-def make_student_env(cfg: StudentConfig, teacher_history: int):
+def make_student_env(cfg: StudentConfig, teacher_history: int, teacher_preview: tuple[int, ...] = ()):
+    """The student's DAgger env: its windows and masking, and the teacher's tokens (with the
+    teacher's reference preview ``teacher_preview``) for the labels."""
     from robodreamer.collectors import make_dagger_transforms
     from robodreamer.envs import G1TrackingEnv
 
     env_cfg = make_env_config(cfg, cfg.num_envs, cfg.seed, noise=cfg.observation_noise)
+    env_cfg.reference_preview = tuple(teacher_preview)
     base = G1TrackingEnv(env_cfg, cfg.clip)
     from robodreamer.envs.transforms import HistoryWindow
 
@@ -146,7 +149,7 @@ def distill_student(
     run_dir = Path(run_dir)
     torch.manual_seed(cfg.seed)
     teacher, tcfg = load_teacher(teacher_path)
-    make_env = functools.partial(make_student_env, teacher_history=tcfg.history)
+    make_env = functools.partial(make_student_env, teacher_history=tcfg.history, teacher_preview=tcfg.reference_preview)
     env = make_env(cfg) if cfg.collector == "single" else None  # other collectors: envs in the workers
     student = make_student_policy(cfg)
     student_module = make_policy_module(student)  # the loss's: every slot's action and next-observation prediction

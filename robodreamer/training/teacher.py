@@ -47,12 +47,13 @@ from robodreamer.training.stage import (
 
 def make_teacher_env_config(cfg: TeacherConfig, num_envs: int, seed: int, evaluation: bool = False):
     """The G1TrackingConfig the teacher trains (or is evaluated) in: the stage's
-    (:func:`~robodreamer.training.stage.make_env_config`) with the reward of ``cfg.rewards``
-    and, for training, the task of the curricula that never switch
+    (:func:`~robodreamer.training.stage.make_env_config`) with the reward of ``cfg.rewards``, the
+    token of ``cfg.reference_preview`` and, for training, the task of the curricula that never switch
     (:func:`~robodreamer.training.curricula.apply_static_curricula`)."""
     env_cfg = make_env_config(cfg, num_envs, seed, evaluation=evaluation)
     for name, value in cfg.rewards.items():  # validated by TeacherConfig
         setattr(env_cfg.rewards, name, float(value))
+    env_cfg.reference_preview = cfg.reference_preview
     if not evaluation:
         apply_static_curricula(cfg, env_cfg)
     return env_cfg

@@ -93,6 +93,39 @@ def motion_anchor_pos_b(robot: RobotState, ref: ReferenceState) -> torch.Tensor:
     return quat_apply_inverse(robot.anchor_quat_w, ref.anchor_pos_w - robot.anchor_pos_w)
 
 
+def motion_anchor_pos_preview_b(robot: RobotState, future_anchor_pos_w: torch.Tensor) -> torch.Tensor:
+    """Reference anchor positions of K future frames in the robot anchor frame, R_Aᵀ(p̂_A(t+k) − p_A),
+    flattened frame after frame: ``future_anchor_pos_w`` (N, K, 3) m -> (N, 3K) m (the teacher token's
+    reference preview, ``G1TrackingConfig.reference_preview``)."""
+    n, k, _ = future_anchor_pos_w.shape
+    q = robot.anchor_quat_w[:, None].expand(-1, k, -1)
+    return quat_apply_inverse(q, future_anchor_pos_w - robot.anchor_pos_w[:, None]).reshape(n, 3 * k)
+
+
+def teacher_obs_dim(reference_preview: tuple[int, ...] = ()) -> int:
+    """Size of the teacher token: the 154-d policy observation, the 286-d privileged observation and
+    3 values per reference preview offset."""
+    return POLICY_OBS_DIM + PRIVILEGED_OBS_DIM + 3 * len(reference_preview)
+
+
+#: the longest reference preview offset, in policy steps (5 s at 50 Hz)
+MAX_PREVIEW_STEPS = 250
+
+
+def check_reference_preview(offsets, name: str) -> tuple[int, ...]:
+    """``offsets`` as a tuple of ints in [1, MAX_PREVIEW_STEPS], or a one-line ValueError naming ``name``."""
+    try:
+        values = tuple(offsets)
+    except TypeError:
+        raise ValueError(f"{name} must be a tuple of frame offsets, got {offsets!r}") from None
+    for k in values:
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_PREVIEW_STEPS:
+            raise ValueError(f"{name}: every offset must be an int in [1, {MAX_PREVIEW_STEPS}] policy steps, got {k!r}")
+    if len(set(values)) != len(values):
+        raise ValueError(f"{name}: repeated offsets in {values}")
+    return values
+
+
 def motion_anchor_ori_b(robot: RobotState, ref: ReferenceState) -> torch.Tensor:
     """6D of R_Aᵀ R̂_A (first two columns, row-major): (N, 6)."""
     R_a = quat_to_matrix(robot.anchor_quat_w)
