@@ -46,8 +46,8 @@ def tracked_files(suffixes: set[str] | None = TEXT_SUFFIXES) -> list[Path]:
     """The repo's tracked files (every file of the tree outside a git checkout) with one of
     ``suffixes`` (None: every file)."""
     try:
-        out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
-        names = out.split()
+        out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        names = [name for name in out.split("\0") if name]  # NUL-separated: names with spaces stay whole
     except (OSError, subprocess.CalledProcessError):  # not a git checkout (an unpacked sdist): walk the tree
         names = [
             str(p.relative_to(ROOT))

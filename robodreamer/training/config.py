@@ -88,8 +88,10 @@ def _check_reward_overrides(rewards: dict) -> None:
 
 
 def _check_update_precision(value: str, name: str) -> None:
-    if value not in ("float32", "bfloat16", "auto"):
-        raise ValueError(f"{name} must be 'float32', 'bfloat16' or 'auto', got {value!r}")
+    from robodreamer.modules.precision import PRECISION_CHOICES
+
+    if value not in PRECISION_CHOICES:
+        raise ValueError(f"{name} must be one of {PRECISION_CHOICES}, got {value!r}")
 
 
 @dataclass
