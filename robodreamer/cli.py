@@ -471,6 +471,21 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--check", action="store_true", help="write nothing; exit 1 if a file is out of date")
     q.set_defaults(func=_cmd_results_render)
 
+    p = sub.add_parser(
+        "curves", help="training curves of runs side by side at equal env steps (Markdown; the control run first)"
+    )
+    p.add_argument("runs", nargs="+", metavar="RUN", help="run folders (or their metrics.jsonl), the control first")
+    p.add_argument("--names", nargs="*", default=None, help="column names, one per run (default: the folder names)")
+    p.add_argument("--bin", type=float, default=500_000, help="env steps per row (default 500000)")
+    p.add_argument(
+        "--columns",
+        nargs="*",
+        default=None,
+        help="logged columns to show (default: those of episode_length metrics/mpkpe eval/success_rate "
+        "eval/mpkpe_mm that the runs logged)",
+    )
+    p.set_defaults(func=_cmd_curves)
+
     p = sub.add_parser("benchmark", help="speed benchmarks (print numbers and ratios against a same-run baseline)")
     p.add_argument("what", choices=["env", "policy", "collector", "warp", "update"])
     p.add_argument("--json", default=None, help="write the records here")
@@ -507,6 +522,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cuda", help="warp: Warp device (cpu for a small smoke run)")
     p.set_defaults(func=_cmd_benchmark)
     return parser
+
+
+def _cmd_curves(args: argparse.Namespace) -> int:
+    from robodreamer.training.curves import curves_table, load_curve
+
+    names = args.names or [Path(r).name if Path(r).is_dir() else Path(r).parent.name for r in args.runs]
+    if len(names) != len(args.runs):
+        raise ValueError(f"--names gives {len(names)} names for {len(args.runs)} runs")
+    if len(set(names)) != len(names):
+        raise ValueError(f"the runs' names repeat ({names}): give distinct ones with --names")
+    runs = {name: load_curve(run) for name, run in zip(names, args.runs)}
+    print(curves_table(runs, tuple(args.columns) if args.columns else None, args.bin), end="")
+    return 0
 
 
 def _cmd_results_add(args: argparse.Namespace) -> int:
