@@ -29,7 +29,8 @@ selects: ``"exact"`` (the clip's first frame as it is, no reset perturbation) or
 Policy kinds:
 - ``"student"``: a 154-d TemporalPolicy on the (noisy) policy window (160-d with the state estimate,
   which the env then appends: :func:`reads_state_estimate`);
-- ``"teacher"``: a 440-d TemporalPolicy on the clean teacher window (under ``mask`` /
+- ``"teacher"``: a 440-d TemporalPolicy on the clean teacher window (+3 per reference preview
+  offset: :func:`reference_preview_of`; :func:`make_policy_eval_env` builds the env a policy reads; under ``mask`` /
   ``blackout`` the same hiding is applied to its window, fed as [M] tokens it never
   trained with);
 - ``"pd_replay"``, ``"zero"``: the hand-built baselines of ``robodreamer.modules.baseline_policies``
@@ -260,6 +261,19 @@ def make_eval_env(
     return TransformedEnv(base, Compose(*transforms)), (window, valid, mask)
 
 
+def make_policy_eval_env(cfg: EvalConfig, kind: str, protocol: str | Protocol, history: int, policy):
+    """:func:`make_eval_env` with the token ``policy`` reads: a student's state estimate
+    (:func:`reads_state_estimate`), a teacher's reference preview (:func:`reference_preview_of`)."""
+    return make_eval_env(
+        cfg,
+        kind,
+        protocol,
+        history,
+        state_estimate=reads_state_estimate(kind, policy),
+        reference_preview=reference_preview_of(kind, policy),
+    )
+
+
 def make_eval_policy(kind: str, policy, protocol: str | Protocol, in_keys):
     """A deterministic TorchRL policy (td -> td with ``"action"``) for ``protocol``."""
     from robodreamer.modules import make_policy_module
@@ -293,14 +307,7 @@ def evaluate(
     if policy is not None:
         policy.eval()
         history = getattr(policy, "window", history) if kind in ("student", "teacher") else history
-    env, in_keys = make_eval_env(
-        cfg,
-        kind,
-        protocol,
-        history,
-        state_estimate=reads_state_estimate(kind, policy),
-        reference_preview=reference_preview_of(kind, policy),
-    )
+    env, in_keys = make_policy_eval_env(cfg, kind, protocol, history, policy)
     module = make_eval_policy(kind, policy, protocol, in_keys)
     try:
         with torch_threads(cfg.torch_threads):

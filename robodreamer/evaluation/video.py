@@ -183,21 +183,9 @@ def render_rollout(
     fps: int = 25,
 ) -> Path:
     """Roll env 0 for up to ``seconds`` and write ``path`` (.gif; .mp4 needs imageio-ffmpeg)."""
-    from robodreamer.evaluation.protocols import (
-        make_eval_env,
-        make_eval_policy,
-        reads_state_estimate,
-        reference_preview_of,
-    )
+    from robodreamer.evaluation.protocols import make_eval_policy, make_policy_eval_env
 
-    env, in_keys = make_eval_env(
-        replace(cfg, num_envs=1, episode_s=seconds),
-        kind,
-        protocol,
-        history,
-        state_estimate=reads_state_estimate(kind, policy),
-        reference_preview=reference_preview_of(kind, policy),
-    )
+    env, in_keys = make_policy_eval_env(replace(cfg, num_envs=1, episode_s=seconds), kind, protocol, history, policy)
     module = make_eval_policy(kind, policy, protocol, in_keys)
     base = env.base_env
     try:
