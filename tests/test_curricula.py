@@ -1,4 +1,4 @@
-"""The teacher's drift-termination curriculum: the threshold it sets, exactly at its switch point."""
+"""The teacher's drift-termination curriculum: the threshold it sets, exactly at its switch points."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import pytest
 
 from robodreamer.envs.mdp.terminations import TerminationConfig
-from robodreamer.training.config import TeacherConfig
+from robodreamer.training.config import TeacherConfig, drift_stages
 from robodreamer.training.curricula import DriftTerminationCurriculum
 
 
@@ -31,6 +31,31 @@ def test_drift_termination_tightens_exactly_at_its_switch_point():
         seen.append(env.base_env.cfg.terminations.anchor_xy_threshold)
         assert stats == {"curriculum/drift_m": seen[-1]}
     assert seen == [0.5] * 5 + [0.25] * 5  # progress it / iterations reaches 0.5 at iteration 5
+
+
+def test_drift_termination_tightens_in_stages_exactly_at_each_start():
+    cfg = TeacherConfig(
+        iterations=10,
+        max_minutes=None,
+        anchor_xy_termination=0.5,
+        final_anchor_xy_termination=(0.25, 0.15),
+        final_anchor_xy_start=(0.3, 0.8),
+    )
+    env = _env()
+    cur = DriftTerminationCurriculum(cfg, env)
+    seen = [(cur.update(it, 0.0), env.base_env.cfg.terminations.anchor_xy_threshold)[1] for it in range(10)]
+    assert seen == [0.5] * 3 + [0.25] * 5 + [0.15] * 2
+    resumed = DriftTerminationCurriculum(cfg, env)  # stateless: a resumed run sets the stage of its iteration
+    assert resumed.update(5, 0.0) == {"curriculum/drift_m": 0.25}
+
+
+def test_drift_stages_read_from_json_lists():
+    # a run's config.json holds tuples as lists: they read back as the same stages
+    cfg = TeacherConfig(final_anchor_xy_termination=[0.25, 0.15], final_anchor_xy_start=[0.7, 0.9])
+    assert cfg.final_anchor_xy_termination == (0.25, 0.15) and cfg.final_anchor_xy_start == (0.7, 0.9)
+    assert drift_stages(cfg) == ((0.7, 0.25), (0.9, 0.15))
+    assert drift_stages(TeacherConfig(final_anchor_xy_termination=0.25)) == ((0.85, 0.25),)
+    assert drift_stages(TeacherConfig()) == ()
 
 
 def test_drift_termination_follows_env_steps_and_is_stateless_on_resume():
@@ -65,6 +90,11 @@ def test_drift_termination_off_without_a_final_threshold_or_env():
         ({"final_anchor_xy_termination": 0.0}, "final_anchor_xy_termination must be > 0"),
         ({"final_anchor_xy_termination": 0.25, "final_anchor_xy_start": 1.5}, "final_anchor_xy_start must be in"),
         ({"final_anchor_xy_start": -0.1}, "final_anchor_xy_start must be in"),
+        ({"final_anchor_xy_termination": (0.25, 0.15), "final_anchor_xy_start": 0.8}, "both be numbers or both"),
+        ({"final_anchor_xy_termination": (0.25, 0.15), "final_anchor_xy_start": (0.8,)}, "same length"),
+        ({"final_anchor_xy_termination": (0.25, 0.15), "final_anchor_xy_start": (0.9, 0.8)}, "must increase"),
+        ({"final_anchor_xy_termination": (0.25, -1.0), "final_anchor_xy_start": (0.7, 0.8)}, "must be > 0"),
+        ({"final_anchor_xy_termination": (0.25, 0.15), "final_anchor_xy_start": (0.7, 1.2)}, "must be in"),
         (
             {
                 "final_anchor_xy_termination": 0.25,

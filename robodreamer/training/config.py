@@ -198,11 +198,11 @@ class TeacherConfig(StageConfig):
     final_std_start: float = 0.85
     """share of the budget at which final_std applies (std 0.3 read 0.94-1.00 success against 0.19-0.72 with the learned
     ~0.47)"""
-    final_anchor_xy_termination: float | None = None
+    final_anchor_xy_termination: float | tuple[float, ...] | None = None
     """m; curriculum: once final_anchor_xy_start of the budget is spent the training drift termination tightens to this
-    (None: anchor_xy_termination throughout)"""
-    final_anchor_xy_start: float = 0.85
-    """share of the budget at which final_anchor_xy_termination applies"""
+    (None: anchor_xy_termination throughout); a tuple tightens in stages, one threshold per start ((0.25, 0.15))"""
+    final_anchor_xy_start: float | tuple[float, ...] = 0.85
+    """share of the budget at which final_anchor_xy_termination applies (a tuple, increasing, for staged thresholds)"""
     eval_every: int = 100
     """iterations between cheap clean evaluations (frame-0 starts, every termination), logged as eval/* (0: off)"""
     eval_episodes: int = 16
@@ -238,20 +238,7 @@ class TeacherConfig(StageConfig):
             )
         if not 0.0 <= self.final_std_start <= 1.0:
             raise ValueError(f"TeacherConfig.final_std_start must be in [0, 1], got {self.final_std_start}")
-        if self.final_anchor_xy_termination is not None:
-            if not self.final_anchor_xy_termination > 0:
-                raise ValueError(
-                    "TeacherConfig.final_anchor_xy_termination must be > 0 m (or None: off), "
-                    f"got {self.final_anchor_xy_termination}"
-                )
-            _check_switch_fraction(
-                self,
-                "final_anchor_xy_start",
-                "the drift-termination curriculum",
-                "final_anchor_xy_termination=None: anchor_xy_termination throughout",
-            )
-        elif not 0.0 <= self.final_anchor_xy_start <= 1.0:
-            raise ValueError(f"TeacherConfig.final_anchor_xy_start must be in [0, 1], got {self.final_anchor_xy_start}")
+        _check_drift_stages(self)
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(
                 f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}"
@@ -354,6 +341,53 @@ def _check_switch_fraction(cfg, name: str, what: str, static_hint: str) -> None:
             f"{type(cfg).__name__}.{name} ({what}) switches the env in this process; "
             f"it needs collector='single', got {cfg.collector!r} (or {static_hint})"
         )
+
+
+def drift_stages(cfg) -> tuple[tuple[float, float], ...]:
+    """The drift-termination curriculum of a TeacherConfig as ``((start share, threshold m), ...)``,
+    in the order they apply (empty: ``anchor_xy_termination`` throughout)."""
+    if cfg.final_anchor_xy_termination is None:
+        return ()
+    thresholds, starts = cfg.final_anchor_xy_termination, cfg.final_anchor_xy_start
+    if not isinstance(thresholds, tuple):
+        thresholds, starts = (thresholds,), (starts,)
+    return tuple(zip(starts, thresholds))
+
+
+def _check_drift_stages(cfg) -> None:
+    """``final_anchor_xy_termination`` / ``final_anchor_xy_start``: a threshold > 0 m and a start in
+    [0, 1], or two tuples of equal length, starts strictly increasing (a JSON list reads as a tuple)."""
+    name = type(cfg).__name__
+    for field_name in ("final_anchor_xy_termination", "final_anchor_xy_start"):
+        if isinstance(getattr(cfg, field_name), list):
+            setattr(cfg, field_name, tuple(getattr(cfg, field_name)))
+    thresholds, starts = cfg.final_anchor_xy_termination, cfg.final_anchor_xy_start
+    if thresholds is None:
+        starts = starts if isinstance(starts, tuple) else (starts,)
+        if not all(isinstance(s, (int, float)) and 0.0 <= s <= 1.0 for s in starts):
+            raise ValueError(f"{name}.final_anchor_xy_start must be in [0, 1], got {cfg.final_anchor_xy_start}")
+        return
+    if isinstance(thresholds, tuple) != isinstance(starts, tuple) or (
+        isinstance(thresholds, tuple) and (len(thresholds) != len(starts) or not thresholds)
+    ):
+        raise ValueError(
+            f"{name}.final_anchor_xy_termination and final_anchor_xy_start must both be numbers or both tuples of "
+            f"the same length (one start per threshold), got {thresholds!r} and {starts!r}"
+        )
+    stages = drift_stages(cfg)
+    for start, threshold in stages:
+        if not isinstance(threshold, (int, float)) or not threshold > 0:
+            raise ValueError(f"{name}.final_anchor_xy_termination must be > 0 m (or None: off), got {thresholds!r}")
+        if not isinstance(start, (int, float)) or not 0.0 <= start <= 1.0:
+            raise ValueError(f"{name}.final_anchor_xy_start must be in [0, 1], got {starts!r}")
+        if 0 < start < 1 and cfg.collector != "single":
+            raise ValueError(
+                f"{name}.final_anchor_xy_start (the drift-termination curriculum) switches the env in this process; "
+                f"it needs collector='single', got {cfg.collector!r} "
+                "(or final_anchor_xy_termination=None: anchor_xy_termination throughout)"
+            )
+    if any(b[0] <= a[0] for a, b in zip(stages, stages[1:])):
+        raise ValueError(f"{name}.final_anchor_xy_start must increase stage by stage, got {starts!r}")
 
 
 def _check_minibatches(cfg, minibatches: int, name: str) -> None:

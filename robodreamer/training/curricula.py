@@ -6,7 +6,7 @@ budget is spent (``robodreamer.training.stage.budget_progress``).
   randomisation;
 - :class:`ActionStdCurriculum`: the exploration std set to ``final_std`` at ``final_std_start``;
 - :class:`DriftTerminationCurriculum`: the training drift termination tightened to
-  ``final_anchor_xy_termination`` at ``final_anchor_xy_start``;
+  ``final_anchor_xy_termination`` at ``final_anchor_xy_start`` (in stages where both are tuples);
 - :func:`apply_static_curricula`: the env of a curriculum that never switches (``easy_fraction``
   / ``dr_start`` of 1), which multi-process collectors' workers build.
 """
@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from robodreamer.training.config import TeacherConfig
+from robodreamer.training.config import TeacherConfig, drift_stages
 from robodreamer.training.stage import budget_progress
 
 
@@ -146,13 +146,17 @@ class DriftTerminationCurriculum:
         """Set the env's drift threshold for the coming iteration; returns
         ``{"curriculum/drift_m": threshold}`` (0: no drift termination)."""
         cfg = self.cfg
-        if self.base is None or cfg.final_anchor_xy_termination is None:
+        stages = drift_stages(cfg)
+        if self.base is None or not stages:
             return self.stats
-        final = budget_progress(cfg, it, elapsed_s) >= cfg.final_anchor_xy_start
-        threshold = cfg.final_anchor_xy_termination if final else cfg.anchor_xy_termination
+        progress = budget_progress(cfg, it, elapsed_s)
+        threshold, tightened = cfg.anchor_xy_termination, False
+        for start, stage_threshold in stages:
+            if progress >= start:
+                threshold, tightened = stage_threshold, True
         if threshold != self.threshold:
             self.base.cfg.terminations.anchor_xy_threshold = threshold
-            if final and self.threshold is not _UNSET:
+            if tightened and self.threshold is not _UNSET:
                 print(f"[teacher] curriculum: drift termination tightened to {threshold} m at iteration {it}")
             self.threshold = threshold
         self.stats = {"curriculum/drift_m": float(threshold or 0.0)}
