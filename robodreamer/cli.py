@@ -214,9 +214,10 @@ def _cmd_distill(args: argparse.Namespace) -> int:
 
 def _cmd_main(args: argparse.Namespace) -> int:
     from robodreamer.training.config import apply_overrides, preset
-    from robodreamer.training.pipeline import main_job_eval_config, run_main_job
+    from robodreamer.training.pipeline import main_job_eval_config, main_job_rows, run_main_job
 
     _check_clip_spec(args.clip)
+    rows = main_job_rows(args.rows)  # checked before any training
     extra = {"clip": args.clip} if args.clip else {}
     seed = {"seed": args.seed} if args.seed is not None else {}
     name = _picked_preset(args)
@@ -226,7 +227,7 @@ def _cmd_main(args: argparse.Namespace) -> int:
     if name == "smoke":
         ecfg.num_envs, ecfg.episode_s = min(args.episodes, 4), 1.0
     t0 = time.time()
-    run_main_job(args.run_dir, tcfg, scfg, ecfg, resume=args.resume)
+    run_main_job(args.run_dir, tcfg, scfg, ecfg, resume=args.resume, rows=rows)
     print(f"main job finished in {time.time() - t0:.0f} s: {args.run_dir}/summary.json, {args.run_dir}/report.md")
     return 0
 
@@ -315,6 +316,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=256,
         help="evaluation episodes per policy and row (default 256; the smoke preset: at most 4)",
+    )
+    p.add_argument(
+        "--rows",
+        nargs="+",
+        default=None,
+        metavar="ROW",
+        help="evaluation rows: PROTOCOL from the clip's first frame or field+PROTOCOL from mjlab's starts "
+        "(default: clean mask field field+mask; e.g. add push blackout sim2sim chunk:3 refine); clean is required",
     )
     p.set_defaults(func=_cmd_main)
 

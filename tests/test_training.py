@@ -133,7 +133,7 @@ def test_teacher_resume_continues_and_student_and_main_job_run(tmp_path, monkeyp
     assert set(summary["wall_clock_s"]) >= {"teacher", "student_masked", "student_unmasked", "evaluation"}
     assert (main / "report.md").is_file() and (main / "summary.json").is_file()
     assert (
-        "Episodes per row: 2. Rows: `clean` and `mask` start on the clip's first frame"
+        "Episodes per row: 2. Rows: a protocol alone (`clean`, `mask`, ...) starts on the clip's first frame"
         in (main / "report.md").read_text()
     )
     saved = json.loads((main / "summary.json").read_text())
@@ -900,6 +900,56 @@ def test_main_job_rows_run_each_protocol_from_its_starts(monkeypatch):
     assert ecfg.starts == "exact"  # each row ran on a copy
 
 
+def test_main_job_rows_parse_protocols_and_their_starts(monkeypatch):
+    import robodreamer.training.pipeline as pipeline
+    from robodreamer.evaluation.rollout import stats_from_episodes
+
+    assert pipeline.main_job_rows() == pipeline.MAIN_JOB_ROWS
+    rows = pipeline.main_job_rows(["clean", "field", "push", "field+push", "chunk:3", "blackout:10", "refine"])
+    assert rows == {
+        "clean": ("exact", "clean"),
+        "field": ("field", "clean"),
+        "push": ("exact", "push"),
+        "field+push": ("field", "push"),
+        "chunk:3": ("exact", "chunk:3"),
+        "blackout:10": ("exact", "blackout:10"),
+        "refine": ("exact", "refine"),
+    }
+    calls = []
+
+    def fake_evaluate(kind, policy, protocol, cfg, history=35):
+        calls.append((protocol, cfg.starts))
+        from robodreamer.envs.mdp.metrics import METRIC_NAMES
+
+        return stats_from_episodes(
+            {k: [0.0] for k in (*METRIC_NAMES, "return", "smoothness", "episode_length", "success")}
+        )
+
+    monkeypatch.setattr(pipeline, "evaluate", fake_evaluate)
+    ecfg = pipeline.main_job_eval_config(preset("teacher", "cpu"), preset("student", "cpu"))
+    results = pipeline._evaluate_policies({"teacher": ("teacher", None, 4)}, ecfg, rows)
+    assert calls == [(protocol, starts) for starts, protocol in rows.values()]
+    assert list(results["teacher"]) == list(rows)
+    with pytest.raises(ValueError, match="must include 'clean'"):
+        pipeline.main_job_rows(["mask", "push"])
+    with pytest.raises(
+        ValueError, match=r"main job row 'field\+wobble' \(PROTOCOL or field\+PROTOCOL\): unknown protocol"
+    ):
+        pipeline.main_job_rows(["clean", "field+wobble"])
+    with pytest.raises(ValueError, match="chunk size must be in"):
+        pipeline.main_job_rows(["clean", "chunk:99"])
+    with pytest.raises(ValueError, match="given twice"):
+        pipeline.main_job_rows(["clean", "push", "push"])
+
+
+def test_main_cli_refuses_bad_rows_before_training(tmp_path, capsys):
+    from robodreamer.cli import main
+
+    assert main(["main", "--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--rows", "push"]) == 2
+    assert "robodreamer main: error: the main job's rows must include 'clean'" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # nothing trained
+
+
 def test_teacher_reward_overrides_reach_its_envs_and_bad_ones_are_refused():
     from robodreamer.envs.mdp.rewards import RewardConfig
     from robodreamer.training.teacher import make_teacher_env_config
@@ -922,7 +972,7 @@ def test_teacher_reward_overrides_reach_its_envs_and_bad_ones_are_refused():
 def test_a_teacher_with_a_reference_preview_trains_labels_its_students_and_is_evaluated(tmp_path):
     from robodreamer.deploy.export import export_policy
     from robodreamer.evaluation.protocols import EvalConfig
-    from robodreamer.training.pipeline import run_main_job
+    from robodreamer.training.pipeline import main_job_rows, run_main_job
     from robodreamer.training.policies import load_teacher
 
     teacher_cfg = preset("teacher", "smoke", reference_preview=(2, 5))
@@ -932,7 +982,11 @@ def test_a_teacher_with_a_reference_preview_trains_labels_its_students_and_is_ev
         preset("student", "smoke"),
         EvalConfig(num_envs=2, episode_s=0.4, mask_len=3),
         parallel_students=False,
+        rows=main_job_rows(["clean", "field+push"]),
     )
+    assert list(summary["results"]["teacher"]) == ["clean", "field+push"]
+    assert summary["config"]["rows"] == {"clean": ["exact", "clean"], "field+push": ["field", "push"]}
+    assert "| teacher | field+push |" in (tmp_path / "report.md").read_text()
     teacher, cfg = load_teacher(tmp_path / "teacher" / "teacher.pt")
     assert cfg.reference_preview == (2, 5) and teacher.reference_preview == (2, 5) and teacher.obs_dim == 446
     assert summary["student_masked_training"]["iterations"] == 2

@@ -42,6 +42,39 @@ MAIN_JOB_ROWS = {
     "field": ("field", "clean"),
     "field+mask": ("field", "mask"),
 }
+
+
+def main_job_rows(labels=None) -> dict[str, tuple[str, str]]:
+    """The evaluation rows ``label -> (starts, protocol)`` of the labels ``robodreamer main --rows``
+    takes (None: ``MAIN_JOB_ROWS``). A label is a protocol (``clean``, ``mask``, ``push``,
+    ``blackout``, ``sim2sim``, ``chunk:3``, ``refine``; robodreamer evaluate's syntax) started on the
+    clip's first frame, or ``field+PROTOCOL`` (``field`` alone: ``field+clean``) started as mjlab's
+    evaluation does. ``clean`` must be among them: the verdict reads the teacher's clean row."""
+    from robodreamer.evaluation.protocols import parse_protocol
+
+    if labels is None:
+        return dict(MAIN_JOB_ROWS)
+    rows = {}
+    for label in labels:
+        label = str(label).strip()
+        if label == "field":
+            starts, protocol = "field", "clean"
+        elif label.startswith("field+"):
+            starts, protocol = "field", label[len("field+") :]
+        else:
+            starts, protocol = "exact", label
+        try:
+            parse_protocol(protocol)
+        except ValueError as exc:
+            raise ValueError(f"main job row {label!r} (PROTOCOL or field+PROTOCOL): {exc}") from None
+        if label in rows:
+            raise ValueError(f"main job row {label!r} is given twice")
+        rows[label] = (starts, protocol)
+    if "clean" not in rows:
+        raise ValueError(f"the main job's rows must include 'clean' (the verdict reads it), got {list(rows)}")
+    return rows
+
+
 #: episodes per evaluation row of the main job: at 256 a success rate of 1.00 has a 95 % CI lower
 #: bound of ~0.99, at 32 of ~0.89 (mjlab's evaluation runs 1024)
 MAIN_JOB_EPISODES = 256
@@ -149,10 +182,16 @@ def run_main_job(
     eval_cfg: EvalConfig | None = None,
     resume: bool = False,
     parallel_students: bool | None = None,
+    rows: dict[str, tuple[str, str]] | None = None,
 ) -> dict:
     """Teacher, then the masked and the unmasked student, then the evaluation (module docstring).
     ``parallel_students``: train the two students side by side in two processes (None: when
-    the machine has >= 2 cores; each then gets half the cores for its ``max_minutes``)."""
+    the machine has >= 2 cores; each then gets half the cores for its ``max_minutes``).
+    ``rows``: the evaluation rows, ``label -> (starts, protocol)`` (``main_job_rows``; None:
+    ``MAIN_JOB_ROWS``)."""
+    rows = dict(MAIN_JOB_ROWS) if rows is None else rows
+    if "clean" not in rows:
+        raise ValueError(f"the main job's rows must include 'clean' (the verdict reads it), got {list(rows)}")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     tcfg = teacher_cfg or preset("teacher", "cpu")
@@ -165,6 +204,7 @@ def run_main_job(
         "teacher": dataclasses.asdict(tcfg),
         "student": dataclasses.asdict(scfg),
         "eval": dataclasses.asdict(ecfg),
+        "rows": {label: list(row) for label, row in rows.items()},
     }
     t_job = time.time()
 
@@ -219,7 +259,7 @@ def run_main_job(
         "student_masked": ("student", load_student(run_dir / "student_masked" / "student.pt")[0], scfg.history),
         "student_unmasked": ("student", load_student(run_dir / "student_unmasked" / "student.pt")[0], scfg.history),
     }
-    results = _evaluate_policies(policies, ecfg)
+    results = _evaluate_policies(policies, ecfg, rows)
     summary["results"] = results
     summary.update(results)  # top-level entry per policy, as the interface asks
     # one row per clip: the pooled results for a one-clip spec, each clip on its own otherwise
@@ -232,7 +272,7 @@ def run_main_job(
         summary["per_clip"] = {}
         for label, spec in clips:
             print(f"  -- clip {label} --")
-            summary["per_clip"][label] = _evaluate_policies(policies, dataclasses.replace(ecfg, clip=spec))
+            summary["per_clip"][label] = _evaluate_policies(policies, dataclasses.replace(ecfg, clip=spec), rows)
     summary["wall_clock_s"]["evaluation"] = time.time() - t0
     verdict = teacher_verdict(summary)
 
@@ -262,14 +302,13 @@ def main_job_eval_config(teacher_cfg: TeacherConfig, student_cfg: StudentConfig,
     )
 
 
-def _evaluate_policies(policies: dict, ecfg: EvalConfig) -> dict:
+def _evaluate_policies(policies: dict, ecfg: EvalConfig, rows: dict[str, tuple[str, str]] = MAIN_JOB_ROWS) -> dict:
     """``{policy: {row: report}}`` of every ``(kind, policy, history)`` of ``policies`` in each
-    row of ``MAIN_JOB_ROWS`` (``ecfg`` with that row's starts) on ``ecfg``'s clips, one line
-    printed per row."""
+    of ``rows`` (``ecfg`` with that row's starts) on ``ecfg``'s clips, one line printed per row."""
     results = {}
     for name, (kind, pol, hist) in policies.items():
         results[name] = {}
-        for label, (starts, protocol) in MAIN_JOB_ROWS.items():
+        for label, (starts, protocol) in rows.items():
             row_cfg = dataclasses.replace(ecfg, starts=starts)
             r = results[name][label] = evaluate(kind, pol, protocol, row_cfg, history=hist).to_report()
             print(
@@ -390,9 +429,10 @@ def write_report(run_dir: Path, summary: dict, plots: bool = True) -> None:
         lines += [verdict_line(summary), ""]
     episodes = summary.get("config", {}).get("eval", {}).get("num_envs")
     lines += [
-        f"Episodes per row: {episodes}. Rows: `clean` and `mask` start on the clip's first frame as it is; `field` "
-        "and `field+mask` start as mjlab's evaluation does (the reset pose, velocity and joint perturbation on); "
-        "`mask` hides trailing observations at random. E_mpkpe ± its 95 % CI half-width over episodes.",
+        f"Episodes per row: {episodes}. Rows: a protocol alone (`clean`, `mask`, ...) starts on the clip's first "
+        "frame as it is; `field` and `field+PROTOCOL` start as mjlab's evaluation does (the reset pose, velocity "
+        "and joint perturbation on); `mask` hides trailing observations at random. E_mpkpe ± its 95 % CI "
+        "half-width over episodes.",
         "",
         "| policy | row | success | episode length | E_mpkpe (mm) | E_mpjpe (rad x 1000) | E_vel (m/s) | "
         "E_yaw-vel (rad/s) |",
