@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -855,6 +856,10 @@ def test_env_step_budget_drives_the_curricula_and_stops_the_stage(tmp_path):
     assert student_lr(scfg, 5, 1e6) == pytest.approx(5.5e-4, rel=1e-9)
     with pytest.raises(ValueError, match="max_env_steps=16 is less than one iteration's 32"):
         preset("teacher", "smoke", max_env_steps=16)
+    # multiasync trains each iteration on one worker's batch: 2 of 4 envs x 8 steps = 16 env steps
+    acfg = preset("student", "smoke", iterations=100, max_env_steps=320, collector="multiasync", num_workers=2)
+    assert budget_progress(acfg, 5, 0.0) == pytest.approx(80 / 320)
+    assert budget_progress(dataclasses.replace(acfg, collector="multisync"), 5, 0.0) == pytest.approx(160 / 320)
 
     out = train_teacher(
         preset("teacher", "smoke", iterations=100, d_model=16, max_env_steps=96, max_minutes=None), tmp_path

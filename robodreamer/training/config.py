@@ -400,6 +400,14 @@ def _check_minibatches(cfg, minibatches: int, name: str) -> None:
         )
 
 
+def env_steps_per_iteration(cfg) -> int:
+    """Env steps one iteration trains on: ``num_envs x steps_per_env``, or one worker's share of
+    them with ``collector="multiasync"`` (each batch is the rollout of whichever worker finished first)."""
+    if cfg.collector == "multiasync":
+        return envs_per_worker(cfg) * cfg.steps_per_env
+    return cfg.num_envs * cfg.steps_per_env
+
+
 def envs_per_worker(cfg) -> int:
     """Envs simulated by each collector worker: ``num_envs / num_workers`` (an error unless it divides)."""
     if cfg.collector not in COLLECTORS:
@@ -426,7 +434,7 @@ def _check_common(cfg) -> None:
         if getattr(cfg, name) < 1:
             raise ValueError(f"{type(cfg).__name__}.{name} must be >= 1, got {getattr(cfg, name)}")
     envs_per_worker(cfg)
-    if cfg.max_env_steps is not None and cfg.max_env_steps < cfg.num_envs * cfg.steps_per_env:
+    if cfg.max_env_steps is not None and cfg.max_env_steps < env_steps_per_iteration(cfg):
         raise ValueError(
             f"{type(cfg).__name__}.max_env_steps={cfg.max_env_steps} is less than one iteration's "
             f"{cfg.num_envs * cfg.steps_per_env} env steps (num_envs x steps_per_env), or None: no env-step budget"

@@ -23,7 +23,7 @@ import torch
 
 from robodreamer import keys
 from robodreamer.training.checkpoint import load_module_state
-from robodreamer.training.config import StageConfig, StudentConfig, TeacherConfig
+from robodreamer.training.config import StageConfig, StudentConfig, TeacherConfig, env_steps_per_iteration
 from robodreamer.utils.threads import torch_threads
 
 
@@ -178,10 +178,11 @@ def budget_progress(cfg: TeacherConfig | StudentConfig, it: int, elapsed_s: floa
     """The fraction of the stage's budget spent: the larger of ``it / iterations`` and
     ``elapsed_s / max_minutes`` (the latter only when ``max_minutes`` is set), or with
     ``max_env_steps`` set the larger of ``it / iterations`` and the env steps of ``it``
-    iterations over ``max_env_steps`` (``max_minutes`` then only guards the run)."""
+    iterations (``env_steps_per_iteration``) over ``max_env_steps`` (``max_minutes`` then only
+    guards the run)."""
     frac = it / cfg.iterations
     if cfg.max_env_steps is not None:
-        return max(frac, it * cfg.num_envs * cfg.steps_per_env / cfg.max_env_steps)
+        return max(frac, it * env_steps_per_iteration(cfg) / cfg.max_env_steps)
     if cfg.max_minutes is not None:
         frac = max(frac, elapsed_s / (60.0 * cfg.max_minutes))
     return frac
