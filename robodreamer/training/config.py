@@ -329,12 +329,12 @@ class StudentConfig(StageConfig):
 COLLECTORS = ("single", "multisync", "multiasync", "ray")
 
 
-def _check_switch_fraction(cfg, name: str, what: str, static_hint: str) -> None:
-    """A curriculum's switch point ``cfg.<name>`` must be in [0, 1]. 0 and 1 are static (the
-    worker envs are built that way); a switch inside the budget changes the env of this
-    process, which only the single collector has."""
-    value = getattr(cfg, name)
-    if not 0.0 <= value <= 1.0:
+def _check_switch_fraction(cfg, name: str, what: str, static_hint: str, value: float | None = None) -> None:
+    """A curriculum's switch point ``cfg.<name>`` (or ``value``, one stage of it) must be in [0, 1].
+    0 and 1 are static (the worker envs are built that way); a switch inside the budget changes
+    the env of this process, which only the single collector has."""
+    value = getattr(cfg, name) if value is None else value
+    if not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
         raise ValueError(f"{type(cfg).__name__}.{name} must be in [0, 1], got {value}")
     if 0 < value < 1 and cfg.collector != "single":
         raise ValueError(
@@ -378,14 +378,13 @@ def _check_drift_stages(cfg) -> None:
     for start, threshold in stages:
         if not isinstance(threshold, (int, float)) or not threshold > 0:
             raise ValueError(f"{name}.final_anchor_xy_termination must be > 0 m (or None: off), got {thresholds!r}")
-        if not isinstance(start, (int, float)) or not 0.0 <= start <= 1.0:
-            raise ValueError(f"{name}.final_anchor_xy_start must be in [0, 1], got {starts!r}")
-        if 0 < start < 1 and cfg.collector != "single":
-            raise ValueError(
-                f"{name}.final_anchor_xy_start (the drift-termination curriculum) switches the env in this process; "
-                f"it needs collector='single', got {cfg.collector!r} "
-                "(or final_anchor_xy_termination=None: anchor_xy_termination throughout)"
-            )
+        _check_switch_fraction(
+            cfg,
+            "final_anchor_xy_start",
+            "the drift-termination curriculum",
+            "final_anchor_xy_termination=None: anchor_xy_termination throughout",
+            value=start,
+        )
     if any(b[0] <= a[0] for a, b in zip(stages, stages[1:])):
         raise ValueError(f"{name}.final_anchor_xy_start must increase stage by stage, got {starts!r}")
 
@@ -437,7 +436,8 @@ def _check_common(cfg) -> None:
     if cfg.max_env_steps is not None and cfg.max_env_steps < env_steps_per_iteration(cfg):
         raise ValueError(
             f"{type(cfg).__name__}.max_env_steps={cfg.max_env_steps} is less than one iteration's "
-            f"{cfg.num_envs * cfg.steps_per_env} env steps (num_envs x steps_per_env), or None: no env-step budget"
+            f"{env_steps_per_iteration(cfg)} env steps (num_envs x steps_per_env; multiasync: one worker's share), "
+            "or None: no env-step budget"
         )
     if not 0.0 <= cfg.policy_average < 1.0:
         raise ValueError(

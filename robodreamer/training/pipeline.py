@@ -70,9 +70,13 @@ def main_job_rows(labels=None) -> dict[str, tuple[str, str]]:
         if label in rows:
             raise ValueError(f"main job row {label!r} is given twice")
         rows[label] = (starts, protocol)
+    _check_rows_have_clean(rows)
+    return rows
+
+
+def _check_rows_have_clean(rows: dict) -> None:
     if "clean" not in rows:
         raise ValueError(f"the main job's rows must include 'clean' (the verdict reads it), got {list(rows)}")
-    return rows
 
 
 #: episodes per evaluation row of the main job: at 256 a success rate of 1.00 has a 95 % CI lower
@@ -190,8 +194,7 @@ def run_main_job(
     ``rows``: the evaluation rows, ``label -> (starts, protocol)`` (``main_job_rows``; None:
     ``MAIN_JOB_ROWS``)."""
     rows = dict(MAIN_JOB_ROWS) if rows is None else rows
-    if "clean" not in rows:
-        raise ValueError(f"the main job's rows must include 'clean' (the verdict reads it), got {list(rows)}")
+    _check_rows_have_clean(rows)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     tcfg = teacher_cfg or preset("teacher", "cpu")
