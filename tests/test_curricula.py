@@ -1,4 +1,5 @@
-"""The teacher's drift-termination curriculum: the threshold it sets, exactly at its switch points."""
+"""The teacher's drift-termination and perturbation curricula: the threshold and the ranges they set,
+exactly at their switch points."""
 
 from __future__ import annotations
 
@@ -8,7 +9,12 @@ import pytest
 
 from robodreamer.envs.mdp.terminations import TerminationConfig
 from robodreamer.training.config import TeacherConfig, drift_stages
-from robodreamer.training.curricula import DriftTerminationCurriculum
+from robodreamer.training.curricula import (
+    PERTURBATION_RANGES,
+    DriftTerminationCurriculum,
+    PerturbationCurriculum,
+    perturbation_scale,
+)
 
 
 def _env():
@@ -110,3 +116,70 @@ def test_drift_termination_off_without_a_final_threshold_or_env():
 def test_drift_termination_config_is_checked(kwargs, match):
     with pytest.raises(ValueError, match=match):
         TeacherConfig(**kwargs)
+
+
+def _ramp_cfg(**kwargs):
+    values = dict(iterations=10, max_minutes=None, reset_noise=True, pushes=True, easy_fraction=0.2)
+    return TeacherConfig(**{**values, "perturbation_full": 0.6, **kwargs})
+
+
+def test_perturbation_ramp_scales_every_range_linearly_between_its_shares():
+    from robodreamer.envs import G1TrackingConfig
+    from robodreamer.envs.mdp.events import PushConfig, ResetNoiseConfig
+
+    cfg = _ramp_cfg()
+    env = SimpleNamespace(base_env=SimpleNamespace(cfg=G1TrackingConfig(num_envs=2)))
+    events = env.base_env.cfg.events
+    cur = PerturbationCurriculum(cfg, env)
+    full = {"reset_noise": ResetNoiseConfig(), "push": PushConfig()}
+    scales = []
+    for it in range(10):  # progress it / 10: zero through the easy starts (0.2), full from 0.6
+        stats = cur.update(it, 0.0)
+        scales.append(stats["curriculum/perturbation"])
+        for group, names in PERTURBATION_RANGES.items():
+            for name in names:
+                want = getattr(full[group], name) * scales[-1]
+                assert getattr(getattr(events, group), name) == pytest.approx(want), (it, group, name)
+    assert scales == pytest.approx([0, 0, 0, 0.25, 0.5, 0.75, 1, 1, 1, 1])
+    assert events.reset_noise.joint_pos == pytest.approx(0.1) and events.push.lin_vel_xy == pytest.approx(0.5)
+    resumed = PerturbationCurriculum(cfg, SimpleNamespace(base_env=SimpleNamespace(cfg=G1TrackingConfig(num_envs=2))))
+    assert resumed.update(4, 0.0) == {"curriculum/perturbation": pytest.approx(0.5)}  # stateless on resume
+    assert perturbation_scale(TeacherConfig(), 0.0) == 1.0  # no ramp: the configured ranges throughout
+    assert PerturbationCurriculum(TeacherConfig(reset_noise=True), env).update(5, 0.0) == {}
+
+
+def test_perturbation_ramp_reaches_the_env_resets():
+    """At scale 0.5 the training env's resets perturb the joints by up to half of mjlab's 0.1 rad
+    and not beyond, the root by up to half of its 5 cm."""
+    from robodreamer.envs import G1TrackingConfig, G1TrackingEnv
+    from robodreamer.motion import MotionLibrary, builtin_clip
+
+    env_cfg = G1TrackingConfig(num_envs=64, seed=3)
+    env_cfg.sampling.mode = "start"
+    env_cfg.events.reset_noise.enabled = True
+    env = G1TrackingEnv(env_cfg, MotionLibrary(["arm_wave"]))
+    try:
+        cfg = _ramp_cfg()
+        assert PerturbationCurriculum(cfg, env).update(4, 0.0) == {"curriculum/perturbation": pytest.approx(0.5)}
+        env.reset()
+        q, first = env.physics.qpos, builtin_clip("arm_wave").qpos()[0]
+        dj = abs(q[:, 7:] - first[7:]).max()
+        assert 0.045 < dj <= 0.05 + 1e-6, dj
+        dxy = abs(q[:, :2] - first[:2]).max()
+        assert 0.02 < dxy <= 0.025 + 1e-6, dxy
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"perturbation_full": 0.2}, r"perturbation_full must be in \(easy_fraction, 1\]"),
+        ({"perturbation_full": 1.5}, "perturbation_full must be in"),
+        ({"reset_noise": False, "pushes": False}, "both are off"),
+        ({"collector": "multisync", "num_workers": 2, "easy_fraction": 0.0, "dr_start": 0.0}, "needs collector"),
+    ],
+)
+def test_perturbation_ramp_config_is_checked(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        _ramp_cfg(**kwargs)

@@ -203,6 +203,11 @@ class TeacherConfig(StageConfig):
     (None: anchor_xy_termination throughout); a tuple tightens in stages, one threshold per start ((0.25, 0.15))"""
     final_anchor_xy_start: float | tuple[float, ...] = 0.85
     """share of the budget at which final_anchor_xy_termination applies (a tuple, increasing, for staged thresholds)"""
+    perturbation_full: float | None = None
+    """curriculum: share of the budget at which the reset perturbation and the pushes (``reset_noise`` / ``pushes``)
+    reach mjlab's ranges; from the end of the easy starts (``easy_fraction``) to there every range grows linearly from
+    zero, and the pushes wait for the easy starts too (None: the full ranges when the easy starts end, pushes from the
+    start)"""
     eval_every: int = 100
     """iterations between cheap clean evaluations (frame-0 starts, every termination), logged as eval/* (0: off)"""
     eval_episodes: int = 16
@@ -239,6 +244,7 @@ class TeacherConfig(StageConfig):
         if not 0.0 <= self.final_std_start <= 1.0:
             raise ValueError(f"TeacherConfig.final_std_start must be in [0, 1], got {self.final_std_start}")
         _check_drift_stages(self)
+        _check_perturbation_ramp(self)
         if self.eval_every < 0 or self.eval_episodes < 1:
             raise ValueError(
                 f"TeacherConfig.eval_every must be >= 0 and eval_episodes >= 1, got {self.eval_every}, {self.eval_episodes}"
@@ -340,6 +346,30 @@ def _check_switch_fraction(cfg, name: str, what: str, static_hint: str, value: f
         raise ValueError(
             f"{type(cfg).__name__}.{name} ({what}) switches the env in this process; "
             f"it needs collector='single', got {cfg.collector!r} (or {static_hint})"
+        )
+
+
+def _check_perturbation_ramp(cfg) -> None:
+    """``perturbation_full``: None, or a share in (easy_fraction, 1] with something to ramp (``reset_noise`` or
+    ``pushes``) and the single collector (the ramp changes the env of this process)."""
+    full = cfg.perturbation_full
+    if full is None:
+        return
+    name = type(cfg).__name__
+    if not isinstance(full, (int, float)) or not cfg.easy_fraction < full <= 1.0:
+        raise ValueError(
+            f"{name}.perturbation_full must be in (easy_fraction, 1] = ({cfg.easy_fraction}, 1] (the ramp starts when "
+            f"the easy starts end), got {full!r}"
+        )
+    if not (cfg.reset_noise or cfg.pushes):
+        raise ValueError(
+            f"{name}.perturbation_full ramps the reset perturbation and the pushes, but both are off: "
+            "set reset_noise=True and / or pushes=True"
+        )
+    if cfg.collector != "single":
+        raise ValueError(
+            f"{name}.perturbation_full (the perturbation ramp) changes the env in this process; it needs "
+            f"collector='single', got {cfg.collector!r} (or perturbation_full=None: the full ranges)"
         )
 
 

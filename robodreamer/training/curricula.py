@@ -7,6 +7,8 @@ budget is spent (``robodreamer.training.stage.budget_progress``).
 - :class:`ActionStdCurriculum`: the exploration std set to ``final_std`` at ``final_std_start``;
 - :class:`DriftTerminationCurriculum`: the training drift termination tightened to
   ``final_anchor_xy_termination`` at ``final_anchor_xy_start`` (in stages where both are tuples);
+- :class:`PerturbationCurriculum`: the reset perturbation and pushes grown from zero after the
+  easy starts to mjlab's ranges at ``perturbation_full``;
 - :func:`apply_static_curricula`: the env of a curriculum that never switches (``easy_fraction``
   / ``dr_start`` of 1), which multi-process collectors' workers build.
 """
@@ -160,4 +162,72 @@ class DriftTerminationCurriculum:
                 print(f"[teacher] curriculum: drift termination tightened to {threshold} m at iteration {it}")
             self.threshold = threshold
         self.stats = {"curriculum/drift_m": float(threshold or 0.0)}
+        return self.stats
+
+
+#: the ranges the perturbation ramp scales, per event config (robodreamer/envs/mdp/events.py)
+PERTURBATION_RANGES = {
+    "reset_noise": (
+        "pos_xy",
+        "pos_z",
+        "roll_pitch",
+        "yaw",
+        "lin_vel_xy",
+        "lin_vel_z",
+        "ang_vel_xy",
+        "ang_vel_z",
+        "joint_pos",
+    ),
+    "push": ("lin_vel_xy", "lin_vel_z", "ang_vel_xy", "ang_vel_z"),
+}
+
+
+def perturbation_scale(cfg: TeacherConfig, progress: float) -> float:
+    """The share of mjlab's perturbation ranges at budget ``progress``: 0 until ``cfg.easy_fraction``,
+    then linear to 1 at ``cfg.perturbation_full``, 1 after (1 throughout without a ramp)."""
+    if cfg.perturbation_full is None:
+        return 1.0
+    ramp = (progress - cfg.easy_fraction) / (cfg.perturbation_full - cfg.easy_fraction)
+    return min(max(ramp, 0.0), 1.0)
+
+
+class PerturbationCurriculum:
+    """The reset perturbation (pose, velocity and joint offsets written at reset) and the pushes'
+    velocity kicks grown from zero when the easy starts end (``cfg.easy_fraction``) to the configured
+    ranges (mjlab's by default) at ``cfg.perturbation_full`` (:func:`perturbation_scale`). Each range
+    of :data:`PERTURBATION_RANGES` is the configured one times the scale. With the full ranges at once
+    the teacher's training episodes fell from ~440 to ~100-160 steps and had not recovered 375
+    iterations later (docs/training.md, "Training for mjlab's evaluation starts"); the ramp lets the
+    gait meet small kicks first. Stateless: the scale follows from the progress, so a resumed run
+    sets the same one. ``env`` is the training env of this process (None with multi-process
+    collectors: no curriculum, and the config check refuses the ramp there). ``stats``: what the
+    last :meth:`update` returned (the scale the coming batch runs with).
+    """
+
+    def __init__(self, cfg: TeacherConfig, env):
+        self.cfg, self.scale, self.stats = cfg, None, {}
+        self.base = getattr(env, "base_env", env)
+        self.full = {}
+        if self.base is not None and cfg.perturbation_full is not None:
+            events = self.base.cfg.events
+            self.full = {
+                group: {name: getattr(getattr(events, group), name) for name in names}
+                for group, names in PERTURBATION_RANGES.items()
+            }
+
+    def update(self, it: int, elapsed_s: float) -> dict[str, float]:
+        """Scale the env's perturbation ranges for the coming iteration; returns
+        ``{"curriculum/perturbation": scale}``."""
+        if not self.full:
+            return self.stats
+        scale = perturbation_scale(self.cfg, budget_progress(self.cfg, it, elapsed_s))
+        if scale != self.scale:
+            events = self.base.cfg.events
+            for group, ranges in self.full.items():
+                for name, value in ranges.items():
+                    setattr(getattr(events, group), name, value * scale)
+            if scale == 1.0 and self.scale is not None:
+                print(f"[teacher] curriculum: reset perturbation and pushes at their full ranges from iteration {it}")
+            self.scale = scale
+        self.stats = {"curriculum/perturbation": scale}
         return self.stats

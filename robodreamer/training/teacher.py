@@ -30,6 +30,7 @@ from robodreamer.training.curricula import (
     ActionStdCurriculum,
     DriftTerminationCurriculum,
     EasyStartCurriculum,
+    PerturbationCurriculum,
     RandomizationCurriculum,
     apply_static_curricula,
 )
@@ -190,6 +191,8 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
     dr_curriculum.update(start_it, elapsed0)
     drift_curriculum = DriftTerminationCurriculum(cfg, env)
     drift_curriculum.update(start_it, elapsed0)
+    perturbation_curriculum = PerturbationCurriculum(cfg, env)
+    perturbation_curriculum.update(start_it, elapsed0)
     std_curriculum = ActionStdCurriculum(cfg, policy, applied=std_applied)
     std_curriculum.update(start_it, elapsed0)
     # the collection writes only what the loss reads back (the loss recomputes every head): the same
@@ -240,9 +243,11 @@ def train_teacher(cfg: TeacherConfig, run_dir: str | Path, resume: bool = False)
         if dr_curriculum.randomized is not None:
             stats["curriculum/dr"] = float(dr_curriculum.randomized)  # the worlds this batch was collected in
         stats.update(drift_curriculum.stats)  # the drift end this batch was collected with
+        stats.update(perturbation_curriculum.stats)  # the perturbation scale this batch was collected with
         curriculum.update(it, elapsed0 + time.time() - t_run)  # the task of the next batch
         dr_curriculum.update(it, elapsed0 + time.time() - t_run)
         drift_curriculum.update(it, elapsed0 + time.time() - t_run)
+        perturbation_curriculum.update(it, elapsed0 + time.time() - t_run)
         stats.update(env_statistics(env))
         if cfg.eval_every and it % cfg.eval_every == 0:
             stats.update(periodic_evaluation(cfg, deployed))
