@@ -55,6 +55,11 @@ def test_config_presets_and_overrides_validate():
         preset("student", "cpu", num_envs=4, steps_per_env=2)
     with pytest.raises(ValueError, match=r"ppo.minibatches=4 is more than the 2 samples"):
         preset("teacher", "cpu", num_envs=1, steps_per_env=2)
+    # multiasync trains on one worker's batch: 4 envs x 2 steps across 2 workers is 4 samples per iteration
+    async_sizes = dict(num_envs=4, steps_per_env=2, collector="multiasync", num_workers=2, easy_fraction=0.0)
+    with pytest.raises(ValueError, match=r"ppo.minibatches=8 is more than the 4 samples .*one worker's share"):
+        preset("teacher", "cpu", **async_sizes, dr_start=0.0, ppo={"minibatches": 8})
+    assert preset("teacher", "cpu", **async_sizes, dr_start=0.0, ppo={"minibatches": 4}).ppo.minibatches == 4
     with pytest.raises(ValueError, match="epochs and minibatches must be >= 1"):
         preset("student", "cpu", epochs=0)
 

@@ -420,12 +420,13 @@ def _check_drift_stages(cfg) -> None:
 
 
 def _check_minibatches(cfg, minibatches: int, name: str) -> None:
-    """Each iteration's batch (num_envs x steps_per_env samples) must split into ``minibatches``."""
-    samples = cfg.num_envs * cfg.steps_per_env
+    """Each iteration's batch (:func:`env_steps_per_iteration` samples) must split into ``minibatches``."""
+    samples = env_steps_per_iteration(cfg)
     if minibatches > samples:
+        share = ", one worker's share with collector='multiasync'" if cfg.collector == "multiasync" else ""
         raise ValueError(
             f"{type(cfg).__name__}.{name}={minibatches} is more than the {samples} samples of an iteration "
-            f"(num_envs={cfg.num_envs} x steps_per_env={cfg.steps_per_env})"
+            f"(num_envs={cfg.num_envs} x steps_per_env={cfg.steps_per_env}{share})"
         )
 
 
