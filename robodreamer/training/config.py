@@ -207,7 +207,8 @@ class TeacherConfig(StageConfig):
     """curriculum: share of the budget at which the reset perturbation and the pushes (``reset_noise`` / ``pushes``)
     reach mjlab's ranges; from the end of the easy starts (``easy_fraction``) to there every range grows linearly from
     zero, and the pushes wait for the easy starts too (None: the full ranges when the easy starts end, pushes from the
-    start)"""
+    start). On arm_wave (0.4 -> 0.8, with pushes): from mjlab's starts 0.81 against 0.29, at 61.5 against 15.3 mm from
+    the exact start (docs/training.md, "Training for mjlab's evaluation starts")"""
     eval_every: int = 100
     """iterations between cheap clean evaluations (frame-0 starts, every termination), logged as eval/* (0: off)"""
     eval_episodes: int = 16
